@@ -1,0 +1,35 @@
+# diffkfc — set-up, tests and demo. Everything runs inside .venv.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+export MAX_JOBS ?= 2
+
+.PHONY: venv install ext test test-fast demo bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip setuptools wheel ninja
+
+venv: $(PY)
+
+# torch==2.13.0 is the CPU wheel on local disk; an existing torch is kept.
+install: $(PY)
+	@$(PY) -c "import torch" 2>/dev/null || $(PIP) install torch==2.13.0
+	$(PIP) install -q --no-build-isolation -e '.[test]'
+	$(PY) -c "import diffkfc.ops as o; print('diffkfc backends:', o.available_backends())"
+
+ext: $(PY)
+	$(PIP) install -q --no-build-isolation -e .
+
+test: install
+	$(PY) -m pytest -q tests
+
+demo: install
+	$(VENV)/bin/diffkfc demo --out out/demo
+
+bench: install
+	$(PY) benchmarks/bench_ops.py
+
+clean:
+	rm -rf build *.egg-info diffkfc/_C*.so
