@@ -91,11 +91,17 @@ def _solve(pos: np.ndarray, skeleton, children):
     offsets = direction * length[:, None]
     glob = np.zeros((t, nj, 3, 3))
     local = np.broadcast_to(np.eye(3), (t, nj, 3, 3)).copy()
+    recon = np.zeros_like(pos)  # FK of what is solved so far
+    recon[:, 0] = pos[:, 0]
     for j in range(nj):
         g_parent = glob[:, parents[j]] if j else np.broadcast_to(np.eye(3), (t, 3, 3))
+        if j:
+            recon[:, j] = recon[:, parents[j]] + g_parent @ offsets[j]
         kids = [c for c in children[j] if length[c] > 1e-6 and np.linalg.norm(direction[c]) > 0]
         if kids:
-            u = pos[:, kids] - pos[:, j : j + 1]  # [T, C, 3] observed, world
+            # aim from the reconstructed joint at the observed children, so that
+            # bone-length errors do not add up along a chain
+            u = pos[:, kids] - recon[:, j : j + 1]  # [T, C, 3] world
             n = np.linalg.norm(u, axis=-1, keepdims=True)
             fallback = np.einsum("tij,cj->tci", g_parent, direction[kids])
             u = np.where(n > _EPS, u / np.maximum(n, _EPS), fallback)

@@ -6,7 +6,7 @@ Layout (``np.savez_compressed``, read with ``allow_pickle=False``, never pickled
 key               dtype / shape          meaning
 ================  =====================  =============================================
 format_version    int64 []               ``FORMAT_VERSION``
-features          float32 [T, F]         model features (``F = 0`` when none)
+features          float32 [T_f, F]       features, T_f = T or T - 1 (``F = 0``: none)
 joints            float32 [T, J, 3]      joint positions, metres, y up
 text              str []                 the prompt
 keyframe_idx      int64 [K]              keyframe frame indices, in ``[0, length)``
@@ -90,8 +90,9 @@ def save_motion_npz(path, *, features, joints, text: str, keyframe_idx, settings
     if features is None:
         features = np.zeros((t, 0), np.float32)
     features = np.asarray(features, dtype=np.float32)
-    if features.ndim != 2 or features.shape[0] != t:
-        raise ValueError(f"features must have shape [T={t}, F] like joints, got {tuple(features.shape)}")
+    if features.ndim != 2 or features.shape[0] not in (t, t - 1):
+        raise ValueError(f"features must have shape [T_f, F] with T_f = T or T - 1 (T = {t} from joints), "
+                         f"got {tuple(features.shape)}")
     if not np.isfinite(features).all():
         raise ValueError("features contains NaN/inf values")
     if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or not 1 <= length <= t:
@@ -158,8 +159,9 @@ def load_motion_npz(path) -> MotionRecord:
     joints, features = data["joints"], data["features"]
     if joints.ndim != 3 or joints.shape[-1] != 3:
         raise MotionFileError(f"{path}: key 'joints' has shape {joints.shape}, expected [T, J, 3]")
-    if features.ndim != 2 or features.shape[0] != joints.shape[0]:
-        raise MotionFileError(f"{path}: key 'features' has shape {features.shape}, expected [T={joints.shape[0]}, F]")
+    if features.ndim != 2 or features.shape[0] not in (joints.shape[0], joints.shape[0] - 1):
+        raise MotionFileError(f"{path}: key 'features' has shape {features.shape}, expected [T or T-1, F] "
+                              f"(T = {joints.shape[0]})")
     try:
         settings = json.loads(scalar("settings_json", str))
     except json.JSONDecodeError as e:

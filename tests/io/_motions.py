@@ -1,4 +1,4 @@
-"""Shared fixtures for the io tests: small skeletons and plausible random motions by FK."""
+"""Helpers for the io tests: small skeletons and plausible random motions by FK."""
 from __future__ import annotations
 
 import numpy as np
