@@ -42,8 +42,8 @@ TORCH_LIBRARY(diffkfc, m) {
   // Valid-token dilation, SPEC 2.2. valid: [B, N] bool; pad: [B, N] bool or None.
   m.def("dilate_mask(Tensor valid, int window, Tensor? pad) -> Tensor");
   // DCT smoothness loss and gradient, SPEC 2.3. x: [B, N, D]; key_idx: [B, K] int64;
-  // key_val: [B, K, D]; lengths: [B] int64. Returns loss [B] float32 and grad [B, N, D]
-  // (x's dtype).
+  // key_val: [B, K, D]; lengths: [B] int64. Returns loss [B] float32 (float64 for float64 x)
+  // and grad [B, N, D] (x's dtype).
   m.def(
       "dct_smoothness(Tensor x, Tensor key_idx, Tensor key_val, Tensor lengths, int half_window, "
       "int n_basis) -> (Tensor, Tensor)");

@@ -398,7 +398,8 @@ def _register_compiled_ops() -> None:
 
     @torch.library.register_fake(lib + "dct_smoothness")
     def _dct_fake(x, key_idx, key_val, lengths, half_window, n_basis):
-        return x.new_empty((x.shape[0],), dtype=torch.float32), torch.empty_like(x, memory_format=torch.contiguous_format)
+        loss_dtype = torch.float64 if x.dtype == torch.float64 else torch.float32  # as reference.dct_smoothness
+        return x.new_empty((x.shape[0],), dtype=loss_dtype), torch.empty_like(x, memory_format=torch.contiguous_format)
 
     def _dma_setup(ctx, inputs, output):
         q, k, v, valid, window, scale = inputs

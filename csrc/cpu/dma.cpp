@@ -1,0 +1,263 @@
+// Dilated mask attention on the CPU (SPEC 2.1): forward and backward.
+//
+// Query i of batch row b attends key j iff valid[b, j] and |i - j| <= window. Per batch row
+// the valid positions are compacted once (ValidIndex), so a query visits only the valid keys
+// inside its band: the cost is O(B H N min(N, 2w + 1) Dh), and much less when valid tokens
+// are sparse. Work is split over (b, h, query) rows with at::parallel_for; the Dh loops are
+// `omp simd`. fp16 / bf16 inputs are computed in float (fp32 buffers), float64 in double.
+//
+// Backward (P_ij = exp(scale q_i.k_j - lse_i), D_i = dO_i.O_i):
+//   dq_i = scale sum_j P_ij (dO_i.v_j - D_i) k_j          (per query)
+//   dv_j = sum_i P_ij dO_i,  dk_j = scale sum_i P_ij (dO_i.v_j - D_i) q_i
+// The band is symmetric, so a valid key j receives from exactly the queries in [j - w, j + w]
+// (each of which sees j, hence has a finite lse): dk / dv are computed per key, no atomics.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <limits>
+#include <tuple>
+#include <vector>
+
+#include "../checks.h"
+#include "band.h"
+
+namespace diffkfc {
+namespace cpu {
+namespace {
+
+constexpr int64_t kGrainRows = 16;
+
+struct Dims {
+  int64_t B, H, N, Dh, w;
+};
+
+// Scores of query row qi against the valid keys pos[first:last) of one (b, h) slice into s,
+// scaled; returns their maximum.
+template <typename T>
+inline T band_scores(const T* qi, const T* kbh, const int32_t* pos, int32_t first, int32_t last, int64_t dh,
+                     T scale, T* s) {
+  T mx = -std::numeric_limits<T>::infinity();
+  for (int32_t t = first; t < last; ++t) {
+    const T x = scale * dot(qi, kbh + static_cast<int64_t>(pos[t]) * dh, dh);
+    s[t - first] = x;
+    mx = x > mx ? x : mx;
+  }
+  return mx;
+}
+
+template <typename T>
+void forward_kernel(const T* q, const T* k, const T* v, const ValidIndex& idx, const Dims& d, T scale, T* out,
+                    float* lse) {
+  const int64_t rows = d.B * d.H * d.N;
+  const int64_t band = std::min<int64_t>(d.N, 2 * d.w + 1);
+  at::parallel_for(0, rows, kGrainRows, [&](int64_t r0, int64_t r1) {
+    std::vector<T> s(band);
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t bh = r / d.N, i = r % d.N, b = bh / d.H;
+      T* o = out + r * d.Dh;
+      int32_t first, last;
+      idx.band(b, i, d.w, first, last);
+      if (first == last) {
+        for (int64_t c = 0; c < d.Dh; ++c) o[c] = T(0);
+        lse[r] = -std::numeric_limits<float>::infinity();
+        continue;
+      }
+      const T* kbh = k + bh * d.N * d.Dh;
+      const T* vbh = v + bh * d.N * d.Dh;
+      const int32_t* pos = idx.positions(b);
+      const T mx = band_scores(q + r * d.Dh, kbh, pos, first, last, d.Dh, scale, s.data());
+      for (int64_t c = 0; c < d.Dh; ++c) o[c] = T(0);
+      T sum = 0;
+      for (int32_t t = first; t < last; ++t) {
+        const T p = std::exp(s[t - first] - mx);
+        sum += p;
+        axpy(p, vbh + static_cast<int64_t>(pos[t]) * d.Dh, o, d.Dh);
+      }
+      const T inv = T(1) / sum;
+#pragma omp simd
+      for (int64_t c = 0; c < d.Dh; ++c) o[c] *= inv;
+      lse[r] = static_cast<float>(mx + std::log(sum));
+    }
+  });
+}
+
+// delta[r] = dO_r . O_r, and the log-sum-exp per query row in T (recomputed in double for
+// float64 so that the float64 backward is exact; the float32 lse of the forward otherwise).
+template <typename T>
+void backward_prologue(const T* go, const T* o, const T* q, const T* k, const float* lse_in, const ValidIndex& idx,
+                       const Dims& d, T scale, T* delta, T* lse) {
+  const int64_t rows = d.B * d.H * d.N;
+  const int64_t band = std::min<int64_t>(d.N, 2 * d.w + 1);
+  at::parallel_for(0, rows, kGrainRows, [&](int64_t r0, int64_t r1) {
+    std::vector<T> s(band);
+    for (int64_t r = r0; r < r1; ++r) {
+      delta[r] = dot(go + r * d.Dh, o + r * d.Dh, d.Dh);
+      if (!std::is_same<T, double>::value) {
+        lse[r] = static_cast<T>(lse_in[r]);
+        continue;
+      }
+      const int64_t bh = r / d.N, i = r % d.N, b = bh / d.H;
+      int32_t first, last;
+      idx.band(b, i, d.w, first, last);
+      if (first == last) {
+        lse[r] = -std::numeric_limits<T>::infinity();
+        continue;
+      }
+      const T mx = band_scores(q + r * d.Dh, k + bh * d.N * d.Dh, idx.positions(b), first, last, d.Dh, scale, s.data());
+      T sum = 0;
+      for (int32_t t = 0; t < last - first; ++t) sum += std::exp(s[t] - mx);
+      lse[r] = mx + std::log(sum);
+    }
+  });
+}
+
+template <typename T>
+void backward_dq_kernel(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
+                        const ValidIndex& idx, const Dims& d, T scale, T* dq) {
+  const int64_t rows = d.B * d.H * d.N;
+  at::parallel_for(0, rows, kGrainRows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t bh = r / d.N, i = r % d.N, b = bh / d.H;
+      T* g = dq + r * d.Dh;
+      for (int64_t c = 0; c < d.Dh; ++c) g[c] = T(0);
+      int32_t first, last;
+      idx.band(b, i, d.w, first, last);
+      if (first == last) continue;
+      const T* qi = q + r * d.Dh;
+      const T* goi = go + r * d.Dh;
+      const T* kbh = k + bh * d.N * d.Dh;
+      const T* vbh = v + bh * d.N * d.Dh;
+      const int32_t* pos = idx.positions(b);
+      const T li = lse[r], di = delta[r];
+      for (int32_t t = first; t < last; ++t) {
+        const int64_t j = pos[t];
+        const T p = std::exp(scale * dot(qi, kbh + j * d.Dh, d.Dh) - li);
+        const T ds = p * (dot(goi, vbh + j * d.Dh, d.Dh) - di);
+        axpy(ds, kbh + j * d.Dh, g, d.Dh);
+      }
+#pragma omp simd
+      for (int64_t c = 0; c < d.Dh; ++c) g[c] *= scale;
+    }
+  });
+}
+
+template <typename T>
+void backward_dkv_kernel(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
+                         const bool* valid, const Dims& d, T scale, T* dk, T* dv) {
+  const int64_t rows = d.B * d.H * d.N;
+  at::parallel_for(0, rows, kGrainRows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t bh = r / d.N, j = r % d.N, b = bh / d.H;
+      T* gk = dk + r * d.Dh;
+      T* gv = dv + r * d.Dh;
+      for (int64_t c = 0; c < d.Dh; ++c) gk[c] = gv[c] = T(0);
+      if (!valid[b * d.N + j]) continue;
+      const T* kj = k + r * d.Dh;
+      const T* vj = v + r * d.Dh;
+      const int64_t base = bh * d.N;
+      const int64_t i0 = std::max<int64_t>(0, j - d.w), i1 = std::min<int64_t>(d.N, j + d.w + 1);
+      for (int64_t i = i0; i < i1; ++i) {
+        const T* qi = q + (base + i) * d.Dh;
+        const T* goi = go + (base + i) * d.Dh;
+        const T p = std::exp(scale * dot(qi, kj, d.Dh) - lse[base + i]);
+        const T ds = p * (dot(goi, vj, d.Dh) - delta[base + i]);
+        axpy(p, goi, gv, d.Dh);
+        axpy(ds, qi, gk, d.Dh);
+      }
+#pragma omp simd
+      for (int64_t c = 0; c < d.Dh; ++c) gk[c] *= scale;
+    }
+  });
+}
+
+void check_cpu_float(const at::Tensor& q) {
+  const auto t = q.scalar_type();
+  TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
+              "dilated_mask_attention: q must be float32/float16/bfloat16/float64, got ", t);
+  TORCH_CHECK(q.device().is_cpu(), "dilated_mask_attention: the CPU kernel got q on ", q.device());
+}
+
+Dims dims_of(const at::Tensor& q, int64_t window) {
+  const int64_t n = q.size(2);
+  return Dims{q.size(0), q.size(1), n, q.size(3), std::min<int64_t>(window, std::max<int64_t>(n - 1, 0))};
+}
+
+std::tuple<at::Tensor, at::Tensor> dma_forward_cpu(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                                   const at::Tensor& valid, int64_t window, double scale) {
+  check_dma_inputs(q, k, v, valid, window);
+  check_cpu_float(q);
+  const auto acc = acc_type_of(q.scalar_type());
+  const Dims d = dims_of(q, window);
+  auto out = at::empty(q.sizes(), q.options().dtype(acc));
+  auto lse = at::empty({d.B, d.H, d.N}, q.options().dtype(at::kFloat));
+  if (q.numel() > 0) {
+    const auto qc = q.to(acc).contiguous(), kc = k.to(acc).contiguous(), vc = v.to(acc).contiguous();
+    const ValidIndex idx(valid.contiguous());
+    AT_DISPATCH_FLOATING_TYPES(acc, "dma_forward_cpu", [&] {
+      forward_kernel<scalar_t>(qc.data_ptr<scalar_t>(), kc.data_ptr<scalar_t>(), vc.data_ptr<scalar_t>(), idx, d,
+                               static_cast<scalar_t>(scale), out.data_ptr<scalar_t>(), lse.data_ptr<float>());
+    });
+  } else if (lse.numel() > 0) {  // Dh == 0: every query with a key outputs an empty row.
+    lse.fill_(-std::numeric_limits<float>::infinity());
+  }
+  return {out.to(q.scalar_type()), lse};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cpu(const at::Tensor& grad_out, const at::Tensor& q,
+                                                                const at::Tensor& k, const at::Tensor& v,
+                                                                const at::Tensor& valid, const at::Tensor& out,
+                                                                const at::Tensor& lse, int64_t window, double scale) {
+  check_dma_inputs(q, k, v, valid, window);
+  check_cpu_float(q);
+  TORCH_CHECK(grad_out.sizes() == q.sizes(), "dma_backward: grad_out must have q's shape ", q.sizes(), ", got ",
+              grad_out.sizes());
+  TORCH_CHECK(out.sizes() == q.sizes(), "dma_backward: out must have q's shape ", q.sizes(), ", got ", out.sizes());
+  TORCH_CHECK(lse.dim() == 3 && lse.size(0) == q.size(0) && lse.size(1) == q.size(1) && lse.size(2) == q.size(2),
+              "dma_backward: lse must be [B, H, N] = [", q.size(0), ", ", q.size(1), ", ", q.size(2), "], got ",
+              lse.sizes());
+  TORCH_CHECK(lse.scalar_type() == at::kFloat, "dma_backward: lse must be float32, got ", lse.scalar_type());
+  const auto acc = acc_type_of(q.scalar_type());
+  const Dims d = dims_of(q, window);
+  auto dq = at::empty(q.sizes(), q.options().dtype(acc));
+  auto dk = at::empty(q.sizes(), q.options().dtype(acc));
+  auto dv = at::empty(q.sizes(), q.options().dtype(acc));
+  if (q.numel() > 0) {
+    const auto qc = q.to(acc).contiguous(), kc = k.to(acc).contiguous(), vc = v.to(acc).contiguous();
+    const auto goc = grad_out.to(acc).contiguous(), oc = out.to(acc).contiguous();
+    const auto lsec = lse.contiguous();
+    const auto validc = valid.contiguous();
+    const ValidIndex idx(validc);
+    auto delta = at::empty({d.B, d.H, d.N}, q.options().dtype(acc));
+    auto lse_acc = at::empty({d.B, d.H, d.N}, q.options().dtype(acc));
+    AT_DISPATCH_FLOATING_TYPES(acc, "dma_backward_cpu", [&] {
+      const auto s = static_cast<scalar_t>(scale);
+      const scalar_t *pq = qc.data_ptr<scalar_t>(), *pk = kc.data_ptr<scalar_t>(), *pv = vc.data_ptr<scalar_t>();
+      const scalar_t* pgo = goc.data_ptr<scalar_t>();
+      scalar_t* pdelta = delta.data_ptr<scalar_t>();
+      scalar_t* plse = lse_acc.data_ptr<scalar_t>();
+      backward_prologue<scalar_t>(pgo, oc.data_ptr<scalar_t>(), pq, pk, lsec.data_ptr<float>(), idx, d, s, pdelta,
+                                  plse);
+      backward_dq_kernel<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dq.data_ptr<scalar_t>());
+      backward_dkv_kernel<scalar_t>(pgo, pq, pk, pv, pdelta, plse, validc.data_ptr<bool>(), d, s,
+                                    dk.data_ptr<scalar_t>(), dv.data_ptr<scalar_t>());
+    });
+  } else {
+    dq.zero_();
+    dk.zero_();
+    dv.zero_();
+  }
+  const auto t = q.scalar_type();
+  return {dq.to(t), dk.to(t), dv.to(t)};
+}
+
+}  // namespace
+}  // namespace cpu
+}  // namespace diffkfc
+
+TORCH_LIBRARY_IMPL(diffkfc, CPU, m) {
+  m.impl("dma_forward", &diffkfc::cpu::dma_forward_cpu);
+  m.impl("dma_backward", &diffkfc::cpu::dma_backward_cpu);
+}
