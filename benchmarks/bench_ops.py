@@ -1,0 +1,261 @@
+"""Benchmark the compiled operators against what a user would otherwise write.
+
+For the dilated mask attention: every available diffkfc backend, the dense masked
+``scaled_dot_product_attention`` (the ``reference`` backend), and on GPU
+``torch.nn.attention.flex_attention`` with a block mask (compiled; block-mask creation
+is timed separately and left out of the per-call time). Forward and forward+backward,
+fp32 and bf16. For the DCT smoothness prior: every backend's loss+gradient.
+
+Correctness is checked first (each backend vs. the float64 reference); a backend that
+disagrees is reported and not timed.
+
+    python benchmarks/bench_ops.py                   # shapes for the device present
+    python benchmarks/bench_ops.py --suite cpu       # the CPU acceptance shapes
+    python benchmarks/bench_ops.py --suite gpu --json out.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.utils.benchmark as tb
+
+import diffkfc.ops as ops
+from diffkfc import reference
+
+
+@dataclass
+class AttnCase:
+    batch: int
+    heads: int
+    n: int
+    window: int  # -1 = global
+    density: float  # fraction of valid tokens
+    dh: int = 64
+
+    @property
+    def name(self) -> str:
+        w = "global" if self.window < 0 else str(self.window)
+        return f"B{self.batch} H{self.heads} N{self.n} Dh{self.dh} w={w} valid={self.density:.0%}"
+
+
+@dataclass
+class Row:
+    op: str
+    case: str
+    dtype: str
+    impl: str
+    fwd_ms: float | None = None
+    fwdbwd_ms: float | None = None
+    max_rel_err: float | None = None
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU {platform.processor() or platform.machine()} ({torch.get_num_threads()} threads)"
+
+
+def suites(device: torch.device) -> dict[str, list[AttnCase]]:
+    gpu = []
+    for w in (2, 8, -1):
+        for dens in (0.05, 1.0):
+            gpu.append(AttnCase(64, 8, 196, w, dens))
+    for w in (8, -1):
+        gpu.append(AttnCase(8, 8, 1024, w, 1.0))
+        gpu.append(AttnCase(2, 8, 4096, w, 1.0))
+    cpu = [
+        AttnCase(8, 8, 196, 2, 0.05),
+        AttnCase(8, 8, 196, 2, 0.5),
+        AttnCase(8, 8, 196, 2, 1.0),
+        AttnCase(8, 8, 196, 8, 1.0),
+        AttnCase(8, 8, 196, -1, 1.0),
+        AttnCase(1, 8, 1024, 8, 1.0),
+        AttnCase(1, 8, 1024, 8, 0.05),
+    ]
+    return {"gpu": gpu, "cpu": cpu}
+
+
+def timeit(fn, device: torch.device, min_run_time: float) -> float:
+    """Median milliseconds of ``fn`` after warm-up (CUDA synchronised by torch.utils.benchmark)."""
+    for _ in range(3):
+        fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t = tb.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
+    return t.blocked_autorange(min_run_time=min_run_time).median * 1e3
+
+
+def make_inputs(case: AttnCase, dtype, device, seed=0):
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    shape = (case.batch, case.heads, case.n, case.dh)
+    q, k, v = (torch.randn(shape, generator=g).to(device=device, dtype=dtype) for _ in range(3))
+    valid = (torch.rand(case.batch, case.n, generator=g) < case.density).to(device)
+    if case.density < 1.0:  # at least one keyframe per sequence, like the encoder's input
+        valid[:, 0] = True
+    return q, k, v, valid
+
+
+def flex_impl(case: AttnCase, valid, device):
+    """flex_attention with a block mask for the band & valid pattern (GPU only)."""
+    from torch.nn.attention.flex_attention import create_block_mask, flex_attention
+
+    w = case.n if case.window < 0 else case.window
+
+    def mask_mod(b, h, qi, kj):
+        return valid[b, kj] & ((qi - kj).abs() <= w)
+
+    t0 = time.perf_counter()
+    bm = create_block_mask(mask_mod, case.batch, None, case.n, case.n, device=device)
+    torch.cuda.synchronize()
+    build_ms = (time.perf_counter() - t0) * 1e3
+    compiled = torch.compile(flex_attention)
+
+    def run(q, k, v):
+        return compiled(q, k, v, block_mask=bm)
+
+    return run, build_ms
+
+
+def attention_rows(cases, dtypes, device, min_run_time, with_flex) -> list[Row]:
+    rows = []
+    backends = [b for b in ops.available_backends(device) if b != "reference"]
+    for case in cases:
+        window = case.n if case.window < 0 else case.window
+        for dtype in dtypes:
+            q, k, v, valid = make_inputs(case, dtype, device)
+            ref64 = reference.dilated_mask_attention(q.double(), k.double(), v.double(), valid, window)
+            impls = {"sdpa (reference)": lambda q, k, v: reference.dilated_mask_attention(q, k, v, valid, window)}
+            for b in backends:
+                def run(q, k, v, b=b):
+                    with ops.backend(b):
+                        return ops.dilated_mask_attention(q, k, v, valid, window)
+                impls[b] = run
+            notes = {}
+            if with_flex and device.type == "cuda":
+                try:
+                    impls["flex_attention"], build_ms = flex_impl(case, valid, device)
+                    notes["flex_attention"] = f"block mask build {build_ms:.2f} ms (not in time)"
+                except Exception as exc:  # flex missing on this torch
+                    notes["flex_attention"] = f"unavailable: {type(exc).__name__}"
+            for name, fn in impls.items():
+                row = Row("dilated_mask_attention", case.name, str(dtype).replace("torch.", ""), name,
+                          note=notes.get(name, ""))
+                try:
+                    out = fn(q, k, v).double()
+                    # flex gives NaN-free zeros for key-less rows too; compare on every row
+                    err = ((out - ref64).norm() / ref64.norm().clamp_min(1e-12)).item()
+                    row.max_rel_err = err
+                    tol = 1e-3 if dtype == torch.float32 else 3e-2
+                    if not err <= tol:
+                        row.note = f"WRONG (rel err {err:.2e} > {tol}); not timed"
+                        rows.append(row)
+                        continue
+                    row.fwd_ms = timeit(lambda: fn(q, k, v), device, min_run_time)
+                    qg, kg, vg = (t.detach().clone().requires_grad_(True) for t in (q, k, v))
+                    grad = torch.randn_like(q)
+
+                    def fb():
+                        out = fn(qg, kg, vg)
+                        torch.autograd.grad(out, (qg, kg, vg), grad)
+
+                    row.fwdbwd_ms = timeit(fb, device, min_run_time)
+                except Exception as exc:
+                    row.note = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
+                rows.append(row)
+            del q, k, v
+    return rows
+
+
+def dct_rows(batches, device, min_run_time) -> list[Row]:
+    rows = []
+    n, d, kk, hw, nb = 196, 263, 10, 5, 4
+    for b in batches:
+        g = torch.Generator().manual_seed(1)
+        x = torch.randn(b, n, d, generator=g).to(device)
+        lengths = torch.randint(40, n + 1, (b,), generator=g).to(device)
+        key_idx = (torch.rand(b, kk, generator=g).to(device) * lengths[:, None]).long()
+        key_idx[:, -2:] = -1  # some rows with fewer keyframes
+        key_val = torch.randn(b, kk, d, generator=g).to(device)
+        ref_loss, ref_grad = reference.dct_smoothness(x.double(), key_idx, key_val.double(), hw, nb, lengths)
+        case = f"B{b} N{n} D{d} K{kk} hw{hw} m{nb}"
+        for name in ops.available_backends(device):
+            if name not in ops._OP_BACKENDS["dct_smoothness"]:
+                continue
+
+            def fn(name=name):
+                with ops.backend(name):
+                    return ops.dct_smoothness(x, key_idx, key_val, hw, nb, lengths)
+
+            row = Row("dct_smoothness", case, "float32", name if name != "reference" else "torch (reference)")
+            try:
+                loss, grad = fn()
+                err = max(
+                    ((loss.double() - ref_loss).norm() / ref_loss.norm()).item(),
+                    ((grad.double() - ref_grad).norm() / ref_grad.norm()).item(),
+                )
+                row.max_rel_err = err
+                if not err <= 1e-4:
+                    row.note = f"WRONG (rel err {err:.2e}); not timed"
+                else:
+                    row.fwd_ms = timeit(fn, device, min_run_time)
+            except Exception as exc:
+                row.note = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
+            rows.append(row)
+    return rows
+
+
+def print_table(rows: list[Row], dev_name: str) -> None:
+    print(f"\ndevice: {dev_name}; torch {torch.__version__}; backends {ops.available_backends()}")
+    base: dict[tuple, Row] = {}
+    for r in rows:
+        if r.impl.endswith("(reference)"):
+            base[(r.op, r.case, r.dtype)] = r
+    hdr = f"{'op':<8} {'case':<44} {'dtype':<9} {'impl':<18} {'fwd ms':>9} {'x ref':>7} {'fwd+bwd ms':>11} {'x ref':>7}  note"
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        b = base.get((r.op, r.case, r.dtype))
+        sp = lambda a, c: f"{a / c:7.1f}" if (a and c) else "      -"  # noqa: E731
+        f = f"{r.fwd_ms:9.3f}" if r.fwd_ms else "        -"
+        fb = f"{r.fwdbwd_ms:11.3f}" if r.fwdbwd_ms else "          -"
+        op = "dma" if r.op.startswith("dilated") else "dct"
+        print(f"{op:<8} {r.case:<44} {r.dtype:<9} {r.impl:<18} {f} {sp(b and b.fwd_ms, r.fwd_ms)} {fb} "
+              f"{sp(b and b.fwdbwd_ms, r.fwdbwd_ms)}  {r.note}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--suite", choices=["cpu", "gpu"], default=None, help="shape set (default: by device)")
+    p.add_argument("--dtypes", default="float32,bfloat16")
+    p.add_argument("--min-run-time", type=float, default=None, help="seconds of timing per measurement")
+    p.add_argument("--no-flex", action="store_true", help="skip flex_attention")
+    p.add_argument("--no-dct", action="store_true")
+    p.add_argument("--json", default=None, help="write the rows here")
+    args = p.parse_args(argv)
+    device = torch.device(args.device)
+    suite = args.suite or ("gpu" if device.type == "cuda" else "cpu")
+    dtypes = [getattr(torch, s) for s in args.dtypes.split(",") if s]
+    mrt = args.min_run_time if args.min_run_time is not None else (0.2 if device.type == "cuda" else 0.5)
+    dev_name = device_name(device)
+    rows = attention_rows(suites(device)[suite], dtypes, device, mrt, not args.no_flex)
+    if not args.no_dct:
+        rows += dct_rows((64, 512), device, mrt)
+    print_table(rows, dev_name)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"device": dev_name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
+                       "backends": ops.available_backends(), "rows": [asdict(r) for r in rows]}, fh, indent=1)
+    return 0 if not any(r.note.startswith("WRONG") for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
