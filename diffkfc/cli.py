@@ -16,8 +16,8 @@ SUBCOMMANDS = {
     "sample": ("diffkfc.sampling.cli_sample", "sample motions from text + keyframes (or a jobs file)"),
     "train": ("diffkfc.train", "train a DiffKFC model"),
     "eval": ("diffkfc.metrics.cli_eval", "evaluate a checkpoint (Table 2 / Table 4 style)"),
-    "convert": ("diffkfc.data.cli_convert", "prepare a dataset directory (e.g. the embedded deepmimic clips)"),
-    "export": ("diffkfc.io.cli_export", "convert a sampled .npz to BVH / gif / mp4"),
+    "convert": ("diffkfc.cli_convert", "prepare a dataset directory (e.g. the embedded deepmimic clips)"),
+    "export": ("diffkfc.cli_export", "convert a sampled .npz to BVH / gif / mp4"),
     "bench": ("diffkfc.cli_bench", "run the benchmarks"),
     "demo": ("diffkfc.demo", "sample a few motions with the shipped model and write npz/BVH/gif"),
 }
