@@ -1,0 +1,266 @@
+"""Triton dilated mask attention (SPEC §2.1): custom ops, block sizes, autograd.
+
+Two operators, both made with ``torch.library.triton_op`` + ``wrap_triton`` (so that
+``torch.compile`` sees the kernels and ``torch.library.opcheck`` works):
+
+* ``diffkfc::dma_triton_forward(q, k, v, valid, window, scale) -> (out, lse2)``
+* ``diffkfc::dma_triton_backward(grad_out, q, k, v, valid, out, lse2, window, scale) -> (dq, dk, dv)``
+
+``lse2`` is the base-2 log-sum-exp of each query's scaled scores (natural lse · log2 e),
+``[B, H, N]`` float32 (float64 for float64 inputs), ``-inf`` for a query with no allowed
+key. On a torch without ``triton_op`` (< 2.6) the same bodies are wrapped with
+``torch.library.custom_op`` (launching the kernels directly) and a ``register_fake``.
+
+Kernels are in :mod:`diffkfc.triton._kernels`. Inputs keep their strides (any strides,
+stride 0 included, e.g. an expanded ``grad_out``); outputs are contiguous. Head size
+``Dh <= 256``; tiles are padded to a power of two ``>= 16`` with masked loads. float32
+products use full fp32 (``input_precision="ieee"``) unless
+``torch.backends.cuda.matmul.allow_tf32`` is set. float64 runs on a small-tile path
+without ``tl.dot`` (meant for ``gradcheck``).
+
+This module imports ``triton``; an ``ImportError`` here is reported by
+:mod:`diffkfc.ops` as the reason the triton backend is unavailable.
+"""
+from __future__ import annotations
+
+import math
+import os
+import struct
+from typing import Callable, NamedTuple
+
+import torch
+import triton
+
+from . import _kernels as _k
+
+__all__ = ["dilated_mask_attention", "supports", "MAX_HEAD_DIM"]
+
+MAX_HEAD_DIM = 256
+_LOG2E = 1.0 / math.log(2.0)
+_DTYPES = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+
+
+def supports(q: torch.Tensor) -> tuple[bool, str]:
+    """Whether these kernels take ``q``'s dtype and head size (the backend's ``can_run``)."""
+    if q.dtype not in _DTYPES:
+        return False, f"triton dilated_mask_attention takes float32/float16/bfloat16/float64, got {q.dtype}"
+    if q.shape[-1] > MAX_HEAD_DIM:
+        return False, f"triton dilated_mask_attention takes head size <= {MAX_HEAD_DIM}, got {q.shape[-1]}"
+    return True, ""
+
+
+# ----------------------------------------------------------------------------- block sizes
+
+
+class _Blocks(NamedTuple):
+    block_m: int  # queries per tile
+    block_n: int  # keys per tile
+    num_warps: int
+    num_stages: int
+
+
+def _interpreting(t: torch.Tensor) -> bool:
+    return t.device.type == "cpu" or os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
+    """Tile sizes per kernel (``fwd``, ``dq``, ``dkdv``), head size, dtype and window.
+
+    Starting points for H100/H200, to be tuned with ``benchmarks/bench_ops.py``. The
+    interpreter (CPU) gets 16×16 tiles: it runs a program per tile in NumPy, so smaller
+    tiles mean fewer wasted products at the test shapes. float64 uses 16×16 too (its
+    products are broadcast tensors of ``BLOCK_M·BLOCK_N·BLOCK_D`` elements).
+    """
+    if _interpreting(q) or q.dtype == torch.float64:
+        return _Blocks(16, 16, 4, 1)
+    small = 2 * window + 1 <= 32  # a narrow band: short key tiles waste less
+    if q.dtype == torch.float32:
+        if block_d <= 64:
+            return _Blocks(64, 16 if small else 32, 4, 2)
+        if block_d <= 128:
+            return _Blocks(32, 16 if small else 32, 4, 2)
+        return _Blocks(16, 16, 4, 1)
+    # float16 / bfloat16
+    if kind == "fwd":
+        if block_d <= 64:
+            return _Blocks(64, 32, 4, 3) if small else _Blocks(128, 64, 4, 3)
+        if block_d <= 128:
+            return _Blocks(64, 32, 4, 2) if small else _Blocks(128, 64, 8, 2)
+        return _Blocks(64, 32, 8, 1)
+    if kind == "dq":
+        if block_d <= 128:
+            return _Blocks(64, 16 if small else 32, 4 if block_d <= 64 else 8, 2)
+        return _Blocks(32, 16, 8, 1)
+    # dkdv: block_n keys own the accumulators, block_m queries stream
+    if block_d <= 128:
+        return _Blocks(16 if small else 32, 64, 4 if block_d <= 64 else 8, 2)
+    return _Blocks(16, 32, 8, 1)
+
+
+def _precision(dtype: torch.dtype) -> str | None:
+    if dtype != torch.float32:
+        return None
+    return "tf32" if torch.backends.cuda.matmul.allow_tf32 else "ieee"
+
+
+def _upcast(q: torch.Tensor) -> bool:
+    """Whether ``tl.dot`` must get float32 operands: bfloat16 under the interpreter."""
+    return q.dtype == torch.bfloat16 and _interpreting(q)
+
+
+def _split(x: float) -> tuple[float, float]:
+    """``x = hi + lo`` with both parts representable in float32 (Triton's float arguments)."""
+    hi = _to_f32(x)
+    return hi, _to_f32(x - hi)
+
+
+def _to_f32(x: float) -> float:
+    # plain Python (no tensor), so the op bodies stay traceable under FakeTensorMode
+    return struct.unpack("f", struct.pack("f", x))[0]
+
+
+def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def _strides(t: torch.Tensor) -> tuple[int, int, int, int]:
+    return tuple(t.stride())  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------- op bodies
+#
+# Each body takes ``launch``: ``wrap_triton`` (triton_op), the identity (custom_op), or
+# ``None`` (the fake kernel of the custom_op fallback: shapes only, no launch).
+
+Launch = Callable | None
+
+
+def _forward_body(q, k, v, valid, window: int, scale: float, launch: Launch):
+    b, h, n, dh = q.shape
+    out = torch.empty((b, h, n, dh), dtype=q.dtype, device=q.device)
+    lse = torch.empty((b, h, n), dtype=_acc_dtype(q.dtype), device=q.device)
+    if launch is None or out.numel() == 0:
+        return out, lse
+    block_d = max(16, triton.next_power_of_2(dh))
+    cfg = _blocks("fwd", q, block_d, window)
+    qk_hi, qk_lo = _split(scale * _LOG2E)
+    grid = (triton.cdiv(n, cfg.block_m) * b * h,)
+    launch(_k._dma_fwd_kernel)[grid](
+        q, k, v, valid.to(torch.int8), out, lse,
+        *_strides(q), *_strides(k), *_strides(v), *_strides(out),
+        h, n, dh, window, qk_hi, qk_lo,
+        BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
+        F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q),
+        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+    )
+    return out, lse
+
+
+def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float, launch: Launch):
+    b, h, n, dh = q.shape
+    dq = torch.empty((b, h, n, dh), dtype=q.dtype, device=q.device)
+    dk = torch.empty((b, h, n, dh), dtype=k.dtype, device=q.device)
+    dv = torch.empty((b, h, n, dh), dtype=v.dtype, device=q.device)
+    if launch is None or dq.numel() == 0:
+        return dq, dk, dv
+    block_d = max(16, triton.next_power_of_2(dh))
+    f64, prec, upcast = q.dtype == torch.float64, _precision(q.dtype), _upcast(q)
+    valid8 = valid.to(torch.int8)
+    s_hi, s_lo = _split(scale)
+    qk_hi, qk_lo = _split(scale * _LOG2E)
+    delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
+
+    pre = _blocks("dq", q, block_d, window)
+    launch(_k._dma_bwd_preprocess_kernel)[(triton.cdiv(n, pre.block_m) * b * h,)](
+        out, grad_out, delta, *_strides(out), *_strides(grad_out), h, n, dh,
+        BLOCK_M=pre.block_m, BLOCK_D=block_d, num_warps=4, num_stages=1,
+    )
+    cfg = _blocks("dq", q, block_d, window)
+    launch(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
+        q, k, v, valid8, grad_out, lse, delta, dq,
+        *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),
+        h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
+        BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
+        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+    )
+    cfg = _blocks("dkdv", q, block_d, window)
+    launch(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(n, cfg.block_n) * b * h,)](
+        q, k, v, valid8, grad_out, lse, delta, dk, dv,
+        *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dk), *_strides(dv),
+        h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
+        BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
+        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+    )
+    return dq, dk, dv
+
+
+# ----------------------------------------------------------------------------- registration
+
+_FORWARD = "diffkfc::dma_triton_forward"
+_BACKWARD = "diffkfc::dma_triton_backward"
+_Tensor = torch.Tensor
+
+
+def _dma_triton_forward(
+    q: _Tensor, k: _Tensor, v: _Tensor, valid: _Tensor, window: int, scale: float
+) -> tuple[_Tensor, _Tensor]:
+    return _forward_body(q, k, v, valid, window, scale, _LAUNCH)
+
+
+def _dma_triton_backward(
+    grad_out: _Tensor, q: _Tensor, k: _Tensor, v: _Tensor, valid: _Tensor, out: _Tensor, lse: _Tensor,
+    window: int, scale: float,
+) -> tuple[_Tensor, _Tensor, _Tensor]:
+    return _backward_body(grad_out, q, k, v, valid, out, lse, window, scale, _LAUNCH)
+
+
+if hasattr(torch.library, "triton_op") and hasattr(torch.library, "wrap_triton"):  # torch >= 2.6
+    _LAUNCH: Launch = torch.library.wrap_triton
+    _forward_op = torch.library.triton_op(_FORWARD, _dma_triton_forward, mutates_args=())
+    _backward_op = torch.library.triton_op(_BACKWARD, _dma_triton_backward, mutates_args=())
+else:  # torch 2.4 / 2.5: opaque custom ops launching the kernels, with fake kernels
+    _LAUNCH = lambda kernel: kernel  # noqa: E731
+    _forward_op = torch.library.custom_op(_FORWARD, _dma_triton_forward, mutates_args=())
+    _backward_op = torch.library.custom_op(_BACKWARD, _dma_triton_backward, mutates_args=())
+
+    @_forward_op.register_fake
+    def _(q, k, v, valid, window, scale):
+        return _forward_body(q, k, v, valid, window, scale, None)
+
+    @_backward_op.register_fake
+    def _(grad_out, q, k, v, valid, out, lse, window, scale):
+        return _backward_body(grad_out, q, k, v, valid, out, lse, window, scale, None)
+
+
+def _setup_context(ctx, inputs, output):
+    q, k, v, valid, window, scale = inputs
+    out, lse = output
+    ctx.save_for_backward(q, k, v, valid, out, lse)
+    ctx.window, ctx.scale = window, scale
+
+
+def _backward(ctx, grad_out, grad_lse):
+    q, k, v, valid, out, lse = ctx.saved_tensors
+    dq, dk, dv = _backward_op(grad_out, q, k, v, valid, out, lse, ctx.window, ctx.scale)
+    return dq, dk, dv, None, None, None
+
+
+_forward_op.register_autograd(_backward, setup_context=_setup_context)
+
+
+# ----------------------------------------------------------------------------- public
+
+
+def dilated_mask_attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.Tensor, window: int, scale: float
+) -> torch.Tensor:
+    """Dilated mask attention on the Triton kernels (inputs validated by :mod:`diffkfc.ops`).
+
+    ``window`` is already clamped to ``<= N - 1`` and ``scale`` is a float. Differentiable
+    in ``q``, ``k``, ``v``; a query with no allowed key gets 0 and zero gradient.
+    """
+    ok, why = supports(q)
+    if not ok:
+        raise ValueError(why)
+    out, _ = _forward_op(q, k, v, valid, int(window), float(scale))
+    return out
