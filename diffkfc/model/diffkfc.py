@@ -1,0 +1,183 @@
+"""The DiffKFC denoiser X_θ(x_t, t, C, X^kf_0) (paper Fig. 2, Eq. 3).
+
+Two halves:
+
+* :meth:`DiffKFC.encode_condition` — the keyframe encoder (blue in Fig. 2). Tokens are
+  ``Linear([where(M, X^kf, 0) ‖ M])`` per frame (``M`` the per-feature keyframe mask, so
+  the network knows exactly which features are given; a per-frame mask is the same with
+  all features of a keyframe set), plus the projected text embedding, plus a sinusoidal
+  position encoding. A stack of DMA blocks (Eq. 8) with valid-token dilation turns the
+  sparse keyframes into a dense memory. It does not see the diffusion step: its
+  :class:`Condition` is computed once per sample and reused at every denoising step.
+* :meth:`DiffKFC.denoise` — the transformer decoder (orange). Tokens
+  ``[y_t, y_c, Linear(x_t) + PE]``: self-attention over all of them (padding frames
+  masked out as keys), cross-attention to the condition memory (memory mask = padding),
+  FFN; a linear head predicts x0 for every frame. Outputs on padding frames are 0.
+
+The decoder sees ``x_t`` on every frame, keyframe frames included; the loss (Eq. 3)
+ignores the keyframe entries, and samplers put the given values back.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .config import ModelConfig
+from .keyframes import Keyframes
+from .layers import Decoder, KeyframeEncoder, TimestepEmbedding, sinusoidal_embedding
+
+__all__ = ["DiffKFC", "Condition"]
+
+
+@dataclass(frozen=True)
+class Condition:
+    """Output of the keyframe encoder, reused at every denoising step.
+
+    Attributes:
+        memory: ``[B, N, d]`` encoder tokens (cross-attention keys/values).
+        memory_mask: bool ``[B, N]``, True where the decoder may attend (real frames).
+        text: ``[B, d]`` projected text token ``y_c``.
+    """
+
+    memory: torch.Tensor
+    memory_mask: torch.Tensor
+    text: torch.Tensor
+
+    @staticmethod
+    def cat(*conds: "Condition") -> "Condition":
+        """Concatenate along the batch (batched guided passes)."""
+        if not conds:
+            raise ValueError("Condition.cat needs at least one Condition")
+        return Condition(
+            torch.cat([c.memory for c in conds]),
+            torch.cat([c.memory_mask for c in conds]),
+            torch.cat([c.text for c in conds]),
+        )
+
+    def __getitem__(self, index) -> "Condition":
+        return Condition(self.memory[index], self.memory_mask[index], self.text[index])
+
+    def repeat(self, times: int) -> "Condition":
+        """The batch repeated ``times`` (``[c0, c1, c0, c1, ...]``)."""
+        return Condition.cat(*([self] * times))
+
+    @property
+    def batch_size(self) -> int:
+        return self.memory.shape[0]
+
+
+def _check_pad(pad_mask: torch.Tensor | None, b: int, n: int, device) -> torch.Tensor:
+    if pad_mask is None:
+        return torch.ones(b, n, dtype=torch.bool, device=device)
+    if not isinstance(pad_mask, torch.Tensor) or pad_mask.dtype != torch.bool or pad_mask.shape != (b, n):
+        raise ValueError(
+            f"pad_mask must be a bool [B, N] = [{b}, {n}] tensor (True = real frame), "
+            f"got {getattr(pad_mask, 'dtype', type(pad_mask).__name__)} {tuple(getattr(pad_mask, 'shape', ()))}"
+        )
+    return pad_mask.to(device)
+
+
+class DiffKFC(nn.Module):
+    """Keyframe-collaborated text-to-motion denoiser predicting x0.
+
+    Args:
+        config: the architecture (:class:`~diffkfc.model.config.ModelConfig`).
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        if not isinstance(config, ModelConfig):
+            raise TypeError(f"DiffKFC: config must be a ModelConfig, got {type(config).__name__}")
+        self.config = config
+        c = config
+        d = c.d_model
+        # feature extraction
+        self.keyframe_embed = nn.Linear(2 * c.feature_dim, d)
+        self.text_embed = nn.Linear(c.text_dim, d)
+        self.motion_embed = nn.Linear(c.feature_dim, d)
+        self.time_embed = TimestepEmbedding(d_model=d)
+        # keyframe encoder (blue) and decoder (orange)
+        self.encoder = KeyframeEncoder(
+            d_model=d, num_heads=c.num_heads, ffn_dim=c.ffn_dim, windows=c.windows, dropout=c.dropout,
+            activation=c.activation,
+        )
+        self.decoder = Decoder(
+            d_model=d, num_heads=c.num_heads, ffn_dim=c.ffn_dim, num_layers=c.decoder_layers, dropout=c.dropout,
+            activation=c.activation, norm_first=c.norm_first,
+        )
+        self.head = nn.Linear(d, c.feature_dim)
+        self.input_dropout = nn.Dropout(c.dropout)
+
+    def num_parameters(self, trainable_only: bool = False) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+    def _positions(self, n: int, device) -> torch.Tensor:
+        return sinusoidal_embedding(torch.arange(n, device=device), self.config.d_model)
+
+    # ------------------------------------------------------------------ encoder
+    def encode_condition(self, text_emb: torch.Tensor, keyframes: Keyframes,
+                         pad_mask: torch.Tensor | None = None) -> Condition:
+        """Keyframe encoder: text ``[B, E]`` + keyframes ``[B, N, D]`` → :class:`Condition`.
+
+        Never sees the diffusion step. ``pad_mask`` ``[B, N]`` bool, True = real frame
+        (default: all real). Keyframes on padding frames are ignored.
+        """
+        c = self.config
+        if not isinstance(keyframes, Keyframes):
+            raise TypeError(f"keyframes must be a Keyframes, got {type(keyframes).__name__}")
+        b, n, dim = keyframes.values.shape
+        if dim != c.feature_dim:
+            raise ValueError(f"keyframes.values must be [B, N, {c.feature_dim}], got {tuple(keyframes.values.shape)}")
+        if not isinstance(text_emb, torch.Tensor) or text_emb.shape != (b, c.text_dim):
+            raise ValueError(
+                f"text_emb must be [B, E] = [{b}, {c.text_dim}], got {tuple(getattr(text_emb, 'shape', ()))}"
+            )
+        device = self.keyframe_embed.weight.device
+        pad = _check_pad(pad_mask, b, n, device)
+        fmask = keyframes.feature_mask().to(device)
+        values = keyframes.masked_values().to(device=device, dtype=self.keyframe_embed.weight.dtype)
+        tokens = torch.cat([values, fmask.to(values.dtype)], dim=-1)
+        text = self.text_embed(text_emb.to(device=device, dtype=self.text_embed.weight.dtype))  # y_c  [B, d]
+        z0 = self.keyframe_embed(tokens) + text[:, None, :] + self._positions(n, device)
+        z0 = self.input_dropout(z0)
+        valid = keyframes.frame_mask().to(device) & pad
+        memory = self.encoder(z0, valid, pad)
+        return Condition(memory=memory, memory_mask=pad, text=text)
+
+    # ------------------------------------------------------------------ decoder
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition,
+                pad_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Decoder: predicted x0 ``[B, N, D]`` from ``x_t`` ``[B, N, D]``, steps ``t`` ``[B]`` and ``cond``.
+
+        Padding frames (``pad_mask`` False) never influence real frames and come out 0.
+        """
+        c = self.config
+        if not isinstance(x_t, torch.Tensor) or x_t.dim() != 3 or x_t.shape[-1] != c.feature_dim:
+            raise ValueError(f"x_t must be [B, N, {c.feature_dim}], got {tuple(getattr(x_t, 'shape', ()))}")
+        b, n, _ = x_t.shape
+        if cond.memory.shape[:2] != (b, n):
+            raise ValueError(f"cond is for [B, N] = {tuple(cond.memory.shape[:2])}, x_t is [{b}, {n}, ...]")
+        t = torch.as_tensor(t, device=x_t.device)
+        if t.dim() == 0:
+            t = t.expand(b)
+        if t.shape != (b,) or t.dtype.is_floating_point:
+            raise ValueError(f"t must be an integer [B] = [{b}] tensor, got {t.dtype} {tuple(t.shape)}")
+        device = self.motion_embed.weight.device
+        pad = _check_pad(pad_mask, b, n, device)
+        y_t = self.time_embed(t.to(device))  # [B, d]
+        frames = self.motion_embed(x_t.to(device=device, dtype=self.motion_embed.weight.dtype))
+        frames = frames + self._positions(n, device)
+        tokens = torch.cat([y_t[:, None].to(frames.dtype), cond.text[:, None].to(frames.dtype), frames], dim=1)
+        tokens = self.input_dropout(tokens)
+        key_mask = torch.cat([torch.ones(b, 2, dtype=torch.bool, device=device), pad], dim=1)
+        h = self.decoder(tokens, key_mask, cond.memory, cond.memory_mask)
+        out = self.head(h[:, 2:])
+        return out.masked_fill(~pad[..., None], 0.0)
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, text_emb: torch.Tensor, keyframes: Keyframes,
+                pad_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``denoise(x_t, t, encode_condition(text_emb, keyframes, pad_mask), pad_mask)``."""
+        cond = self.encode_condition(text_emb, keyframes, pad_mask)
+        return self.denoise(x_t, t, cond, pad_mask)

@@ -1,0 +1,198 @@
+"""Building blocks of the DiffKFC network: positional/timestep embeddings, the DMA
+keyframe encoder (paper Eq. 6–8) and the transformer decoder.
+
+All attention goes through :func:`diffkfc.ops.dilated_mask_attention` (encoder) or
+:func:`torch.nn.functional.scaled_dot_product_attention` (decoder); q, k and v come from
+one projection, so under autocast they always share a dtype.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .. import ops
+from .config import GLOBAL_WINDOW
+
+__all__ = ["sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
+
+
+def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Transformer sinusoidal encoding (Vaswani et al.): ``[..., dim]`` float32, sin on even, cos on odd channels."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=positions.device, dtype=torch.float32) / half)
+    angles = positions.to(torch.float32)[..., None] * freqs
+    out = torch.zeros(*positions.shape, dim, device=positions.device, dtype=torch.float32)
+    out[..., 0 : 2 * half : 2] = torch.sin(angles)
+    out[..., 1 : 2 * half : 2] = torch.cos(angles)
+    return out
+
+
+def _activation(name: str) -> nn.Module:
+    return nn.GELU() if name == "gelu" else nn.ReLU()
+
+
+class TimestepEmbedding(nn.Module):
+    """MDM's timestep embedder: sinusoidal encoding of ``t`` followed by Linear–SiLU–Linear."""
+
+    def __init__(self, *, d_model: int) -> None:
+        super().__init__()
+        self.d_model = d_model
+        self.mlp = nn.Sequential(nn.Linear(d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        return self.mlp(sinusoidal_embedding(t, self.d_model))
+
+
+# ----------------------------------------------------------------------------- encoder
+
+
+class DMABlock(nn.Module):
+    """One dilated-mask-attention block (paper Eq. 8), no LayerNorm, no residual:
+
+    ``Z' = FC([DMA(Z) ‖ Z])``, ``Z_out = MLP(Z')``.
+
+    DMA is multi-head attention whose keys are restricted to the ``valid`` tokens within
+    ``window`` frames of the query (Eq. 6–7); a query with no such key gets 0, so the FC
+    still sees the token itself through the concatenation.
+    """
+
+    def __init__(self, *, d_model: int, num_heads: int, ffn_dim: int, window: int, dropout: float = 0.0,
+                 activation: str = "gelu") -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.window = int(window)
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.fc = nn.Linear(2 * d_model, d_model)
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, ffn_dim), _activation(activation), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+        )
+
+    def resolved_window(self, n: int) -> int:
+        return max(n - 1, 0) if self.window == GLOBAL_WINDOW else self.window
+
+    def forward(self, z: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        b, n, d = z.shape
+        h = self.num_heads
+        q, k, v = self.qkv(z).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # each [B, H, N, Dh]
+        att = ops.dilated_mask_attention(q, k, v, valid, self.resolved_window(n))
+        att = att.transpose(1, 2).reshape(b, n, d)
+        z_cat = torch.cat([att, z.to(att.dtype)], dim=-1)
+        return self.mlp(self.fc(z_cat))
+
+
+class KeyframeEncoder(nn.Module):
+    """Stack of :class:`DMABlock` with a global skip (output = ``Z_L + Z_0``).
+
+    Block ``k`` attends over ``valid_k``: ``valid_0`` is the keyframe frame-mask (and the
+    padding mask), and after each block ``valid_{k+1} = dilate_mask(valid_k, window_k,
+    pad)`` — the invalid neighbours a block just filled in become valid for the next
+    (paper Fig. 3). Padding never becomes valid.
+    """
+
+    def __init__(self, *, d_model: int, num_heads: int, ffn_dim: int, windows: tuple[int, ...], dropout: float = 0.0,
+                 activation: str = "gelu") -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList(
+            DMABlock(d_model=d_model, num_heads=num_heads, ffn_dim=ffn_dim, window=w, dropout=dropout,
+                     activation=activation)
+            for w in windows
+        )
+
+    def forward(self, z0: torch.Tensor, valid: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+        z = z0
+        valid = valid & pad
+        n = z0.shape[1]
+        for block in self.blocks:
+            z = block(z, valid)
+            valid = ops.dilate_mask(valid, block.resolved_window(n), pad)
+        return z + z0.to(z.dtype)
+
+
+# ----------------------------------------------------------------------------- decoder
+
+
+class _Attention(nn.Module):
+    """Multi-head attention on ``F.scaled_dot_product_attention`` with a key mask ``[B, S]`` (True = attend)."""
+
+    def __init__(self, *, d_model: int, num_heads: int, dropout: float, cross: bool) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.dropout = dropout
+        self.cross = cross
+        if cross:
+            self.q = nn.Linear(d_model, d_model)
+            self.kv = nn.Linear(d_model, 2 * d_model)
+        else:
+            self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.out = nn.Linear(d_model, d_model)
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
+        b, n, d = x.shape
+        h = self.num_heads
+        if self.cross:
+            assert memory is not None
+            q = self.q(x).view(b, n, h, d // h).transpose(1, 2)
+            k, v = self.kv(memory).view(b, memory.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+        else:
+            q, k, v = self.qkv(x).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+        mask = key_mask[:, None, None, :]
+        # Rows whose keys are all masked (cross-attention to an all-padding memory) would be NaN.
+        # (no host sync: rows without any key attend everything instead, a case real inputs never hit).
+        mask = mask | ~key_mask.any(-1)[:, None, None, None]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.out(out.transpose(1, 2).reshape(b, n, d))
+
+
+class DecoderLayer(nn.Module):
+    """Self-attention over ``[t, text, frames]``, cross-attention to the encoder memory, FFN.
+
+    Pre-norm (``norm_first=True``: ``x + f(LN(x))``) or post-norm as MDM
+    (``LN(x + f(x))``); dropout after each sub-layer.
+    """
+
+    def __init__(self, *, d_model: int, num_heads: int, ffn_dim: int, dropout: float, activation: str,
+                 norm_first: bool) -> None:
+        super().__init__()
+        self.norm_first = norm_first
+        self.self_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=False)
+        self.cross_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=True)
+        self.ffn = nn.Sequential(
+            nn.Linear(d_model, ffn_dim), _activation(activation), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+        )
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d_model), nn.LayerNorm(d_model), nn.LayerNorm(d_model)
+        self.drop1, self.drop2, self.drop3 = nn.Dropout(dropout), nn.Dropout(dropout), nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor, memory: torch.Tensor,
+                memory_mask: torch.Tensor) -> torch.Tensor:
+        if self.norm_first:
+            x = x + self.drop1(self.self_attn(self.norm1(x), key_mask))
+            x = x + self.drop2(self.cross_attn(self.norm2(x), memory_mask, memory))
+            x = x + self.drop3(self.ffn(self.norm3(x)))
+        else:
+            x = self.norm1(x + self.drop1(self.self_attn(x, key_mask)))
+            x = self.norm2(x + self.drop2(self.cross_attn(x, memory_mask, memory)))
+            x = self.norm3(x + self.drop3(self.ffn(x)))
+        return x
+
+
+class Decoder(nn.Module):
+    """Stack of :class:`DecoderLayer` (final LayerNorm when pre-norm)."""
+
+    def __init__(self, *, d_model: int, num_heads: int, ffn_dim: int, num_layers: int, dropout: float,
+                 activation: str, norm_first: bool) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(
+            DecoderLayer(d_model=d_model, num_heads=num_heads, ffn_dim=ffn_dim, dropout=dropout,
+                         activation=activation, norm_first=norm_first)
+            for _ in range(num_layers)
+        )
+        self.norm = nn.LayerNorm(d_model) if norm_first else nn.Identity()
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor, memory: torch.Tensor,
+                memory_mask: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers:
+            x = layer(x, key_mask, memory, memory_mask)
+        return self.norm(x)
