@@ -1,0 +1,220 @@
+"""Training objective: Eq. 3 on the non-keyframe entries plus MDM's kinematic losses.
+
+One training step of :func:`training_loss`:
+
+1. keyframes ``M``: ``diffkfc.data.sample_keyframes(lengths, rate)`` (5 % of the real
+   frames, at least one, per sequence; per-frame mask);
+2. condition dropout, independent per sample: keyframes dropped with probability
+   ``keyframe_drop`` (no keyframes), text dropped with probability ``text_drop`` (the
+   embedding replaced by zeros, which is what ``""`` encodes to) — paper: 10 % each;
+3. ``t ~ U{0, …, T-1}``, ``x_t = √ᾱ_t x0 + √(1-ᾱ_t) ε``;
+4. ``x̂0 = model(x_t, t, text, keyframes, pad)``.
+
+Terms (each a mean over the entries it covers; padding never counts):
+
+* ``simple`` (Eq. 3): ``‖(x0 - x̂0) ⊙ (1 - M)‖²`` over the real, non-keyframe feature
+  entries (``M`` at feature level, so per-feature masks work; a keyframe-dropped
+  sample has ``M = 0``).
+* kinematic terms (MDM §3, "geometric losses") on joints recovered with
+  ``diffkfc.data.features_to_positions`` from de-normalised features. The prediction
+  enters as ``x̃0 = M ⊙ x0 + (1 - M) ⊙ x̂0`` — the motion a sampler outputs, keyframes
+  put back — so only non-keyframe entries get gradients, while the joints of every real
+  frame (which depend on the integrated root trajectory) are supervised:
+
+  - ``pos``: ``‖FK(x̃0) - FK(x0)‖²`` per joint coordinate on real frames;
+  - ``vel``: the same on joint velocities ``p[t+1] - p[t]`` (both frames real);
+  - ``foot``: ``‖(p̃[t+1] - p̃[t])_feet · c_t‖²`` with ``c_t`` the ground-truth foot contact
+    label (last ``len(skeleton.feet)`` feature channels, > 0.5): feet in contact don't move.
+
+Default weights are MDM's ``λ_pos = λ_vel = λ_foot = 1`` (MDM's HumanAct12 / UESTC
+setting; the paper adopts the kinematic losses without giving weights).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..model.keyframes import Keyframes
+from .schedule import NoiseSchedule
+
+__all__ = ["LossWeights", "training_loss", "masked_mse", "kinematic_losses"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class LossWeights:
+    """Weights of the loss terms (0 switches a term off; kinematic terms then need no skeleton)."""
+
+    simple: float = 1.0
+    pos: float = 1.0
+    vel: float = 1.0
+    foot: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("simple", "pos", "vel", "foot"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"LossWeights.{name} must be a number >= 0, got {v!r}")
+
+    @property
+    def kinematic(self) -> bool:
+        return self.pos > 0 or self.vel > 0 or self.foot > 0
+
+    @classmethod
+    def simple_only(cls) -> "LossWeights":
+        return cls(pos=0.0, vel=0.0, foot=0.0)
+
+
+def masked_mse(diff: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``Σ w · diff² / Σ w`` with ``weight`` broadcast to ``diff`` (0 when nothing is covered)."""
+    weight = weight.to(diff.dtype).expand_as(diff)
+    return (weight * diff.square()).sum() / weight.sum().clamp(min=1.0)
+
+
+def _data_fn(name: str):
+    """``diffkfc.data.<name>`` (contract), falling back to the defining submodule."""
+    try:
+        from .. import data
+
+        return getattr(data, name)
+    except (ImportError, AttributeError):
+        if name == "features_to_positions":
+            from ..data.features import features_to_positions as fn
+        else:
+            from ..data.keyframes import sample_keyframes as fn
+        return fn
+
+
+def kinematic_losses(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor, *, skeleton, mean: torch.Tensor,
+                     std: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``pos``, ``vel``, ``foot`` (see the module docstring) for normalised features ``[B, N, F]``."""
+    features_to_positions = _data_fn("features_to_positions")
+    mean = torch.as_tensor(mean, dtype=torch.float32, device=pred.device)
+    std = torch.as_tensor(std, dtype=torch.float32, device=pred.device)
+    p_pred = features_to_positions(pred.float() * std + mean, skeleton)  # [B, N, J, 3]
+    gt = target.float() * std + mean
+    p_gt = features_to_positions(gt, skeleton)
+    frame_w = pad[:, :, None, None]
+    pair_w = (pad[:, 1:] & pad[:, :-1])[:, :, None, None]
+    v_pred = p_pred[:, 1:] - p_pred[:, :-1]
+    v_gt = p_gt[:, 1:] - p_gt[:, :-1]
+    feet = list(_skeleton(skeleton).feet)
+    contact = gt[:, :-1, gt.shape[-1] - len(feet):] > 0.5  # [B, N-1, K], label of displacement t -> t+1
+    foot_w = (contact & pair_w[..., 0, 0, None])[..., None]  # [B, N-1, K, 1]
+    return {
+        "pos": masked_mse(p_pred - p_gt, frame_w),
+        "vel": masked_mse(v_pred - v_gt, pair_w),
+        "foot": masked_mse(v_pred[:, :, feet], foot_w),
+    }
+
+
+def _skeleton(skeleton):
+    from ..data.skeleton import get_skeleton
+
+    return get_skeleton(skeleton)
+
+
+def _draw(kind: str, shape, generator: torch.Generator | None, device: torch.device, **kw) -> torch.Tensor:
+    gen_device = generator.device if generator is not None else device
+    if kind == "rand":
+        out = torch.rand(shape, generator=generator, device=gen_device)
+    elif kind == "randn":
+        out = torch.randn(shape, generator=generator, device=gen_device)
+    else:
+        out = torch.randint(kw["high"], shape, generator=generator, device=gen_device)
+    return out.to(device)
+
+
+def training_loss(
+    model,
+    batch,
+    text_emb: torch.Tensor,
+    schedule: NoiseSchedule,
+    *,
+    skeleton=None,
+    mean=None,
+    std=None,
+    weights: LossWeights = LossWeights(),
+    keyframe_rate: float = 0.05,
+    keyframe_drop: float = 0.1,
+    text_drop: float = 0.1,
+    generator: torch.Generator | None = None,
+    keyframes: Keyframes | None = None,
+    t: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Loss of one batch (module docstring). Returns ``(loss, terms)``.
+
+    Args:
+        model: a :class:`~diffkfc.model.DiffKFC` (or anything with its ``forward``).
+        batch: a ``MotionBatch`` (``features`` ``[B, N, F]`` normalised, ``lengths``,
+            ``mask`` ``[B, N]`` True = real).
+        text_emb: ``[B, E]`` caption embeddings.
+        schedule: the forward process.
+        skeleton, mean, std: skeleton and de-normalisation statistics ``[F]``; needed
+            only when a kinematic weight is > 0.
+        weights: :class:`LossWeights`.
+        keyframe_rate: fraction of real frames chosen as keyframes (at least 1).
+        keyframe_drop, text_drop: per-sample dropout probabilities (independent).
+        generator: source of every random draw (keyframes, dropout, t, noise).
+        keyframes: use these keyframes (before dropout) instead of sampling them —
+            e.g. per-feature masks for body-part training.
+        t: use these steps instead of drawing them.
+
+    ``terms`` holds floats: ``loss``, ``simple`` and the enabled kinematic terms.
+    """
+    x0 = batch.features
+    pad = batch.mask.to(x0.device)
+    b, n, f = x0.shape
+    device = x0.device
+    if not isinstance(weights, LossWeights):
+        raise TypeError(f"training_loss: weights must be a LossWeights, got {type(weights).__name__}")
+    if weights.kinematic and (skeleton is None or mean is None or std is None):
+        raise ValueError("training_loss: kinematic losses need skeleton, mean and std (or LossWeights.simple_only())")
+    for name, p in (("keyframe_drop", keyframe_drop), ("text_drop", text_drop), ("keyframe_rate", keyframe_rate)):
+        if not 0.0 <= float(p) <= 1.0:
+            raise ValueError(f"training_loss: {name} must lie in [0, 1], got {p}")
+    if text_emb.shape[0] != b:
+        raise ValueError(f"training_loss: text_emb must have B = {b} rows, got {tuple(text_emb.shape)}")
+
+    # 1. keyframes (paper: 5 % of the frames at random, at least one)
+    if keyframes is None:
+        sample_keyframes = _data_fn("sample_keyframes")
+        key_mask = sample_keyframes(batch.lengths.cpu(), keyframe_rate, generator=_cpu_gen(generator), n_frames=n)
+        keyframes = Keyframes(key_mask.to(device), x0)
+    # 2. condition dropout, independent: keyframes (CFG on keyframes, paper) and text
+    drop_kf = _draw("rand", (b,), generator, device) < keyframe_drop
+    drop_txt = _draw("rand", (b,), generator, device) < text_drop
+    keyframes = keyframes.drop(drop_kf)
+    text_emb = text_emb.to(device).masked_fill(drop_txt[:, None], 0.0)
+    # 3. forward process
+    if t is None:
+        t = _draw("randint", (b,), generator, device, high=schedule.num_steps)
+    noise = _draw("randn", x0.shape, generator, device).to(x0.dtype)
+    x_t = schedule.add_noise(x0, noise, t)
+    # 4. denoiser
+    pred = model(x_t, t, text_emb, keyframes, pad)
+
+    fmask = keyframes.feature_mask()
+    target_w = (~fmask) & pad[..., None]  # (1 - M), padding excluded
+    pred = pred.float()
+    terms: dict[str, torch.Tensor] = {"simple": masked_mse(pred - x0.float(), target_w)}  # Eq. 3
+    loss = weights.simple * terms["simple"]
+    if weights.kinematic:
+        composed = torch.where(fmask, x0.float(), pred)
+        kin = kinematic_losses(composed, x0, pad, skeleton=skeleton, mean=mean, std=std)
+        for name in ("pos", "vel", "foot"):
+            w = getattr(weights, name)
+            if w > 0:
+                terms[name] = kin[name]
+                loss = loss + w * kin[name]
+    out = {"loss": float(loss.detach())}
+    out.update({k: float(v.detach()) for k, v in terms.items()})
+    return loss, out
+
+
+def _cpu_gen(generator: torch.Generator | None) -> torch.Generator | None:
+    """sample_keyframes draws on the CPU; derive a CPU generator from a device one."""
+    if generator is None or generator.device.type == "cpu":
+        return generator
+    seed = int(torch.randint(2**62, (1,), generator=generator, device=generator.device).item())
+    return torch.Generator().manual_seed(seed)
