@@ -1,0 +1,417 @@
+"""The sampling loop: text (+ keyframes) → motion features (SPEC §4; paper Eq. 3–5).
+
+One function, :func:`sample`, and a :class:`Sampler` that holds a model, its noise
+schedule, text encoder and dataset statistics (``Sampler.from_checkpoint``). The model
+never runs the loop (STYLE item 10); each step is
+
+1. (``mode="inpaint"``) the keyframe entries of ``x_t`` are replaced by a draw of
+   ``q(x_t | x0 = kf) = N(√ᾱ_t·kf, (1 − ᾱ_t)·I)``;
+2. ONE batched ``model.denoise`` over every guided pass (conditions stacked along the
+   batch with ``Condition.cat``; the conditions come from ``encode_condition``, run once
+   per sample before the loop);
+3. the guided ``x̂0`` (:func:`diffkfc.sampling.guidance.combine`);
+4. transition guidance / MDM-grad as the scheduler's ``mean_shift`` (Eq. 5, see
+   :mod:`diffkfc.sampling.guidance` for the sign and the two gradient forms);
+5. ``scheduler.step`` (DDPM posterior, or DDIM) → ``x_{t−1}``.
+
+Noise. With ``seeds`` (one int per row, or one int: row ``b`` gets ``seed + b``) every row
+draws its noise from its own generator, in a fixed order (initial ``x_T``, then per step
+the inpainting draw, then the step noise), each draw ``[length_b, D]``: a row's motion does
+not depend on the batch it is in or on the padded length (up to float reduction order).
+With ``generator`` (one ``torch.Generator``) the whole batch is drawn at once (faster, but
+a row's noise then depends on the batch). Generators live on the sampling device.
+
+Gradients. The loop runs under ``torch.inference_mode()``, except when exact transition
+guidance (or exact MDM-grad) is active: then the loop runs under ``torch.no_grad()`` (inference tensors cannot be
+saved for backward) and the denoiser call of a guided step under ``torch.enable_grad()``.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import torch
+
+from . import guidance as G
+from .settings import SampleResult, SampleSettings
+
+__all__ = ["Sampler", "sample", "make_scheduler", "check_inputs"]
+
+
+# ----------------------------------------------------------------------------- schedulers
+
+
+def make_scheduler(settings: SampleSettings, schedule=None):
+    """The scheduler ``settings`` ask for, with its timesteps set."""
+    from diffkfc.diffusion.schedule import NoiseSchedule
+    from diffkfc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
+
+    schedule = NoiseSchedule() if schedule is None else schedule
+    if settings.sampler == "ddpm":
+        sched = DDPMScheduler(schedule)
+    else:
+        sched = DDIMScheduler(schedule, eta=float(settings.eta))
+    n = settings.num_steps_or_default
+    sched.set_timesteps(int(n) if n is not None else _num_train_steps(sched))
+    return sched
+
+
+def _alphas_cumprod(scheduler) -> torch.Tensor:
+    for owner in (getattr(scheduler, "schedule", None), scheduler):
+        acp = getattr(owner, "alphas_cumprod", None)
+        if acp is not None:
+            return acp.detach().to("cpu", torch.float64)
+    raise TypeError(f"{type(scheduler).__name__}: no alphas_cumprod (expected scheduler.schedule.alphas_cumprod)")
+
+
+def _num_train_steps(scheduler) -> int:
+    return int(_alphas_cumprod(scheduler).shape[0])
+
+
+def _timesteps(scheduler) -> list[int]:
+    return [int(t) for t in torch.as_tensor(scheduler.timesteps).tolist()]
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+class _Noise:
+    """Standard normal draws ``[B, N, D]`` (zeros on padding), per row or per batch."""
+
+    def __init__(self, *, lengths: list[int], n: int, d: int, device, dtype,
+                 seeds: Sequence[int] | None, generator: torch.Generator | None) -> None:
+        self.lengths, self.n, self.d, self.device, self.dtype = lengths, n, d, torch.device(device), dtype
+        self.batch_gen = generator
+        self.row_gens = None
+        if generator is None:
+            gdev = self.device if self.device.type != "mps" else torch.device("cpu")
+            self.row_gens = [torch.Generator(device=gdev).manual_seed(int(s)) for s in seeds]
+            self.gdev = gdev
+
+    def draw(self) -> torch.Tensor:
+        b = len(self.lengths)
+        if self.row_gens is None:
+            g = self.batch_gen
+            z = torch.randn(b, self.n, self.d, generator=g, device=g.device, dtype=self.dtype).to(self.device)
+            pad = torch.arange(self.n, device=self.device)[None] < torch.tensor(self.lengths, device=self.device)[:, None]
+            return z * pad[..., None]
+        z = torch.zeros(b, self.n, self.d, device=self.device, dtype=self.dtype)
+        for i, (g, length) in enumerate(zip(self.row_gens, self.lengths)):
+            z[i, :length] = torch.randn(length, self.d, generator=g, device=self.gdev, dtype=self.dtype).to(self.device)
+        return z
+
+
+# ----------------------------------------------------------------------------- checks
+
+
+def _as_lengths(lengths) -> list[int]:
+    if isinstance(lengths, torch.Tensor):
+        if lengths.dtype.is_floating_point or lengths.dim() != 1:
+            raise ValueError(f"lengths must be a 1-D integer tensor, got {lengths.dtype} {tuple(lengths.shape)}")
+        lengths = lengths.tolist()
+    if isinstance(lengths, (int, str)) or not hasattr(lengths, "__iter__"):
+        raise ValueError(f"lengths must be a list of ints (one per text), got {lengths!r}")
+    out = []
+    for i, n in enumerate(lengths):
+        if isinstance(n, bool) or not isinstance(n, int) and not (hasattr(n, "__index__")):
+            raise ValueError(f"lengths[{i}] must be an int, got {n!r}")
+        n = int(n)
+        if n < 1:
+            raise ValueError(f"lengths[{i}] must be >= 1 (frames), got {n}")
+        out.append(n)
+    if not out:
+        raise ValueError("lengths must not be empty")
+    return out
+
+
+def check_inputs(texts, lengths, keyframes, *, feature_dim: int, text_emb=None, text_dim: int | None = None,
+                 seeds=None, max_length: int | None = None) -> tuple[list[str] | None, list[int], int, list[int] | None]:
+    """Validate a request before any work; returns ``(texts, lengths, N, seeds)``.
+
+    Raises ``ValueError``/``TypeError`` naming the argument: empty text, length < 1 or
+    above ``max_length``, keyframes of the wrong shape or feature size, a keyframe at a
+    frame ``>= lengths[b]``, NaN keyframe values (``Keyframes`` itself), bad seeds.
+    """
+    lengths = _as_lengths(lengths)
+    b = len(lengths)
+    if max_length is not None and max(lengths) > max_length:
+        i = max(range(b), key=lambda k: lengths[k])
+        raise ValueError(f"lengths[{i}] = {lengths[i]} exceeds the model's maximum of {max_length} frames")
+    if text_emb is None:
+        if texts is None or isinstance(texts, str):
+            raise TypeError("texts must be a list of str (one per motion)" + ("" if texts is None else ", got a single str"))
+        texts = list(texts)
+        for i, t in enumerate(texts):
+            if not isinstance(t, str):
+                raise TypeError(f"texts[{i}] must be a str, got {type(t).__name__}")
+            if not t.strip():
+                raise ValueError(f"texts[{i}] is empty; give a description of the motion")
+        if len(texts) != b:
+            raise ValueError(f"texts has {len(texts)} entries but lengths has {b}")
+    else:
+        if not isinstance(text_emb, torch.Tensor) or text_emb.dim() != 2 or text_emb.shape[0] != b:
+            raise ValueError(f"text_emb must be [B={b}, E], got {tuple(getattr(text_emb, 'shape', ()))}")
+        if text_dim is not None and text_emb.shape[1] != text_dim:
+            raise ValueError(f"text_emb must be [B, E={text_dim}], got {tuple(text_emb.shape)}")
+        if not torch.isfinite(text_emb).all():
+            raise ValueError("text_emb holds NaN/inf")
+        if texts is not None:
+            texts = list(texts)
+            if len(texts) != b:
+                raise ValueError(f"texts has {len(texts)} entries but lengths has {b}")
+    n = max(lengths)
+    if keyframes is not None:
+        from diffkfc.model.keyframes import Keyframes
+
+        if not isinstance(keyframes, Keyframes):
+            raise TypeError(f"keyframes must be a diffkfc.model.Keyframes, got {type(keyframes).__name__}")
+        kb, kn, kd = keyframes.values.shape
+        if kb != b:
+            raise ValueError(f"keyframes has batch {kb} but lengths has {b}")
+        if kd != feature_dim:
+            raise ValueError(f"keyframes.values must have feature size {feature_dim} (the model's), got {kd}")
+        if kn < n:
+            raise ValueError(f"keyframes cover {kn} frames but the longest motion has {n} (lengths)")
+        fm = keyframes.frame_mask()
+        beyond = fm & (torch.arange(kn, device=fm.device)[None] >= torch.tensor(lengths, device=fm.device)[:, None])
+        if bool(beyond.any()):
+            r, f = (int(v) for v in beyond.nonzero()[0])
+            raise ValueError(f"keyframes: row {r} has a keyframe at frame {f}, beyond its length lengths[{r}] = {lengths[r]}")
+        n = kn
+    if seeds is not None:
+        if isinstance(seeds, bool):
+            raise ValueError(f"seed must be an int, got {seeds!r}")
+        if isinstance(seeds, int):
+            seeds = [seeds + i for i in range(b)]
+        seeds = list(seeds)
+        if len(seeds) != b or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
+            raise ValueError(f"seeds must be one int or {b} ints, got {seeds!r}")
+        seeds = [int(s) for s in seeds]
+    return texts, lengths, n, seeds
+
+
+# ----------------------------------------------------------------------------- sampler
+
+
+class Sampler:
+    """A model with what it needs to sample: noise schedule, text encoder, statistics.
+
+    Args (keyword-only after ``model``):
+        schedule: a ``diffkfc.diffusion.NoiseSchedule`` (default: 1000 cosine steps).
+        text_encoder: turns texts into embeddings (``TextEncoder``); optional when every
+            call passes ``text_emb``.
+        mean, std: ``[D]`` dataset statistics, to return de-normalised features.
+        skeleton: skeleton name (for joints / exports); model_id: recorded in outputs.
+        max_length: the longest motion accepted (default: none).
+    """
+
+    def __init__(self, model: torch.nn.Module, *, schedule=None, text_encoder=None, mean=None, std=None,
+                 skeleton: str | None = None, model_id: str = "", max_length: int | None = None) -> None:
+        self.model = model
+        self.schedule = schedule
+        self.text_encoder = text_encoder
+        self.mean = None if mean is None else torch.as_tensor(mean, dtype=torch.float32)
+        self.std = None if std is None else torch.as_tensor(std, dtype=torch.float32)
+        self.skeleton = skeleton
+        self.model_id = model_id
+        self.max_length = max_length
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, *, device: str | torch.device = "cpu", use_ema: bool = True,
+                        text_encoder=None) -> "Sampler":
+        """Load ``path`` (``diffkfc.model.checkpoint.load_checkpoint``) and its text encoder."""
+        from diffkfc.model.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(path, device=device, use_ema=use_ema)
+        cfg = ck.config
+        if text_encoder is None:
+            from diffkfc.model.text import make_text_encoder
+
+            text_encoder = make_text_encoder(_text_encoder_name(cfg, ck.model))
+        model_id = str(cfg.get("model_id") or Path(path).resolve().name)
+        return cls(ck.model, text_encoder=text_encoder, mean=cfg.get("mean"), std=cfg.get("std"),
+                   skeleton=cfg.get("skeleton"), model_id=model_id, max_length=cfg.get("max_length"))
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.model.config.feature_dim)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def sample(self, texts: Sequence[str] | None, lengths, *, keyframes=None,
+               settings: SampleSettings | None = None, text_emb: torch.Tensor | None = None,
+               seeds: int | Sequence[int] | None = None, generator: torch.Generator | None = None,
+               scheduler=None, callback: Callable[[int, int], None] | None = None) -> SampleResult:
+        """Sample ``len(lengths)`` motions; see :func:`sample`."""
+        settings = SampleSettings() if settings is None else settings
+        if not isinstance(settings, SampleSettings):
+            raise TypeError(f"settings must be a SampleSettings, got {type(settings).__name__}")
+        texts, lengths, n, seeds = check_inputs(
+            texts, lengths, keyframes, feature_dim=self.feature_dim, text_emb=text_emb,
+            text_dim=int(self.model.config.text_dim), seeds=seeds, max_length=self.max_length)
+        if text_emb is None and self.text_encoder is None:
+            raise ValueError("text_encoder is required when text_emb is not given")
+        if generator is not None and seeds is not None:
+            raise ValueError("give either seeds or generator, not both")
+        if generator is None and seeds is None:
+            seeds = [int(s) for s in torch.randint(0, 2**62, (len(lengths),)).tolist()]
+        if settings.mode != "diffkfc" and keyframes is None:
+            raise ValueError(f"mode={settings.mode!r} needs keyframes")
+        if scheduler is None:
+            scheduler = make_scheduler(settings, self.schedule)
+        if text_emb is None:
+            text_emb = self.text_encoder.encode(list(texts))
+        exact = (settings.tg_mode == "exact" and (settings.transition_guidance or settings.mode == "grad"))
+        ctx = torch.no_grad() if exact else torch.inference_mode()
+        with ctx:
+            return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback)
+
+    # ------------------------------------------------------------------ the loop
+    def _run(self, text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback):
+        model, device = self.model, self.device
+        d = self.feature_dim
+        dtype = next(model.parameters()).dtype
+        b = len(lengths)
+        len_t = torch.tensor(lengths, device=device, dtype=torch.long)
+        pad = torch.arange(n, device=device)[None] < len_t[:, None]
+        text_emb = text_emb.to(device=device, dtype=torch.float32)
+
+        from diffkfc.model.keyframes import Keyframes
+
+        has_kf = keyframes is not None and bool(keyframes.frame_mask().any())
+        if keyframes is None:
+            keyframes = Keyframes.empty(b, n, d, device=device, dtype=dtype)
+        keyframes = keyframes.to(device)
+        fmask = keyframes.feature_mask() & pad[..., None]
+        kf_values = keyframes.masked_values().to(dtype)
+        no_kf = keyframes.drop(torch.ones(b, dtype=torch.bool, device=device))
+
+        # the conditions, encoded once per sample (paper: the encoder never sees t)
+        passes = G.plan_passes(settings, has_kf)
+        null_text = torch.zeros_like(text_emb)
+        inputs = {G.PASS_CK: (text_emb, keyframes), G.PASS_C0: (text_emb, no_kf), G.PASS_00: (null_text, no_kf)}
+        conds = [model.encode_condition(*inputs[p], pad) for p in passes]
+        cond = conds[0] if len(conds) == 1 else type(conds[0]).cat(*conds)
+        k = len(passes)
+        pad_k = pad.repeat(k, 1) if k > 1 else pad
+
+        def predict(x: torch.Tensor, t: int) -> torch.Tensor:
+            x_in = x.repeat(k, 1, 1) if k > 1 else x
+            t_in = torch.full((k * b,), t, dtype=torch.long, device=device)
+            out = model.denoise(x_in, t_in, cond, pad_k)
+            if k == 1:
+                return out
+            return G.combine(dict(zip(passes, out.chunk(k))), settings)
+
+        # guidance targets
+        tg_on = settings.transition_guidance and has_kf
+        key_idx = key_val = None
+        if tg_on:
+            key_idx, key_val = G.keyframe_targets(fmask, kf_values)
+            tg_on = key_idx.shape[1] > 0
+        grad_on = settings.mode == "grad" and has_kf and settings.grad_scale > 0
+        inpaint = settings.mode == "inpaint" and has_kf
+
+        timesteps = _timesteps(scheduler)
+        acp = _alphas_cumprod(scheduler)
+        active = G.guided_step_indices(len(timesteps), settings.tg_steps)
+        noise = _Noise(lengths=lengths, n=n, d=d, device=device, dtype=dtype, seeds=seeds, generator=generator)
+        stochastic = settings.sampler == "ddpm" or settings.eta > 0
+
+        x = noise.draw()  # x_T ~ N(0, I)
+        history = [] if settings.return_history else None
+        for i, t in enumerate(timesteps):
+            t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+            if inpaint:  # MDM-inp: impose q(x_t | x0 = kf) on the keyframe entries
+                a = float(acp[t])
+                z = noise.draw()
+                x = torch.where(fmask, math.sqrt(a) * kf_values + math.sqrt(1.0 - a) * z, x)
+            guide = (tg_on or grad_on) and active[i]
+            var = G.step_variance(acp, t, t_prev)
+            mean_shift = None
+            if guide and var > 0:
+                scale_x0 = settings.tg_scale if tg_on else settings.grad_scale
+
+                def x0_grad(x0):
+                    if tg_on:
+                        return G.transition_loss(x0.detach(), key_idx, key_val, len_t, settings)[1]
+                    return G.reconstruction_loss(x0.detach(), fmask, kf_values)[1]
+
+                if exact:
+                    with torch.enable_grad():
+                        x_in = x.detach().requires_grad_(True)
+                        x0 = predict(x_in, t)
+                        g_x0 = x0_grad(x0)
+                        (g_xt,) = torch.autograd.grad(x0, x_in, grad_outputs=g_x0.to(x0.dtype))
+                    x0 = x0.detach()
+                    mean_shift = (-scale_x0 * var) * g_xt  # Eq. 5, descending ∇_{x_t} L
+                else:
+                    x0 = predict(x, t)
+                    c0 = G.x0_mean_coef(acp, t, t_prev, settings.sampler, settings.eta)
+                    mean_shift = (-scale_x0 * var * c0) * x0_grad(x0)  # Eq. 5 with ∂μ/∂x̂0 · ∇_{x̂0} L
+                mean_shift = mean_shift * pad[..., None]
+            else:
+                x0 = predict(x, t)
+            if history is not None:
+                history.append(x0.detach().to("cpu", torch.float32).clone())
+            # each row's own draw (zeros at the last step, whose variance is 0)
+            step_noise = (noise.draw() if t_prev >= 0 else torch.zeros_like(x)) if stochastic else None
+            out = scheduler.step(x0, t, x, mean_shift=mean_shift, noise=step_noise)
+            x = out.prev_sample
+            x = x * pad[..., None]
+            if callback is not None:
+                callback(i, len(timesteps))
+        if inpaint or settings.paste_keyframes:
+            x = torch.where(fmask, kf_values, x)
+        x = x * pad[..., None]
+        raw = None
+        if self.mean is not None and self.std is not None:
+            raw = (x * self.std.to(device, x.dtype) + self.mean.to(device, x.dtype)) * pad[..., None]
+        return SampleResult(features=x, features_raw=raw, lengths=len_t, history=history, timesteps=timesteps)
+
+
+def _text_encoder_name(cfg: dict, model) -> str:
+    te = cfg.get("text_encoder")
+    if isinstance(te, dict):
+        te = te.get("name")
+    return str(te or model.config.text_encoder)
+
+
+def sample(model: torch.nn.Module, texts: Sequence[str] | None, lengths, *, keyframes=None,
+           settings: SampleSettings | None = None, text_encoder=None, text_emb: torch.Tensor | None = None,
+           generator: torch.Generator | None = None, seed: int | Sequence[int] | None = None,
+           device: str | torch.device | None = None, schedule=None, mean=None, std=None,
+           scheduler=None) -> SampleResult:
+    """Sample motions from text (+ keyframes) with ``model`` (a ``DiffKFC``).
+
+    Args:
+        model: the denoiser (``encode_condition`` / ``denoise``); put in eval mode.
+        texts: one description per motion (non-empty), or ``None`` with ``text_emb``.
+        lengths: frames per motion (ints >= 1); motions are padded to the longest (or to
+            the keyframes' ``N``).
+        keyframes: ``Keyframes`` ``[B, N, D]`` (normalised features), per-frame or
+            per-feature mask (body-part editing), or ``None`` (text only).
+        settings: :class:`SampleSettings` (sampler, steps, guidance, mode, ...).
+        text_encoder / text_emb: how texts become ``[B, E]`` embeddings.
+        generator: one generator for the whole batch, or ``seed``: an int (row ``b`` uses
+            ``seed + b``) or one int per row (each row its own generator; a row's result
+            does not depend on its batch).
+        device: move the model there first (default: where the model is).
+        schedule / scheduler: a ``NoiseSchedule`` (default 1000 cosine steps) or a ready
+            scheduler with its timesteps set.
+        mean, std: ``[D]`` statistics; when given, ``features_raw`` is de-normalised.
+
+    Returns:
+        :class:`SampleResult`. Raises ``ValueError``/``TypeError`` naming the bad argument
+        before any work starts.
+    """
+    if device is not None:
+        model = model.to(device)
+    model.eval()
+    sampler = Sampler(model, schedule=schedule, text_encoder=text_encoder, mean=mean, std=std)
+    return sampler.sample(texts, lengths, keyframes=keyframes, settings=settings, text_emb=text_emb,
+                          seeds=seed, generator=generator, scheduler=scheduler)
