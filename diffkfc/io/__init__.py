@@ -47,8 +47,10 @@ def export_motion(npz_path, out: str | os.PathLike | Mapping[str, str | os.PathL
         raise ValueError(f"formats must be a non-empty subset of {EXPORT_FORMATS}, got {sorted(targets)}")
     record = load_motion_npz(npz_path)
     if skeleton is None:
-        from diffkfc.data import get_skeleton
-
+        try:
+            from diffkfc.data import get_skeleton
+        except ImportError:  # diffkfc.data without its package __init__
+            from diffkfc.data.skeleton import get_skeleton
         skeleton = get_skeleton(record.skeleton)
     joints = record.joints[: record.length]
     written: dict[str, Path] = {}

@@ -93,3 +93,64 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> np.ndarray:
     fix = np.ones(h.shape[:-1])
     fix[..., 2] = d
     return np.swapaxes(vt, -1, -2) @ (fix[..., :, None] * np.swapaxes(u, -1, -2))
+
+
+def continuous_euler(angles: np.ndarray) -> np.ndarray:
+    """Make Tait-Bryan angles ``[T, ..., 3]`` continuous in time (axis 0).
+
+    Each frame takes, of its two equivalent solutions ``(a, b, c)`` and
+    ``(a + pi, pi - b, c + pi)``, each shifted by multiples of 2 pi, the one closest to the
+    previous frame. This removes the 360-degree wraps and the flips near gimbal lock.
+    """
+    angles = np.asarray(angles, np.float64)
+    out = angles.copy()
+    alt = angles + np.pi
+    alt[..., 1] = np.pi - angles[..., 1]
+    for t in range(1, angles.shape[0]):
+        prev = out[t - 1]
+        cands = np.stack([angles[t], alt[t]])
+        cands = prev + (cands - prev + np.pi) % (2 * np.pi) - np.pi
+        dist = np.abs(cands - prev).sum(-1)
+        out[t] = np.where((dist[0] <= dist[1])[..., None], cands[0], cands[1])
+    return out
+
+
+def axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotation ``[..., 3, 3]`` about unit ``axis [..., 3]`` by ``angle [...]`` radians (Rodrigues)."""
+    axis = np.asarray(axis, np.float64)
+    k = np.zeros(axis.shape + (3,))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+    return np.eye(3) + s * k + (1 - c) * (k @ k)
+
+
+def swing_rotations(rest: np.ndarray, target: np.ndarray, *, safe_deg: float = 120.0,
+                    limit_deg: float = 170.0, max_step_deg: float = 10.0) -> np.ndarray:
+    """Rotations ``[T, 3, 3]`` taking unit ``rest [3]`` to unit ``target [T, 3]``, continuous in time.
+
+    Where the angle between ``rest`` and ``target`` stays below ``safe_deg`` this is the
+    smallest rotation (no twist about the bone). Near the antipode the smallest rotation's
+    axis, hence its twist, turns fast or is undefined, so from the first such frame on, the
+    previous frame's rotation is carried forward by the smallest change that reaches the
+    target (parallel transport) and its twist is pulled towards the no-twist solution by at
+    most ``max_step_deg`` per frame, with a weight falling from 1 at ``safe_deg`` to 0 at
+    ``limit_deg``; once it has caught up below ``safe_deg`` it is the smallest rotation again.
+    """
+    rot = min_rotation(rest, target)
+    theta = np.degrees(np.arccos(np.clip(target @ rest, -1.0, 1.0)))
+    max_step = np.radians(max_step_deg)
+    carrying = False
+    for t in range(1, len(target)):
+        if not carrying and theta[t] <= safe_deg:
+            continue
+        prev = rot[t - 1]
+        carried = min_rotation(prev @ rest, target[t]) @ prev
+        q = rot[t] @ carried.T  # a rotation about target[t]
+        sin = 0.5 * target[t] @ np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]])
+        delta = np.arctan2(sin, 0.5 * (np.trace(q) - 1.0))
+        weight = np.clip((limit_deg - theta[t]) / (limit_deg - safe_deg), 0.0, 1.0)
+        step = np.clip(weight * delta, -max_step, max_step)
+        rot[t] = axis_angle(target[t], step) @ carried
+        carrying = not (theta[t] <= safe_deg and abs(step - delta) < 1e-9)
+    return rot

@@ -5,9 +5,13 @@ Writer choices (:func:`positions_to_bvh`):
 * Units: positions are multiplied by ``scale`` (default 100: centimetres, the usual BVH
   unit of mocap tools). In Blender, import with *Scale* 0.01 to get metres.
 * Axes: y up, as our data; no axis change (Blender's importer converts from y up).
-* Channels: root ``Xposition Yposition Zposition`` + rotations, other joints 3 rotations,
-  order ``"ZYX"`` by default (``Zrotation Yrotation Xrotation``, as CMU files), degrees,
-  unwrapped over time so that angles do not jump by 360.
+* Channels: root ``Xposition Yposition Zposition`` + 3 rotations, other joints 3
+  rotations, degrees, made continuous in time (no 360-degree wraps, no flips between the
+  two Euler solutions). ``order="auto"`` (default) picks per joint the Euler order whose
+  middle angle stays farthest from +-90 degrees over the clip (no gimbal lock: a turning
+  root gets yaw outermost, e.g. ``Yrotation Xrotation Zrotation``); BVH allows a CHANNELS
+  order per joint and Blender reads it. Pass e.g. ``order="ZYX"`` (CMU's) for tools that
+  want one order everywhere.
 * Rest pose: each joint's OFFSET is the skeleton's rest direction times the motion's own
   mean bone length, so FK of the file reproduces the positions (exactly for rigid motions;
   within the bone-length spread otherwise).
@@ -16,7 +20,11 @@ Writer choices (:func:`positions_to_bvh`):
   chest with neck and shoulders) gets the best-fit rotation of its rest child directions
   onto the observed ones (Kabsch, weighted by bone length). A chain joint gets the
   smallest rotation, in its parent's frame, taking the rest bone direction to the observed
-  one: zero twist relative to the parent, which is deterministic and continuous in time.
+  one (zero twist relative to the parent: deterministic, no drift); where the bone turns
+  more than 120 degrees from rest, where that choice becomes unstable, the previous frame's
+  rotation is carried forward and eased back (see ``_rotation.swing_rotations``).
+* Bones are aimed from the already reconstructed parent joint at the observed child, so
+  bone-length errors of non-rigid motions do not add up along chains.
 
 Reader (:func:`read_bvh`): any BVH with 3- or 6-channel joints (or any subset of channels)
 and any Euler order given by the CHANNELS lines; position channels give the joint's
@@ -33,7 +41,7 @@ from typing import Mapping, NamedTuple
 import numpy as np
 
 from ._checks import check_fps, check_joints
-from ._rotation import axis_rotation, kabsch, matrix_to_euler, min_rotation
+from ._rotation import axis_rotation, continuous_euler, kabsch, matrix_to_euler, swing_rotations
 from .atomic import atomic_write_text
 
 __all__ = ["BvhMotion", "positions_to_bvh", "read_bvh", "bvh_to_skeleton"]
@@ -113,28 +121,46 @@ def _solve(pos: np.ndarray, skeleton, children):
             else:
                 mean = np.einsum("c,tci->ti", w, v)
                 mean /= np.maximum(np.linalg.norm(mean, axis=-1, keepdims=True), _EPS)
-                local[:, j] = min_rotation(d[0], mean)
+                local[:, j] = swing_rotations(d[0], mean)
         glob[:, j] = g_parent @ local[:, j]
     return offsets, local
 
 
+_ORDERS = ("ZYX", "ZXY", "YXZ", "YZX", "XYZ", "XZY")  # preference on ties
+
+
+def _euler(local: np.ndarray, order: str) -> tuple[list[str], np.ndarray]:
+    """Per-joint orders and continuous angles in degrees ``[T, J, 3]``."""
+    nj = local.shape[1]
+    if order == "AUTO":
+        cands = {o: matrix_to_euler(local, o) for o in _ORDERS}
+        score = np.stack([np.abs(cands[o][..., 1]).max(0) + 1e-3 * k for k, o in enumerate(_ORDERS)])
+        orders = [_ORDERS[k] for k in score.argmin(0)]
+        angles = np.stack([cands[o][:, j] for j, o in enumerate(orders)], axis=1)
+    else:
+        orders, angles = [order] * nj, matrix_to_euler(local, order)
+    return orders, np.degrees(continuous_euler(angles))
+
+
 def positions_to_bvh(joints, skeleton, path, *, fps: float, scale: float = 100.0,
-                     order: str = "ZYX") -> Path:
+                     order: str = "auto") -> Path:
     """Write joint positions ``[T, J, 3]`` (metres, y up) on ``skeleton`` as a BVH file.
 
     ``scale`` converts metres to file units (100: centimetres); ``order`` is the Euler
-    order of the rotation channels. See the module docstring for the rest-pose and
-    rotation choices. The file is written atomically. Returns the path.
+    order of the rotation channels (``"auto"``: chosen per joint, or one of ``"ZYX"``,
+    ``"ZXY"``, ...). See the module docstring for the rest-pose and rotation choices.
+    The file is written atomically. Returns the path.
     """
     pos = check_joints(joints, skeleton)
     fps = check_fps(fps)
     scale = check_fps(scale, name="scale")
     order = str(order).upper()
+    if order != "AUTO" and order not in _ORDERS:
+        raise ValueError(f"order must be 'auto' or a permutation of 'XYZ' such as 'ZYX', got {order!r}")
     children = _check_tree(skeleton)
     offsets, local = _solve(pos, skeleton, children)
-    euler = np.degrees(np.unwrap(matrix_to_euler(local, order), axis=0))  # [T, J, 3]
+    orders, euler = _euler(local, order)  # [T, J, 3] degrees
     names = _bvh_names(skeleton.joints)
-    rot_channels = " ".join(f"{a}rotation" for a in order)
 
     lines, dfs = ["HIERARCHY"], []
 
@@ -146,6 +172,7 @@ def positions_to_bvh(joints, skeleton, path, *, fps: float, scale: float = 100.0
         lines.append(f"{pad}{{")
         off = offsets[j] * scale
         lines.append(f"{pad}\tOFFSET {off[0]:.6f} {off[1]:.6f} {off[2]:.6f}")
+        rot_channels = " ".join(f"{a}rotation" for a in orders[j])
         if j == 0:
             lines.append(f"{pad}\tCHANNELS 6 Xposition Yposition Zposition {rot_channels}")
         else:

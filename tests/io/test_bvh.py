@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from diffkfc.io import bvh_to_skeleton, positions_to_bvh, read_bvh
-from diffkfc.io._rotation import euler_to_matrix, matrix_to_euler
+from diffkfc.io._rotation import continuous_euler, euler_to_matrix, matrix_to_euler, swing_rotations
 from tests.io._motions import CHAIN, ODD, SKELETONS, T2M_LIKE, fk_motion, registry_skeleton
 
 ORDERS = ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"]
@@ -21,7 +21,7 @@ def test_euler_round_trip(order):
     np.testing.assert_allclose(euler_to_matrix(matrix_to_euler(rot, order), order), rot, atol=1e-9)
 
 
-@pytest.mark.parametrize("order", ["ZYX", "ZXY", "XYZ"])
+@pytest.mark.parametrize("order", ["auto", "ZYX", "ZXY"])
 @pytest.mark.parametrize("skeleton", SKELETONS, ids=lambda s: s.name)
 def test_round_trip_under_1cm(tmp_path, skeleton, order):
     pos = fk_motion(skeleton, frames=80, seed=len(skeleton.joints))
@@ -41,6 +41,31 @@ def test_round_trip_registry_skeletons(tmp_path, name):
     assert np.abs(bvh_to_skeleton(motion, skeleton) - pos).max() < 0.01
 
 
+def test_continuous_euler_keeps_rotations():
+    rng = np.random.default_rng(2)
+    rot = euler_to_matrix(np.cumsum(rng.normal(0, 0.3, (300, 3)), axis=0), "ZYX")
+    angles = continuous_euler(matrix_to_euler(rot, "ZYX"))
+    np.testing.assert_allclose(euler_to_matrix(angles, "ZYX"), rot, atol=1e-9)
+    assert np.abs(np.diff(angles, axis=0)).max() < np.radians(90)
+
+
+def test_swing_rotations_continuous_through_the_antipode():
+    theta = np.linspace(0, 2 * np.pi, 400)  # the bone swings over the top and back round
+    target = np.stack([np.sin(theta), np.cos(theta), 0.3 * np.sin(3 * theta)], axis=-1)
+    target /= np.linalg.norm(target, axis=-1, keepdims=True)
+    rot = swing_rotations(np.array([0.0, 1.0, 0.0]), target)
+    np.testing.assert_allclose(rot @ np.array([0.0, 1.0, 0.0]), target, atol=1e-9)
+    step = np.einsum("tij,tij->t", rot[1:], rot[:-1])  # trace(R_t^T R_t+1)
+    assert np.degrees(np.arccos(np.clip((step - 1) / 2, -1, 1))).max() < 15
+
+
+def test_auto_order_gives_smooth_channels(tmp_path):
+    pos = fk_motion(T2M_LIKE, frames=200, seed=0)  # the root turns a full circle
+    text = positions_to_bvh(pos, T2M_LIKE, tmp_path / "m.bvh", fps=20).read_text()
+    values = np.loadtxt(text.split("Frame Time:")[1].splitlines()[1:])
+    assert np.abs(np.diff(values[:, 3:], axis=0)).max() < 45  # degrees per frame
+
+
 def test_non_rigid_motion_error_stays_local(tmp_path):
     # bone lengths jitter by ~2 mm per coordinate; errors must not add up along chains
     pos = fk_motion(T2M_LIKE, frames=80, seed=5) + np.random.default_rng(0).normal(0, 0.002, (80, 22, 3))
@@ -52,7 +77,7 @@ def test_non_rigid_motion_error_stays_local(tmp_path):
 def test_parses_with_pypi_bvh(tmp_path):
     bvh = pytest.importorskip("bvh")
     pos = fk_motion(T2M_LIKE, frames=25, seed=2)
-    text = positions_to_bvh(pos, T2M_LIKE, tmp_path / "m.bvh", fps=20).read_text()
+    text = positions_to_bvh(pos, T2M_LIKE, tmp_path / "m.bvh", fps=20, order="ZYX").read_text()
     parsed = bvh.Bvh(text)
     assert sorted(parsed.get_joints_names()) == sorted(T2M_LIKE.joints)
     assert parsed.nframes == 25 and abs(parsed.frame_time - 0.05) < 1e-9
@@ -63,6 +88,10 @@ def test_parses_with_pypi_bvh(tmp_path):
     np.testing.assert_allclose(np.asarray(root, float) / 100, pos[:, 0], atol=1e-6)
     # leaf joints are JOINTs that carry only an End Site, so they keep their names
     assert parsed.get_joint("head").children[-1].value == ["End", "Site"]
+    auto = bvh.Bvh(positions_to_bvh(pos, T2M_LIKE, tmp_path / "a.bvh", fps=20).read_text())
+    for name in T2M_LIKE.joints:
+        rotations = auto.joint_channels(name)[-3:]
+        assert sorted(rotations) == ["Xrotation", "Yrotation", "Zrotation"]
 
 
 def test_names_with_spaces_are_sanitised(tmp_path):
