@@ -1,0 +1,90 @@
+"""``diffkfc train``: train DiffKFC (paper: Adam, lr 1e-4, batch 64) on a HumanML3D-format directory.
+
+Python::
+
+    from diffkfc.train import TrainConfig, train
+    ckpt = train(TrainConfig(data="data/deepmimic", preset="small", max_steps=20_000, out="runs/small"))
+
+Command line (one process, or ``torchrun --nproc_per_node=G -m diffkfc train ...``)::
+
+    diffkfc train --data DIR --preset small --batch-size 64 --max-steps 20000 --out runs/small
+    diffkfc train ... --resume runs/small        # continue exactly from the newest checkpoint
+
+See :mod:`diffkfc.training.loop` for the run directory, exact resume and DDP, and
+:mod:`diffkfc.model.checkpoint` for the checkpoint layout.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from .training.config import PRECISIONS, TEXT_ENCODERS, TrainConfig
+
+__all__ = ["TrainConfig", "train", "add_arguments", "run_from_args", "config_from_args"]
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Run training; returns the final checkpoint directory (see :mod:`diffkfc.training.loop`)."""
+    from .training.loop import train as _train
+
+    return _train(cfg)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = TrainConfig()
+    g = parser.add_argument_group("run")
+    g.add_argument("--data", default=None, metavar="DIR",
+                   help="HumanML3D-format data set directory (default: the embedded DeepMimic clips)")
+    g.add_argument("--out", default=d.out, metavar="DIR", help=f"run directory (default: {d.out})")
+    g.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue exactly from a checkpoint directory, or a run directory's newest checkpoint")
+    g.add_argument("--preset", default=d.preset, choices=["paper", "small", "tiny"],
+                   help=f"model size (default: {d.preset})")
+    g.add_argument("--text-encoder", default=None, choices=TEXT_ENCODERS,
+                   help="frozen text encoder (default: the preset's, minilm for paper/small); embeddings come from "
+                        "<data>/text_cache.safetensors, built on first use")
+    g.add_argument("--text-encoder-path", default=None, metavar="DIR", help="local weights (required for clip)")
+    g.add_argument("--split", default=d.split, help=f"data split (default: {d.split})")
+    g.add_argument("--device", default=None, help="cpu | cuda (default: cuda:LOCAL_RANK when available)")
+    g.add_argument("--precision", default=d.precision, choices=PRECISIONS,
+                   help="auto = bf16 autocast on CUDA, fp32 on CPU (default: auto)")
+    g.add_argument("--num-workers", type=int, default=d.num_workers, help="data-loader workers (default: 0)")
+    o = parser.add_argument_group("optimisation")
+    o.add_argument("--batch-size", type=int, default=d.batch_size,
+                   help=f"samples per process and step (default: {d.batch_size})")
+    o.add_argument("--max-steps", type=int, default=d.max_steps, help=f"total steps (default: {d.max_steps})")
+    o.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default: {d.lr})")
+    o.add_argument("--grad-clip", type=float, default=d.grad_clip, help="max gradient norm, 0 = off (default: 1.0)")
+    o.add_argument("--ema-decay", type=float, default=d.ema_decay, help=f"EMA decay (default: {d.ema_decay})")
+    o.add_argument("--no-ema-warmup", dest="ema_warmup", action="store_false",
+                   help="use the EMA decay from step 0 (default: min(decay, (1+t)/(10+t)))")
+    o.add_argument("--seed", type=int, default=d.seed, help="run seed (default: 0)")
+    o.add_argument("--keyframe-rate", type=float, default=d.keyframe_rate, help="keyframe fraction (default: 0.05)")
+    o.add_argument("--keyframe-drop", type=float, default=d.keyframe_drop, help="P(no keyframes) (default: 0.1)")
+    o.add_argument("--text-drop", type=float, default=d.text_drop, help="P(no text) (default: 0.1)")
+    s = parser.add_argument_group("logging and checkpoints")
+    s.add_argument("--save-every", type=int, default=d.save_every, help=f"steps between checkpoints (default: {d.save_every})")
+    s.add_argument("--log-every", type=int, default=d.log_every, help=f"steps between log.jsonl lines (default: {d.log_every})")
+    s.add_argument("--keep-last", type=int, default=d.keep_last, help="keep the newest N checkpoints, 0 = all (default: 0)")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(
+        data=args.data, out=args.out, resume=args.resume, preset=args.preset, text_encoder=args.text_encoder,
+        text_encoder_path=args.text_encoder_path, split=args.split, device=args.device, precision=args.precision,
+        num_workers=args.num_workers, batch_size=args.batch_size, max_steps=args.max_steps, lr=args.lr,
+        grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
+        keyframe_rate=args.keyframe_rate, keyframe_drop=args.keyframe_drop, text_drop=args.text_drop,
+        save_every=args.save_every, log_every=args.log_every, keep_last=args.keep_last,
+    )
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    path = train(config_from_args(args))
+    import os
+
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(path)
+    return 0

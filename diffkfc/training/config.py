@@ -1,0 +1,107 @@
+"""``TrainConfig``: every setting of a training run, saved beside each checkpoint."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+__all__ = ["TrainConfig", "PRECISIONS", "TEXT_ENCODERS"]
+
+PRECISIONS = ("auto", "bf16", "fp32")
+TEXT_ENCODERS = ("minilm", "clip", "hash")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """A training run (paper defaults: Adam, lr 1e-4, batch 64, 500K steps).
+
+    Attributes:
+        data: HumanML3D-format data set directory; ``None`` = the embedded DeepMimic
+            clips (:func:`diffkfc.data.ensure_deepmimic`).
+        out: run directory (``log.jsonl``, ``checkpoints/step-XXXXXXXX/``).
+        preset: model preset (``paper``, ``small``, ``tiny``).
+        batch_size: samples per process and step (global batch = ``batch_size · world``).
+        max_steps: total optimiser steps (a resumed run continues up to this).
+        lr: Adam learning rate (constant, as in the paper).
+        ema_decay: EMA decay; ``ema_warmup`` uses ``min(decay, (1+t)/(10+t))``.
+        grad_clip: max global gradient norm (``0`` = no clipping).
+        seed: run seed; every step's randomness is derived from ``(seed, step, rank)``.
+        save_every: checkpoint every this many steps (and always at the end).
+        log_every: one ``log.jsonl`` line (means over the interval) every this many steps.
+        keep_last: keep only the newest this many checkpoints (``0`` = keep all).
+        text_encoder: ``minilm``, ``clip`` or ``hash``; ``None`` = the preset's.
+        text_encoder_path: local weights for ``clip``.
+        split: data split to train on.
+        keyframe_rate / keyframe_drop / text_drop: paper §Implementation (5 %, 10 %, 10 %).
+        num_workers: data-loader workers (results do not depend on it).
+        precision: ``auto`` (bf16 autocast on CUDA, fp32 on CPU), ``bf16`` or ``fp32``.
+        device: ``None``/``"auto"``, ``"cpu"``, ``"cuda"``.
+        resume: a checkpoint directory, or a run directory (its newest checkpoint).
+        model_overrides: :class:`~diffkfc.model.ModelConfig` fields to override.
+        loss_weights: :class:`~diffkfc.diffusion.LossWeights` fields to override.
+        dataset_kwargs: extra keyword arguments for ``MotionDataset``.
+    """
+
+    data: str | None = None
+    out: str = "runs/diffkfc"
+    preset: str = "paper"
+    batch_size: int = 64
+    max_steps: int = 500_000
+    lr: float = 1e-4
+    ema_decay: float = 0.9999
+    ema_warmup: bool = True
+    grad_clip: float = 1.0
+    seed: int = 0
+    save_every: int = 10_000
+    log_every: int = 100
+    keep_last: int = 0
+    text_encoder: str | None = None
+    text_encoder_path: str | None = None
+    split: str = "train"
+    keyframe_rate: float = 0.05
+    keyframe_drop: float = 0.1
+    text_drop: float = 0.1
+    num_workers: int = 0
+    precision: str = "auto"
+    device: str | None = None
+    resume: str | None = None
+    model_overrides: Mapping[str, Any] = field(default_factory=dict)
+    loss_weights: Mapping[str, Any] = field(default_factory=dict)
+    dataset_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "max_steps", "save_every", "log_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
+        for name in ("keep_last", "num_workers", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")
+        if not self.lr > 0:
+            raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.ema_decay <= 1.0:
+            raise ValueError(f"TrainConfig.ema_decay must lie in [0, 1], got {self.ema_decay}")
+        if self.grad_clip < 0:
+            raise ValueError(f"TrainConfig.grad_clip must be >= 0, got {self.grad_clip}")
+        for name in ("keyframe_rate", "keyframe_drop", "text_drop"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"TrainConfig.{name} must lie in [0, 1], got {v}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.text_encoder is not None and self.text_encoder not in TEXT_ENCODERS:
+            raise ValueError(f"TrainConfig.text_encoder must be one of {TEXT_ENCODERS}, got {self.text_encoder!r}")
+        from ..model.config import PRESETS
+
+        if self.preset not in PRESETS:
+            raise ValueError(f"TrainConfig.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        for name in ("model_overrides", "loss_weights", "dataset_kwargs"):
+            object.__setattr__(self, name, dict(getattr(self, name)))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: (dict(v) if isinstance(v := getattr(self, f.name), Mapping) else v)
+                for f in dataclasses.fields(self)}
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,385 @@
+"""The training loop: data, text cache, model, Adam + EMA, logging, checkpoints, resume.
+
+Exact resume: every random draw of step ``s`` is seeded from ``(seed, s, rank)``
+(:mod:`diffkfc.training.data`), the data order is a pure function of the step, and a
+checkpoint holds the weights, the EMA, the optimizer state and the RNG states. So
+``N`` steps straight and ``k`` steps + resume + ``N - k`` steps give bitwise-identical
+weights on the CPU (on the GPU up to cuBLAS/atomics nondeterminism).
+
+Run directory::
+
+    <out>/train_config.json       the TrainConfig of the latest (re)start
+    <out>/log.jsonl               {"step", "loss", <loss terms>, "grad_norm", "lr",
+                                   "steps_per_s", "samples_per_s", "epoch", "time"}
+    <out>/checkpoints/step-XXXXXXXX/   see diffkfc.model.checkpoint
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..io.atomic import atomic_write_text
+from ..model.checkpoint import (
+    EMA_FILE,
+    MODEL_FILE,
+    is_checkpoint,
+    load_optimizer_state,
+    load_train_state,
+    load_weights,
+    read_config,
+    save_checkpoint,
+)
+from .config import TrainConfig
+from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_seed
+from .ddp import DistContext, init_distributed, resolve_device
+from .ema import EMA
+from .state import capture_rng, restore_rng, weights_digest
+from .text import ensure_text_cache
+
+__all__ = ["train", "Trainer", "TrainStep", "find_latest_checkpoint", "checkpoint_dir", "amp_dtype_for"]
+
+log = logging.getLogger("diffkfc.train")
+
+CHECKPOINTS = "checkpoints"
+_STEP_DIR = re.compile(r"^step-(\d+)$")
+
+
+def checkpoint_dir(out: str | os.PathLike, step: int) -> Path:
+    return Path(out) / CHECKPOINTS / f"step-{step:08d}"
+
+
+def find_latest_checkpoint(path: str | os.PathLike) -> Path:
+    """``path`` itself if it is a checkpoint, else the newest ``checkpoints/step-*`` in it."""
+    path = Path(path)
+    if is_checkpoint(path):
+        return path
+    found = []
+    for root in (path / CHECKPOINTS, path):
+        if root.is_dir():
+            for d in root.iterdir():
+                m = _STEP_DIR.match(d.name)
+                if m and is_checkpoint(d):
+                    found.append((int(m.group(1)), d))
+    if not found:
+        raise ValueError(f"--resume {path}: not a checkpoint directory and holds no checkpoints/step-* directory")
+    return max(found)[1]
+
+
+def amp_dtype_for(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype (``None`` = plain fp32)."""
+    if precision == "fp32" or (precision == "auto" and device.type != "cuda"):
+        return None
+    return torch.bfloat16
+
+
+@dataclass
+class TrainStep:
+    """One optimisation step: loss under autocast, backward, clip, Adam, EMA.
+
+    ``model`` is what the loss calls (possibly DDP-wrapped); ``net`` the bare network.
+    Shared by :func:`train` and ``benchmarks/bench_train.py``.
+    """
+
+    model: torch.nn.Module
+    net: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    ema: EMA | None
+    schedule: Any
+    loss_kwargs: dict[str, Any]
+    device: torch.device
+    amp_dtype: torch.dtype | None = None
+    grad_clip: float = 1.0
+
+    def __call__(self, batch: Any, text_emb: torch.Tensor, generator: torch.Generator | None) -> dict[str, float]:
+        from ..diffusion import training_loss
+
+        self.model.train()
+        ctx = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None
+               else contextlib.nullcontext())
+        with ctx:
+            loss, terms = training_loss(self.model, batch, text_emb, self.schedule, generator=generator,
+                                        **self.loss_kwargs)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for p in self.net.parameters() if p.grad is not None]
+        if self.grad_clip > 0:
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+        else:
+            grad_norm = torch.linalg.vector_norm(torch.stack([p.grad.detach().norm() for p in params]))
+        self.optimizer.step()
+        if self.ema is not None:
+            self.ema.update(self.net)
+        out = {"loss": float(loss.detach())}
+        out.update({k: float(v) for k, v in terms.items() if k != "loss"})
+        out["grad_norm"] = float(grad_norm)
+        return out
+
+
+def _batch_to(batch: Any, device: torch.device) -> Any:
+    if hasattr(batch, "to"):
+        return batch.to(device)
+    import dataclasses
+
+    return dataclasses.replace(
+        batch, **{f.name: getattr(batch, f.name).to(device, non_blocking=True)
+                  for f in dataclasses.fields(batch) if isinstance(getattr(batch, f.name), torch.Tensor)}
+    )
+
+
+def _prepare_data(cfg: TrainConfig, ctx: DistContext) -> Path:
+    if cfg.data is not None:
+        root = Path(cfg.data)
+        if not root.is_dir():
+            raise ValueError(f"--data {root}: not a directory")
+        return root
+    from ..data import ensure_deepmimic
+
+    if ctx.is_main:
+        root = ensure_deepmimic()
+    ctx.barrier()
+    if not ctx.is_main:
+        root = ensure_deepmimic()
+    return Path(root)
+
+
+def _model_config(cfg: TrainConfig, dataset: Any, text_encoder: str | None):
+    from ..model.config import model_config
+
+    overrides = dict(cfg.model_overrides)
+    overrides.setdefault("feature_dim", int(dataset.feature_dim))
+    if text_encoder is not None:
+        overrides.setdefault("text_encoder", text_encoder)
+    return model_config(cfg.preset, **overrides)
+
+
+def _check_same_model(ckpt_model: dict[str, Any], built: dict[str, Any], where: Path) -> None:
+    diff = {k: (ckpt_model.get(k), built.get(k)) for k in set(ckpt_model) | set(built) if ckpt_model.get(k) != built.get(k)}
+    if diff:
+        detail = ", ".join(f"{k}: checkpoint {a!r} vs run {b!r}" for k, (a, b) in sorted(diff.items()))
+        raise ValueError(f"--resume {where}: the checkpoint's model differs from this run's ({detail})")
+
+
+def _trim_log(path: Path, step: int) -> None:
+    """Drop log lines past ``step`` (a run that went on after its last checkpoint)."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue
+    atomic_write_text(path, "".join(k + "\n" for k in keep))
+
+
+def _prune(out: Path, keep_last: int) -> None:
+    if keep_last <= 0:
+        return
+    dirs = sorted(d for d in (out / CHECKPOINTS).iterdir() if _STEP_DIR.match(d.name))
+    for d in dirs[:-keep_last]:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, disable=not enabled,
+                smoothing=0.1)
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Train DiffKFC as ``cfg`` says; returns the final checkpoint directory.
+
+    Under ``torchrun`` every process runs this; rank 0 writes logs and checkpoints.
+    """
+    if not isinstance(cfg, TrainConfig):
+        raise TypeError(f"train: cfg must be a TrainConfig, got {type(cfg).__name__}")
+    ctx = init_distributed(cfg.device)
+    try:
+        return Trainer(cfg, ctx).run()
+    finally:
+        ctx.close()
+
+
+class Trainer:
+    """A set-up training run: ``Trainer(cfg, ctx).run()`` trains and returns the last checkpoint.
+
+    Attributes after construction: ``net`` (the bare ``DiffKFC``), ``model`` (DDP-wrapped
+    under ``torchrun``), ``optimizer``, ``ema``, ``dataset``, ``cache`` (text), ``step``.
+    """
+
+    def __init__(self, cfg: TrainConfig, ctx: DistContext | None = None) -> None:
+        from ..data import MotionDataset, collate_motions
+        from ..diffusion import LossWeights, NoiseSchedule
+        from ..model import DiffKFC
+
+        self.cfg = cfg
+        self.ctx = ctx = ctx or DistContext(device=resolve_device(cfg.device))
+        device = self.device = ctx.device
+        self.out = Path(cfg.out)
+        resume_dir = self.resume_dir = find_latest_checkpoint(cfg.resume) if cfg.resume else None
+        resume_cfg = read_config(resume_dir) if resume_dir is not None else None
+
+        # ---- data + text cache
+        root = self.root = _prepare_data(cfg, ctx)
+        dataset = self.dataset = MotionDataset(root, cfg.split, **cfg.dataset_kwargs)
+        text_name = cfg.text_encoder
+        if text_name is None and resume_cfg is not None:
+            text_name = resume_cfg["model"].get("text_encoder")
+        model_cfg = self.model_config = _model_config(cfg, dataset, text_name)
+        self.cache = ensure_text_cache(root, model_cfg.text_encoder, dataset.all_captions(), ctx=ctx,
+                                       encoder_path=cfg.text_encoder_path, dim=model_cfg.text_dim)
+
+        # ---- model, optimizer, EMA
+        torch.manual_seed(cfg.seed)
+        net = self.net = DiffKFC(model_cfg).to(device)
+        optimizer = self.optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=device.type == "cuda")
+        ema = self.ema = EMA(net, decay=cfg.ema_decay, warmup=cfg.ema_warmup)
+        self.step = 0
+        if resume_dir is not None:
+            _check_same_model(resume_cfg["model"], model_cfg.to_dict(), resume_dir)
+            net.load_state_dict(load_weights(resume_dir / MODEL_FILE, net.state_dict()))
+            state = load_train_state(resume_dir)
+            ema_file = resume_dir / EMA_FILE
+            ema_state = load_weights(ema_file, net.state_dict()) if ema_file.is_file() else net.state_dict()
+            ema.load_state_dict(ema_state, num_updates=int(state.get("ema_updates", resume_cfg["step"])))
+            optimizer.load_state_dict(load_optimizer_state(resume_dir))
+            for group in optimizer.param_groups:  # the run's lr wins over the checkpoint's
+                group["lr"] = cfg.lr
+            restore_rng(state["rng"])
+            self.step = int(resume_cfg["step"])
+            if ctx.is_main:
+                log.info("resuming from %s at step %d", resume_dir, self.step)
+
+        self.model: torch.nn.Module = net
+        if ctx.distributed:
+            self.model = torch.nn.parallel.DistributedDataParallel(
+                net, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False
+            )
+        schedule = NoiseSchedule().to(device)
+        mean = torch.as_tensor(dataset.mean, dtype=torch.float32, device=device)
+        std = torch.as_tensor(dataset.std, dtype=torch.float32, device=device)
+        self.step_fn = TrainStep(
+            model=self.model, net=net, optimizer=optimizer, ema=ema, schedule=schedule, device=device,
+            amp_dtype=amp_dtype_for(cfg.precision, device), grad_clip=cfg.grad_clip,
+            loss_kwargs=dict(skeleton=dataset.skeleton, mean=mean, std=std, weights=LossWeights(**cfg.loss_weights),
+                             keyframe_rate=cfg.keyframe_rate, keyframe_drop=cfg.keyframe_drop,
+                             text_drop=cfg.text_drop),
+        )
+        self.batches = ShardedBatches(len(dataset), batch_size=cfg.batch_size, world_size=ctx.world_size,
+                                      rank=ctx.rank, seed=cfg.seed)
+        self._collate = collate_motions
+        self.extra_config = {
+            "preset": cfg.preset,
+            "mean": [float(v) for v in np.asarray(dataset.mean, dtype=np.float32).reshape(-1)],
+            "std": [float(v) for v in np.asarray(dataset.std, dtype=np.float32).reshape(-1)],
+            "skeleton": dataset.skeleton.name,
+            "text_encoder": model_cfg.text_encoder,
+            "text_dim": model_cfg.text_dim,
+            "feature_dim": model_cfg.feature_dim,
+            "dataset": str(root),
+            "text_cache": str(self.cache.path) if self.cache.path is not None else None,
+            "train": cfg.to_dict(),
+            "world_size": ctx.world_size,
+        }
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, step: int) -> Path:
+        target = checkpoint_dir(self.out, step)
+        if self.ctx.is_main:
+            state = {"step": step, "rng": capture_rng(), "sampler": self.batches.state_dict(step),
+                     "ema_updates": self.ema.num_updates, "world_size": self.ctx.world_size}
+            save_checkpoint(target, self.net, ema=self.ema.state_dict(), optimizer=self.optimizer,
+                            extra_config=self.extra_config, step=step, rng=state)
+            _prune(self.out, self.cfg.keep_last)
+        self.ctx.barrier()
+        return target
+
+    def check_in_sync(self) -> str:
+        """sha256 of the weights; under DDP, raise if the ranks' weights differ."""
+        digest = weights_digest(self.net)
+        if self.ctx.distributed:
+            import torch.distributed as dist
+
+            digests: list[Any] = [None] * self.ctx.world_size
+            dist.all_gather_object(digests, digest)
+            if len(set(digests)) != 1:
+                raise RuntimeError(f"DDP ranks hold different weights at step {self.step}: {digests}")
+        return digest
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> Path:
+        cfg, ctx, device = self.cfg, self.ctx, self.device
+        out, log_path = self.out, self.out / "log.jsonl"
+        if ctx.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(out / "train_config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+            if self.resume_dir is not None:
+                _trim_log(log_path, self.step)
+            elif log_path.exists():
+                log_path.unlink()
+        ctx.barrier()
+        loader = torch.utils.data.DataLoader(
+            StepBatches(self.dataset, self.batches, self._collate, start=self.step, stop=cfg.max_steps),
+            batch_size=None, shuffle=False, num_workers=cfg.num_workers, pin_memory=device.type == "cuda",
+        )
+        show = ctx.is_main and sys.stderr.isatty()
+        bar = _progress(cfg.max_steps, self.step, show)
+        sums: dict[str, float] = {}
+        count = 0
+        t_last = time.perf_counter()
+        last_saved = self.resume_dir if self.step >= cfg.max_steps else None
+        try:
+            for step, batch in loader:
+                seed = step_seed(cfg.seed, step, ctx.rank, MODEL_STREAM)
+                seed_globals(seed)
+                generator = torch.Generator(device="cpu").manual_seed(seed)
+                batch = _batch_to(batch, device)
+                text_emb = self.cache.encode(list(batch.texts)).to(device, non_blocking=True)
+                terms = self.step_fn(batch, text_emb, generator)
+                if not math.isfinite(terms["loss"]):
+                    raise FloatingPointError(f"training loss is {terms['loss']} at step {step} (rank {ctx.rank})")
+                self.step = done = step + 1
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                count += 1
+                bar.update(1)
+                if show:
+                    bar.set_postfix(loss=f"{terms['loss']:.4f}", refresh=False)
+                if done % cfg.log_every == 0 or done == cfg.max_steps:
+                    keys = sorted(sums)
+                    means = ctx.all_reduce_mean([sums[k] / count for k in keys])
+                    sps = count / max(time.perf_counter() - t_last, 1e-9)
+                    if ctx.is_main:
+                        record: dict[str, Any] = {"step": done, "loss": None}
+                        record.update(zip(keys, means))
+                        record.update({"lr": self.optimizer.param_groups[0]["lr"], "steps_per_s": sps,
+                                       "samples_per_s": sps * self.batches.global_batch,
+                                       "epoch": self.batches.position(done)[0], "time": time.time()})
+                        with open(log_path, "a", encoding="utf-8") as f:
+                            f.write(json.dumps(record) + "\n")
+                    sums, count, t_last = {}, 0, time.perf_counter()
+                if done % cfg.save_every == 0 or done == cfg.max_steps:
+                    last_saved = self.save(done)
+                    t_last = time.perf_counter()  # checkpoint time is not training time
+        finally:
+            bar.close()
+        if last_saved is None:
+            last_saved = self.save(self.step)
+        self.check_in_sync()
+        ctx.barrier()
+        return last_saved
