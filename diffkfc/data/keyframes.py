@@ -1,0 +1,95 @@
+"""Keyframe sampling (the paper's sparse keyframes) and body-part feature masks."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .features import joint_feature_index
+from .skeleton import Skeleton, get_skeleton
+
+_MODES = ("random", "uniform", "ends")
+
+
+def keyframe_count(length: int, rate: float = 0.05, min_count: int = 1) -> int:
+    """``max(min_count, round(rate * length))`` clipped to ``length`` (round half up)."""
+    if length <= 0:
+        return 0
+    return int(min(length, max(min_count, math.floor(rate * length + 0.5))))
+
+
+def sample_keyframes(
+    lengths: torch.Tensor,
+    rate: float = 0.05,
+    min_count: int = 1,
+    mode: str = "random",
+    generator: "torch.Generator | None" = None,
+    n_frames: "int | None" = None,
+) -> torch.Tensor:
+    """Keyframe mask ``bool [B, N]``, ``N = n_frames or max(lengths)``.
+
+    Sequence ``b`` gets ``max(min_count, round(rate * lengths[b]))`` keyframes, all inside
+    ``[0, lengths[b])``:
+
+    * ``"random"``: distinct frames drawn uniformly (the paper's 5 % setting).
+    * ``"uniform"``: evenly spaced, ``round(linspace(0, L-1, k))``; one keyframe is the
+      middle frame.
+    * ``"ends"``: the first and the last frame (both, even when the count is 1), plus
+      random frames if the count asks for more.
+
+    The mask is on the device of ``lengths``; randomness comes from ``generator`` (a CPU
+    generator) so results are reproducible.
+    """
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    if not 0.0 <= float(rate) <= 1.0:
+        raise ValueError(f"rate must be in [0, 1], got {rate}")
+    if min_count < 0:
+        raise ValueError(f"min_count must be >= 0, got {min_count}")
+    lengths_t = torch.as_tensor(lengths)
+    if lengths_t.ndim != 1 or lengths_t.is_floating_point():
+        raise ValueError(f"lengths must be an integer tensor [B], got {lengths_t.dtype} {tuple(lengths_t.shape)}")
+    lens = lengths_t.detach().cpu().tolist()
+    if any(n < 0 for n in lens):
+        raise ValueError(f"lengths must be >= 0, got {lens}")
+    n = int(n_frames) if n_frames is not None else int(max(lens, default=0))
+    if lens and max(lens) > n:
+        raise ValueError(f"n_frames={n} is shorter than the longest sequence ({max(lens)})")
+    mask = torch.zeros(len(lens), n, dtype=torch.bool)
+    for b, length in enumerate(lens):
+        k = keyframe_count(length, rate, min_count)
+        if k == 0:
+            continue
+        if mode == "random":
+            idx = torch.randperm(length, generator=generator)[:k]
+        elif mode == "uniform":
+            if k == 1:
+                idx = torch.tensor([(length - 1) // 2])
+            else:
+                idx = torch.from_numpy(np.floor(np.linspace(0, length - 1, k) + 0.5).astype(np.int64))
+        else:  # ends
+            ends = torch.tensor(sorted({0, length - 1}))
+            extra = max(0, k - len(ends))
+            if extra and length > 2:
+                inner = torch.randperm(length - 2, generator=generator)[:extra] + 1
+                idx = torch.cat([ends, inner])
+            else:
+                idx = ends
+        mask[b, idx] = True
+    return mask.to(lengths_t.device)
+
+
+def body_part_mask(skeleton: "Skeleton | str", part: str) -> torch.Tensor:
+    """``bool [F]``: the feature dimensions that describe a body part.
+
+    ``"lower"`` = root (its 4 trajectory features) + both legs (every joint below the two
+    hip joints of ``skeleton.face_joints``) + foot contacts; ``"upper"`` = everything else
+    (spine, neck, head, arms), so the two masks partition the features.  Used for
+    body-part editing (keep one part, generate the other).
+    """
+    sk = get_skeleton(skeleton)
+    if part not in ("upper", "lower"):
+        raise ValueError(f"part must be 'upper' or 'lower', got {part!r}")
+    lower = np.isin(joint_feature_index(sk), np.asarray(sk.lower_body))
+    return torch.from_numpy(lower if part == "lower" else ~lower)
