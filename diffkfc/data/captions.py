@@ -121,6 +121,8 @@ def mirror_caption(text: str) -> str:
     def repl(m: re.Match) -> str:
         w = m.group(0)
         s = _SWAP[w.lower()]
+        if w.isupper() and len(w) > 1:
+            return s.upper()
         return s.capitalize() if w[0].isupper() else s
     return re.sub(r"\b(left|right|clockwise|counterclockwise)\b", repl, text, flags=re.IGNORECASE)
 
