@@ -1,0 +1,599 @@
+// Dilated mask attention (SPEC 2.1): forward and backward CUDA kernels.
+//
+// Query i of row b attends key j iff valid[b, j] and |i - j| <= w. Per batch row a scan
+// (dma_compact_kernel) writes cnt[i] = #valid keys before i and pos[] = the valid key
+// positions, compacted; the keys of query i are then exactly the compacted entries
+// [cnt[max(0, i-w)], cnt[min(N, i+w+1)]), so a query visits only the valid keys of its
+// band: O(#valid keys in band * Dh).
+//
+// Layout (all three kernels): a block of 256 threads takes one (b, h) and a tile of
+// consecutive rows (queries for forward / dq, keys for dk / dv); each row is owned by a
+// group of G threads that hold Dh / G of its elements in registers (EPT = 8 per thread
+// on the fast paths Dh = 32 / 64 / 128, with 16-byte vector accesses; Dh <= 256 on the
+// generic path, G = 32, scalar accesses). The rows the tile needs on the other side
+// (the union of the bands) are staged through shared memory in tiles; every group walks
+// only its own band inside each tile, with an online softmax in fp32 (fp64 for float64).
+//
+// Backward: D_i = dO_i . O_i (computed by the dq kernel, which also writes dq); since the
+// band is symmetric, a valid key j receives from exactly the queries in [j - w, j + w],
+// so the dk / dv kernel is key-centric and needs no atomics. Invalid keys get zero.
+#include "common.cuh"
+#include "kernels.h"
+
+#include <type_traits>
+
+namespace diffkfc {
+namespace cuda {
+namespace detail {
+namespace {
+
+constexpr int kThreads = 256;
+constexpr int kScanThreads = 256;
+
+// Elements of one row held by thread t of a G-thread group: element e of chunk c is at
+// d = (c * G + t) * VEC + e. EXACT: Dh == NCH * G * VEC (no bounds predicate). Vector
+// access (16 bytes) needs EXACT and 16-byte aligned rows.
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+struct RowSlice {
+  using A = acc_t<T>;
+  static constexpr int EPT = VEC * NCH;
+  static constexpr bool kVector = EXACT && VEC * sizeof(T) == 16;
+  static_assert(EXACT || VEC == 1, "the bounds-checked path is scalar");
+
+  __device__ __forceinline__ static void load(const T* __restrict__ row, int t, int dh, A (&dst)[EPT]) {
+#pragma unroll
+    for (int c = 0; c < NCH; ++c) {
+      const int d0 = (c * G + t) * VEC;
+      if constexpr (kVector) {
+        alignas(16) T tmp[VEC];
+        *reinterpret_cast<uint4*>(tmp) = *reinterpret_cast<const uint4*>(row + d0);
+#pragma unroll
+        for (int e = 0; e < VEC; ++e) dst[c * VEC + e] = to_acc(tmp[e]);
+      } else {
+#pragma unroll
+        for (int e = 0; e < VEC; ++e) {
+          const int d = d0 + e;
+          dst[c * VEC + e] = (EXACT || d < dh) ? to_acc(row[d]) : A(0);
+        }
+      }
+    }
+  }
+
+  __device__ __forceinline__ static void store(T* __restrict__ row, int t, int dh, const A (&src)[EPT]) {
+#pragma unroll
+    for (int c = 0; c < NCH; ++c) {
+      const int d0 = (c * G + t) * VEC;
+      if constexpr (kVector) {
+        alignas(16) T tmp[VEC];
+#pragma unroll
+        for (int e = 0; e < VEC; ++e) tmp[e] = from_acc<T>(src[c * VEC + e]);
+        *reinterpret_cast<uint4*>(row + d0) = *reinterpret_cast<const uint4*>(tmp);
+      } else {
+#pragma unroll
+        for (int e = 0; e < VEC; ++e) {
+          const int d = d0 + e;
+          if (EXACT || d < dh) row[d] = from_acc<T>(src[c * VEC + e]);
+        }
+      }
+    }
+  }
+
+  __device__ __forceinline__ static void zero(A (&x)[EPT]) {
+#pragma unroll
+    for (int e = 0; e < EPT; ++e) x[e] = A(0);
+  }
+
+  __device__ __forceinline__ static A dot(const A (&x)[EPT], const A (&y)[EPT]) {
+    A s = A(0);
+#pragma unroll
+    for (int e = 0; e < EPT; ++e) s += x[e] * y[e];
+    return s;
+  }
+};
+
+// Block-cooperative copy of rows into shared memory: dst row r (stride dh) = src row
+// (rows ? rows[r0 + r] : r0 + r), r < nrows.
+template <typename T, bool VECTOR>
+__device__ __forceinline__ void copy_rows(T* __restrict__ dst, const T* __restrict__ src,
+                                          const int32_t* __restrict__ rows, int r0, int nrows, int dh) {
+  if constexpr (VECTOR) {
+    constexpr int VEC = 16 / sizeof(T);
+    const int cpr = dh / VEC;
+    const int total = nrows * cpr;
+    for (int idx = threadIdx.x; idx < total; idx += blockDim.x) {
+      const int r = idx / cpr;
+      const int c = idx - r * cpr;
+      const int64_t j = rows != nullptr ? rows[r0 + r] : r0 + r;
+      *reinterpret_cast<uint4*>(dst + r * dh + c * VEC) = *reinterpret_cast<const uint4*>(src + j * dh + c * VEC);
+    }
+  } else {
+    const int total = nrows * dh;
+    for (int idx = threadIdx.x; idx < total; idx += blockDim.x) {
+      const int r = idx / dh;
+      const int d = idx - r * dh;
+      const int64_t j = rows != nullptr ? rows[r0 + r] : r0 + r;
+      dst[idx] = src[j * dh + d];
+    }
+  }
+}
+
+__device__ __forceinline__ int band_lo(int i, int w) { return i - w > 0 ? i - w : 0; }
+__device__ __forceinline__ int band_hi(int i, int w, int n) {  // exclusive
+  const int64_t h = static_cast<int64_t>(i) + w + 1;
+  return h < n ? static_cast<int>(h) : n;
+}
+
+__global__ void __launch_bounds__(kScanThreads)
+    dma_compact_kernel(const uint8_t* __restrict__ valid, int64_t batch, int n, int32_t* __restrict__ cnt,
+                       int32_t* __restrict__ pos) {
+  for (int64_t b = blockIdx.x; b < batch; b += gridDim.x) {
+    row_scan(valid + b * n, n, cnt + b * (n + 1), pos + b * n);
+  }
+}
+
+template <typename T>
+struct FwdParams {
+  const T* q;
+  const T* k;
+  const T* v;
+  T* out;
+  float* lse;
+  const int32_t* cnt;
+  const int32_t* pos;
+  int64_t bh_total;
+  int heads;
+  int n;
+  int dh;
+  int window;
+  int bk;  // key rows per shared-memory tile
+  acc_t<T> scale_log2;
+};
+
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+__global__ void __launch_bounds__(kThreads) dma_fwd_kernel(const FwdParams<T> p) {
+  using A = acc_t<T>;
+  using S = RowSlice<T, VEC, NCH, G, EXACT>;
+  constexpr int EPT = S::EPT;
+  constexpr int BQ = kThreads / G;
+  extern __shared__ __align__(16) unsigned char smem[];
+  T* sk = reinterpret_cast<T*>(smem);
+  T* sv = sk + static_cast<size_t>(p.bk) * p.dh;
+
+  const int tid = threadIdx.x;
+  const int g = tid / G;
+  const int t = tid % G;
+  const unsigned gmask = group_mask<G>();
+  const int n = p.n, w = p.window, dh = p.dh;
+  const int64_t nqt = (n + BQ - 1) / BQ;
+  const int64_t total = p.bh_total * nqt;
+
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t bh = blk / nqt;
+    const int q0 = static_cast<int>(blk - bh * nqt) * BQ;
+    const int64_t b = bh / p.heads;
+    const int32_t* cnt = p.cnt + b * (n + 1);
+    const int32_t* pos = p.pos + b * n;
+    const int64_t head = bh * n * dh;
+    const int i = q0 + g;
+    const bool active = i < n;
+
+    A qr[EPT], acc[EPT];
+    S::zero(acc);
+    int c_lo = 0, c_hi = 0;
+    if (active) {
+      c_lo = cnt[band_lo(i, w)];
+      c_hi = cnt[band_hi(i, w, n)];
+      S::load(p.q + head + static_cast<int64_t>(i) * dh, t, dh, qr);
+    } else {
+      S::zero(qr);
+    }
+    A m = neg_inf<A>(), l = A(0);
+
+    const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
+    const int blo = cnt[band_lo(q0, w)];
+    const int bhi = cnt[band_hi(qlast, w, n)];
+    for (int ct = blo; ct < bhi; ct += p.bk) {
+      const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
+      __syncthreads();  // the previous tile is consumed
+      copy_rows<T, S::kVector>(sk, p.k + head, pos, ct, nk, dh);
+      copy_rows<T, S::kVector>(sv, p.v + head, pos, ct, nk, dh);
+      __syncthreads();
+      const int c_end = c_hi < ct + nk ? c_hi : ct + nk;
+      for (int c = c_lo > ct ? c_lo : ct; c < c_end; ++c) {
+        A kv[EPT];
+        S::load(sk + (c - ct) * dh, t, dh, kv);
+        const A s = group_sum<G>(S::dot(qr, kv), gmask) * p.scale_log2;
+        const A m_new = fmaxa(m, s);
+        const A corr = fexp2(m - m_new);
+        const A pr = fexp2(s - m_new);
+        l = l * corr + pr;
+        A vv[EPT];
+        S::load(sv + (c - ct) * dh, t, dh, vv);
+#pragma unroll
+        for (int e = 0; e < EPT; ++e) acc[e] = acc[e] * corr + pr * vv[e];
+        m = m_new;
+      }
+    }
+    if (active) {
+      const A inv = l > A(0) ? A(1) / l : A(0);
+#pragma unroll
+      for (int e = 0; e < EPT; ++e) acc[e] *= inv;
+      S::store(p.out + head + static_cast<int64_t>(i) * dh, t, dh, acc);
+      if (t == 0) {
+        p.lse[bh * n + i] = l > A(0) ? static_cast<float>((m + flog2(l)) * A(kLn2)) : -INFINITY;
+      }
+    }
+  }
+}
+
+template <typename T>
+struct BwdParams {
+  const T* dout;
+  const T* q;
+  const T* k;
+  const T* v;
+  const T* out;
+  const float* lse;
+  T* dq;
+  T* dk;
+  T* dv;
+  const int32_t* cnt;
+  const int32_t* pos;
+  acc_t<T>* delta;
+  int64_t bh_total;
+  int heads;
+  int n;
+  int dh;
+  int window;
+  int bk;  // rows per shared-memory tile
+  acc_t<T> scale;
+  acc_t<T> scale_log2;
+};
+
+// dq and delta. Same layout as the forward: query groups, key tiles in shared memory.
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+__global__ void __launch_bounds__(kThreads) dma_bwd_dq_kernel(const BwdParams<T> p) {
+  using A = acc_t<T>;
+  using S = RowSlice<T, VEC, NCH, G, EXACT>;
+  constexpr int EPT = S::EPT;
+  constexpr int BQ = kThreads / G;
+  extern __shared__ __align__(16) unsigned char smem[];
+  T* sk = reinterpret_cast<T*>(smem);
+  T* sv = sk + static_cast<size_t>(p.bk) * p.dh;
+
+  const int tid = threadIdx.x;
+  const int g = tid / G;
+  const int t = tid % G;
+  const unsigned gmask = group_mask<G>();
+  const int n = p.n, w = p.window, dh = p.dh;
+  const int64_t nqt = (n + BQ - 1) / BQ;
+  const int64_t total = p.bh_total * nqt;
+
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t bh = blk / nqt;
+    const int q0 = static_cast<int>(blk - bh * nqt) * BQ;
+    const int64_t b = bh / p.heads;
+    const int32_t* cnt = p.cnt + b * (n + 1);
+    const int32_t* pos = p.pos + b * n;
+    const int64_t head = bh * n * dh;
+    const int i = q0 + g;
+    const bool active = i < n;
+
+    A qr[EPT], dor[EPT], dq[EPT];
+    S::zero(dq);
+    int c_lo = 0, c_hi = 0;
+    A delta = A(0), lse2 = neg_inf<A>();
+    if (active) {
+      const int64_t row = head + static_cast<int64_t>(i) * dh;
+      S::load(p.q + row, t, dh, qr);
+      S::load(p.dout + row, t, dh, dor);
+      A orow[EPT];
+      S::load(p.out + row, t, dh, orow);
+      delta = group_sum<G>(S::dot(dor, orow), gmask);
+      if (t == 0) p.delta[bh * n + i] = delta;
+      lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+      if (lse2 > neg_inf<A>()) {  // else: no key, zero gradient
+        c_lo = cnt[band_lo(i, w)];
+        c_hi = cnt[band_hi(i, w, n)];
+      }
+    } else {
+      S::zero(qr);
+      S::zero(dor);
+    }
+
+    const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
+    const int blo = cnt[band_lo(q0, w)];
+    const int bhi = cnt[band_hi(qlast, w, n)];
+    for (int ct = blo; ct < bhi; ct += p.bk) {
+      const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
+      __syncthreads();
+      copy_rows<T, S::kVector>(sk, p.k + head, pos, ct, nk, dh);
+      copy_rows<T, S::kVector>(sv, p.v + head, pos, ct, nk, dh);
+      __syncthreads();
+      const int c_end = c_hi < ct + nk ? c_hi : ct + nk;
+      for (int c = c_lo > ct ? c_lo : ct; c < c_end; ++c) {
+        A kv[EPT], vv[EPT];
+        S::load(sk + (c - ct) * dh, t, dh, kv);
+        S::load(sv + (c - ct) * dh, t, dh, vv);
+        A s = S::dot(qr, kv);
+        A dp = S::dot(dor, vv);
+        group_sum2<G>(s, dp, gmask);
+        const A pr = fexp2(s * p.scale_log2 - lse2);
+        const A ds = pr * (dp - delta);
+#pragma unroll
+        for (int e = 0; e < EPT; ++e) dq[e] += ds * kv[e];
+      }
+    }
+    if (active) {
+#pragma unroll
+      for (int e = 0; e < EPT; ++e) dq[e] *= p.scale;
+      S::store(p.dq + head + static_cast<int64_t>(i) * dh, t, dh, dq);
+    }
+  }
+}
+
+__host__ __device__ constexpr size_t round16(size_t x) { return (x + 15) / 16 * 16; }
+
+// dk and dv, key-centric: key groups; query tiles (q, dO, lse, delta) in shared memory.
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+__global__ void __launch_bounds__(kThreads) dma_bwd_dkdv_kernel(const BwdParams<T> p) {
+  using A = acc_t<T>;
+  using S = RowSlice<T, VEC, NCH, G, EXACT>;
+  constexpr int EPT = S::EPT;
+  constexpr int BK = kThreads / G;
+  extern __shared__ __align__(16) unsigned char smem[];
+  A* sl = reinterpret_cast<A*>(smem);
+  A* sd = sl + p.bk;
+  T* sq = reinterpret_cast<T*>(smem + round16(2 * sizeof(A) * p.bk));
+  T* sdo = sq + static_cast<size_t>(p.bk) * p.dh;
+
+  const int tid = threadIdx.x;
+  const int g = tid / G;
+  const int t = tid % G;
+  const unsigned gmask = group_mask<G>();
+  const int n = p.n, w = p.window, dh = p.dh;
+  const int64_t nkt = (n + BK - 1) / BK;
+  const int64_t total = p.bh_total * nkt;
+
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t bh = blk / nkt;
+    const int k0 = static_cast<int>(blk - bh * nkt) * BK;
+    const int64_t b = bh / p.heads;
+    const int32_t* cnt = p.cnt + b * (n + 1);
+    const int64_t head = bh * n * dh;
+    const int j = k0 + g;
+    const bool active = j < n && cnt[j + 1] > cnt[j];
+    const int qlo = band_lo(j, w);
+    const int qhi = band_hi(j, w, n);
+
+    A kr[EPT], vr[EPT], dk[EPT], dv[EPT];
+    S::zero(dk);
+    S::zero(dv);
+    if (active) {
+      S::load(p.k + head + static_cast<int64_t>(j) * dh, t, dh, kr);
+      S::load(p.v + head + static_cast<int64_t>(j) * dh, t, dh, vr);
+    } else {
+      S::zero(kr);
+      S::zero(vr);
+    }
+
+    const int klast = (k0 + BK < n ? k0 + BK : n) - 1;
+    const int ulo = band_lo(k0, w);
+    const int uhi = band_hi(klast, w, n);
+    for (int t0 = ulo; t0 < uhi; t0 += p.bk) {
+      const int nq = uhi - t0 < p.bk ? uhi - t0 : p.bk;
+      const bool need = active && qlo < t0 + nq && qhi > t0;
+      if (!__syncthreads_or(need)) continue;  // also: the previous tile is consumed
+      copy_rows<T, S::kVector>(sq, p.q + head, nullptr, t0, nq, dh);
+      copy_rows<T, S::kVector>(sdo, p.dout + head, nullptr, t0, nq, dh);
+      for (int r = tid; r < nq; r += blockDim.x) {
+        sl[r] = static_cast<A>(p.lse[bh * n + t0 + r]) * A(kLog2e);
+        sd[r] = p.delta[bh * n + t0 + r];
+      }
+      __syncthreads();
+      if (active) {
+        const int i_end = qhi < t0 + nq ? qhi : t0 + nq;
+        for (int i = qlo > t0 ? qlo : t0; i < i_end; ++i) {
+          const int r = i - t0;
+          A qv[EPT], dov[EPT];
+          S::load(sq + r * dh, t, dh, qv);
+          S::load(sdo + r * dh, t, dh, dov);
+          A s = S::dot(qv, kr);
+          A dp = S::dot(dov, vr);
+          group_sum2<G>(s, dp, gmask);
+          const A l2 = sl[r];
+          const A pr = l2 > neg_inf<A>() ? fexp2(s * p.scale_log2 - l2) : A(0);
+          const A ds = pr * (dp - sd[r]);
+#pragma unroll
+          for (int e = 0; e < EPT; ++e) {
+            dv[e] += pr * dov[e];
+            dk[e] += ds * qv[e];
+          }
+        }
+      }
+    }
+    if (j < n) {
+#pragma unroll
+      for (int e = 0; e < EPT; ++e) dk[e] *= p.scale;
+      S::store(p.dk + head + static_cast<int64_t>(j) * dh, t, dh, dk);
+      S::store(p.dv + head + static_cast<int64_t>(j) * dh, t, dh, dv);
+    }
+  }
+}
+
+// ----------------------------------------------------------------------------- launch
+
+// Rows per shared-memory tile: two [rows, Dh] tiles of T within 32 KiB, at most 64.
+inline int tile_rows(int dh, size_t elem) {
+  const size_t r = 32768 / (2 * static_cast<size_t>(dh) * elem);
+  return static_cast<int>(r < 1 ? 1 : (r > 64 ? 64 : r));
+}
+
+inline bool aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15u) == 0; }
+
+cudaError_t launch_compact(const uint8_t* valid, int32_t* cnt, int32_t* pos, int64_t batch, int n,
+                           cudaStream_t stream) {
+  dma_compact_kernel<<<grid_for(batch), kScanThreads, 0, stream>>>(valid, batch, n, cnt, pos);
+  return cudaGetLastError();
+}
+
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+cudaError_t launch_fwd(const FwdParams<T>& p, cudaStream_t stream) {
+  constexpr int BQ = kThreads / G;
+  const int64_t blocks = p.bh_total * ((p.n + BQ - 1) / BQ);
+  const size_t smem = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
+  dma_fwd_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+  return cudaGetLastError();
+}
+
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+cudaError_t launch_bwd(const BwdParams<T>& p, cudaStream_t stream) {
+  using A = acc_t<T>;
+  constexpr int R = kThreads / G;
+  const int64_t blocks = p.bh_total * ((p.n + R - 1) / R);
+  const size_t tiles = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
+  dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
+  cudaError_t err = cudaGetLastError();
+  if (err != cudaSuccess) return err;
+  const size_t smem = round16(2 * sizeof(A) * p.bk) + tiles;
+  dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+  return cudaGetLastError();
+}
+
+// Picks the fast path for Dh in {32, 64, 128} with 16-byte aligned buffers (not for
+// float64), else the generic path (Dh <= 256).
+template <typename T, typename P, typename Launch>
+cudaError_t pick(const P& p, bool aligned, Launch&& launch) {
+  if constexpr (!std::is_same<T, double>::value) {
+    constexpr int VEC = 16 / sizeof(T);
+    constexpr int NCH = 8 / VEC;
+    if (aligned) {
+      switch (p.dh) {
+        case 32:
+          return launch(std::integral_constant<int, VEC>{}, std::integral_constant<int, NCH>{},
+                        std::integral_constant<int, 4>{}, std::true_type{});
+        case 64:
+          return launch(std::integral_constant<int, VEC>{}, std::integral_constant<int, NCH>{},
+                        std::integral_constant<int, 8>{}, std::true_type{});
+        case 128:
+          return launch(std::integral_constant<int, VEC>{}, std::integral_constant<int, NCH>{},
+                        std::integral_constant<int, 16>{}, std::true_type{});
+        default:
+          break;
+      }
+    }
+  }
+  if (p.dh > kDmaMaxHeadDim) return cudaErrorInvalidValue;
+  return launch(std::integral_constant<int, 1>{}, std::integral_constant<int, 8>{}, std::integral_constant<int, 32>{},
+                std::false_type{});
+}
+
+template <typename T>
+cudaError_t forward_typed(const DmaForwardArgs& a, cudaStream_t stream) {
+  using A = acc_t<T>;
+  const int n = static_cast<int>(a.n);
+  const int dh = static_cast<int>(a.head_dim);
+  FwdParams<T> p;
+  p.q = static_cast<const T*>(a.q);
+  p.k = static_cast<const T*>(a.k);
+  p.v = static_cast<const T*>(a.v);
+  p.out = static_cast<T*>(a.out);
+  p.lse = a.lse;
+  p.cnt = a.cnt;
+  p.pos = a.pos;
+  p.bh_total = a.batch * a.heads;
+  p.heads = static_cast<int>(a.heads);
+  p.n = n;
+  p.dh = dh;
+  p.window = static_cast<int>(a.window < a.n ? a.window : a.n);
+  p.bk = tile_rows(dh, sizeof(T));
+  p.scale_log2 = static_cast<A>(a.scale * kLog2e);
+  cudaError_t err = launch_compact(a.valid, a.cnt, a.pos, a.batch, n, stream);
+  if (err != cudaSuccess) return err;
+  const bool aligned = aligned16(a.q) && aligned16(a.k) && aligned16(a.v) && aligned16(a.out);
+  return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
+    return launch_fwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
+        p, stream);
+  });
+}
+
+template <typename T>
+cudaError_t backward_typed(const DmaBackwardArgs& a, cudaStream_t stream) {
+  using A = acc_t<T>;
+  const int n = static_cast<int>(a.n);
+  const int dh = static_cast<int>(a.head_dim);
+  BwdParams<T> p;
+  p.dout = static_cast<const T*>(a.grad_out);
+  p.q = static_cast<const T*>(a.q);
+  p.k = static_cast<const T*>(a.k);
+  p.v = static_cast<const T*>(a.v);
+  p.out = static_cast<const T*>(a.out);
+  p.lse = a.lse;
+  p.dq = static_cast<T*>(a.grad_q);
+  p.dk = static_cast<T*>(a.grad_k);
+  p.dv = static_cast<T*>(a.grad_v);
+  p.cnt = a.cnt;
+  p.pos = a.pos;
+  p.delta = static_cast<A*>(a.delta);
+  p.bh_total = a.batch * a.heads;
+  p.heads = static_cast<int>(a.heads);
+  p.n = n;
+  p.dh = dh;
+  p.window = static_cast<int>(a.window < a.n ? a.window : a.n);
+  p.bk = tile_rows(dh, sizeof(T));
+  p.scale = static_cast<A>(a.scale);
+  p.scale_log2 = static_cast<A>(a.scale * kLog2e);
+  cudaError_t err = launch_compact(a.valid, a.cnt, a.pos, a.batch, n, stream);
+  if (err != cudaSuccess) return err;
+  const bool aligned = aligned16(a.grad_out) && aligned16(a.q) && aligned16(a.k) && aligned16(a.v) &&
+                       aligned16(a.out) && aligned16(a.grad_q) && aligned16(a.grad_k) && aligned16(a.grad_v);
+  return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
+    return launch_bwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
+        p, stream);
+  });
+}
+
+bool dma_sizes_ok(int64_t batch, int64_t heads, int64_t n, int64_t head_dim, int64_t window) {
+  return batch >= 0 && heads >= 0 && n >= 0 && n < 2147483647LL && head_dim >= 1 && head_dim <= kDmaMaxHeadDim &&
+         window >= 0;
+}
+
+}  // namespace
+}  // namespace detail
+
+cudaError_t dma_forward(const DmaForwardArgs& a, DType dtype, cudaStream_t stream) {
+  using namespace detail;
+  if (!dma_sizes_ok(a.batch, a.heads, a.n, a.head_dim, a.window)) return cudaErrorInvalidValue;
+  if (a.batch == 0 || a.heads == 0 || a.n == 0) return cudaSuccess;
+  switch (dtype) {
+    case DType::kFloat32:
+      return forward_typed<float>(a, stream);
+    case DType::kFloat16:
+      return forward_typed<__half>(a, stream);
+    case DType::kBFloat16:
+      return forward_typed<__nv_bfloat16>(a, stream);
+    case DType::kFloat64:
+      return forward_typed<double>(a, stream);
+  }
+  return cudaErrorInvalidValue;
+}
+
+cudaError_t dma_backward(const DmaBackwardArgs& a, DType dtype, cudaStream_t stream) {
+  using namespace detail;
+  if (!dma_sizes_ok(a.batch, a.heads, a.n, a.head_dim, a.window)) return cudaErrorInvalidValue;
+  if (a.batch == 0 || a.heads == 0 || a.n == 0) return cudaSuccess;
+  switch (dtype) {
+    case DType::kFloat32:
+      return backward_typed<float>(a, stream);
+    case DType::kFloat16:
+      return backward_typed<__half>(a, stream);
+    case DType::kBFloat16:
+      return backward_typed<__nv_bfloat16>(a, stream);
+    case DType::kFloat64:
+      return backward_typed<double>(a, stream);
+  }
+  return cudaErrorInvalidValue;
+}
+
+}  // namespace cuda
+}  // namespace diffkfc

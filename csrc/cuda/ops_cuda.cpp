@@ -1,0 +1,253 @@
+// CUDA implementations of the diffkfc ops: torch glue around the kernels of
+// csrc/cuda/*.cu (declared in kernels.h). Checks the arguments (csrc/checks.h), makes the
+// inputs contiguous, allocates outputs and workspaces, sets the device guard, launches
+// on the current stream and checks the launch.
+//
+// Only c10/cuda headers are used (not ATen/cuda/CUDAContext.h, which pulls in the
+// cuBLAS / cuSPARSE headers); c10::cuda::getCurrentCUDAStream is what
+// at::cuda::getCurrentCUDAStream forwards to.
+#include <ATen/ATen.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <torch/library.h>
+
+#include <cstdint>
+#include <limits>
+#include <optional>
+#include <tuple>
+
+#include "../checks.h"
+#include "kernels.h"
+
+namespace diffkfc {
+namespace {
+
+namespace kc = ::diffkfc::cuda;
+
+kc::DType kernel_dtype(at::ScalarType t, const char* op) {
+  switch (t) {
+    case at::kFloat:
+      return kc::DType::kFloat32;
+    case at::kHalf:
+      return kc::DType::kFloat16;
+    case at::kBFloat16:
+      return kc::DType::kBFloat16;
+    case at::kDouble:
+      return kc::DType::kFloat64;
+    default:
+      TORCH_CHECK(false, op, " (cuda): expected float32, float16, bfloat16 or float64 tensors, got ", t);
+  }
+}
+
+// Accumulation dtype of the kernels for inputs of dtype t.
+at::ScalarType acc_dtype(at::ScalarType t) { return t == at::kDouble ? at::kDouble : at::kFloat; }
+
+void check_launch(cudaError_t err, const char* op) {
+  TORCH_CHECK(err == cudaSuccess, op, " (cuda): kernel launch failed: ", cudaGetErrorString(err));
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+const uint8_t* bool_ptr(const at::Tensor& t) { return reinterpret_cast<const uint8_t*>(t.data_ptr<bool>()); }
+
+void check_dma_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& valid,
+                    int64_t window) {
+  check_dma_inputs(q, k, v, valid, window);
+  TORCH_CHECK(q.is_cuda(), "dilated_mask_attention (cuda): tensors must be on a CUDA device, got ", q.device());
+  (void)kernel_dtype(q.scalar_type(), "dilated_mask_attention");
+  TORCH_CHECK(q.size(3) >= 1 && q.size(3) <= kc::kDmaMaxHeadDim,
+              "dilated_mask_attention (cuda): head size Dh must lie in [1, ", kc::kDmaMaxHeadDim, "], got ", q.size(3));
+  TORCH_CHECK(q.size(2) < std::numeric_limits<int32_t>::max(),
+              "dilated_mask_attention (cuda): sequence length N must be < 2^31 - 1, got ", q.size(2));
+}
+
+// int32 workspace: cnt [B, N + 1] then pos [B, N].
+at::Tensor dma_workspace(const at::Tensor& q) {
+  const int64_t b = q.size(0), n = q.size(2);
+  return at::empty({b * (n + 1) + b * n}, q.options().dtype(at::kInt));
+}
+
+std::tuple<at::Tensor, at::Tensor> dma_forward_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                                                    const at::Tensor& valid, int64_t window, double scale) {
+  check_dma_cuda(q, k, v, valid, window);
+  const c10::cuda::CUDAGuard guard(q.device());
+  const at::Tensor qc = q.contiguous(), kc_ = k.contiguous(), vc = v.contiguous(), validc = valid.contiguous();
+  const int64_t b = q.size(0), h = q.size(1), n = q.size(2), dh = q.size(3);
+  at::Tensor out = at::empty(q.sizes(), q.options());
+  at::Tensor lse = at::empty({b, h, n}, q.options().dtype(at::kFloat));
+  if (b * h * n == 0) return {out, lse};
+  at::Tensor ws = dma_workspace(q);
+
+  kc::DmaForwardArgs a;
+  a.q = qc.data_ptr();
+  a.k = kc_.data_ptr();
+  a.v = vc.data_ptr();
+  a.valid = bool_ptr(validc);
+  a.out = out.data_ptr();
+  a.lse = lse.data_ptr<float>();
+  a.cnt = ws.data_ptr<int32_t>();
+  a.pos = a.cnt + b * (n + 1);
+  a.batch = b;
+  a.heads = h;
+  a.n = n;
+  a.head_dim = dh;
+  a.window = window;
+  a.scale = scale;
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  check_launch(kc::dma_forward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_forward");
+  return {out, lse};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tensor& grad_out, const at::Tensor& q,
+                                                                 const at::Tensor& k, const at::Tensor& v,
+                                                                 const at::Tensor& valid, const at::Tensor& out,
+                                                                 const at::Tensor& lse, int64_t window, double scale) {
+  check_dma_cuda(q, k, v, valid, window);
+  TORCH_CHECK(grad_out.sizes() == q.sizes() && out.sizes() == q.sizes(),
+              "dma_backward (cuda): grad_out and out must have q's shape ", q.sizes(), ", got ", grad_out.sizes(),
+              " and ", out.sizes());
+  TORCH_CHECK(grad_out.scalar_type() == q.scalar_type() && out.scalar_type() == q.scalar_type(),
+              "dma_backward (cuda): grad_out and out must have q's dtype ", q.scalar_type());
+  TORCH_CHECK(lse.scalar_type() == at::kFloat && lse.dim() == 3 && lse.size(0) == q.size(0) &&
+                  lse.size(1) == q.size(1) && lse.size(2) == q.size(2),
+              "dma_backward (cuda): lse must be float32 [B, H, N] = [", q.size(0), ", ", q.size(1), ", ", q.size(2),
+              "], got ", lse.scalar_type(), " ", lse.sizes());
+  TORCH_CHECK(grad_out.device() == q.device() && out.device() == q.device() && lse.device() == q.device(),
+              "dma_backward (cuda): all tensors must be on one device");
+  const c10::cuda::CUDAGuard guard(q.device());
+  const at::Tensor goc = grad_out.contiguous(), qc = q.contiguous(), kc_ = k.contiguous(), vc = v.contiguous(),
+                   validc = valid.contiguous(), oc = out.contiguous(), lc = lse.contiguous();
+  const int64_t b = q.size(0), h = q.size(1), n = q.size(2), dh = q.size(3);
+  at::Tensor dq = at::empty(q.sizes(), q.options());
+  at::Tensor dk = at::empty(q.sizes(), q.options());
+  at::Tensor dv = at::empty(q.sizes(), q.options());
+  if (b * h * n == 0) return {dq, dk, dv};
+  at::Tensor ws = dma_workspace(q);
+  at::Tensor delta = at::empty({b, h, n}, q.options().dtype(acc_dtype(q.scalar_type())));
+
+  kc::DmaBackwardArgs a;
+  a.grad_out = goc.data_ptr();
+  a.q = qc.data_ptr();
+  a.k = kc_.data_ptr();
+  a.v = vc.data_ptr();
+  a.valid = bool_ptr(validc);
+  a.out = oc.data_ptr();
+  a.lse = lc.data_ptr<float>();
+  a.grad_q = dq.data_ptr();
+  a.grad_k = dk.data_ptr();
+  a.grad_v = dv.data_ptr();
+  a.cnt = ws.data_ptr<int32_t>();
+  a.pos = a.cnt + b * (n + 1);
+  a.delta = delta.data_ptr();
+  a.batch = b;
+  a.heads = h;
+  a.n = n;
+  a.head_dim = dh;
+  a.window = window;
+  a.scale = scale;
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  check_launch(kc::dma_backward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_backward");
+  return {dq, dk, dv};
+}
+
+at::Tensor dilate_mask_cuda(const at::Tensor& valid, int64_t window, const std::optional<at::Tensor>& pad) {
+  TORCH_CHECK(valid.scalar_type() == at::kBool, "dilate_mask: valid must be bool, got ", valid.scalar_type());
+  TORCH_CHECK(valid.dim() == 2, "dilate_mask: valid must be [B, N], got shape ", valid.sizes());
+  TORCH_CHECK(window >= 0, "dilate_mask: window must be >= 0, got ", window);
+  TORCH_CHECK(valid.is_cuda(), "dilate_mask (cuda): valid must be on a CUDA device, got ", valid.device());
+  TORCH_CHECK(valid.size(1) < std::numeric_limits<int32_t>::max(),
+              "dilate_mask (cuda): N must be < 2^31 - 1, got ", valid.size(1));
+  const bool has_pad = pad.has_value() && pad->defined();
+  if (has_pad) {
+    TORCH_CHECK(pad->scalar_type() == at::kBool, "dilate_mask: pad must be bool, got ", pad->scalar_type());
+    TORCH_CHECK(pad->sizes() == valid.sizes(), "dilate_mask: pad must have valid's shape ", valid.sizes(), ", got ",
+                pad->sizes());
+    TORCH_CHECK(pad->device() == valid.device(), "dilate_mask: pad is on ", pad->device(), ", valid on ",
+                valid.device());
+  }
+  const c10::cuda::CUDAGuard guard(valid.device());
+  const at::Tensor vc = valid.contiguous();
+  const at::Tensor pc = has_pad ? pad->contiguous() : at::Tensor();
+  const int64_t b = valid.size(0), n = valid.size(1);
+  at::Tensor out = at::empty(valid.sizes(), valid.options());
+  if (b * n == 0) return out;
+  at::Tensor cnt = at::empty({b * (n + 1)}, valid.options().dtype(at::kInt));
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  check_launch(kc::dilate_mask(bool_ptr(vc), has_pad ? bool_ptr(pc) : nullptr,
+                               reinterpret_cast<uint8_t*>(out.data_ptr<bool>()), cnt.data_ptr<int32_t>(), b, n, window,
+                               stream),
+               "dilate_mask");
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, const at::Tensor& key_idx,
+                                                       const at::Tensor& key_val, const at::Tensor& lengths,
+                                                       int64_t half_window, int64_t n_basis) {
+  check_dct_inputs(x, key_idx, key_val, lengths, half_window, n_basis);
+  TORCH_CHECK(x.is_cuda(), "dct_smoothness (cuda): x must be on a CUDA device, got ", x.device());
+  TORCH_CHECK(key_idx.device() == x.device() && key_val.device() == x.device() && lengths.device() == x.device(),
+              "dct_smoothness (cuda): x, key_idx, key_val, lengths must be on one device");
+  TORCH_CHECK(key_val.scalar_type() == x.scalar_type(), "dct_smoothness (cuda): key_val dtype ",
+              key_val.scalar_type(), " != x dtype ", x.scalar_type());
+  const kc::DType dtype = kernel_dtype(x.scalar_type(), "dct_smoothness");
+  const int64_t b = x.size(0), n = x.size(1), d = x.size(2), k = key_idx.size(1);
+  TORCH_CHECK(n < (int64_t{1} << 30) && d < std::numeric_limits<int32_t>::max() &&
+                  k < std::numeric_limits<int32_t>::max(),
+              "dct_smoothness (cuda): sizes too large: N = ", n, ", D = ", d, ", K = ", k);
+  TORCH_CHECK(kc::dct_basis_entries(n, half_window, n_basis) < std::numeric_limits<int32_t>::max(),
+              "dct_smoothness (cuda): window too large: L * min(n_basis, L) must be < 2^31");
+
+  const c10::cuda::CUDAGuard guard(x.device());
+  const at::Tensor xc = x.contiguous(), kic = key_idx.contiguous(), kvc = key_val.contiguous(),
+                   lc = lengths.contiguous();
+  const at::ScalarType acc = acc_dtype(x.scalar_type());
+  const auto acc_opts = x.options().dtype(acc);
+  at::Tensor loss = at::empty({b}, acc_opts);
+  at::Tensor grad = at::empty({b, n, d}, x.options());
+  if (b == 0) return {loss, grad};
+  // The kernel accumulates in its accumulation type; for float32 / float64 straight into grad.
+  at::Tensor gbuf = x.scalar_type() == acc ? grad : at::empty({b, n, d}, acc_opts);
+  at::Tensor resid = at::empty({b, kc::dct_resid_rows(n, half_window), d}, acc_opts);
+  at::Tensor keymask = at::empty({b, n}, x.options().dtype(at::kByte));
+  const int64_t basis_entries = kc::dct_basis_workspace(b, n, half_window, n_basis, dtype);
+  at::Tensor basis = basis_entries > 0 ? at::empty({basis_entries}, acc_opts) : at::Tensor();
+  at::Tensor error = at::zeros({1}, x.options().dtype(at::kInt));
+
+  kc::DctArgs a;
+  a.x = xc.data_ptr();
+  a.key_idx = kic.data_ptr<int64_t>();
+  a.key_val = kvc.data_ptr();
+  a.lengths = lc.data_ptr<int64_t>();
+  a.loss = loss.data_ptr();
+  a.grad = grad.data_ptr();
+  a.gbuf = gbuf.data_ptr();
+  a.resid = resid.data_ptr();
+  a.keymask = keymask.data_ptr<uint8_t>();
+  a.basis_ws = basis_entries > 0 ? basis.data_ptr() : nullptr;
+  a.error = error.data_ptr<int32_t>();
+  a.batch = b;
+  a.n = n;
+  a.dim = d;
+  a.keys = k;
+  a.half_window = half_window;
+  a.n_basis = n_basis;
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  check_launch(kc::dct_smoothness(a, dtype, stream), "dct_smoothness");
+  // One 4-byte copy (synchronises the stream): bad keys / lengths were ignored safely by
+  // the kernel; report them.
+  const int32_t bad = error.item<int32_t>();
+  TORCH_CHECK((bad & 1) == 0, "dct_smoothness: key_idx must lie in [-1, lengths[b]) (and lengths in [0, N = ", n,
+              "])");
+  TORCH_CHECK((bad & 2) == 0, "dct_smoothness: lengths must lie in [0, N = ", n, "]");
+  return {loss, grad};
+}
+
+}  // namespace
+}  // namespace diffkfc
+
+TORCH_LIBRARY_IMPL(diffkfc, CUDA, m) {
+  m.impl("dma_forward", &diffkfc::dma_forward_cuda);
+  m.impl("dma_backward", &diffkfc::dma_backward_cuda);
+  m.impl("dilate_mask", &diffkfc::dilate_mask_cuda);
+  m.impl("dct_smoothness", &diffkfc::dct_smoothness_cuda);
+}
