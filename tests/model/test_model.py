@@ -1,0 +1,216 @@
+import dataclasses
+import inspect
+import json
+
+import pytest
+import torch
+
+import diffkfc.model.layers as layers
+import diffkfc.ops as ops
+from diffkfc.testing import backends_for
+from diffkfc.model import PRESETS, Condition, DiffKFC, Keyframes, ModelConfig, model_config
+
+from ._helpers import D, inputs, tiny_model
+
+# measured, and written in diffkfc/model/config.py's docstring
+PARAMS = {"paper": 45_401_863, "small": 6_030_343, "tiny": 82_791}
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_preset_parameter_counts(preset):
+    n = DiffKFC(model_config(preset)).num_parameters()
+    print(f"{preset}: {n:,} parameters")
+    assert n == PARAMS[preset]
+
+
+def test_paper_forward_shapes():
+    torch.manual_seed(0)
+    cfg = model_config("paper")
+    assert (cfg.d_model, cfg.num_heads, cfg.ffn_dim, cfg.encoder_layers, cfg.decoder_layers) == (512, 8, 1024, 8, 8)
+    assert cfg.windows == (2, 2, 4, 4, 6, 6, 8, -1)
+    model = DiffKFC(cfg).eval()
+    b, n, d = 2, 196, 263
+    x = torch.randn(b, n, d)
+    pad = torch.ones(b, n, dtype=torch.bool)
+    pad[1, 120:] = False
+    kf = Keyframes.from_indices(torch.tensor([[0, 98, 195], [5, 60, -1]]), torch.randn(b, n, d))
+    with torch.no_grad():
+        cond = model.encode_condition(torch.randn(b, cfg.text_dim), kf, pad)
+        out = model.denoise(x, torch.tensor([3, 999]), cond, pad)
+    assert cond.memory.shape == (b, n, 512) and cond.text.shape == (b, 512) and cond.memory_mask.shape == (b, n)
+    assert out.shape == (b, n, d) and torch.isfinite(out).all()
+    assert (out[1, 120:] == 0).all()
+    print(f"paper: {model.num_parameters():,} parameters")
+
+
+def test_clip_text_dim_follows_encoder():
+    cfg = model_config("paper", text_encoder="clip")
+    assert cfg.text_dim == 512
+    assert model_config("paper").text_dim == 384
+
+
+def test_config_json_round_trip_and_validation():
+    for cfg in PRESETS.values():
+        again = ModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+        assert again == cfg
+    with pytest.raises(ValueError, match="windows"):
+        model_config("tiny", encoder_layers=3)
+    with pytest.raises(ValueError, match="unknown keys"):
+        ModelConfig.from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="divisible"):
+        model_config("tiny", num_heads=3)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PRESETS["tiny"].d_model = 3  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        ModelConfig(263)  # keyword-only
+
+
+def test_encoder_never_sees_t():
+    assert "t" not in inspect.signature(DiffKFC.encode_condition).parameters
+    model = tiny_model()
+    x, _, text, kf, pad = inputs(model)
+    seen = []
+    handle = model.encoder.register_forward_hook(lambda mod, args, out: seen.append(out.detach().clone()))
+    with torch.no_grad():
+        out1 = model(x, torch.full((3,), 10), text, kf, pad)
+        out2 = model(x, torch.full((3,), 900), text, kf, pad)
+        cond = model.encode_condition(text, kf, pad)
+        out3 = model.denoise(x, torch.full((3,), 900), cond, pad)
+    handle.remove()
+    assert len(seen) == 3
+    assert torch.equal(seen[0], seen[1]) and torch.equal(seen[0], seen[2])  # same Condition whatever t
+    assert not torch.allclose(out1, out2)  # t changes the decoder's output only
+    assert torch.allclose(out2, out3)  # forward = encode_condition + denoise
+
+
+def test_condition_cat_and_index():
+    model = tiny_model()
+    x, t, text, kf, pad = inputs(model)
+    with torch.no_grad():
+        cond = model.encode_condition(text, kf, pad)
+        both = Condition.cat(cond, cond)
+        out = model.denoise(torch.cat([x, x]), torch.cat([t, t]), both, torch.cat([pad, pad]))
+        ref = model.denoise(x, t, cond, pad)
+    assert both.batch_size == 6
+    torch.testing.assert_close(out[:3], ref)
+    torch.testing.assert_close(out[3:], ref)
+    torch.testing.assert_close(cond[1:2].memory, cond.memory[1:2])
+
+
+def test_per_frame_and_per_feature_masks():
+    model = tiny_model()
+    x, t, text, kf, pad = inputs(model)
+    full = Keyframes(kf.feature_mask().clone(), kf.values)
+    with torch.no_grad():
+        a = model(x, t, text, kf, pad)
+        b = model(x, t, text, full, pad)
+        assert torch.equal(a, b)  # a per-frame mask is the per-feature mask with all features set
+        part = kf.feature_mask().clone()
+        part[..., : D // 2] = False  # only the second half of the features of the keyframes
+        c = model(x, t, text, Keyframes(part, kf.values), pad)
+        lower = torch.zeros_like(part)
+        lower[..., :3] = True  # three features on every frame (body-part editing)
+        d = model(x, t, text, Keyframes(lower, kf.values), pad)
+    assert torch.isfinite(c).all() and torch.isfinite(d).all()
+    assert not torch.allclose(a, c) and not torch.allclose(a, d)
+
+
+def test_only_given_keyframe_values_matter():
+    model = tiny_model()
+    x, t, text, kf, pad = inputs(model)
+    other = torch.where(kf.feature_mask(), kf.values, torch.full_like(kf.values, float("nan")))
+    moved = torch.where(kf.feature_mask(), kf.values + 1.0, kf.values)
+    with torch.no_grad():
+        a = model(x, t, text, kf, pad)
+        b = model(x, t, text, Keyframes(kf.mask, other), pad)
+        c = model(x, t, text, Keyframes(kf.mask, moved), pad)
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_padding_does_not_leak():
+    model = tiny_model()
+    n, lengths = 16, [16, 9, 5]
+    x, t, text, kf, pad = inputs(model, n=n, lengths=lengths)
+    g = torch.Generator().manual_seed(5)
+    garbage_x = torch.where(pad[..., None], x, 100 * torch.randn(x.shape, generator=g))
+    kmask = kf.mask | ~pad  # "keyframes" on padding frames too, with garbage values
+    garbage_kf = Keyframes(kmask, torch.where(pad[..., None], kf.values, -50 * torch.randn(x.shape, generator=g)))
+    with torch.no_grad():
+        a = model(x, t, text, kf, pad)
+        b = model(garbage_x, t, text, garbage_kf, pad)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        assert (a[~pad] == 0).all()
+        # the same sample unpadded gives the same frames
+        i, length = 2, lengths[2]
+        single = Keyframes(kf.mask[i:i + 1, :length], kf.values[i:i + 1, :length])
+        c = model(x[i:i + 1, :length], t[i:i + 1], text[i:i + 1], single, None)
+    torch.testing.assert_close(a[i:i + 1, :length], c, rtol=1e-5, atol=1e-5)
+
+
+def test_dilation_schedule(monkeypatch):
+    model = tiny_model(encoder_layers=3, windows=(2, 2, -1))
+    n = 30
+    seen = []
+    real = layers.ops.dilated_mask_attention
+
+    def spy(q, k, v, valid, window, scale=None):
+        seen.append((valid.clone(), window, q.dtype, k.dtype, v.dtype))
+        return real(q, k, v, valid, window, scale)
+
+    monkeypatch.setattr(layers.ops, "dilated_mask_attention", spy)
+    pad = torch.ones(1, n, dtype=torch.bool)
+    pad[0, 25:] = False
+    kf = Keyframes.from_indices(torch.tensor([[10, 24]]), torch.randn(1, n, D))
+    with torch.no_grad():
+        model.encode_condition(torch.zeros(1, model.config.text_dim), kf, pad)
+    expect = [{10, 24}, set(range(8, 13)) | {22, 23, 24}, set(range(6, 15)) | set(range(20, 25))]
+    assert [w for _, w, *_ in seen] == [2, 2, n - 1]
+    for (valid, *_), want in zip(seen, expect):
+        assert set(valid[0].nonzero().flatten().tolist()) == want
+
+
+def test_no_keyframes_gives_zero_attention():
+    model = tiny_model()
+    x, t, text, kf, pad = inputs(model)
+    empty = Keyframes.empty(3, 20, D)
+    with torch.no_grad():
+        out = model(x, t, text, empty, pad)
+        dropped = model(x, t, text, kf.drop(torch.ones(3, dtype=torch.bool)), pad)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, dropped)
+
+
+def test_bf16_autocast_forward_backward():
+    model = tiny_model().train()
+    x, t, text, kf, pad = inputs(model, lengths=[20, 13, 7])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(x, t, text, kf, pad)
+    assert out.dtype == torch.bfloat16 and torch.isfinite(out.float()).all()
+    out.float().square().mean().backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_bad_inputs():
+    model = tiny_model()
+    x, t, text, kf, pad = inputs(model)
+    with pytest.raises(ValueError, match="text_emb"):
+        model(x, t, text[:, :5], kf, pad)
+    with pytest.raises(ValueError, match="pad_mask"):
+        model(x, t, text, kf, pad.float())
+    with pytest.raises(ValueError, match="x_t"):
+        model(x[..., :5], t, text, kf, pad)
+    with pytest.raises(ValueError, match="keyframes.values"):
+        model(x, t, text, Keyframes(kf.mask, kf.values[..., :5]), pad)
+
+
+@pytest.mark.parametrize("backend", backends_for("cpu"))
+def test_model_same_on_every_backend(backend, any_backend):
+    model = tiny_model()
+    x, t, text, kf, pad = inputs(model, b=2, n=12, lengths=[12, 7])
+    with torch.no_grad():
+        with ops.backend("reference"):
+            ref = model(x, t, text, kf, pad)
+        with ops.backend(backend):
+            out = model(x, t, text, kf, pad)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
