@@ -1,0 +1,440 @@
+"""Batch sampling jobs: one JSON object per line, sharded, resumable (SPEC §7 "Jobs").
+
+A job line::
+
+    {"id": "walk_01", "text": "a person walks forward", "length": 120,
+     "keyframes": "clip.npz:0,40,80" | {"source": "clip.npz", "frames": [0, 40]} |
+                  {"source": "dataset:walk", "rate": 0.05} | null,
+     "seed": 7, "kf_scale": 2.5, "tg_scale": 100, ...}
+
+Any :class:`~diffkfc.sampling.SampleSettings` field may be given per job (it overrides the
+run's settings). Relative keyframe paths are resolved against the jobs file's directory.
+A missing ``seed`` is derived from the id (BLAKE2b), so a job is always reproducible.
+
+Rules:
+
+* ids match ``[A-Za-z0-9._-]+`` and are not ``.``/``..``: outputs never escape ``out``.
+* Jobs with equal settings are sorted by length and batched (``batch_size`` rows, the
+  longest at most ``max_pad`` × the shortest), padded; each row draws its noise from its
+  own generator seeded by its job's seed, so a job's output does not depend on its batch.
+* Under ``torchrun`` rank ``r`` of ``W`` (env ``RANK`` / ``WORLD_SIZE``) takes the lines
+  ``i`` with ``i % W == r`` (malformed lines included, so each is reported once).
+* Every output (``<id>.npz``, ``.bvh``, ``.gif``) is written atomically; a job whose
+  outputs all exist (and whose npz reads back) is skipped, so a killed run resumes.
+* Each rank appends one record per job to ``manifest.rank<r>.jsonl`` (flushed and fsynced
+  per line): ``{"id", "line", "status": "ok"|"skipped"|"error", "message", "files", "rank"}``.
+  At the end each rank drops ``manifest.rank<r>.done``; rank 0 waits for all of them (up to
+  ``merge_timeout`` s) and writes ``manifest.jsonl``: the latest record of every line, in line
+  order. :func:`read_manifest` reads the merged file or the parts together.
+* A malformed line or a failing job is recorded with its error; the rest proceed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+
+from .keyframe_sources import KeyframeSpec, frames_at_rate, keyframes_from_references, load_reference, parse_frames, parse_keyframe_spec
+from .settings import SampleSettings
+
+__all__ = ["Job", "JobError", "validate_job_id", "parse_job", "read_jobs", "shard", "dist_env", "run_jobs",
+           "read_manifest", "MANIFEST", "output_paths", "job_seed"]
+
+MANIFEST = "manifest.jsonl"
+_ID = re.compile(r"[A-Za-z0-9._-]+")
+_JOB_KEYS = {"id", "text", "length", "keyframes", "seed", "rate"}
+_SETTING_KEYS = {f.name for f in dataclasses.fields(SampleSettings)} - {"return_history"}
+
+
+def validate_job_id(job_id: Any, *, name: str = "id") -> str:
+    """A job id that is safe as a file stem: ``[A-Za-z0-9._-]+``, not ``.``/``..``."""
+    if not isinstance(job_id, str):
+        raise ValueError(f"{name} must be a string, got {type(job_id).__name__}")
+    if not job_id or job_id in (".", "..") or not _ID.fullmatch(job_id) or job_id.startswith("."):
+        raise ValueError(f"{name} {job_id!r} is not a safe file name: use letters, digits, '.', '_', '-' "
+                         "(no '/', '..', leading '.', NUL or empty)")
+    if len(job_id) > 200:
+        raise ValueError(f"{name} is longer than 200 characters")
+    return job_id
+
+
+def job_seed(job_id: str) -> int:
+    """A stable seed from a job id (when the line gives none)."""
+    return int.from_bytes(hashlib.blake2b(job_id.encode(), digest_size=8).digest(), "little") >> 2
+
+
+@dataclass(frozen=True)
+class Job:
+    line: int
+    id: str
+    text: str
+    length: int
+    seed: int
+    keyframes: KeyframeSpec | None = None
+    rate: float | None = None
+    overrides: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class JobError:
+    line: int
+    id: str | None
+    message: str
+
+
+def _resolve(spec: KeyframeSpec, base: Path | None) -> KeyframeSpec:
+    if spec.kind in ("npz", "bvh") and base is not None and not Path(spec.source).is_absolute():
+        return dataclasses.replace(spec, source=str(base / spec.source))
+    return spec
+
+
+def parse_job(obj: Any, line: int, *, base: Path | None = None) -> Job:
+    """A :class:`Job` from a decoded JSON line; ``ValueError`` naming the field otherwise."""
+    if not isinstance(obj, dict):
+        raise ValueError(f"a job must be a JSON object, got {type(obj).__name__}")
+    unknown = sorted(set(obj) - _JOB_KEYS - _SETTING_KEYS)
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown}")
+    job_id = validate_job_id(obj.get("id"))
+    text = obj.get("text")
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError(f"text must be a non-empty string, got {text!r}")
+    length = obj.get("length")
+    if isinstance(length, bool) or not isinstance(length, int) or length < 1:
+        raise ValueError(f"length must be an int >= 1, got {length!r}")
+    seed = obj.get("seed", None)
+    if seed is None:
+        seed = job_seed(job_id)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    rate = obj.get("rate")
+    kf = obj.get("keyframes")
+    spec = None
+    if isinstance(kf, str):
+        spec = parse_keyframe_spec(kf, name="keyframes")
+    elif isinstance(kf, dict):
+        bad = sorted(set(kf) - {"source", "frames", "rate"})
+        if bad or not isinstance(kf.get("source"), str):
+            raise ValueError("keyframes must be 'SRC:FRAMES' or {'source': SRC, 'frames': [...] | 'rate': r}")
+        spec = parse_keyframe_spec(kf["source"], name="keyframes.source")
+        if kf.get("frames") is not None:
+            fr = kf["frames"]
+            if not isinstance(fr, list) or any(isinstance(f, bool) or not isinstance(f, int) for f in fr):
+                raise ValueError(f"keyframes.frames must be a list of ints, got {fr!r}")
+            spec = dataclasses.replace(spec, frames=parse_frames(",".join(map(str, fr)), name="keyframes.frames"))
+        rate = kf.get("rate", rate)
+    elif kf is not None:
+        raise ValueError(f"keyframes must be a string or an object, got {type(kf).__name__}")
+    if rate is not None:
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate <= 1:
+            raise ValueError(f"rate must be a number in (0, 1], got {rate!r}")
+        rate = float(rate)
+    if spec is not None and spec.frames is None and rate is None:
+        raise ValueError("keyframes give no frames: list them (SRC:0,40) or give a rate")
+    overrides = {k: obj[k] for k in obj if k in _SETTING_KEYS}
+    if spec is not None:
+        spec = _resolve(spec, base)
+    return Job(line=line, id=job_id, text=text, length=length, seed=int(seed), keyframes=spec, rate=rate,
+               overrides=overrides)
+
+
+def read_jobs(path: str | os.PathLike) -> list[Job | JobError]:
+    """Every non-blank line of ``path`` as a :class:`Job` or a :class:`JobError` (never raises on a line)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"jobs file not found: {path}")
+    out: list[Job | JobError] = []
+    seen: dict[str, int] = {}
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for lineno, raw in enumerate(f, 1):
+            if not raw.strip():
+                continue
+            job_id = None
+            try:
+                obj = json.loads(raw)
+                if isinstance(obj, dict) and isinstance(obj.get("id"), str):
+                    job_id = obj["id"] if _ID.fullmatch(obj["id"] or "-") else None
+                job = parse_job(obj, lineno, base=path.parent)
+                if job.id in seen:
+                    raise ValueError(f"duplicate id {job.id!r} (first on line {seen[job.id]})")
+                seen[job.id] = lineno
+                out.append(job)
+            except (ValueError, TypeError) as e:
+                out.append(JobError(lineno, job_id, f"line {lineno}: {e}"))
+    return out
+
+
+def dist_env() -> tuple[int, int]:
+    """``(rank, world_size)`` from ``RANK`` / ``WORLD_SIZE`` (torchrun), default ``(0, 1)``."""
+    try:
+        rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    except ValueError as e:
+        raise ValueError(f"RANK / WORLD_SIZE must be integers: {e}") from e
+    if world < 1 or not 0 <= rank < world:
+        raise ValueError(f"need 0 <= RANK < WORLD_SIZE, got RANK={rank} WORLD_SIZE={world}")
+    return rank, world
+
+
+def shard(items: Sequence, rank: int, world: int) -> list:
+    """Items ``i`` with ``i % world == rank``."""
+    return [it for i, it in enumerate(items) if i % world == rank]
+
+
+def output_paths(out_dir: Path, job_id: str, formats: Sequence[str]) -> dict[str, Path]:
+    return {fmt: out_dir / f"{job_id}.{fmt}" for fmt in formats}
+
+
+def _complete(paths: dict[str, Path]) -> bool:
+    if not all(p.is_file() and p.stat().st_size > 0 for p in paths.values()):
+        return False
+    try:
+        from diffkfc.io import load_motion_npz
+
+        load_motion_npz(paths["npz"])
+    except (ValueError, OSError):
+        return False
+    return True
+
+
+class _Manifest:
+    def __init__(self, out_dir: Path, rank: int) -> None:
+        self.path = out_dir / f"manifest.rank{rank}.jsonl"
+        self.rank = rank
+        self._f = open(self.path, "a", encoding="utf-8")
+
+    def write(self, line: int, job_id: str | None, status: str, message: str = "", files: Iterable[Path] = ()) -> None:
+        rec = {"line": line, "id": job_id, "status": status, "message": message,
+               "files": [Path(p).name for p in files], "rank": self.rank, "time": round(time.time(), 3)}
+        self._f.write(json.dumps(rec, sort_keys=True) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def read_manifest(out_dir: str | os.PathLike) -> list[dict]:
+    """The latest record of every job line: ``manifest.jsonl`` and any newer rank parts, in line order."""
+    out_dir = Path(out_dir)
+    latest: dict[int, dict] = {}
+    files = ([out_dir / MANIFEST] if (out_dir / MANIFEST).is_file() else []) + sorted(out_dir.glob("manifest.rank*.jsonl"))
+    for p in files:
+        for raw in p.read_text(encoding="utf-8").splitlines():
+            if not raw.strip():
+                continue
+            try:
+                rec = json.loads(raw)
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill
+            old = latest.get(rec["line"])
+            if old is None or rec.get("time", 0) >= old.get("time", 0):
+                latest[rec["line"]] = rec
+    return [latest[k] for k in sorted(latest)]
+
+
+def _run_token() -> str:
+    """Identifies this launch (torchrun's run id), so a stale ``.done`` of an earlier run is not taken."""
+    return os.environ.get("TORCHELASTIC_RUN_ID", "") + ":" + os.environ.get("WORLD_SIZE", "1")
+
+
+def _merge(out_dir: Path, world: int, timeout: float) -> bool:
+    from diffkfc.io import atomic_write_text
+
+    deadline = time.time() + timeout
+    token = _run_token()
+
+    def done(r: int) -> bool:
+        p = out_dir / f"manifest.rank{r}.done"
+        try:
+            return p.read_text() == token
+        except OSError:
+            return False
+
+    while not all(done(r) for r in range(world)):
+        if time.time() > deadline:
+            return False
+        time.sleep(0.2)
+    recs = read_manifest(out_dir)
+    atomic_write_text(out_dir / MANIFEST, "".join(json.dumps(r, sort_keys=True) + "\n" for r in recs))
+    return True
+
+
+def _batches(jobs: list[Job], batch_size: int, max_pad: float) -> list[list[Job]]:
+    groups: dict[str, list[Job]] = {}
+    for j in jobs:
+        groups.setdefault(json.dumps(j.overrides, sort_keys=True), []).append(j)
+    out = []
+    for key in sorted(groups):
+        cur: list[Job] = []
+        for j in sorted(groups[key], key=lambda j: (j.length, j.line)):
+            if cur and (len(cur) >= batch_size or j.length > max_pad * cur[0].length):
+                out.append(cur)
+                cur = []
+            cur.append(j)
+        if cur:
+            out.append(cur)
+    return out
+
+
+def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_dir: str | os.PathLike, *,
+             settings: SampleSettings,
+             formats: Sequence[str] = ("npz",), batch_size: int = 64, max_pad: float = 1.25,
+             rank: int | None = None, world: int | None = None, data_root=None, progress: bool = True,
+             merge_timeout: float = 600.0, on_output: Callable[[Job], None] | None = None,
+             render_kw: dict | None = None, overwrite: bool = False) -> dict[str, int]:
+    """Run this rank's share of ``jobs`` (a jobs file, or parsed entries) into ``out_dir``.
+
+    Returns counts by status. ``overwrite=True`` re-samples jobs whose outputs exist.
+
+    ``sampler`` is a :class:`~diffkfc.sampling.Sampler` (with text encoder, statistics and
+    skeleton). ``on_output(job)`` is called after each job's files are written (a hook for
+    progress or tests).
+    """
+    from tqdm.auto import tqdm
+
+    formats = _check_formats(formats)
+    if rank is None or world is None:
+        rank, world = dist_env()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"manifest.rank{rank}.done").unlink(missing_ok=True)
+    entries = shard(read_jobs(jobs) if isinstance(jobs, (str, os.PathLike)) else list(jobs), rank, world)
+    manifest = _Manifest(out_dir, rank)
+    counts = {"ok": 0, "skipped": 0, "error": 0}
+
+    def record(line, job_id, status, message="", files=()):
+        counts[status] += 1
+        manifest.write(line, job_id, status, message, files)
+
+    try:
+        todo: list[Job] = []
+        for e in entries:
+            if isinstance(e, JobError):
+                record(e.line, e.id, "error", e.message)
+                continue
+            paths = output_paths(out_dir, e.id, formats)
+            if not overwrite and _complete(paths):
+                record(e.line, e.id, "skipped", "outputs exist", paths.values())
+            else:
+                todo.append(e)
+        # load references once per source, resolve frames and settings; bad jobs recorded here
+        refs: dict[tuple, Any] = {}
+        ready: list[tuple[Job, SampleSettings, Any, tuple[int, ...] | None]] = []
+        for job in todo:
+            try:
+                st = settings.replace(**job.overrides) if job.overrides else settings
+                ref, frames = None, None
+                if job.keyframes is not None:
+                    key = job.keyframes.key()
+                    if key not in refs:
+                        refs[key] = load_reference(job.keyframes, skeleton=sampler.skeleton, mean=sampler.mean,
+                                                   std=sampler.std, data_root=data_root,
+                                                   feature_dim=sampler.feature_dim)
+                    ref = refs[key]
+                    frames = job.keyframes.frames or frames_at_rate(min(job.length, ref.length), job.rate)
+                    keyframes_from_references([ref], [frames], [job.length], feature_dim=sampler.feature_dim)
+                ready.append((job, st, ref, frames))
+            except (ValueError, TypeError, FileNotFoundError) as e:
+                record(job.line, job.id, "error", f"line {job.line}: {e}")
+        by_id = {j.id: (st, ref, fr) for j, st, ref, fr in ready}
+        batches = _batches([j for j, *_ in ready], batch_size, max_pad)
+        bar = tqdm(total=len(ready), disable=not progress, desc=f"sample[rank {rank}/{world}]", unit="motion",
+                   file=sys.stderr)
+        for batch in batches:
+            st = by_id[batch[0].id][0]
+            try:
+                results = _sample_batch(sampler, batch, st, by_id)
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except Exception as e:  # noqa: BLE001 — recorded, the rest proceed
+                msg = f"{type(e).__name__}: {e}"
+                for job in batch:
+                    record(job.line, job.id, "error", msg)
+                bar.update(len(batch))
+                continue
+            for job, res in zip(batch, results):
+                try:
+                    files = _write_outputs(sampler, job, st, res, out_dir, formats, render_kw or {})
+                except (KeyboardInterrupt, SystemExit):
+                    raise
+                except Exception as e:  # noqa: BLE001
+                    record(job.line, job.id, "error", f"writing outputs: {type(e).__name__}: {e}")
+                else:
+                    record(job.line, job.id, "ok", "", files)
+                    if on_output is not None:
+                        on_output(job)
+                bar.update(1)
+        bar.close()
+    finally:
+        manifest.close()
+    (out_dir / f"manifest.rank{rank}.done").write_text(_run_token())
+    if rank == 0 and not _merge(out_dir, world, merge_timeout):
+        print(f"diffkfc sample: not every rank finished within {merge_timeout}s; "
+              f"read the parts with diffkfc.sampling.jobs.read_manifest({str(out_dir)!r})", file=sys.stderr)
+    return counts
+
+
+def _check_formats(formats) -> tuple[str, ...]:
+    fmts = tuple(dict.fromkeys(str(f).strip().lower().lstrip(".") for f in formats if str(f).strip()))
+    bad = sorted(set(fmts) - {"npz", "bvh", "gif", "mp4"})
+    if bad or not fmts:
+        raise ValueError(f"formats must be a comma list of npz,bvh,gif,mp4, got {','.join(fmts) or '(none)'}")
+    if "npz" not in fmts:
+        fmts = ("npz",) + fmts  # the npz is the record every other file is made from
+    return fmts
+
+
+def _sample_batch(sampler, batch: list[Job], st: SampleSettings, by_id) -> list[dict]:
+    lengths = [j.length for j in batch]
+    refs = [by_id[j.id][1] for j in batch]
+    frames = [by_id[j.id][2] for j in batch]
+    kf = None
+    if any(r is not None for r in refs):
+        kf = keyframes_from_references(refs, frames, lengths, feature_dim=sampler.feature_dim, device=sampler.device)
+    res = sampler.sample([j.text for j in batch], lengths, keyframes=kf, settings=st, seeds=[j.seed for j in batch])
+    feats = res.features_raw if res.features_raw is not None else res.features
+    out = []
+    for i, job in enumerate(batch):
+        out.append({"features": feats[i, : job.length].detach().float().cpu(),
+                    "keyframe_idx": list(frames[i] or ())})
+    return out
+
+
+def _write_outputs(sampler, job: Job, st: SampleSettings, res: dict, out_dir: Path, formats, render_kw) -> list[Path]:
+    from diffkfc.data.features import features_to_positions
+    from diffkfc.data.skeleton import get_skeleton
+    from diffkfc.io import positions_to_bvh, render_motion, save_motion_npz
+
+    sk = get_skeleton(sampler.skeleton)
+    feats = res["features"]
+    joints = features_to_positions(feats, sk).numpy()
+    paths = output_paths(out_dir, job.id, formats)
+    settings = st.to_dict()
+    settings.update(keyframes=None if job.keyframes is None else f"{job.keyframes.kind}:{job.keyframes.source}",
+                    rate=job.rate, job_line=job.line)
+    written = []
+    # the npz goes last: its presence (with the others) marks the job complete
+    for fmt, path in paths.items():
+        if fmt == "bvh":
+            positions_to_bvh(joints, sk, path, fps=sk.fps)
+        elif fmt in ("gif", "mp4"):
+            render_motion(joints, sk, path, fps=sk.fps, keyframe_idx=res["keyframe_idx"], title=job.text, **render_kw)
+        else:
+            continue
+        written.append(path)
+    save_motion_npz(paths["npz"], features=feats.numpy(), joints=joints, text=job.text,
+                    keyframe_idx=np.asarray(res["keyframe_idx"], np.int64), settings=settings, seed=job.seed,
+                    model_id=sampler.model_id, skeleton=sk.name, fps=sk.fps, length=job.length)
+    return [paths["npz"], *written]
