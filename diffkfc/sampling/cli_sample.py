@@ -179,3 +179,21 @@ def _single_direct(sampler, args, settings, formats, kf, frames, length) -> int:
     files = J._write_outputs(sampler, job, st, {"features": feats, "keyframe_idx": []}, Path(args.out), formats, {})
     print("diffkfc sample: wrote " + ", ".join(map(str, files)))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m diffkfc.sampling.cli_sample`` (what ``diffkfc sample`` runs; handy under torchrun)."""
+    import sys
+
+    parser = argparse.ArgumentParser(prog="diffkfc sample")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run_from_args(args)
+    except (ValueError, TypeError, FileNotFoundError) as exc:
+        print(f"diffkfc sample: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

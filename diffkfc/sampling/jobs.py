@@ -163,7 +163,10 @@ def read_jobs(path: str | os.PathLike) -> list[Job | JobError]:
                 continue
             job_id = None
             try:
-                obj = json.loads(raw)
+                try:
+                    obj = json.loads(raw)
+                except json.JSONDecodeError as e:
+                    raise ValueError(f"malformed JSON ({e.msg} at column {e.colno})") from None
                 if isinstance(obj, dict) and isinstance(obj.get("id"), str):
                     job_id = obj["id"] if _ID.fullmatch(obj["id"] or "-") else None
                 job = parse_job(obj, lineno, base=path.parent)
