@@ -11,7 +11,7 @@
 // no atomics. Last, the column is written out with zeros on keyframe rows and padding.
 //
 // Keys outside [-1, lengths[b]) are ignored and flagged in *error (bit 1); lengths outside
-// [0, N] are clamped and flagged (bit 2). The basis (float64 math) sits in shared memory
+// [1, N] are clamped and flagged (bit 2). The basis (float64 math) sits in shared memory
 // when its L * m entries fit in 40 KiB, else in the caller's global workspace.
 #include "common.cuh"
 #include "kernels.h"
@@ -56,7 +56,7 @@ __device__ __forceinline__ double dct_basis(int r, int c, int L) {
 }
 
 template <typename T>
-__global__ void __launch_bounds__(kDctThreads) dct_kernel(const DctParams<T> p) {
+__global__ void __launch_bounds__(kDctThreads, 1) dct_kernel(const DctParams<T> p) {
   using A = acc_t<T>;
   extern __shared__ __align__(16) unsigned char smem[];
   A* sbasis = reinterpret_cast<A*>(smem);
@@ -67,9 +67,9 @@ __global__ void __launch_bounds__(kDctThreads) dct_kernel(const DctParams<T> p) 
   const int n = p.n, D = p.d, K = p.k, hw = p.hw;
   for (int64_t b = blockIdx.x; b < p.batch; b += gridDim.x) {
     int64_t len64 = p.lengths[b];
-    if (len64 < 0 || len64 > n) {
+    if (len64 < 1 || len64 > n) {
       if (tid == 0) atomicOr(p.error, 2);
-      len64 = len64 < 0 ? 0 : n;
+      len64 = len64 < 0 ? 0 : (len64 > n ? n : len64);
     }
     const int len = static_cast<int>(len64);
     const int64_t lw = 2 * static_cast<int64_t>(hw) + 1;

@@ -150,7 +150,7 @@ struct FwdParams {
 };
 
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-__global__ void __launch_bounds__(kThreads) dma_fwd_kernel(const FwdParams<T> p) {
+__global__ void __launch_bounds__(kThreads, 1) dma_fwd_kernel(const FwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;
@@ -252,7 +252,7 @@ struct BwdParams {
 
 // dq and delta. Same layout as the forward: query groups, key tiles in shared memory.
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-__global__ void __launch_bounds__(kThreads) dma_bwd_dq_kernel(const BwdParams<T> p) {
+__global__ void __launch_bounds__(kThreads, 1) dma_bwd_dq_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;
@@ -336,7 +336,7 @@ __host__ __device__ constexpr size_t round16(size_t x) { return (x + 15) / 16 * 
 
 // dk and dv, key-centric: key groups; query tiles (q, dO, lse, delta) in shared memory.
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-__global__ void __launch_bounds__(kThreads) dma_bwd_dkdv_kernel(const BwdParams<T> p) {
+__global__ void __launch_bounds__(kThreads, 1) dma_bwd_dkdv_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;

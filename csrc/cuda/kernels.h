@@ -89,7 +89,7 @@ cudaError_t dilate_mask(const uint8_t* valid, const uint8_t* pad, uint8_t* out, 
 //           the DCT basis fits in shared memory; may then be null)
 //   error   one int32, zero on entry; the kernel ORs in 1 for a key_idx outside
 //           [-1, lengths[b]) (such a key is then ignored) and 2 for lengths[b] outside
-//           [0, N] (clamped).
+//           [1, N] (clamped to [0, N]).
 struct DctArgs {
   const void* x;
   const int64_t* key_idx;

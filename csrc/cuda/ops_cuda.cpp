@@ -53,8 +53,10 @@ const uint8_t* bool_ptr(const at::Tensor& t) { return reinterpret_cast<const uin
 void check_dma_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& valid,
                     int64_t window) {
   check_dma_inputs(q, k, v, valid, window);
-  TORCH_CHECK(q.is_cuda(), "dilated_mask_attention (cuda): tensors must be on a CUDA device, got ", q.device());
-  (void)kernel_dtype(q.scalar_type(), "dilated_mask_attention");
+  const auto t = q.scalar_type();
+  TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
+              "dilated_mask_attention: q must be float32/float16/bfloat16/float64, got ", t);
+  TORCH_CHECK(q.is_cuda(), "dilated_mask_attention: the CUDA kernel got q on ", q.device());
   TORCH_CHECK(q.size(3) >= 1 && q.size(3) <= kc::kDmaMaxHeadDim,
               "dilated_mask_attention (cuda): head size Dh must lie in [1, ", kc::kDmaMaxHeadDim, "], got ", q.size(3));
   TORCH_CHECK(q.size(2) < std::numeric_limits<int32_t>::max(),
@@ -103,17 +105,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tenso
                                                                  const at::Tensor& valid, const at::Tensor& out,
                                                                  const at::Tensor& lse, int64_t window, double scale) {
   check_dma_cuda(q, k, v, valid, window);
-  TORCH_CHECK(grad_out.sizes() == q.sizes() && out.sizes() == q.sizes(),
-              "dma_backward (cuda): grad_out and out must have q's shape ", q.sizes(), ", got ", grad_out.sizes(),
-              " and ", out.sizes());
+  TORCH_CHECK(grad_out.sizes() == q.sizes(), "dma_backward: grad_out must have q's shape ", q.sizes(), ", got ",
+              grad_out.sizes());
+  TORCH_CHECK(out.sizes() == q.sizes(), "dma_backward: out must have q's shape ", q.sizes(), ", got ", out.sizes());
+  TORCH_CHECK(lse.dim() == 3 && lse.size(0) == q.size(0) && lse.size(1) == q.size(1) && lse.size(2) == q.size(2),
+              "dma_backward: lse must be [B, H, N] = [", q.size(0), ", ", q.size(1), ", ", q.size(2), "], got ",
+              lse.sizes());
+  TORCH_CHECK(lse.scalar_type() == at::kFloat, "dma_backward: lse must be float32, got ", lse.scalar_type());
   TORCH_CHECK(grad_out.scalar_type() == q.scalar_type() && out.scalar_type() == q.scalar_type(),
-              "dma_backward (cuda): grad_out and out must have q's dtype ", q.scalar_type());
-  TORCH_CHECK(lse.scalar_type() == at::kFloat && lse.dim() == 3 && lse.size(0) == q.size(0) &&
-                  lse.size(1) == q.size(1) && lse.size(2) == q.size(2),
-              "dma_backward (cuda): lse must be float32 [B, H, N] = [", q.size(0), ", ", q.size(1), ", ", q.size(2),
-              "], got ", lse.scalar_type(), " ", lse.sizes());
+              "dma_backward: grad_out and out must have q's dtype ", q.scalar_type(), ", got ",
+              grad_out.scalar_type(), " and ", out.scalar_type());
   TORCH_CHECK(grad_out.device() == q.device() && out.device() == q.device() && lse.device() == q.device(),
-              "dma_backward (cuda): all tensors must be on one device");
+              "dma_backward: grad_out, q, k, v, valid, out, lse must be on one device");
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor goc = grad_out.contiguous(), qc = q.contiguous(), kc_ = k.contiguous(), vc = v.contiguous(),
                    validc = valid.contiguous(), oc = out.contiguous(), lc = lse.contiguous();
@@ -184,11 +187,14 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
                                                        const at::Tensor& key_val, const at::Tensor& lengths,
                                                        int64_t half_window, int64_t n_basis) {
   check_dct_inputs(x, key_idx, key_val, lengths, half_window, n_basis);
-  TORCH_CHECK(x.is_cuda(), "dct_smoothness (cuda): x must be on a CUDA device, got ", x.device());
-  TORCH_CHECK(key_idx.device() == x.device() && key_val.device() == x.device() && lengths.device() == x.device(),
-              "dct_smoothness (cuda): x, key_idx, key_val, lengths must be on one device");
-  TORCH_CHECK(key_val.scalar_type() == x.scalar_type(), "dct_smoothness (cuda): key_val dtype ",
-              key_val.scalar_type(), " != x dtype ", x.scalar_type());
+  const auto t = x.scalar_type();
+  TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
+              "dct_smoothness: x must be float32/float16/bfloat16/float64, got ", t);
+  TORCH_CHECK(key_val.scalar_type() == t, "dct_smoothness: key_val dtype ", key_val.scalar_type(), " != x's ", t);
+  TORCH_CHECK(x.is_cuda() && key_idx.device() == x.device() && key_val.device() == x.device() &&
+                  lengths.device() == x.device(),
+              "dct_smoothness: the CUDA kernel needs x, key_idx, key_val, lengths on one CUDA device, got x on ",
+              x.device());
   const kc::DType dtype = kernel_dtype(x.scalar_type(), "dct_smoothness");
   const int64_t b = x.size(0), n = x.size(1), d = x.size(2), k = key_idx.size(1);
   TORCH_CHECK(n < (int64_t{1} << 30) && d < std::numeric_limits<int32_t>::max() &&
@@ -236,9 +242,8 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
   // One 4-byte copy (synchronises the stream): bad keys / lengths were ignored safely by
   // the kernel; report them.
   const int32_t bad = error.item<int32_t>();
-  TORCH_CHECK((bad & 1) == 0, "dct_smoothness: key_idx must lie in [-1, lengths[b]) (and lengths in [0, N = ", n,
-              "])");
-  TORCH_CHECK((bad & 2) == 0, "dct_smoothness: lengths must lie in [0, N = ", n, "]");
+  TORCH_CHECK((bad & 2) == 0, "dct_smoothness: lengths must lie in [1, N=", n, "]");
+  TORCH_CHECK((bad & 1) == 0, "dct_smoothness: key_idx must lie in [-1, lengths[b])");
   return {loss, grad};
 }
 
