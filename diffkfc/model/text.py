@@ -11,8 +11,9 @@ training (10% text dropout) and text classifier-free guidance.
 * :class:`CLIPEncoder` (512-d): the CLIP ViT-B/32 text tower (``text_embeds`` of
   ``CLIPTextModelWithProjection``, as MDM's ``encode_text``) from a local folder.
 * :class:`HashEncoder` (any dim, default 64): deterministic, dependency-free, for tests:
-  word uni-/bi-grams and character trigrams, each hashed with BLAKE2b to seed a fixed
-  Gaussian vector; summed and L2-normalised. Same text, same vector, in every process.
+  word uni-/bi-grams and character trigrams, each hashed with SHAKE-256 into a fixed
+  pseudo-random vector (a random projection of the hashed n-gram counts); summed and
+  L2-normalised. Same text, same vector, in every process.
 
 :class:`TextCache` stores caption → embedding in one safetensors file so training and
 sampling need not load the language model.
@@ -117,8 +118,10 @@ class HashEncoder(_CachedEncoder):
         return feats or [f"r:{text}"]
 
     def _vector(self, feature: str) -> np.ndarray:
-        digest = hashlib.blake2b(f"{self.seed}\x00{feature}".encode(), digest_size=8).digest()
-        return np.random.default_rng(int.from_bytes(digest, "little")).standard_normal(self.dim)
+        """A fixed pseudo-random vector per feature, from SHAKE-256 alone (no RNG whose stream could change)."""
+        raw = hashlib.shake_256(f"{self.seed}\x00{feature}".encode()).digest(4 * self.dim)
+        u = (np.frombuffer(raw, dtype="<u4").astype(np.float64) + 0.5) / 2.0**32
+        return (2.0 * u - 1.0) * np.sqrt(3.0)  # zero mean, unit variance
 
     def _encode_new(self, texts: list[str]) -> torch.Tensor:
         out = np.zeros((len(texts), self.dim))

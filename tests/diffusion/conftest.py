@@ -1,4 +1,4 @@
-"""Model tests run the ops on the pure-PyTorch reference (the Triton interpreter that the
+"""Model and diffusion tests run the ops on the pure-PyTorch reference (the Triton interpreter that the
 session conftest enables on CPU is far too slow for whole-model tests); one test compares
 the model on every compiled backend present against it."""
 import os
@@ -20,3 +20,14 @@ def _reference_backend(request):
         return
     with ops.backend("reference"):
         yield
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny models run fastest on one thread (and far faster on a loaded machine)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -1,14 +1,9 @@
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
 from diffkfc.model import CLIPEncoder, HashEncoder, MiniLMEncoder, TextCache, TextEncoder, make_text_encoder
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_hash_encoder_basics():
@@ -25,15 +20,12 @@ def test_hash_encoder_basics():
         enc.encode("a str, not a list")
 
 
-def test_hash_encoder_same_across_processes():
-    code = (
-        "from diffkfc.model.text import HashEncoder; import sys; "
-        "sys.stdout.write(','.join(f'{v:.7f}' for v in HashEncoder(dim=8).encode(['a person jumps'])[0].tolist()))"
-    )
-    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONHASHSEED="123")
-    other = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
-    here = ",".join(f"{v:.7f}" for v in HashEncoder(dim=8).encode(["a person jumps"])[0].tolist())
-    assert other == here
+def test_hash_encoder_golden_values():
+    """Same text, same vector in every process and version: SHAKE-256 only, no RNG stream, no hash()."""
+    want = [-0.630233, 0.181374, -0.236886, 0.180502, 0.218982, -0.456525, 0.118889, 0.459033]
+    got = HashEncoder(dim=8).encode(["a person jumps"])[0]
+    torch.testing.assert_close(got, torch.tensor(want), atol=2e-6, rtol=0)
+    assert not torch.allclose(HashEncoder(dim=8, seed=1).encode(["a person jumps"])[0], got)
 
 
 def test_text_cache_round_trip(tmp_path):

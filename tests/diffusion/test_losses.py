@@ -1,0 +1,193 @@
+import time
+from types import SimpleNamespace
+
+import pytest
+import torch
+from torch import nn
+
+from diffkfc.diffusion import LossWeights, NoiseSchedule, training_loss
+from diffkfc.model import DiffKFC, HashEncoder, Keyframes, model_config
+
+SCHEDULE = NoiseSchedule(1000)
+
+
+def _batch(b=4, n=24, f=12, lengths=None, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.tensor(lengths if lengths is not None else [n - 3 * i for i in range(b)])
+    mask = torch.arange(n)[None] < lengths[:, None]
+    feats = torch.randn(b, n, f, generator=g) * mask[..., None]
+    return SimpleNamespace(features=feats, lengths=lengths, mask=mask, texts=[f"t{i}" for i in range(b)])
+
+
+class Recorder(nn.Module):
+    """Returns ``fn(inputs)`` and records what the loss passed in."""
+
+    def __init__(self, fn=None):
+        super().__init__()
+        self.delta = nn.Parameter(torch.zeros(()))
+        self.fn = fn
+        self.calls = []
+
+    def forward(self, x_t, t, text_emb, keyframes, pad):
+        self.calls.append(SimpleNamespace(x_t=x_t, t=t, text=text_emb, keyframes=keyframes, pad=pad))
+        out = self.fn(x_t, keyframes, pad) if self.fn else torch.zeros_like(x_t)
+        return out + self.delta
+
+
+NO_DROP = dict(keyframe_drop=0.0, text_drop=0.0, weights=LossWeights.simple_only())
+
+
+def test_eq3_ignores_keyframes_and_padding():
+    batch = _batch()
+    x0 = batch.features
+    kf = Keyframes.from_indices(torch.tensor([[0, 5], [3, -1], [1, 2], [7, -1]]), x0)
+
+    def pred(x_t, keyframes, pad):  # exact on targets, garbage on keyframes and padding
+        garbage = keyframes.feature_mask() | ~pad[..., None]
+        return torch.where(garbage, torch.full_like(x0, 1e3), x0)
+
+    loss, terms = training_loss(Recorder(pred), batch, torch.zeros(4, 8), SCHEDULE, keyframes=kf, **NO_DROP)
+    assert terms["simple"] == 0.0 and float(loss.detach()) == 0.0
+    off = lambda x_t, k, pad: torch.where(k.feature_mask(), x0, x0 + 2.0)  # noqa: E731
+    _, terms = training_loss(Recorder(off), batch, torch.zeros(4, 8), SCHEDULE, keyframes=kf, **NO_DROP)
+    assert terms["simple"] == pytest.approx(4.0)  # mean over real non-keyframe entries
+
+
+def test_eq3_per_feature_mask():
+    batch = _batch()
+    x0 = batch.features
+    fmask = torch.zeros(x0.shape, dtype=torch.bool)
+    fmask[..., :6] = True  # half the features given on every frame
+    kf = Keyframes(fmask, x0)
+    pred = lambda x_t, k, pad: torch.where(fmask, x0 + 10.0, x0 + 1.0)  # noqa: E731
+    _, terms = training_loss(Recorder(pred), batch, torch.zeros(4, 8), SCHEDULE, keyframes=kf, **NO_DROP)
+    assert terms["simple"] == pytest.approx(1.0)
+
+
+def test_sampled_keyframes_and_timesteps():
+    pytest.importorskip("diffkfc.data.keyframes")
+    b = 400
+    batch = _batch(b=b, n=60, f=4, lengths=[20 + (i % 41) for i in range(b)])
+    rec = Recorder()
+    training_loss(rec, batch, torch.zeros(b, 8), SCHEDULE, generator=torch.Generator().manual_seed(0), **NO_DROP)
+    call = rec.calls[0]
+    counts = call.keyframes.count()
+    want = torch.clamp((0.05 * batch.lengths.float() + 0.5).floor(), min=1).long()
+    assert torch.equal(counts, want)
+    assert not (call.keyframes.mask & ~batch.mask).any()  # keyframes inside the real frames
+    t = call.t
+    assert t.dtype == torch.int64 and int(t.min()) >= 0 and int(t.max()) < 1000
+    assert int(t.min()) < 50 and int(t.max()) > 950
+
+
+def test_condition_dropout():
+    b = 4000
+    batch = _batch(b=b, n=6, f=2, lengths=[6] * b)
+    kf = Keyframes(torch.ones(b, 6, dtype=torch.bool), batch.features)
+    text = torch.randn(b, 8)
+    for kd, td in ((0.0, 0.0), (1.0, 1.0), (0.1, 0.1), (0.5, 0.5)):
+        rec = Recorder()
+        training_loss(rec, batch, text, SCHEDULE, keyframes=kf, keyframe_drop=kd, text_drop=td,
+                      weights=LossWeights.simple_only(), generator=torch.Generator().manual_seed(1))
+        call = rec.calls[0]
+        kf_dropped = ~call.keyframes.mask.any(-1)
+        txt_dropped = (call.text == 0).all(-1)
+        assert torch.equal(call.text[~txt_dropped], text[~txt_dropped])  # kept rows untouched
+        assert abs(kf_dropped.float().mean().item() - kd) < 0.03
+        assert abs(txt_dropped.float().mean().item() - td) < 0.03
+        # independent: P(both dropped) = kd * td
+        assert abs((kf_dropped & txt_dropped).float().mean().item() - kd * td) < 0.03
+
+
+def test_reproducible_with_generator():
+    batch = _batch()
+    model = DiffKFC(model_config("tiny", feature_dim=12, text_dim=8))
+    text = torch.randn(4, 8)
+    a = training_loss(model, batch, text, SCHEDULE, weights=LossWeights.simple_only(),
+                      keyframes=Keyframes.empty(4, 24, 12), generator=torch.Generator().manual_seed(5))[0]
+    b = training_loss(model, batch, text, SCHEDULE, weights=LossWeights.simple_only(),
+                      keyframes=Keyframes.empty(4, 24, 12), generator=torch.Generator().manual_seed(5))[0]
+    assert float(a.detach()) == float(b.detach())
+
+
+def test_kinematic_losses_on_a_real_skeleton():
+    features = pytest.importorskip("diffkfc.data.features")
+    from diffkfc.data.skeleton import get_skeleton
+
+    sk = get_skeleton("deepmimic")
+    rng = torch.Generator().manual_seed(0)
+    # a smooth synthetic walk-ish motion: rest pose + slow sinusoidal joint offsets + forward drift
+    rest = torch.zeros(sk.num_joints, 3, dtype=torch.float64)
+    for j, p in enumerate(sk.parents):
+        if p >= 0:
+            rest[j] = rest[p] + torch.tensor(sk.offsets[j], dtype=torch.float64)
+    rest[:, 1] -= rest[:, 1].min()
+    T = 31
+    time_ = torch.arange(T, dtype=torch.float64)[:, None, None] / 20
+    wiggle = 0.03 * torch.sin(2 * time_ + torch.randn(1, sk.num_joints, 3, generator=rng, dtype=torch.float64))
+    drift = torch.stack([0.02 * time_[..., 0] * 20, 0 * time_[..., 0], 0 * time_[..., 0]], -1)
+    pos = (rest[None] + wiggle + drift).numpy()
+    feats = torch.from_numpy(features.positions_to_features(pos, sk)).float()  # [30, F]
+    mean, std = feats.mean(0), feats.std(0).clamp(min=1e-3)
+    x0 = ((feats - mean) / std)[None].repeat(2, 1, 1)
+    n, f = x0.shape[1:]
+    lengths = torch.tensor([n, n - 6])
+    mask = torch.arange(n)[None] < lengths[:, None]
+    batch = SimpleNamespace(features=x0 * mask[..., None], lengths=lengths, mask=mask, texts=["", ""])
+    kf = Keyframes.from_indices(torch.tensor([[0, 10], [4, -1]]), batch.features)
+    kw = dict(skeleton=sk, mean=mean, std=std, keyframes=kf, keyframe_drop=0.0, text_drop=0.0)
+
+    # exact prediction: position and velocity terms vanish, the foot term is GT foot motion under contact
+    _, terms = training_loss(Recorder(lambda x_t, k, pad: batch.features), batch, torch.zeros(2, 8), SCHEDULE, **kw)
+    assert terms["simple"] == 0.0 and terms["pos"] == 0.0 and terms["vel"] == 0.0
+    assert terms["foot"] < 0.002 / 3  # contact label = squared foot displacement < 0.002 per frame
+
+    # kinematic gradients reach only the non-keyframe entries (keyframes are put back before FK)
+    delta2 = (0.1 * torch.randn(x0.shape, generator=rng)).requires_grad_(True)
+    loss, terms = training_loss(Recorder(lambda x_t, k, pad: batch.features + delta2), batch, torch.zeros(2, 8),
+                                SCHEDULE, weights=LossWeights(simple=0.0), **kw)
+    assert terms["pos"] > 0 and terms["vel"] > 0
+    (grad,) = torch.autograd.grad(loss, delta2)
+    assert (grad[kf.feature_mask()] == 0).all()
+    assert (grad[~mask] == 0).all()
+    assert grad[~kf.feature_mask() & mask[..., None]].abs().sum() > 0
+
+    with pytest.raises(ValueError, match="skeleton"):
+        training_loss(Recorder(), batch, torch.zeros(2, 8), SCHEDULE)
+
+
+def test_bf16_autocast_loss():
+    batch = _batch()
+    model = DiffKFC(model_config("tiny", feature_dim=12, text_dim=8))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, _ = training_loss(model, batch, torch.randn(4, 8), SCHEDULE, weights=LossWeights.simple_only(),
+                                keyframes=Keyframes.empty(4, 24, 12), generator=torch.Generator().manual_seed(0))
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    loss.backward()
+
+
+def test_tiny_overfits_one_batch():
+    torch.manual_seed(0)
+    b, n, f = 4, 24, 12
+    lengths = torch.tensor([24, 20, 16, 12])
+    mask = torch.arange(n)[None] < lengths[:, None]
+    phase = torch.linspace(0, 3, n)[None, :, None] * torch.arange(1, f + 1)[None, None] * 0.7
+    x0 = torch.sin(phase + torch.arange(b)[:, None, None]) * mask[..., None]
+    batch = SimpleNamespace(features=x0, lengths=lengths, mask=mask, texts=["walk", "run", "jump", "spin"])
+    text = HashEncoder().encode(batch.texts)
+    model = DiffKFC(model_config("tiny", feature_dim=f))
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    g = torch.Generator().manual_seed(0)
+    kf = Keyframes.from_indices(torch.tensor([[3], [9], [0], [11]]), x0)  # data-module independent
+    hist = []
+    start = time.perf_counter()
+    for _ in range(300):
+        loss, terms = training_loss(model, batch, text, SCHEDULE, weights=LossWeights.simple_only(), keyframes=kf,
+                                    generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        hist.append(terms["simple"])
+    first, last = sum(hist[:20]) / 20, sum(hist[-20:]) / 20
+    print(f"overfit: {first:.4f} -> {last:.4f} ({first / last:.0f}x) in {time.perf_counter() - start:.1f}s")
+    assert first / last >= 10
