@@ -8,8 +8,9 @@ Two operators, both made with ``torch.library.triton_op`` + ``wrap_triton`` (so 
 
 ``lse2`` is the base-2 log-sum-exp of each query's scaled scores (natural lse · log2 e),
 ``[B, H, N]`` float32 (float64 for float64 inputs), ``-inf`` for a query with no allowed
-key. On a torch without ``triton_op`` (< 2.6) the same bodies are wrapped with
-``torch.library.custom_op`` (launching the kernels directly) and a ``register_fake``.
+key. On a torch without ``triton_op`` (< 2.6), and under ``TRITON_INTERPRET=1``, the same
+bodies are wrapped with ``torch.library.custom_op`` (launching the kernels directly) and a
+shape-only ``register_fake``.
 
 Kernels are in :mod:`diffkfc.triton._kernels`. Inputs keep their strides (any strides,
 stride 0 included, e.g. an expanded ``grad_out``); outputs are contiguous. Head size
@@ -26,7 +27,7 @@ from __future__ import annotations
 import math
 import os
 import struct
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import torch
 import triton
@@ -129,23 +130,32 @@ def _strides(t: torch.Tensor) -> tuple[int, int, int, int]:
 
 # ----------------------------------------------------------------------------- op bodies
 #
-# Each body takes ``launch``: ``wrap_triton`` (triton_op), the identity (custom_op), or
-# ``None`` (the fake kernel of the custom_op fallback: shapes only, no launch).
+# ``launch=False`` gives the outputs' shapes only (the fake kernel of the custom_op path).
+# ``wrap_triton`` is torch's on the triton_op path and the identity on the custom_op path.
 
-Launch = Callable | None
+_TRACEABLE = isinstance(_k._dma_fwd_kernel, triton.runtime.jit.JITFunction)  # False under the interpreter
+_HAS_TRITON_OP = hasattr(torch.library, "triton_op") and hasattr(torch.library, "wrap_triton")  # torch >= 2.6
+_USE_TRITON_OP = _HAS_TRITON_OP and _TRACEABLE
+
+if _USE_TRITON_OP:
+    from torch.library import wrap_triton
+else:
+
+    def wrap_triton(kernel):
+        return kernel
 
 
-def _forward_body(q, k, v, valid, window: int, scale: float, launch: Launch):
+def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True):
     b, h, n, dh = q.shape
     out = torch.empty((b, h, n, dh), dtype=q.dtype, device=q.device)
     lse = torch.empty((b, h, n), dtype=_acc_dtype(q.dtype), device=q.device)
-    if launch is None or out.numel() == 0:
+    if not launch or out.numel() == 0:
         return out, lse
     block_d = max(16, triton.next_power_of_2(dh))
     cfg = _blocks("fwd", q, block_d, window)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     grid = (triton.cdiv(n, cfg.block_m) * b * h,)
-    launch(_k._dma_fwd_kernel)[grid](
+    wrap_triton(_k._dma_fwd_kernel)[grid](
         q, k, v, valid.to(torch.int8), out, lse,
         *_strides(q), *_strides(k), *_strides(v), *_strides(out),
         h, n, dh, window, qk_hi, qk_lo,
@@ -156,12 +166,12 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: Launch):
     return out, lse
 
 
-def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float, launch: Launch):
+def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float, launch: bool = True):
     b, h, n, dh = q.shape
     dq = torch.empty((b, h, n, dh), dtype=q.dtype, device=q.device)
     dk = torch.empty((b, h, n, dh), dtype=k.dtype, device=q.device)
     dv = torch.empty((b, h, n, dh), dtype=v.dtype, device=q.device)
-    if launch is None or dq.numel() == 0:
+    if not launch or dq.numel() == 0:
         return dq, dk, dv
     block_d = max(16, triton.next_power_of_2(dh))
     f64, prec, upcast = q.dtype == torch.float64, _precision(q.dtype), _upcast(q)
@@ -171,12 +181,12 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
     delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
 
     pre = _blocks("dq", q, block_d, window)
-    launch(_k._dma_bwd_preprocess_kernel)[(triton.cdiv(n, pre.block_m) * b * h,)](
+    wrap_triton(_k._dma_bwd_preprocess_kernel)[(triton.cdiv(n, pre.block_m) * b * h,)](
         out, grad_out, delta, *_strides(out), *_strides(grad_out), h, n, dh,
         BLOCK_M=pre.block_m, BLOCK_D=block_d, num_warps=4, num_stages=1,
     )
     cfg = _blocks("dq", q, block_d, window)
-    launch(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
+    wrap_triton(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
         q, k, v, valid8, grad_out, lse, delta, dq,
         *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),
         h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
@@ -184,7 +194,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
         num_warps=cfg.num_warps, num_stages=cfg.num_stages,
     )
     cfg = _blocks("dkdv", q, block_d, window)
-    launch(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(n, cfg.block_n) * b * h,)](
+    wrap_triton(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(n, cfg.block_n) * b * h,)](
         q, k, v, valid8, grad_out, lse, delta, dk, dv,
         *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dk), *_strides(dv),
         h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
@@ -195,6 +205,11 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
 
 
 # ----------------------------------------------------------------------------- registration
+#
+# triton_op where it exists and the kernels are compiled: torch.compile then traces into the
+# bodies and sees the kernels. Otherwise (torch < 2.6, or TRITON_INTERPRET=1, whose kernels
+# run eagerly in NumPy and cannot be traced with fake tensors) an opaque custom_op with a
+# shape-only fake kernel; opcheck and torch.compile work on both paths.
 
 _FORWARD = "diffkfc::dma_triton_forward"
 _BACKWARD = "diffkfc::dma_triton_backward"
@@ -204,32 +219,30 @@ _Tensor = torch.Tensor
 def _dma_triton_forward(
     q: _Tensor, k: _Tensor, v: _Tensor, valid: _Tensor, window: int, scale: float
 ) -> tuple[_Tensor, _Tensor]:
-    return _forward_body(q, k, v, valid, window, scale, _LAUNCH)
+    return _forward_body(q, k, v, valid, window, scale)
 
 
 def _dma_triton_backward(
     grad_out: _Tensor, q: _Tensor, k: _Tensor, v: _Tensor, valid: _Tensor, out: _Tensor, lse: _Tensor,
     window: int, scale: float,
 ) -> tuple[_Tensor, _Tensor, _Tensor]:
-    return _backward_body(grad_out, q, k, v, valid, out, lse, window, scale, _LAUNCH)
+    return _backward_body(grad_out, q, k, v, valid, out, lse, window, scale)
 
 
-if hasattr(torch.library, "triton_op") and hasattr(torch.library, "wrap_triton"):  # torch >= 2.6
-    _LAUNCH: Launch = torch.library.wrap_triton
+if _USE_TRITON_OP:
     _forward_op = torch.library.triton_op(_FORWARD, _dma_triton_forward, mutates_args=())
     _backward_op = torch.library.triton_op(_BACKWARD, _dma_triton_backward, mutates_args=())
-else:  # torch 2.4 / 2.5: opaque custom ops launching the kernels, with fake kernels
-    _LAUNCH = lambda kernel: kernel  # noqa: E731
+else:
     _forward_op = torch.library.custom_op(_FORWARD, _dma_triton_forward, mutates_args=())
     _backward_op = torch.library.custom_op(_BACKWARD, _dma_triton_backward, mutates_args=())
 
     @_forward_op.register_fake
     def _(q, k, v, valid, window, scale):
-        return _forward_body(q, k, v, valid, window, scale, None)
+        return _forward_body(q, k, v, valid, window, scale, launch=False)
 
     @_backward_op.register_fake
     def _(grad_out, q, k, v, valid, out, lse, window, scale):
-        return _backward_body(grad_out, q, k, v, valid, out, lse, window, scale, None)
+        return _backward_body(grad_out, q, k, v, valid, out, lse, window, scale, launch=False)
 
 
 def _setup_context(ctx, inputs, output):
