@@ -75,3 +75,32 @@ def test_minilm_offline():
     assert out.shape == (3, 384) and out.dtype == torch.float32
     torch.testing.assert_close(out.norm(dim=-1), torch.tensor([1.0, 0.0, 1.0]), atol=1e-4, rtol=0)
     assert float(out[0] @ out[2]) > 0.9
+
+
+def _tiny_clip(path):
+    """A randomly initialised CLIP text tower with a toy vocabulary, in Hugging Face format."""
+    import json
+
+    transformers = pytest.importorskip("transformers")
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    tokens = ["<|startoftext|>", "<|endoftext|>", *letters, *(c + "</w>" for c in letters), "a</w>", "person</w>"]
+    path.mkdir()
+    (path / "vocab.json").write_text(json.dumps({t: i for i, t in enumerate(tokens)}))
+    (path / "merges.txt").write_text("#version: 0.2\n")
+    transformers.CLIPTokenizer(str(path / "vocab.json"), str(path / "merges.txt")).save_pretrained(str(path))
+    cfg = transformers.CLIPTextConfig(
+        vocab_size=len(tokens), hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+        max_position_embeddings=77, projection_dim=512, bos_token_id=0, eos_token_id=1, pad_token_id=1,
+    )
+    torch.manual_seed(0)
+    transformers.CLIPTextModelWithProjection(cfg).save_pretrained(str(path))
+    return path
+
+
+def test_clip_encoder_local_folder(tmp_path):
+    enc = CLIPEncoder(_tiny_clip(tmp_path / "clip"))
+    out = enc.encode(["a person walks", "", "a person jumps", "a person walks"])
+    assert out.shape == (4, 512) and out.dtype == torch.float32 and enc.dim == 512
+    assert (out[1] == 0).all() and torch.equal(out[0], out[3]) and not torch.allclose(out[0], out[2])
+    normed = CLIPEncoder(tmp_path / "clip", normalize=True).encode(["a person walks"])
+    torch.testing.assert_close(normed.norm(dim=-1), torch.ones(1))
