@@ -103,13 +103,17 @@ def dct_smoothness(
     own = (frames == key_idx[..., None]) & inside
 
     work = torch.float64 if x.dtype == torch.float64 else torch.float32
-    with torch.enable_grad():
-        xg = x.detach().to(work).requires_grad_(True)
+    # Works inside torch.inference_mode() too (the sampler's loop): autograd runs on
+    # fresh, non-inference copies of the inputs.
+    with torch.inference_mode(False), torch.enable_grad():
+        xg = x.detach().to(work, copy=True).requires_grad_(True)
+        key_val = key_val.to(work, copy=True)
+        frames, own, inside, win, present = (t.clone() for t in (frames, own, inside, win, present))
         flat = frames + (torch.arange(b, device=dev) * n)[:, None, None]
         gathered = xg.reshape(b * n, d)[flat]  # [B, K, lw, D]
-        g = torch.where(own[..., None], key_val.to(work)[:, :, None, :], gathered)
+        g = torch.where(own[..., None], key_val[:, :, None, :], gathered)
         g = g * inside[..., None]
-        proj = dct_projections(lw, n_basis, dev, work)[win]  # [B, K, lw, lw]
+        proj = dct_projections(lw, n_basis, dev, work).clone()[win]  # [B, K, lw, lw]
         resid = proj @ g - g
         count = present.sum(1).clamp(min=1).to(work)  # K_b
         per_key = resid.pow(2).sum((-1, -2)) / win.clamp(min=1).to(work)
