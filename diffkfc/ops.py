@@ -157,8 +157,13 @@ def _forced_backend() -> str | None:
     return name
 
 
+@torch.compiler.assume_constant_result
 def choose_backend(op: str, device: torch.device) -> str:
-    """The backend ``op`` will use on ``device`` (forced one, else the first that can run)."""
+    """The backend ``op`` will use on ``device`` (forced one, else the first that can run).
+
+    Under ``torch.compile`` the choice is made once, when the function is traced (the
+    ``ContextVar`` holding a forced backend cannot be traced), and baked into the graph.
+    """
     implemented = _OP_BACKENDS[op]
     forced = _forced_backend()
     if forced is not None and forced in implemented:
@@ -167,6 +172,8 @@ def choose_backend(op: str, device: torch.device) -> str:
             raise RuntimeError(f"{op}: forced backend {forced!r} cannot run: {why}")
         return forced
     for name in implemented:
+        if name == "triton" and torch.device(device).type == "cpu":
+            continue  # the Triton interpreter is for tests: used on CPU only when forced
         ok, why = can_run(name, device)
         if ok:
             return name

@@ -65,8 +65,81 @@ inline void axpy(T alpha, const T* __restrict x, T* __restrict y, int64_t n) {
   for (int64_t d = 0; d < n; ++d) y[d] += alpha * x[d];
 }
 
+// Small row-major GEMMs for the blocked paths. They call the Fortran BLAS that libtorch_cpu
+// exports (MKL / OpenBLAS, which ATen's own CPU gemm uses) when the symbol is present, and a
+// plain vectorised loop otherwise (weak symbols: a torch build without BLAS still loads).
+extern "C" {
+void sgemm_(const char* transa, const char* transb, const int* m, const int* n, const int* k, const float* alpha,
+            const float* a, const int* lda, const float* b, const int* ldb, const float* beta, float* c,
+            const int* ldc) __attribute__((weak));
+void dgemm_(const char* transa, const char* transb, const int* m, const int* n, const int* k, const double* alpha,
+            const double* a, const int* lda, const double* b, const int* ldb, const double* beta, double* c,
+            const int* ldc) __attribute__((weak));
+}
+
+inline bool blas_call(char ta, char tb, int m, int n, int k, float alpha, const float* a, int lda, const float* b,
+                      int ldb, float beta, float* c, int ldc) {
+  if (!sgemm_) return false;
+  sgemm_(&ta, &tb, &m, &n, &k, &alpha, a, &lda, b, &ldb, &beta, c, &ldc);
+  return true;
+}
+inline bool blas_call(char ta, char tb, int m, int n, int k, double alpha, const double* a, int lda, const double* b,
+                      int ldb, double beta, double* c, int ldc) {
+  if (!dgemm_) return false;
+  dgemm_(&ta, &tb, &m, &n, &k, &alpha, a, &lda, b, &ldb, &beta, c, &ldc);
+  return true;
+}
+
+// C[m, n] = alpha A[m, k] B[n, k]^T (+ beta C), all row-major with leading dimensions lda, ldb, ldc.
+template <typename T>
+void gemm_abt(int64_t m, int64_t n, int64_t k, T alpha, const T* a, int64_t lda, const T* b, int64_t ldb, T beta, T* c,
+              int64_t ldc);
+// C[m, n] = alpha A[m, k] B[k, n] (+ beta C), row-major.
+template <typename T>
+void gemm_ab(int64_t m, int64_t n, int64_t k, T alpha, const T* a, int64_t lda, const T* b, int64_t ldb, T beta, T* c,
+             int64_t ldc);
+// C[m, n] = alpha A[k, m]^T B[k, n] (+ beta C), row-major.
+template <typename T>
+void gemm_atb(int64_t m, int64_t n, int64_t k, T alpha, const T* a, int64_t lda, const T* b, int64_t ldb, T beta, T* c,
+              int64_t ldc);
+
 // The accumulation type of a kernel: double for float64 inputs, float otherwise.
 inline at::ScalarType acc_type_of(at::ScalarType t) { return t == at::kDouble ? at::kDouble : at::kFloat; }
+
+// Row-major C = op(A) op(B) is column-major C^T = op(B)^T op(A)^T: swap the operands.
+template <typename T>
+void gemm_abt(int64_t m, int64_t n, int64_t k, T alpha, const T* a, int64_t lda, const T* b, int64_t ldb, T beta, T* c,
+              int64_t ldc) {
+  if (m == 0 || n == 0) return;
+  if (blas_call('T', 'N', int(n), int(m), int(k), alpha, b, int(ldb), a, int(lda), beta, c, int(ldc))) return;
+  for (int64_t i = 0; i < m; ++i)
+    for (int64_t j = 0; j < n; ++j)
+      c[i * ldc + j] = alpha * dot(a + i * lda, b + j * ldb, k) + (beta == T(0) ? T(0) : beta * c[i * ldc + j]);
+}
+
+template <typename T>
+void gemm_ab(int64_t m, int64_t n, int64_t k, T alpha, const T* a, int64_t lda, const T* b, int64_t ldb, T beta, T* c,
+             int64_t ldc) {
+  if (m == 0 || n == 0) return;
+  if (blas_call('N', 'N', int(n), int(m), int(k), alpha, b, int(ldb), a, int(lda), beta, c, int(ldc))) return;
+  for (int64_t i = 0; i < m; ++i) {
+    T* ci = c + i * ldc;
+    for (int64_t j = 0; j < n; ++j) ci[j] = beta == T(0) ? T(0) : beta * ci[j];
+    for (int64_t t = 0; t < k; ++t) axpy(alpha * a[i * lda + t], b + t * ldb, ci, n);
+  }
+}
+
+template <typename T>
+void gemm_atb(int64_t m, int64_t n, int64_t k, T alpha, const T* a, int64_t lda, const T* b, int64_t ldb, T beta, T* c,
+              int64_t ldc) {
+  if (m == 0 || n == 0) return;
+  if (blas_call('N', 'T', int(n), int(m), int(k), alpha, b, int(ldb), a, int(lda), beta, c, int(ldc))) return;
+  for (int64_t i = 0; i < m; ++i) {
+    T* ci = c + i * ldc;
+    for (int64_t j = 0; j < n; ++j) ci[j] = beta == T(0) ? T(0) : beta * ci[j];
+    for (int64_t t = 0; t < k; ++t) axpy(alpha * a[t * lda + i], b + t * ldb, ci, n);
+  }
+}
 
 }  // namespace cpu
 }  // namespace diffkfc

@@ -17,6 +17,7 @@
 #include <torch/library.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <tuple>
 #include <vector>
@@ -29,6 +30,11 @@ namespace cpu {
 namespace {
 
 constexpr int64_t kGrainRows = 16;
+// Bands at least this wide take the block-GEMM forward (forward_tiled_kernel).
+static int64_t kTiledMinBand = [] {
+  const char* e = std::getenv("DIFFKFC_CPU_TILED_MIN_BAND");  // tuning knob
+  return e ? std::atoll(e) : int64_t(64);
+}();
 
 struct Dims {
   int64_t B, H, N, Dh, w;
@@ -83,6 +89,87 @@ void forward_kernel(const T* q, const T* k, const T* v, const ValidIndex& idx, c
     }
   });
 }
+
+// Wide bands: a block of kQueryBlock consecutive queries shares one contiguous run of the
+// compacted keys (the union of their bands), so scores and outputs become two small GEMMs
+// (gemm_abt / gemm_ab of band.h) with the entries outside each query's own band masked out. The run is
+// gathered only where the valid keys are not contiguous in memory.
+constexpr int64_t kQueryBlock = 32;
+
+template <typename T>
+void forward_tiled_kernel(const T* q, const T* k, const T* v, const ValidIndex& idx, const Dims& d, T scale, T* out,
+                          float* lse) {
+  const int64_t nqb = (d.N + kQueryBlock - 1) / kQueryBlock;
+  at::parallel_for(0, d.B * d.H * nqb, 1, [&](int64_t u0, int64_t u1) {
+    std::vector<T> kg, vg, s;
+    std::vector<T> inv(kQueryBlock);
+    for (int64_t u = u0; u < u1; ++u) {
+      const int64_t bh = u / nqb, b = bh / d.H;
+      const int64_t i0 = (u % nqb) * kQueryBlock, i1 = std::min(d.N, i0 + kQueryBlock), nq = i1 - i0;
+      const int64_t row0 = bh * d.N + i0;
+      int32_t kfirst, klast, unused;
+      idx.band(b, i0, d.w, kfirst, unused);
+      idx.band(b, i1 - 1, d.w, unused, klast);
+      const int64_t nk = klast - kfirst;
+      T* o = out + row0 * d.Dh;
+      if (nk == 0) {
+        std::fill(o, o + nq * d.Dh, T(0));
+        std::fill(lse + row0, lse + row0 + nq, -std::numeric_limits<float>::infinity());
+        continue;
+      }
+      const int32_t* pos = idx.positions(b);
+      const T* kbh = k + bh * d.N * d.Dh;
+      const T* vbh = v + bh * d.N * d.Dh;
+      const T* kp = kbh + static_cast<int64_t>(pos[kfirst]) * d.Dh;
+      const T* vp = vbh + static_cast<int64_t>(pos[kfirst]) * d.Dh;
+      if (pos[klast - 1] - pos[kfirst] != nk - 1) {  // not one run in memory: gather
+        kg.resize(nk * d.Dh);
+        vg.resize(nk * d.Dh);
+        for (int64_t t = 0; t < nk; ++t) {
+          const int64_t j = pos[kfirst + t];
+          std::copy(kbh + j * d.Dh, kbh + (j + 1) * d.Dh, kg.data() + t * d.Dh);
+          std::copy(vbh + j * d.Dh, vbh + (j + 1) * d.Dh, vg.data() + t * d.Dh);
+        }
+        kp = kg.data();
+        vp = vg.data();
+      }
+      s.resize(nq * nk);
+      gemm_abt<T>(nq, nk, d.Dh, scale, q + row0 * d.Dh, d.Dh, kp, d.Dh, T(0), s.data(), nk);  // S = scale Q K^T
+      for (int64_t r = 0; r < nq; ++r) {
+        int32_t f, l;
+        idx.band(b, i0 + r, d.w, f, l);
+        T* sr = s.data() + r * nk;
+        const int64_t a = f - kfirst, e = l - kfirst;
+        std::fill(sr, sr + a, T(0));
+        std::fill(sr + e, sr + nk, T(0));
+        if (a == e) {
+          inv[r] = T(0);
+          lse[row0 + r] = -std::numeric_limits<float>::infinity();
+          continue;
+        }
+        T mx = sr[a];
+        for (int64_t t = a + 1; t < e; ++t) mx = sr[t] > mx ? sr[t] : mx;
+        T sum = 0;
+        for (int64_t t = a; t < e; ++t) {
+          sr[t] = std::exp(sr[t] - mx);
+          sum += sr[t];
+        }
+        inv[r] = T(1) / sum;
+        lse[row0 + r] = static_cast<float>(mx + std::log(sum));
+      }
+      gemm_ab<T>(nq, d.Dh, nk, T(1), s.data(), nk, vp, d.Dh, T(0), o, d.Dh);  // O = P V
+      for (int64_t r = 0; r < nq; ++r) {
+        T* orow = o + r * d.Dh;
+        const T c = inv[r];
+#pragma omp simd
+        for (int64_t e = 0; e < d.Dh; ++e) orow[e] *= c;
+      }
+    }
+  });
+}
+
+// Whether the block-GEMM path pays: when the band is wide compared with the query block.
+inline bool use_tiled(const Dims& d) { return 2 * d.w + 1 >= kTiledMinBand; }
 
 // delta[r] = dO_r . O_r, and the log-sum-exp per query row in T (recomputed in double for
 // float64 so that the float64 backward is exact; the float32 lse of the forward otherwise).
@@ -197,7 +284,8 @@ std::tuple<at::Tensor, at::Tensor> dma_forward_cpu(const at::Tensor& q, const at
     const auto qc = q.to(acc).contiguous(), kc = k.to(acc).contiguous(), vc = v.to(acc).contiguous();
     const ValidIndex idx(valid.contiguous());
     AT_DISPATCH_FLOATING_TYPES(acc, "dma_forward_cpu", [&] {
-      forward_kernel<scalar_t>(qc.data_ptr<scalar_t>(), kc.data_ptr<scalar_t>(), vc.data_ptr<scalar_t>(), idx, d,
+      auto kernel = use_tiled(d) ? forward_tiled_kernel<scalar_t> : forward_kernel<scalar_t>;
+      kernel(qc.data_ptr<scalar_t>(), kc.data_ptr<scalar_t>(), vc.data_ptr<scalar_t>(), idx, d,
                                static_cast<scalar_t>(scale), out.data_ptr<scalar_t>(), lse.data_ptr<float>());
     });
   } else if (lse.numel() > 0) {  // Dh == 0: every query with a key outputs an empty row.

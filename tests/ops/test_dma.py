@@ -1,0 +1,361 @@
+"""dilated_mask_attention (SPEC §2.1): every compiled backend against ``reference``.
+
+Tests taking ``backend, device`` run once per compiled backend usable here (see conftest).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import diffkfc
+import diffkfc.ops as ops
+from diffkfc import reference
+from diffkfc.testing import backend_device_pairs
+
+OP = "dilated_mask_attention"
+pytestmark = pytest.mark.op(OP)
+
+VALID_MODES = ("none", "sparse", "half", "all", "edges", "one")
+LAYOUTS = ("contiguous", "transposed", "sliced")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def make_valid(modes, n, gen, device):
+    rows = []
+    for mode in modes:
+        r = torch.rand(n, generator=gen)
+        row = {
+            "none": torch.zeros(n, dtype=torch.bool),
+            "sparse": r < 0.1,
+            "half": r < 0.5,
+            "all": torch.ones(n, dtype=torch.bool),
+            "edges": (torch.arange(n) == 0) | (torch.arange(n) == n - 1),
+            "one": torch.arange(n) == int(r[0] * n),
+        }[mode]
+        rows.append(row)
+    return torch.stack(rows).to(device)
+
+
+def make_qkv(shape, layout, gen, dtype, device):
+    """A ``[B, H, N, Dh]`` tensor with the given memory layout (views keep their strides)."""
+    b, h, n, dh = shape
+    if layout == "transposed":
+        return torch.randn(b, n, h, dh, generator=gen).to(device=device, dtype=dtype).transpose(1, 2)
+    if layout == "sliced":
+        return torch.randn(b, h, n, 2 * dh + 1, generator=gen).to(device=device, dtype=dtype)[..., 1::2]
+    return torch.randn(b, h, n, dh, generator=gen).to(device=device, dtype=dtype)
+
+
+def run(backend, q, k, v, valid, window, scale=None):
+    with ops.backend(backend):
+        return ops.dilated_mask_attention(q, k, v, valid, window, scale)
+
+
+def reference_out(q, k, v, valid, window, scale=None, dtype=torch.float64):
+    """The reference in float64 (the ground truth), window clamped as the public op does."""
+    n, dh = q.shape[2], q.shape[3]
+    s = dh**-0.5 if scale is None else scale
+    return reference.dilated_mask_attention(
+        q.to(dtype), k.to(dtype), v.to(dtype), valid, min(window, max(n - 1, 0)), s
+    )
+
+
+def has_key(valid, window):
+    """``[B, 1, N, 1]`` bool: the queries with at least one allowed key."""
+    return reference.band_mask(valid, min(window, valid.shape[1])).any(-1, keepdim=True)
+
+
+def leaves(*ts):
+    """Detached copies that require grad and keep each input's strides."""
+    return [t.detach().requires_grad_(True) for t in ts]
+
+
+def check_forward_backward(backend, q, k, v, valid, window, scale=None, atol=2e-5, rtol=1e-4):
+    q, k, v = leaves(q, k, v)
+    out = run(backend, q, k, v, valid, window, scale)
+    assert out.shape == q.shape and out.dtype == q.dtype and out.device == q.device
+    qd, kd, vd = leaves(q.double(), k.double(), v.double())
+    ref = reference_out(qd, kd, vd, valid, window, scale)
+    torch.testing.assert_close(out.double(), ref, atol=atol, rtol=rtol)
+    empty = ~has_key(valid, window).expand_as(out)
+    assert bool((out[empty] == 0).all()), "a query with no key must output exactly 0"
+    assert torch.isfinite(out).all()
+
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(7)).to(out)
+    grads = torch.autograd.grad(out, (q, k, v), g)
+    ref_grads = torch.autograd.grad(ref, (qd, kd, vd), g.double())
+    for name, a, b in zip("qkv", grads, ref_grads):
+        assert a.shape == q.shape and a.dtype == q.dtype
+        torch.testing.assert_close(a.double(), b, atol=atol * 5, rtol=rtol * 5, msg=lambda m: f"d{name}: {m}")
+    assert bool((grads[0][empty] == 0).all()), "a query with no key must get zero gradient"
+    invalid_key = (~valid)[:, None, :, None].expand_as(out)
+    assert bool((grads[1][invalid_key] == 0).all()) and bool((grads[2][invalid_key] == 0).all())
+    return out, ref
+
+
+@st.composite
+def dma_cases(draw, small: bool):
+    b = draw(st.integers(1, 2 if small else 3))
+    h = draw(st.integers(1, 2))
+    n = draw(st.integers(1, 10 if small else 24))
+    dh = draw(st.sampled_from([1, 4, 8] if small else [1, 3, 8, 16]))
+    window = draw(st.one_of(st.just(0), st.integers(0, n + 1), st.just(max(n - 1, 0)), st.just(10**6)))
+    modes = draw(st.lists(st.sampled_from(VALID_MODES), min_size=b, max_size=b))
+    layouts = draw(st.tuples(*[st.sampled_from(LAYOUTS)] * 3))
+    scale = draw(st.sampled_from([None, 0.37]))
+    seed = draw(st.integers(0, 2**31 - 1))
+    return (b, h, n, dh), window, modes, layouts, scale, seed
+
+
+def build(case, device, dtype=torch.float32):
+    shape, window, modes, layouts, scale, seed = case
+    gen = torch.Generator().manual_seed(seed)
+    q, k, v = (make_qkv(shape, lay, gen, dtype, device) for lay in layouts)
+    valid = make_valid(modes, shape[2], gen, device)
+    return q, k, v, valid, window, scale
+
+
+# ----------------------------------------------------------------------------- presence
+
+
+def test_compiled_backend_present_when_built():
+    """Guard against the whole file skipping: a built extension must give the cpp backend."""
+    status = ops.extension_status()
+    built = list(Path(diffkfc.__file__).parent.glob("_C*.so")) + list(Path(diffkfc.__file__).parent.glob("_C*.pyd"))
+    if not built:
+        pytest.skip(f"extension not built: {status['extension_reason']}")
+    assert status["extension"], f"diffkfc._C is built but did not load: {status['extension_reason']}"
+    for op in ("dilated_mask_attention", "dilate_mask", "dct_smoothness"):
+        assert ("cpp", "cpu") in backend_device_pairs(op), op
+
+
+# ----------------------------------------------------------------------------- against reference
+
+
+def test_matches_reference_random(backend, device, examples, small):
+    @settings(max_examples=examples, deadline=None)
+    @given(case=dma_cases(small))
+    def check(case):
+        check_forward_backward(backend, *build(case, device))
+
+    check()
+
+
+@pytest.mark.parametrize("window", [0, 2, 33, 10**6])
+@pytest.mark.parametrize("mode", ["sparse", "half", "all"])
+def test_matches_reference_wide(backend, device, small, window, mode):
+    """Long rows and wide bands (the blocked-GEMM path of cpp), gathered and contiguous keys."""
+    n, dh = (24, 8) if small else (75, 16)
+    gen = torch.Generator().manual_seed(window + len(mode))
+    q, k, v = (make_qkv((2, 2, n, dh), lay, gen, torch.float32, device) for lay in LAYOUTS)
+    valid = make_valid([mode, "edges"], n, gen, device)
+    out, ref = check_forward_backward(backend, q, k, v, valid, window)
+    assert ref.abs().max() > 0.1  # a kernel returning zeros cannot pass
+
+
+def test_matches_reference_model_shape(backend, device, small):
+    """Dh = 64 as in the paper's model, sparse first-layer valid tokens and a dilated one."""
+    n = 16 if small else 60
+    gen = torch.Generator().manual_seed(3)
+    q, k, v = (make_qkv((2, 2, n, 64), "contiguous", gen, torch.float32, device) for _ in range(3))
+    valid = make_valid(["sparse", "half"], n, gen, device)
+    valid[0, n // 2] = True
+    out, ref = check_forward_backward(backend, q, k, v, valid, 2)
+    assert ref.abs().max() > 0.1
+
+
+def test_single_key_copies_value(backend, device):
+    """One valid key in range: the output is exactly that key's value row (softmax of one)."""
+    q, k, v = (torch.randn(1, 1, 5, 4, device=device) for _ in range(3))
+    valid = torch.tensor([[False, False, True, False, False]], device=device)
+    out = run(backend, q, k, v, valid, 1)
+    torch.testing.assert_close(out[0, 0, 1:4], v[0, 0, 2].expand(3, 4))
+    assert bool((out[0, 0, [0, 4]] == 0).all())
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_tiny_rows(backend, device, n):
+    for modes in (["all"], ["none"]):
+        gen = torch.Generator().manual_seed(n)
+        q, k, v = (make_qkv((1, 1, n, 4), "contiguous", gen, torch.float32, device) for _ in range(3))
+        check_forward_backward(backend, q, k, v, make_valid(modes, n, gen, device), 0)
+
+
+# ----------------------------------------------------------------------------- direct op (lse)
+
+
+def test_dma_forward_lse(backend, device):
+    """torch.ops.diffkfc.dma_forward returns (out, lse): lse = logsumexp of the scaled scores."""
+    if backend not in ("cpp", "cuda"):
+        pytest.skip("lse is an output of the torch.ops.diffkfc op (cpp / cuda)")
+    gen = torch.Generator().manual_seed(11)
+    q, k, v = (make_qkv((2, 2, 13, 8), "transposed", gen, torch.float32, device) for _ in range(3))
+    valid = make_valid(["half", "none"], 13, gen, device)
+    for window in (0, 3, 10**6):
+        out, lse = torch.ops.diffkfc.dma_forward(q, k, v, valid, window, 0.5)
+        assert out.is_contiguous() and lse.dtype == torch.float32 and lse.shape == (2, 2, 13)
+        mask = reference.band_mask(valid, min(window, 12))
+        scores = (q.double() @ k.double().transpose(-1, -2) * 0.5).masked_fill(~mask, -math.inf)
+        torch.testing.assert_close(lse.double(), torch.logsumexp(scores, -1), atol=1e-5, rtol=1e-5)
+        assert bool(torch.isneginf(lse[1]).all())
+        torch.testing.assert_close(out.double(), reference_out(q, k, v, valid, window, 0.5), atol=2e-5, rtol=1e-4)
+
+
+# ----------------------------------------------------------------------------- gradcheck, opcheck, compile
+
+
+@pytest.mark.parametrize("window", [0, 1, 10**6])
+def test_gradcheck_float64(backend, device, float64_ok, small, window):
+    if not float64_ok:
+        pytest.skip(f"{backend} takes no float64")
+    gen = torch.Generator().manual_seed(window % 97)
+    n = 4 if small else 6
+    q, k, v = leaves(*(make_qkv((2, 2, n, 3), lay, gen, torch.float64, device) for lay in LAYOUTS))
+    valid = make_valid(["half", "none"], n, gen, device)
+    valid[0, 2] = True
+    # The interpreter runs a forward per perturbed element in NumPy: use the fast (random
+    # projection) mode there; full Jacobians elsewhere.
+    torch.autograd.gradcheck(lambda a, b, c: run(backend, a, b, c, valid, window), (q, k, v), fast_mode=small)
+
+
+def _opcheck_device(backend):
+    if backend not in ("cpp", "cuda"):
+        pytest.skip("opcheck covers the torch.ops.diffkfc ops (cpp / cuda); triton ops are checked in diffkfc.triton")
+
+
+@pytest.mark.parametrize("window", [1, 10**6])
+def test_opcheck_dma_forward(backend, device, window):
+    _opcheck_device(backend)
+    gen = torch.Generator().manual_seed(5)
+    q, k, v = leaves(*(make_qkv((2, 2, 7, 4), "contiguous", gen, torch.float32, device) for _ in range(3)))
+    valid = make_valid(["half", "none"], 7, gen, device)
+    torch.library.opcheck(torch.ops.diffkfc.dma_forward.default, (q, k, v, valid, window, 0.5))
+
+
+def test_opcheck_dma_backward(backend, device):
+    _opcheck_device(backend)
+    gen = torch.Generator().manual_seed(6)
+    q, k, v, g = (make_qkv((2, 2, 7, 4), "contiguous", gen, torch.float32, device) for _ in range(4))
+    valid = make_valid(["half", "none"], 7, gen, device)
+    out, lse = torch.ops.diffkfc.dma_forward(q, k, v, valid, 2, 0.5)
+    torch.library.opcheck(torch.ops.diffkfc.dma_backward.default, (g, q, k, v, valid, out, lse, 2, 0.5))
+
+
+@pytest.mark.parametrize("compiler", ["aot_eager"])
+def test_torch_compile_fullgraph(backend, device, small, compiler):
+    """dilate_mask + dilated_mask_attention compile without graph breaks, forward and backward."""
+    if small:
+        pytest.xfail(
+            "triton_op under TRITON_INTERPRET=1 on CPU fails fake-tensor tracing (the interpreter reads "
+            "data pointers); compiled on the GPU machine instead"
+        )
+    torch._dynamo.reset()
+
+    def f(q, k, v, valid):
+        grown = ops.dilate_mask(valid, 1)
+        return ops.dilated_mask_attention(q, k, v, grown, 2).square().sum()
+
+    gen = torch.Generator().manual_seed(8)
+    q, k, v = leaves(*(make_qkv((2, 2, 9, 4), "transposed", gen, torch.float32, device) for _ in range(3)))
+    valid = make_valid(["sparse", "one"], 9, gen, device)
+    with ops.backend(backend):
+        eager = f(q, k, v, valid)
+        eager_grads = torch.autograd.grad(eager, (q, k, v))
+        compiled = torch.compile(f, fullgraph=True, backend=compiler)(q, k, v, valid)
+        grads = torch.autograd.grad(compiled, (q, k, v))
+    torch.testing.assert_close(compiled, eager)
+    for a, b in zip(grads, eager_grads):
+        torch.testing.assert_close(a, b)
+
+
+# ----------------------------------------------------------------------------- low precision
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["fp16", "bf16"])
+def test_low_precision_error_bound(backend, device, dtype):
+    """STYLE 7: error vs an fp32 reference <= 2x the error of the reference in the same precision."""
+    gen = torch.Generator().manual_seed(9)
+    shape = (2, 2, 20, 16)
+    q, k, v = leaves(*(make_qkv(shape, "contiguous", gen, dtype, device) for _ in range(3)))
+    valid = make_valid(["half", "sparse"], 20, gen, device)
+    valid[1, 10] = True
+    g = torch.randn(shape, generator=gen).to(device=device, dtype=dtype)
+
+    def outputs(fn, *inputs):
+        out = fn(*inputs)
+        return [out, *torch.autograd.grad(out, inputs, g.to(out.dtype))]
+
+    hi = outputs(lambda a, b, c: reference_out(a, b, c, valid, 3, dtype=torch.float32), *leaves(q, k, v))
+    low_ref = outputs(lambda a, b, c: reference_out(a, b, c, valid, 3, dtype=dtype), *leaves(q, k, v))
+    low_be = outputs(lambda a, b, c: run(backend, a, b, c, valid, 3), *leaves(q, k, v))
+    for name, h, r, b in zip(("out", "dq", "dk", "dv"), hi, low_ref, low_be):
+        assert b.dtype == dtype
+        err_ref = (r.float() - h).abs().max().item()
+        err_be = (b.float() - h).abs().max().item()
+        assert err_be <= 2 * err_ref + 1e-4, f"{name}: {backend} error {err_be:.3g} > 2 x reference {err_ref:.3g}"
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def _inputs(device, n=5):
+    q = torch.randn(2, 3, n, 4, device=device)
+    return q, q.clone(), q.clone(), torch.ones(2, n, dtype=torch.bool, device=device)
+
+
+def test_errors_public(backend, device):
+    q, k, v, valid = _inputs(device)
+    cases = [
+        ((q[0], k[0], v[0], valid, 1), ValueError, r"\bq must be \[B, H, N, Dh\]"),
+        ((q, k[:, :2], v, valid, 1), ValueError, r"\bk must have q's shape"),
+        ((q, k, v[..., :3], valid, 1), ValueError, r"\bv must have q's shape"),
+        ((q, k, v.double(), valid, 1), TypeError, r"\bv dtype"),
+        ((q, k, v, valid.float(), 1), TypeError, r"\bvalid must be a bool"),
+        ((q, k, v, valid[:, :4], 1), ValueError, r"\bvalid must be \[B, N\]"),
+        ((q, k, v, valid[:1], 1), ValueError, r"\bvalid must be \[B, N\]"),
+        ((q, k, v, valid, -1), ValueError, r"\bwindow must be >= 0"),
+        ((q, k, v, valid, 1.5), TypeError, r"\bwindow must be an int"),
+        ((q.int(), k.int(), v.int(), valid, 1), TypeError, r"\bq must be float"),
+    ]
+    for args, exc, match in cases:
+        with pytest.raises(exc, match=match):
+            run(backend, *args)
+
+
+def test_errors_direct_op(backend, device):
+    if backend not in ("cpp", "cuda"):
+        pytest.skip("direct checks of the torch.ops.diffkfc ops (cpp / cuda)")
+    q, k, v, valid = _inputs(device)
+    fwd = torch.ops.diffkfc.dma_forward
+    cases = [
+        ((q[0], k[0], v[0], valid, 1, 0.5), r"\bq must be \[B, H, N, Dh\]"),
+        ((q, k[:, :2], v, valid, 1, 0.5), r"\bk must have q's shape"),
+        ((q, k, v[..., :3], valid, 1, 0.5), r"\bv must have q's shape"),
+        ((q, k, v.double(), valid, 1, 0.5), r"q, k, v must share a dtype"),
+        ((q, k, v, valid.float(), 1, 0.5), r"\bvalid must be bool"),
+        ((q, k, v, valid[:, :4], 1, 0.5), r"\bvalid must be \[B, N\]"),
+        ((q, k, v, valid, -1, 0.5), r"\bwindow must be >= 0"),
+        ((q.int(), k.int(), v.int(), valid, 1, 0.5), r"\bq must be float"),
+    ]
+    for args, match in cases:
+        with pytest.raises(RuntimeError, match=match):
+            fwd(*args)
+    out, lse = fwd(q, k, v, valid, 1, 0.5)
+    bwd = torch.ops.diffkfc.dma_backward
+    with pytest.raises(RuntimeError, match=r"\bgrad_out must have q's shape"):
+        bwd(out[:, :1], q, k, v, valid, out, lse, 1, 0.5)
+    with pytest.raises(RuntimeError, match=r"\bout must have q's shape"):
+        bwd(out, q, k, v, valid, out[..., :2], lse, 1, 0.5)
+    with pytest.raises(RuntimeError, match=r"\blse must be \[B, H, N\]"):
+        bwd(out, q, k, v, valid, out, lse[:, :, :2], 1, 0.5)
+    with pytest.raises(RuntimeError, match=r"\blse must be float32"):
+        bwd(out, q, k, v, valid, out, lse.double(), 1, 0.5)
+    with pytest.raises(RuntimeError, match=r"\bwindow must be >= 0"):
+        bwd(out, q, k, v, valid, out, lse, -2, 0.5)
