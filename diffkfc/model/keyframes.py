@@ -50,6 +50,14 @@ class Keyframes:
         if not _is_compiling() and bool(torch.isnan(values).logical_and(self.feature_mask()).any()):
             raise ValueError("Keyframes.values holds NaN where mask is True (keyframe poses must be finite)")
 
+    @classmethod
+    def _derived(cls, mask: torch.Tensor, values: torch.Tensor) -> "Keyframes":
+        """Build from tensors derived from checked ones, skipping the (host-syncing) NaN check."""
+        out = object.__new__(cls)
+        object.__setattr__(out, "mask", mask)
+        object.__setattr__(out, "values", values)
+        return out
+
     # ------------------------------------------------------------------ views
     @property
     def per_feature(self) -> bool:
@@ -84,10 +92,10 @@ class Keyframes:
             raise ValueError(f"Keyframes.drop: which must be a bool [B] = [{self.mask.shape[0]}] tensor")
         keep = ~which.to(self.mask.device)
         keep = keep.view(-1, *([1] * (self.mask.dim() - 1)))
-        return Keyframes(self.mask & keep, self.values)
+        return Keyframes._derived(self.mask & keep, self.values)
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "Keyframes":
-        return Keyframes(self.mask.to(device), self.values.to(device=device, dtype=dtype))
+        return Keyframes._derived(self.mask.to(device), self.values.to(device=device, dtype=dtype))
 
     @staticmethod
     def cat(*items: "Keyframes") -> "Keyframes":
@@ -98,7 +106,7 @@ class Keyframes:
             masks = [k.feature_mask() for k in items]
         else:
             masks = [k.mask for k in items]
-        return Keyframes(torch.cat(masks), torch.cat([k.values for k in items]))
+        return Keyframes._derived(torch.cat(masks), torch.cat([k.values for k in items]))
 
     # ------------------------------------------------------------------ builders
     @classmethod
