@@ -39,7 +39,7 @@ step() {
   shift 3
   local t0=$SECONDS
   note "== $name: $*"
-  timeout --signal=TERM --kill-after=15 "$limit" "$@" >"$log" 2>&1
+  timeout --signal=INT --kill-after=20 "$limit" "$@" >"$log" 2>&1
   local rc=$?
   local dt=$((SECONDS - t0))
   if [ $rc -eq 0 ]; then
@@ -74,7 +74,7 @@ EOF
 
 # 1. Build the extension in place (no pip: it could try to fetch build dependencies).
 rm -f diffkfc/_C*.so
-step build 240 "$OUT/build.log" "$PY" setup.py build_ext --inplace
+step build 200 "$OUT/build.log" "$PY" setup.py build_ext --inplace
 "$PY" - <<'EOF' 2>&1 | tee -a "$SUMMARY" || { FAILED=1; note "== extension: the CUDA kernels did not load"; }
 import os, torch, diffkfc, diffkfc.ops as o
 s = o.extension_status()
@@ -89,7 +89,7 @@ EOF
 
 # 2. Register / spill report of the kernels for the H100 target (cheap, no GPU needed).
 if command -v nvcc >/dev/null; then
-  step ptxas 45 "$OUT/ptxas.log" bash -c '
+  step ptxas 40 "$OUT/ptxas.log" bash -c '
     for f in csrc/cuda/*.cu; do
       echo "### $f"
       nvcc -c -std=c++17 -O3 --use_fast_math --expt-relaxed-constexpr \
@@ -100,7 +100,7 @@ if command -v nvcc >/dev/null; then
 fi
 
 # 3. Operator tests (all backends usable here: cpp on CPU, cuda and triton on the GPU).
-step tests 180 "$OUT/tests.log" "$PY" -m pytest -q -p no:cacheprovider tests/ops "$@"
+step tests 240 "$OUT/tests.log" "$PY" -m pytest -q -p no:cacheprovider tests/ops "$@"
 note "   tests: $(grep -E '(passed|failed|error)' "$OUT/tests.log" | tail -n 1)"
 
 # 4. Operator benchmark.

@@ -25,8 +25,10 @@ CUDA_DIR = ROOT / "csrc" / "cuda"
 SOURCES = sorted(p.name for p in CUDA_DIR.glob("*.cu"))
 NVCC = shutil.which("nvcc")
 ARCH = "-gencode=arch=compute_80,code=sm_80"
-# Same flags as setup.py's nvcc build (minus -lineinfo), so the report matches the build.
-NVCC_FLAGS = ["-c", "-std=c++17", "-O3", "--use_fast_math", "--expt-relaxed-constexpr", ARCH, "--resource-usage"]
+# setup.py's nvcc flags plus the defines torch's CUDAExtension adds, so the report matches the build.
+TORCH_DEFINES = [f"-D__CUDA_NO_{x}__" for x in ("HALF_OPERATORS", "HALF_CONVERSIONS", "BFLOAT16_CONVERSIONS", "HALF2_OPERATORS")]
+NVCC_FLAGS = ["-c", "-std=c++17", "-O3", "--use_fast_math", "--expt-relaxed-constexpr", *TORCH_DEFINES, ARCH,
+              "--resource-usage"]
 TIMEOUT_S = 300
 
 # The Dh = 64 fast-path attention kernels (mangled template arguments <T, VEC, NCH, G=8, EXACT>).
