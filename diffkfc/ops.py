@@ -236,8 +236,8 @@ def dilated_mask_attention(
     """Dilated mask attention (SPEC §2.1, paper Eq. 6–7).
 
     Args:
-        q, k, v: ``[B, H, N, Dh]`` float32 / float16 / bfloat16 (float64 on reference and
-            cpp), any strides.
+        q, k, v: ``[B, H, N, Dh]`` float32 / float16 / bfloat16, or float64 (for gradcheck),
+            any strides.
         valid: ``[B, N]`` bool, the valid tokens (keys that may be attended).
         window: int ``>= 0``; query ``i`` attends key ``j`` iff ``valid[b, j]`` and
             ``|i - j| <= window``. ``window >= N - 1`` is global attention.
@@ -256,8 +256,6 @@ def dilated_mask_attention(
         return reference.dilated_mask_attention(q, k, v, valid, window, scale)
     if name == "triton":
         return _TRITON.dilated_mask_attention(q, k, v, valid, window, scale)
-    if q.dtype == torch.float64 and name == "cuda":
-        raise RuntimeError("dilated_mask_attention: the cuda backend takes float32/float16/bfloat16, got float64")
     out, _ = torch.ops.diffkfc.dma_forward(q, k, v, valid, window, scale)
     return out
 
@@ -362,8 +360,6 @@ def dct_smoothness(
         if x.requires_grad:
             loss = _ReferenceDCTGrad.apply(x, loss, grad)
         return loss, grad
-    if x.dtype == torch.float64 and name == "cuda":
-        raise RuntimeError("dct_smoothness: the cuda backend takes float32/float16/bfloat16, got float64")
     return torch.ops.diffkfc.dct_smoothness(
         x, key_idx.to(device=x.device, dtype=torch.long), key_val.to(x.dtype), lengths, int(half_window), int(n_basis)
     )

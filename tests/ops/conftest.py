@@ -42,8 +42,8 @@ def budget(backend: str | None, device: str | None, examples: int = 30) -> int:
 
 
 def takes_float64(backend: str, device: str) -> bool:
-    """cpp (and reference) compute in double for float64; the GPU kernels take fp32/16/bf16."""
-    if backend == "cpp":
+    """cpp, cuda (and reference) compute in double for float64; triton if its kernels allow."""
+    if backend in ("cpp", "cuda"):
         return True
     if backend == "triton":
         try:
