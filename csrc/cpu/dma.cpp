@@ -260,6 +260,123 @@ void backward_dkv_kernel(const T* go, const T* q, const T* k, const T* v, const 
   });
 }
 
+// Wide bands, backward: the same blocks as forward_tiled_kernel, as GEMMs.
+//   dq pass, per block of kQueryBlock query positions (keys: the compacted run of the block):
+//     S = scale Q K^T, P = exp(S - lse) inside each query's band, dP = dO V^T,
+//     dS = P o (dP - D), dq = scale dS K.
+//   dk/dv pass, per block of kQueryBlock key positions (its valid keys, gathered; queries: the
+//   contiguous positions [p0 - w, p1 + w)): the transposed products, dv = P^T dO and
+//   dk = scale dS^T Q, scattered back to the keys' rows (each key lies in one block: no atomics).
+template <typename T>
+struct KeyRun {
+  const T* k;
+  const T* v;
+};
+
+// The valid keys pos[first:last) of one (b, h) slice as [n, Dh] row blocks (gathered unless
+// they are one run in memory).
+template <typename T>
+KeyRun<T> key_run(const T* kbh, const T* vbh, const int32_t* pos, int32_t first, int32_t last, int64_t dh,
+                  std::vector<T>& kg, std::vector<T>& vg) {
+  const int64_t nk = last - first;
+  if (pos[last - 1] - pos[first] == nk - 1)
+    return {kbh + static_cast<int64_t>(pos[first]) * dh, vbh + static_cast<int64_t>(pos[first]) * dh};
+  kg.resize(nk * dh);
+  vg.resize(nk * dh);
+  for (int64_t t = 0; t < nk; ++t) {
+    const int64_t j = pos[first + t];
+    std::copy(kbh + j * dh, kbh + (j + 1) * dh, kg.data() + t * dh);
+    std::copy(vbh + j * dh, vbh + (j + 1) * dh, vg.data() + t * dh);
+  }
+  return {kg.data(), vg.data()};
+}
+
+template <typename T>
+void backward_dq_tiled(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
+                       const ValidIndex& idx, const Dims& d, T scale, T* dq) {
+  const int64_t nqb = (d.N + kQueryBlock - 1) / kQueryBlock;
+  at::parallel_for(0, d.B * d.H * nqb, 1, [&](int64_t u0, int64_t u1) {
+    std::vector<T> kg, vg, s, dp;
+    for (int64_t u = u0; u < u1; ++u) {
+      const int64_t bh = u / nqb, b = bh / d.H;
+      const int64_t i0 = (u % nqb) * kQueryBlock, i1 = std::min(d.N, i0 + kQueryBlock), nq = i1 - i0;
+      const int64_t row0 = bh * d.N + i0;
+      int32_t kfirst, klast, unused;
+      idx.band(b, i0, d.w, kfirst, unused);
+      idx.band(b, i1 - 1, d.w, unused, klast);
+      const int64_t nk = klast - kfirst;
+      T* g = dq + row0 * d.Dh;
+      if (nk == 0) {
+        std::fill(g, g + nq * d.Dh, T(0));
+        continue;
+      }
+      const KeyRun<T> run = key_run(k + bh * d.N * d.Dh, v + bh * d.N * d.Dh, idx.positions(b), kfirst, klast, d.Dh, kg, vg);
+      s.resize(nq * nk);
+      dp.resize(nq * nk);
+      gemm_abt<T>(nq, nk, d.Dh, scale, q + row0 * d.Dh, d.Dh, run.k, d.Dh, T(0), s.data(), nk);
+      gemm_abt<T>(nq, nk, d.Dh, T(1), go + row0 * d.Dh, d.Dh, run.v, d.Dh, T(0), dp.data(), nk);
+      for (int64_t r = 0; r < nq; ++r) {
+        int32_t f, l;
+        idx.band(b, i0 + r, d.w, f, l);
+        T* sr = s.data() + r * nk;
+        const T* dpr = dp.data() + r * nk;
+        const int64_t a = f - kfirst, e = l - kfirst;
+        const T li = lse[row0 + r], di = delta[row0 + r];
+        for (int64_t t = 0; t < nk; ++t) sr[t] = (t >= a && t < e) ? std::exp(sr[t] - li) * (dpr[t] - di) : T(0);
+      }
+      gemm_ab<T>(nq, d.Dh, nk, scale, s.data(), nk, run.k, d.Dh, T(0), g, d.Dh);
+    }
+  });
+}
+
+template <typename T>
+void backward_dkv_tiled(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
+                        const ValidIndex& idx, const Dims& d, T scale, T* dk, T* dv) {
+  const int64_t nkb = (d.N + kQueryBlock - 1) / kQueryBlock;
+  at::parallel_for(0, d.B * d.H * nkb, 1, [&](int64_t u0, int64_t u1) {
+    std::vector<T> kg, vg, s, dp, gk, gv;
+    for (int64_t u = u0; u < u1; ++u) {
+      const int64_t bh = u / nkb, b = bh / d.H;
+      const int64_t p0 = (u % nkb) * kQueryBlock, p1 = std::min(d.N, p0 + kQueryBlock);
+      std::fill(dk + (bh * d.N + p0) * d.Dh, dk + (bh * d.N + p1) * d.Dh, T(0));
+      std::fill(dv + (bh * d.N + p0) * d.Dh, dv + (bh * d.N + p1) * d.Dh, T(0));
+      const int32_t* cnt = idx.pre.data() + b * (d.N + 1);
+      const int32_t first = cnt[p0], last = cnt[p1];
+      const int64_t nk = last - first;
+      if (nk == 0) continue;
+      const int32_t* pos = idx.positions(b);
+      const KeyRun<T> run = key_run(k + bh * d.N * d.Dh, v + bh * d.N * d.Dh, pos, first, last, d.Dh, kg, vg);
+      const int64_t i0 = std::max<int64_t>(0, pos[first] - d.w), i1 = std::min<int64_t>(d.N, pos[last - 1] + d.w + 1);
+      const int64_t nq = i1 - i0, row0 = bh * d.N + i0;
+      s.resize(nk * nq);
+      dp.resize(nk * nq);
+      gk.resize(nk * d.Dh);
+      gv.resize(nk * d.Dh);
+      gemm_abt<T>(nk, nq, d.Dh, scale, run.k, d.Dh, q + row0 * d.Dh, d.Dh, T(0), s.data(), nq);   // S^T
+      gemm_abt<T>(nk, nq, d.Dh, T(1), run.v, d.Dh, go + row0 * d.Dh, d.Dh, T(0), dp.data(), nq);  // dP^T
+      for (int64_t t = 0; t < nk; ++t) {
+        const int64_t j = pos[first + t];
+        T* sr = s.data() + t * nq;
+        T* dpr = dp.data() + t * nq;
+        for (int64_t c = 0; c < nq; ++c) {
+          const int64_t i = i0 + c;
+          const bool in = i >= j - d.w && i <= j + d.w;
+          const T p = in ? std::exp(sr[c] - lse[row0 + c]) : T(0);
+          sr[c] = p;                                           // P^T
+          dpr[c] = in ? p * (dpr[c] - delta[row0 + c]) : T(0);  // dS^T
+        }
+      }
+      gemm_ab<T>(nk, d.Dh, nq, T(1), s.data(), nq, go + row0 * d.Dh, d.Dh, T(0), gv.data(), d.Dh);
+      gemm_ab<T>(nk, d.Dh, nq, scale, dp.data(), nq, q + row0 * d.Dh, d.Dh, T(0), gk.data(), d.Dh);
+      for (int64_t t = 0; t < nk; ++t) {
+        const int64_t j = pos[first + t];
+        std::copy(gk.data() + t * d.Dh, gk.data() + (t + 1) * d.Dh, dk + (bh * d.N + j) * d.Dh);
+        std::copy(gv.data() + t * d.Dh, gv.data() + (t + 1) * d.Dh, dv + (bh * d.N + j) * d.Dh);
+      }
+    }
+  });
+}
+
 void check_cpu_float(const at::Tensor& q) {
   const auto t = q.scalar_type();
   TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
@@ -328,9 +445,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cpu(const at::Tensor
       scalar_t* plse = lse_acc.data_ptr<scalar_t>();
       backward_prologue<scalar_t>(pgo, oc.data_ptr<scalar_t>(), pq, pk, lsec.data_ptr<float>(), idx, d, s, pdelta,
                                   plse);
-      backward_dq_kernel<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dq.data_ptr<scalar_t>());
-      backward_dkv_kernel<scalar_t>(pgo, pq, pk, pv, pdelta, plse, validc.data_ptr<bool>(), d, s,
-                                    dk.data_ptr<scalar_t>(), dv.data_ptr<scalar_t>());
+      if (use_tiled(d)) {
+        backward_dq_tiled<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dq.data_ptr<scalar_t>());
+        backward_dkv_tiled<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dk.data_ptr<scalar_t>(),
+                                     dv.data_ptr<scalar_t>());
+      } else {
+        backward_dq_kernel<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dq.data_ptr<scalar_t>());
+        backward_dkv_kernel<scalar_t>(pgo, pq, pk, pv, pdelta, plse, validc.data_ptr<bool>(), d, s,
+                                      dk.data_ptr<scalar_t>(), dv.data_ptr<scalar_t>());
+      }
     });
   } else {
     dq.zero_();
