@@ -214,3 +214,12 @@ def test_model_same_on_every_backend(backend, any_backend):
         with ops.backend(backend):
             out = model(x, t, text, kf, pad)
     torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_post_norm_variant():
+    model = tiny_model(norm_first=False)
+    x, t, text, kf, pad = inputs(model, lengths=[20, 11, 4])
+    with torch.no_grad():
+        out = model(x, t, text, kf, pad)
+    assert torch.isfinite(out).all() and (out[~pad] == 0).all()
+    assert isinstance(model.decoder.norm, torch.nn.Identity)
