@@ -1,0 +1,147 @@
+"""Training: the loss goes down, resume is bitwise exact, DDP ranks agree, the CLI and the text cache."""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from diffkfc.model.checkpoint import load_checkpoint, load_optimizer_state
+from diffkfc.train import TrainConfig, add_arguments, config_from_args, train
+from diffkfc.training.state import weights_digest
+
+from .conftest import free_port, run_python, tiny_config
+
+_TIMING = ("steps_per_s", "samples_per_s", "time")
+
+
+def _log(out):
+    return [json.loads(line) for line in (Path(out) / "log.jsonl").read_text().splitlines()]
+
+
+def test_loss_goes_down_on_deepmimic(deepmimic_data, tmp_path):
+    cfg = tiny_config(deepmimic_data, tmp_path / "run", max_steps=50, batch_size=8, log_every=10, save_every=50,
+                      lr=1e-3, dataset_kwargs={"max_length": 64})
+    ckpt = train(cfg)
+    assert ckpt == tmp_path / "run" / "checkpoints" / "step-00000050"
+    log = _log(cfg.out)
+    assert [r["step"] for r in log] == [10, 20, 30, 40, 50]
+    for r in log:
+        assert {"step", "loss", "simple", "lr", "steps_per_s", "samples_per_s", "grad_norm"} <= set(r)
+        assert r["lr"] == 1e-3 and r["samples_per_s"] == pytest.approx(8 * r["steps_per_s"])
+    assert log[-1]["loss"] < 0.8 * log[0]["loss"], [r["loss"] for r in log]
+    loaded = load_checkpoint(ckpt)
+    config = loaded.config
+    assert config["step"] == 50 and config["skeleton"] == "deepmimic" and config["text_encoder"] == "hash"
+    assert config["feature_dim"] == 215 and len(config["mean"]) == len(config["std"]) == 215
+    assert config["train"]["preset"] == "tiny" and config["model"]["feature_dim"] == 215
+    assert (Path(deepmimic_data) / "text_cache.safetensors").is_file()
+
+
+def test_resume_is_bitwise_exact(tiny_data, tmp_path):
+    """20 steps straight == 10 steps, then --resume for 10 more (through the CLI)."""
+    from diffkfc.cli import main
+
+    straight = train(tiny_config(tiny_data, tmp_path / "a", max_steps=20, save_every=10))
+    first = train(tiny_config(tiny_data, tmp_path / "b", max_steps=10, save_every=10))
+    argv = ["train", "--data", str(tiny_data), "--out", str(tmp_path / "b"), "--preset", "tiny", "--text-encoder",
+            "hash", "--batch-size", "4", "--max-steps", "20", "--save-every", "10", "--log-every", "5",
+            "--resume", str(first.parent.parent)]  # a run directory: resumes from its newest checkpoint
+    assert main(argv) == 0
+    resumed = tmp_path / "b" / "checkpoints" / "step-00000020"
+    for name in ("model.safetensors", "ema.safetensors", "optimizer.safetensors", "train_state.safetensors"):
+        a, b = load_file(str(straight / name)), load_file(str(resumed / name))
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]), f"{name}: {k} differs"
+    assert load_optimizer_state(straight)["param_groups"] == load_optimizer_state(resumed)["param_groups"]
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in _TIMING} for r in rows]  # noqa: E731
+    assert strip(_log(tmp_path / "a")) == strip(_log(tmp_path / "b"))
+
+
+def test_data_loader_workers_do_not_change_results(tiny_data, tmp_path):
+    a = train(tiny_config(tiny_data, tmp_path / "w0", max_steps=3, log_every=1))
+    b = train(tiny_config(tiny_data, tmp_path / "w2", max_steps=3, log_every=1, num_workers=2))
+    assert weights_digest(load_checkpoint(a, use_ema=False).model) == weights_digest(load_checkpoint(b, use_ema=False).model)
+
+
+def test_torchrun_two_ranks_agree(tiny_data, tmp_path):
+    data = shutil.copytree(tiny_data, tmp_path / "data")  # no text cache yet: rank 0 builds it
+    for f in data.glob("text_cache*"):
+        f.unlink()
+    out = tmp_path / "ddp"
+    cfg = tiny_config(data, out, max_steps=4, save_every=2, log_every=2, batch_size=2, device="cpu").to_dict()
+    proc = run_python(["-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
+                       "tests/train/_ddp_worker.py", json.dumps(cfg)], timeout=180)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    r0, r1 = (json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert r0["world_size"] == r1["world_size"] == 2 and r0["ddp"] == "DistributedDataParallel"
+    assert r0["step"] == r1["step"] == 4
+    assert r0["model"] == r1["model"] and r0["ema"] == r1["ema"]
+    ckpt = out / "checkpoints" / "step-00000004"
+    assert weights_digest(load_checkpoint(ckpt, use_ema=False).model) == r0["model"]
+    log = _log(out)
+    assert [r["step"] for r in log] == [2, 4]  # rank 0 only: one line per interval
+    assert log[0]["samples_per_s"] == pytest.approx(4 * log[0]["steps_per_s"])  # 2 ranks x batch 2
+    assert (data / "text_cache.safetensors").is_file()
+
+
+def test_resume_errors(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="no checkpoints"):
+        train(tiny_config(tiny_data, tmp_path / "x", resume=str(tmp_path)))
+    ckpt = train(tiny_config(tiny_data, tmp_path / "r", max_steps=2))
+    with pytest.raises(ValueError, match="d_model"):
+        train(tiny_config(tiny_data, tmp_path / "r", max_steps=4, resume=str(ckpt), model_overrides={"d_model": 16,
+                                                                                                    "num_heads": 2}))
+    # resuming at max_steps is a no-op returning the checkpoint
+    assert train(tiny_config(tiny_data, tmp_path / "r", max_steps=2, resume=str(ckpt))) == ckpt
+
+
+def test_cli_arguments_build_the_config():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    default = config_from_args(parser.parse_args([]))
+    assert default == TrainConfig()
+    assert (default.lr, default.batch_size, default.grad_clip, default.preset) == (1e-4, 64, 1.0, "paper")
+    args = parser.parse_args(["--data", "d", "--preset", "small", "--batch-size", "8", "--max-steps", "7",
+                              "--out", "o", "--resume", "r", "--no-ema-warmup", "--text-encoder", "hash"])
+    cfg = config_from_args(args)
+    assert (cfg.data, cfg.preset, cfg.batch_size, cfg.max_steps, cfg.out, cfg.resume, cfg.ema_warmup,
+            cfg.text_encoder) == ("d", "small", 8, 7, "o", "r", False, "hash")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--preset", "huge"])
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
+
+
+def test_text_cache_reused_and_never_clobbered(tiny_data, tmp_path, monkeypatch):
+    from diffkfc.model import text as text_mod
+    from diffkfc.model.text import HashEncoder, TextCache
+    from diffkfc.training.text import ensure_text_cache
+
+    root = shutil.copytree(tiny_data, tmp_path / "d")
+    for f in root.glob("text_cache*"):
+        f.unlink()
+    caps = ["a person walks", "someone runs"]
+    cache = ensure_text_cache(root, "hash", caps)
+    assert cache.path == root / "text_cache.safetensors"
+    assert torch.equal(cache.encode(caps), HashEncoder().encode(caps))
+
+    def no_encoder(*a, **k):
+        raise ImportError("no text-encoder package here")
+
+    monkeypatch.setattr(text_mod, "make_text_encoder", no_encoder)
+    assert ensure_text_cache(root, "hash", caps[:1]).path == root / "text_cache.safetensors"  # cached: no encoder
+    monkeypatch.undo()
+    # another encoder's cache is kept; that encoder's embeddings go beside it
+    TextCache(caps, torch.ones(2, 384), name="minilm").save(root / "text_cache.safetensors")
+    cache = ensure_text_cache(root, "hash", caps)
+    assert cache.path == root / "text_cache.hash.safetensors"
+    assert TextCache.load(root / "text_cache.safetensors").name == "minilm"
+    assert ensure_text_cache(root, "minilm", caps).name == "minilm"  # carried cache used as is
+    # a new caption extends this encoder's cache
+    assert "a person jumps" in ensure_text_cache(root, "hash", caps + ["a person jumps"])
