@@ -1,0 +1,189 @@
+"""Benchmark training throughput: steps/s, samples/s and peak memory of one preset.
+
+Runs the exact step of ``diffkfc train`` (:class:`diffkfc.training.loop.TrainStep`:
+loss under autocast, backward, grad clipping, Adam, EMA) on synthetic HumanML3D-size
+batches (t2m skeleton, 263 features, lengths 40..196 padded to the longest; hash text
+embeddings) or on a real data set directory (``--data``). Checks first that one step
+gives a finite loss and changes the weights, warms up, then times ``--steps`` steps
+(CUDA-synchronised). Peak memory is ``torch.cuda.max_memory_allocated`` over the timed
+steps on GPU (the process's peak RSS on CPU).
+
+    python benchmarks/bench_train.py --preset small --batch-size 64
+    python benchmarks/bench_train.py --preset paper --batch-size 64 --json paper.json
+    python benchmarks/bench_train.py --preset tiny --batch-size 8 --steps 5 --device cpu
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+
+import numpy as np
+import torch
+
+from diffkfc.data import MotionBatch, get_skeleton
+from diffkfc.diffusion import LossWeights, NoiseSchedule
+from diffkfc.model import DiffKFC, HashEncoder, model_config
+from diffkfc.training.data import ShardedBatches, StepBatches, step_seed
+from diffkfc.training.ema import EMA
+from diffkfc.training.loop import TrainStep, amp_dtype_for
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+
+
+def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: int, max_len: int, seed: int = 0):
+    """An endless stream of ``(MotionBatch, text_emb)`` with random lengths (CPU tensors)."""
+    g = torch.Generator().manual_seed(seed)
+    enc = HashEncoder(dim=text_dim)
+    captions = [f"a person does motion number {i}" for i in range(256)]
+    while True:
+        lengths = torch.randint(min_len, max_len + 1, (batch,), generator=g)
+        n = int(lengths.max())
+        mask = torch.arange(n)[None] < lengths[:, None]
+        feats = torch.randn(batch, n, feature_dim, generator=g) * mask[..., None]
+        texts = [captions[int(i)] for i in torch.randint(len(captions), (batch,), generator=g)]
+        yield MotionBatch(feats, lengths, mask, texts, [""] * batch), enc.encode(texts)
+
+
+def dataset_batches(root: str, batch: int, text_dim: int, seed: int = 0):
+    from diffkfc.data import MotionDataset, collate_motions
+    from diffkfc.training.text import ensure_text_cache
+
+    ds = MotionDataset(root, "train")
+    cache = ensure_text_cache(root, "hash", ds.all_captions(), dim=text_dim)
+    steps = StepBatches(ds, ShardedBatches(len(ds), batch_size=batch, seed=seed), collate_motions,
+                        start=0, stop=10**9)
+    i = 0
+    while True:
+        _, b = steps[i]
+        i += 1
+        yield b, cache.encode(list(b.texts))
+    # (never returns)
+
+
+def run(args) -> dict:
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if args.data:
+        from diffkfc.data import MotionDataset
+
+        ds = MotionDataset(args.data, "train")
+        skeleton, mean, std = ds.skeleton, ds.mean, ds.std
+    else:
+        skeleton = get_skeleton(args.skeleton)
+        mean, std = np.zeros(skeleton.feature_size, np.float32), np.ones(skeleton.feature_size, np.float32)
+    cfg = model_config(args.preset, feature_dim=skeleton.feature_size, text_encoder="hash")
+    torch.manual_seed(0)
+    net = DiffKFC(cfg).to(device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-4, fused=device.type == "cuda")
+    ema = EMA(net, decay=0.9999)
+    amp = amp_dtype_for(args.precision, device)
+    step = TrainStep(
+        model=net, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
+        amp_dtype=amp, grad_clip=1.0,
+        loss_kwargs=dict(skeleton=skeleton, mean=torch.as_tensor(mean, device=device),
+                         std=torch.as_tensor(std, device=device), weights=LossWeights()),
+    )
+    if args.data:
+        stream = dataset_batches(args.data, args.batch_size, cfg.text_dim)
+    else:
+        stream = synthetic_batches(args.batch_size, cfg.feature_dim, cfg.text_dim, min_len=args.min_frames,
+                                   max_len=args.max_frames)
+    prepared = [next(stream) for _ in range(min(args.steps, 16))]  # data time is not measured
+
+    def one(i: int) -> dict:
+        b, emb = prepared[i % len(prepared)]
+        g = torch.Generator().manual_seed(step_seed(0, i, 0, 1))
+        return step(b.to(device, non_blocking=True), emb.to(device, non_blocking=True), g)
+
+    # correctness first: a finite loss and weights that move
+    before = [p.detach().clone() for p in net.parameters()]
+    terms = one(0)
+    moved = any(not torch.equal(a, p.detach()) for a, p in zip(before, net.parameters()))
+    if not (np.isfinite(terms["loss"]) and moved):
+        raise RuntimeError(f"bench_train: the first step is broken (terms {terms}, weights moved: {moved})")
+    del before
+    for i in range(1, args.warmup):
+        one(i)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+    frames = 0
+    t0 = time.perf_counter()
+    for i in range(args.steps):
+        frames += int(prepared[i % len(prepared)][0].lengths.sum())
+        terms = one(args.warmup + i)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    elapsed = time.perf_counter() - t0
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated(device)
+        peak_kind = "cuda_max_memory_allocated"
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        peak_kind = "process_max_rss"
+    return {
+        "preset": args.preset,
+        "parameters": net.num_parameters(),
+        "batch_size": args.batch_size,
+        "data": args.data or f"synthetic {skeleton.name} {args.min_frames}..{args.max_frames} frames",
+        "precision": "bf16" if amp is not None else "fp32",
+        "device": device_name(device),
+        "steps": args.steps,
+        "warmup": args.warmup,
+        "ms_per_step": 1e3 * elapsed / args.steps,
+        "steps_per_s": args.steps / elapsed,
+        "samples_per_s": args.steps * args.batch_size / elapsed,
+        "frames_per_s": frames / elapsed,
+        "peak_memory_mib": peak / 2**20,
+        "peak_memory_kind": peak_kind,
+        "last_loss": terms["loss"],
+    }
+
+
+def print_table(row: dict) -> None:
+    print(f"device: {row['device']}   torch {torch.__version__}")
+    cols = [("preset", "{}"), ("parameters", "{:,}"), ("batch_size", "{}"), ("precision", "{}"),
+            ("ms_per_step", "{:.1f}"), ("steps_per_s", "{:.2f}"), ("samples_per_s", "{:.1f}"),
+            ("peak_memory_mib", "{:.0f}")]
+    cells = [fmt.format(row[k]) for k, fmt in cols]
+    widths = [max(len(k), len(c)) for (k, _), c in zip(cols, cells)]
+    print("  ".join(k.ljust(w) for (k, _), w in zip(cols, widths)))
+    print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
+    print(f"data: {row['data']}; {row['steps']} timed steps after {row['warmup']} warm-up; "
+          f"peak memory = {row['peak_memory_kind']}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="small", choices=["paper", "small", "tiny"])
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--steps", type=int, default=30, help="timed steps (default: 30)")
+    p.add_argument("--warmup", type=int, default=5, help="untimed steps first (default: 5)")
+    p.add_argument("--data", default=None, help="a HumanML3D-format directory instead of synthetic batches")
+    p.add_argument("--skeleton", default="t2m", help="skeleton of the synthetic batches (default: t2m, 263-d)")
+    p.add_argument("--min-frames", type=int, default=40)
+    p.add_argument("--max-frames", type=int, default=196)
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"])
+    p.add_argument("--json", default=None, help="write the result here")
+    args = p.parse_args(argv)
+    if args.steps < 1 or args.warmup < 1:
+        p.error("--steps and --warmup must be >= 1")
+    row = run(args)
+    print_table(row)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "python": sys.version.split()[0],
+                       "results": [row]}, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
