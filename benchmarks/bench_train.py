@@ -27,7 +27,7 @@ import torch
 from diffkfc.data import MotionBatch, get_skeleton
 from diffkfc.diffusion import LossWeights, NoiseSchedule
 from diffkfc.model import DiffKFC, HashEncoder, model_config
-from diffkfc.training.data import ShardedBatches, StepBatches, step_seed
+from diffkfc.training.data import ShardedBatches, StepBatches, step_generator, step_seed
 from diffkfc.training.ema import EMA
 from diffkfc.training.loop import TrainStep, amp_dtype_for
 
@@ -99,7 +99,7 @@ def run(args) -> dict:
 
     def one(i: int) -> dict:
         b, emb = prepared[i % len(prepared)]
-        g = torch.Generator().manual_seed(step_seed(0, i, 0, 1))
+        g = step_generator(step_seed(0, i, 0, 1), device)
         return step(b.to(device, non_blocking=True), emb.to(device, non_blocking=True), g)
 
     # correctness first: a finite loss and weights that move

@@ -21,7 +21,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-__all__ = ["step_seed", "seed_globals", "reseed_dataset", "ShardedBatches", "StepBatches", "DATA_STREAM", "MODEL_STREAM"]
+__all__ = ["step_seed", "step_generator", "seed_globals", "reseed_dataset", "ShardedBatches", "StepBatches", "DATA_STREAM", "MODEL_STREAM"]
 
 DATA_STREAM = 0  # dataset __getitem__ randomness (crops, caption choice)
 MODEL_STREAM = 1  # keyframe sampling, noise, dropout
@@ -32,6 +32,11 @@ def step_seed(seed: int, step: int, rank: int, stream: int) -> int:
     state = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(seed) >> 32, int(step), int(rank), int(stream)])
     lo, hi = state.generate_state(2, dtype=np.uint32)
     return (int(hi) << 31) ^ int(lo)
+
+
+def step_generator(seed: int, device: torch.device | str = "cpu") -> torch.Generator:
+    """A generator on ``device`` seeded with ``seed`` (noise is drawn where it is used)."""
+    return torch.Generator(device=device).manual_seed(seed)
 
 
 def seed_globals(seed: int) -> None:

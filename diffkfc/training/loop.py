@@ -43,7 +43,7 @@ from ..model.checkpoint import (
     save_checkpoint,
 )
 from .config import TrainConfig
-from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_seed
+from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_generator, step_seed
 from .ddp import DistContext, init_distributed, resolve_device
 from .ema import EMA
 from .state import capture_rng, restore_rng, weights_digest
@@ -347,7 +347,7 @@ class Trainer:
             for step, batch in loader:
                 seed = step_seed(cfg.seed, step, ctx.rank, MODEL_STREAM)
                 seed_globals(seed)
-                generator = torch.Generator(device="cpu").manual_seed(seed)
+                generator = step_generator(seed, device)
                 batch = _batch_to(batch, device)
                 text_emb = self.cache.encode(list(batch.texts)).to(device, non_blocking=True)
                 terms = self.step_fn(batch, text_emb, generator)
