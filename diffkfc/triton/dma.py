@@ -15,9 +15,8 @@ shape-only ``register_fake``.
 Kernels are in :mod:`diffkfc.triton._kernels`. Inputs keep their strides (any strides,
 stride 0 included, e.g. an expanded ``grad_out``); outputs are contiguous. Head size
 ``Dh <= 256``; tiles are padded to a power of two ``>= 16`` with masked loads. float32
-products use full fp32 (``input_precision="ieee"``) unless
-``torch.backends.cuda.matmul.allow_tf32`` is set. float64 runs on a small-tile path
-without ``tl.dot`` (meant for ``gradcheck``).
+products run on tensor cores as 3xTF32 (about float32 accuracy) unless TF32 is allowed
+(see :func:`_precision`). float64 runs on small tiles (meant for ``gradcheck``).
 
 This module imports ``triton``; an ``ImportError`` here is reported by
 :mod:`diffkfc.ops` as the reason the triton backend is unavailable.
@@ -67,41 +66,48 @@ def _interpreting(t: torch.Tensor) -> bool:
 def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
     """Tile sizes per kernel (``fwd``, ``dq``, ``dkdv``), head size, dtype and window.
 
-    Starting points for H100/H200, to be tuned with ``benchmarks/bench_ops.py``. The
-    interpreter (CPU) gets 16×16 tiles: it runs a program per tile in NumPy, so smaller
-    tiles mean fewer wasted products at the test shapes. float64 uses 16×16 too (its
-    products are broadcast tensors of ``BLOCK_M·BLOCK_N·BLOCK_D`` elements).
+    Starting points for H100/H200 (they compile for sm_90 to HGMMA without register
+    spills, float32 with Dh > 64 aside: 3xTF32 needs many registers), to be tuned with ``benchmarks/bench_ops.py``. For
+    ``dkdv``, ``block_n`` keys own the accumulators and ``block_m`` queries stream. A narrow
+    band (``2·window + 1 <= 32``) gets short streaming tiles: fewer products outside the
+    band. The interpreter (CPU) gets 16×16 tiles, as it runs a program per tile in NumPy;
+    float64 (meant for gradcheck) too.
     """
     if _interpreting(q) or q.dtype == torch.float64:
         return _Blocks(16, 16, 4, 1)
-    small = 2 * window + 1 <= 32  # a narrow band: short key tiles waste less
-    if q.dtype == torch.float32:
-        if block_d <= 64:
-            return _Blocks(64, 16 if small else 32, 4, 2)
-        if block_d <= 128:
-            return _Blocks(32, 16 if small else 32, 4, 2)
-        return _Blocks(16, 16, 4, 1)
+    small = 2 * window + 1 <= 32
+    wide = block_d > 64
+    if block_d > 128:  # Dh in (128, 256]: correctness first
+        return _Blocks(64, 32, 8, 1) if kind == "fwd" and q.element_size() == 2 else _Blocks(16, 16, 4, 1)
+    if q.dtype == torch.float32:  # 3xTF32 / TF32 tensor cores, 4-byte tiles (Dh > 64 spills a little)
+        if kind == "fwd":
+            return _Blocks(64, 16, 4, 1) if wide else _Blocks(64, 16 if small else 32, 4, 2)
+        if kind == "dq":
+            return _Blocks(32, 16, 4, 2) if wide else _Blocks(64, 16 if small else 32, 4, 2)
+        return _Blocks(16, 32, 4, 2) if wide else _Blocks(16, 64, 4, 2)
     # float16 / bfloat16
     if kind == "fwd":
-        if block_d <= 64:
-            return _Blocks(64, 32, 4, 3) if small else _Blocks(128, 64, 4, 3)
-        if block_d <= 128:
-            return _Blocks(64, 32, 4, 2) if small else _Blocks(128, 64, 8, 2)
-        return _Blocks(64, 32, 8, 1)
+        if small:
+            return _Blocks(64, 32, 4, 2 if wide else 3)
+        return _Blocks(128, 64, 8 if wide else 4, 2 if wide else 3)
     if kind == "dq":
-        if block_d <= 128:
-            return _Blocks(64, 16 if small else 32, 4 if block_d <= 64 else 8, 2)
-        return _Blocks(32, 16, 8, 1)
-    # dkdv: block_n keys own the accumulators, block_m queries stream
-    if block_d <= 128:
-        return _Blocks(16 if small else 32, 64, 4 if block_d <= 64 else 8, 2)
-    return _Blocks(16, 32, 8, 1)
+        return _Blocks(64, 16 if small else 32, 8 if wide else 4, 2)
+    return _Blocks(16 if small else 32, 64, 8 if wide else 4, 2)
 
 
 def _precision(dtype: torch.dtype) -> str | None:
+    """``tl.dot`` input precision for float32: 3xTF32 (about float32 accuracy, on tensor
+    cores) unless torch allows TF32 (``torch.backends.cuda.matmul.allow_tf32``, set by
+    ``torch.set_float32_matmul_precision("high")``); ``DIFFKFC_TRITON_FP32_DOT=ieee|tf32x3|tf32``
+    forces one (``ieee`` runs on the FMA units, slowly)."""
     if dtype != torch.float32:
         return None
-    return "tf32" if torch.backends.cuda.matmul.allow_tf32 else "ieee"
+    forced = os.environ.get("DIFFKFC_TRITON_FP32_DOT")
+    if forced:
+        if forced not in ("ieee", "tf32x3", "tf32"):
+            raise ValueError(f"DIFFKFC_TRITON_FP32_DOT must be ieee, tf32x3 or tf32, got {forced!r}")
+        return forced
+    return "tf32" if torch.backends.cuda.matmul.allow_tf32 else "tf32x3"
 
 
 def _upcast(q: torch.Tensor) -> bool:
@@ -180,10 +186,10 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
     qk_hi, qk_lo = _split(scale * _LOG2E)
     delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
 
-    pre = _blocks("dq", q, block_d, window)
-    wrap_triton(_k._dma_bwd_preprocess_kernel)[(triton.cdiv(n, pre.block_m) * b * h,)](
+    pre_m = 16 if _interpreting(q) or block_d > 128 else 32  # rows per program
+    wrap_triton(_k._dma_bwd_preprocess_kernel)[(triton.cdiv(n, pre_m) * b * h,)](
         out, grad_out, delta, *_strides(out), *_strides(grad_out), h, n, dh,
-        BLOCK_M=pre.block_m, BLOCK_D=block_d, num_warps=4, num_stages=1,
+        BLOCK_M=pre_m, BLOCK_D=block_d, num_warps=4, num_stages=1,
     )
     cfg = _blocks("dq", q, block_d, window)
     wrap_triton(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
