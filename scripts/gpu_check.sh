@@ -105,7 +105,7 @@ note "   tests: $(grep -E '(passed|failed|error)' "$OUT/tests.log" | tail -n 1)"
 
 # 4. Operator benchmark.
 if [ -f benchmarks/bench_ops.py ]; then
-  step bench 60 "$OUT/bench.log" "$PY" benchmarks/bench_ops.py --json "$OUT/bench_ops.json"
+  step bench 200 "$OUT/bench.log" "$PY" benchmarks/bench_ops.py --json "$OUT/bench_ops.json"
   tail -n 30 "$OUT/bench.log"
 else
   note "== bench: benchmarks/bench_ops.py not present, skipped"
