@@ -4,6 +4,8 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <cmath>
+#include <cstring>
 #include <cstdint>
 #include <vector>
 
@@ -63,6 +65,58 @@ template <typename T>
 inline void axpy(T alpha, const T* __restrict x, T* __restrict y, int64_t n) {
 #pragma omp simd
   for (int64_t d = 0; d < n; ++d) y[d] += alpha * x[d];
+}
+
+// exp over a row, vectorised: float uses a Cephes-style range reduction + degree-6
+// polynomial (max relative error 8e-8 on [-87, 88]; exp(0) = 1 exactly), written so that GCC
+// vectorises it without -fno-trapping-math: the rounding to an integer is the 1.5 * 2^23
+// trick and the integer is read from the float's bits (no floor, no float -> int conversion).
+// double keeps std::exp (the float64 path is for checking, not speed).
+inline float exp_poly(float x) {
+  x = x < -87.0f ? -87.0f : x;
+  x = x > 88.0f ? 88.0f : x;
+  const float magic = 12582912.0f;  // 1.5 * 2^23
+  const float t = x * 1.44269504088896341f + magic;
+  const int32_t n = __builtin_bit_cast(int32_t, t) - __builtin_bit_cast(int32_t, magic);
+  const float fx = t - magic;
+  x -= fx * 0.693359375f;
+  x -= fx * -2.12194440e-4f;
+  float y = 1.9875691500e-4f;
+  y = y * x + 1.3981999507e-3f;
+  y = y * x + 8.3334519073e-3f;
+  y = y * x + 4.1665795894e-2f;
+  y = y * x + 1.6666665459e-1f;
+  y = y * x + 5.0000001201e-1f;
+  y = y * x * x + x + 1.0f;
+  return y * __builtin_bit_cast(float, (n + 127) << 23);
+}
+
+// x[t] = exp(x[t] - shift) for t < n; returns the sum. Out of line, so that it is vectorised
+// once on its own rather than (or not) inside each caller's loop nest.
+__attribute__((noinline)) inline float exp_shift_sum(float* __restrict x, int64_t n, float shift) {
+#pragma omp simd
+  for (int64_t t = 0; t < n; ++t) x[t] = exp_poly(x[t] - shift);
+  float sum = 0;
+#pragma omp simd reduction(+ : sum)
+  for (int64_t t = 0; t < n; ++t) sum += x[t];
+  return sum;
+}
+inline double exp_shift_sum(double* __restrict x, int64_t n, double shift) {
+  double sum = 0;
+  for (int64_t t = 0; t < n; ++t) {
+    x[t] = std::exp(x[t] - shift);
+    sum += x[t];
+  }
+  return sum;
+}
+
+// max(x[0:n]) (n >= 1).
+template <typename T>
+__attribute__((noinline)) T row_max(const T* __restrict x, int64_t n) {
+  T mx = x[0];
+#pragma omp simd reduction(max : mx)
+  for (int64_t t = 1; t < n; ++t) mx = x[t] > mx ? x[t] : mx;
+  return mx;
 }
 
 // Small row-major GEMMs for the blocked paths. They call the Fortran BLAS that libtorch_cpu

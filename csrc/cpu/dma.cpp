@@ -30,10 +30,12 @@ namespace cpu {
 namespace {
 
 constexpr int64_t kGrainRows = 16;
-// Bands at least this wide take the block-GEMM forward (forward_tiled_kernel).
-static int64_t kTiledMinBand = [] {
-  const char* e = std::getenv("DIFFKFC_CPU_TILED_MIN_BAND");  // tuning knob
-  return e ? std::atoll(e) : int64_t(64);
+// The block-GEMM paths take over once a query sees, on average, this many valid keys
+// (measured on a Xeon, Dh = 64: the crossover lies between 12 and 17 keys).
+// DIFFKFC_CPU_TILED_MIN_KEYS overrides it (0: always blocked; a huge value: never).
+const int64_t kTiledMinKeys = [] {
+  const char* e = std::getenv("DIFFKFC_CPU_TILED_MIN_KEYS");
+  return e ? std::atoll(e) : int64_t(16);
 }();
 
 struct Dims {
@@ -76,12 +78,8 @@ void forward_kernel(const T* q, const T* k, const T* v, const ValidIndex& idx, c
       const int32_t* pos = idx.positions(b);
       const T mx = band_scores(q + r * d.Dh, kbh, pos, first, last, d.Dh, scale, s.data());
       for (int64_t c = 0; c < d.Dh; ++c) o[c] = T(0);
-      T sum = 0;
-      for (int32_t t = first; t < last; ++t) {
-        const T p = std::exp(s[t - first] - mx);
-        sum += p;
-        axpy(p, vbh + static_cast<int64_t>(pos[t]) * d.Dh, o, d.Dh);
-      }
+      const T sum = exp_shift_sum(s.data(), last - first, mx);
+      for (int32_t t = first; t < last; ++t) axpy(s[t - first], vbh + static_cast<int64_t>(pos[t]) * d.Dh, o, d.Dh);
       const T inv = T(1) / sum;
 #pragma omp simd
       for (int64_t c = 0; c < d.Dh; ++c) o[c] *= inv;
@@ -147,13 +145,8 @@ void forward_tiled_kernel(const T* q, const T* k, const T* v, const ValidIndex& 
           lse[row0 + r] = -std::numeric_limits<float>::infinity();
           continue;
         }
-        T mx = sr[a];
-        for (int64_t t = a + 1; t < e; ++t) mx = sr[t] > mx ? sr[t] : mx;
-        T sum = 0;
-        for (int64_t t = a; t < e; ++t) {
-          sr[t] = std::exp(sr[t] - mx);
-          sum += sr[t];
-        }
+        const T mx = row_max(sr + a, e - a);
+        const T sum = exp_shift_sum(sr + a, e - a, mx);
         inv[r] = T(1) / sum;
         lse[row0 + r] = static_cast<float>(mx + std::log(sum));
       }
@@ -168,8 +161,13 @@ void forward_tiled_kernel(const T* q, const T* k, const T* v, const ValidIndex& 
   });
 }
 
-// Whether the block-GEMM path pays: when the band is wide compared with the query block.
-inline bool use_tiled(const Dims& d) { return 2 * d.w + 1 >= kTiledMinBand; }
+// Whether the block-GEMM path pays: when the average query sees enough valid keys (band width
+// times the density of valid tokens).
+inline bool use_tiled(const Dims& d, const ValidIndex& idx) {
+  int64_t valid = 0;
+  for (int64_t b = 0; b < d.B; ++b) valid += idx.count(b);
+  return valid * std::min<int64_t>(d.N, 2 * d.w + 1) >= kTiledMinKeys * d.B * d.N;
+}
 
 // delta[r] = dO_r . O_r, and the log-sum-exp per query row in T (recomputed in double for
 // float64 so that the float64 backward is exact; the float32 lse of the forward otherwise).
@@ -205,7 +203,9 @@ template <typename T>
 void backward_dq_kernel(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
                         const ValidIndex& idx, const Dims& d, T scale, T* dq) {
   const int64_t rows = d.B * d.H * d.N;
+  const int64_t band = std::min<int64_t>(d.N, 2 * d.w + 1);
   at::parallel_for(0, rows, kGrainRows, [&](int64_t r0, int64_t r1) {
+    std::vector<T> s(band), dp(band);
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t bh = r / d.N, i = r % d.N, b = bh / d.H;
       T* g = dq + r * d.Dh;
@@ -219,12 +219,14 @@ void backward_dq_kernel(const T* go, const T* q, const T* k, const T* v, const T
       const T* vbh = v + bh * d.N * d.Dh;
       const int32_t* pos = idx.positions(b);
       const T li = lse[r], di = delta[r];
-      for (int32_t t = first; t < last; ++t) {
-        const int64_t j = pos[t];
-        const T p = std::exp(scale * dot(qi, kbh + j * d.Dh, d.Dh) - li);
-        const T ds = p * (dot(goi, vbh + j * d.Dh, d.Dh) - di);
-        axpy(ds, kbh + j * d.Dh, g, d.Dh);
+      const int64_t nk = last - first;
+      for (int64_t t = 0; t < nk; ++t) {
+        const int64_t j = pos[first + t];
+        s[t] = scale * dot(qi, kbh + j * d.Dh, d.Dh);
+        dp[t] = dot(goi, vbh + j * d.Dh, d.Dh) - di;
       }
+      exp_shift_sum(s.data(), nk, li);  // P
+      for (int64_t t = 0; t < nk; ++t) axpy(s[t] * dp[t], kbh + static_cast<int64_t>(pos[first + t]) * d.Dh, g, d.Dh);
 #pragma omp simd
       for (int64_t c = 0; c < d.Dh; ++c) g[c] *= scale;
     }
@@ -235,7 +237,9 @@ template <typename T>
 void backward_dkv_kernel(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
                          const bool* valid, const Dims& d, T scale, T* dk, T* dv) {
   const int64_t rows = d.B * d.H * d.N;
+  const int64_t band = std::min<int64_t>(d.N, 2 * d.w + 1);
   at::parallel_for(0, rows, kGrainRows, [&](int64_t r0, int64_t r1) {
+    std::vector<T> s(band), dp(band);
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t bh = r / d.N, j = r % d.N, b = bh / d.H;
       T* gk = dk + r * d.Dh;
@@ -246,13 +250,17 @@ void backward_dkv_kernel(const T* go, const T* q, const T* k, const T* v, const 
       const T* vj = v + r * d.Dh;
       const int64_t base = bh * d.N;
       const int64_t i0 = std::max<int64_t>(0, j - d.w), i1 = std::min<int64_t>(d.N, j + d.w + 1);
-      for (int64_t i = i0; i < i1; ++i) {
-        const T* qi = q + (base + i) * d.Dh;
-        const T* goi = go + (base + i) * d.Dh;
-        const T p = std::exp(scale * dot(qi, kj, d.Dh) - lse[base + i]);
-        const T ds = p * (dot(goi, vj, d.Dh) - delta[base + i]);
-        axpy(p, goi, gv, d.Dh);
-        axpy(ds, qi, gk, d.Dh);
+      const int64_t nq = i1 - i0;
+      for (int64_t c = 0; c < nq; ++c) {
+        const int64_t row = base + i0 + c;
+        s[c] = scale * dot(q + row * d.Dh, kj, d.Dh) - lse[row];
+        dp[c] = dot(go + row * d.Dh, vj, d.Dh) - delta[row];
+      }
+      exp_shift_sum(s.data(), nq, T(0));  // P
+      for (int64_t c = 0; c < nq; ++c) {
+        const int64_t row = base + i0 + c;
+        axpy(s[c], go + row * d.Dh, gv, d.Dh);
+        axpy(s[c] * dp[c], q + row * d.Dh, gk, d.Dh);
       }
 #pragma omp simd
       for (int64_t c = 0; c < d.Dh; ++c) gk[c] *= scale;
@@ -322,7 +330,11 @@ void backward_dq_tiled(const T* go, const T* q, const T* k, const T* v, const T*
         const T* dpr = dp.data() + r * nk;
         const int64_t a = f - kfirst, e = l - kfirst;
         const T li = lse[row0 + r], di = delta[row0 + r];
-        for (int64_t t = 0; t < nk; ++t) sr[t] = (t >= a && t < e) ? std::exp(sr[t] - li) * (dpr[t] - di) : T(0);
+        std::fill(sr, sr + a, T(0));
+        std::fill(sr + e, sr + nk, T(0));
+        exp_shift_sum(sr + a, e - a, li);  // P
+#pragma omp simd
+        for (int64_t t = a; t < e; ++t) sr[t] *= dpr[t] - di;  // dS
       }
       gemm_ab<T>(nq, d.Dh, nk, scale, s.data(), nk, run.k, d.Dh, T(0), g, d.Dh);
     }
@@ -358,13 +370,19 @@ void backward_dkv_tiled(const T* go, const T* q, const T* k, const T* v, const T
         const int64_t j = pos[first + t];
         T* sr = s.data() + t * nq;
         T* dpr = dp.data() + t * nq;
-        for (int64_t c = 0; c < nq; ++c) {
-          const int64_t i = i0 + c;
-          const bool in = i >= j - d.w && i <= j + d.w;
-          const T p = in ? std::exp(sr[c] - lse[row0 + c]) : T(0);
-          sr[c] = p;                                           // P^T
-          dpr[c] = in ? p * (dpr[c] - delta[row0 + c]) : T(0);  // dS^T
-        }
+        // queries i0 + [a, e) see key j
+        const int64_t a = std::max<int64_t>(j - d.w, i0) - i0, e = std::min<int64_t>(j + d.w + 1, i1) - i0;
+        std::fill(sr, sr + a, T(0));
+        std::fill(sr + e, sr + nq, T(0));
+        std::fill(dpr, dpr + a, T(0));
+        std::fill(dpr + e, dpr + nq, T(0));
+        const T* lr = lse + row0;
+        const T* dr = delta + row0;
+#pragma omp simd
+        for (int64_t c = a; c < e; ++c) sr[c] -= lr[c];
+        exp_shift_sum(sr + a, e - a, T(0));  // P^T
+#pragma omp simd
+        for (int64_t c = a; c < e; ++c) dpr[c] = sr[c] * (dpr[c] - dr[c]);  // dS^T
       }
       gemm_ab<T>(nk, d.Dh, nq, T(1), s.data(), nq, go + row0 * d.Dh, d.Dh, T(0), gv.data(), d.Dh);
       gemm_ab<T>(nk, d.Dh, nq, scale, dp.data(), nq, q + row0 * d.Dh, d.Dh, T(0), gk.data(), d.Dh);
@@ -401,7 +419,7 @@ std::tuple<at::Tensor, at::Tensor> dma_forward_cpu(const at::Tensor& q, const at
     const auto qc = q.to(acc).contiguous(), kc = k.to(acc).contiguous(), vc = v.to(acc).contiguous();
     const ValidIndex idx(valid.contiguous());
     AT_DISPATCH_FLOATING_TYPES(acc, "dma_forward_cpu", [&] {
-      auto kernel = use_tiled(d) ? forward_tiled_kernel<scalar_t> : forward_kernel<scalar_t>;
+      auto kernel = use_tiled(d, idx) ? forward_tiled_kernel<scalar_t> : forward_kernel<scalar_t>;
       kernel(qc.data_ptr<scalar_t>(), kc.data_ptr<scalar_t>(), vc.data_ptr<scalar_t>(), idx, d,
                                static_cast<scalar_t>(scale), out.data_ptr<scalar_t>(), lse.data_ptr<float>());
     });
@@ -445,7 +463,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cpu(const at::Tensor
       scalar_t* plse = lse_acc.data_ptr<scalar_t>();
       backward_prologue<scalar_t>(pgo, oc.data_ptr<scalar_t>(), pq, pk, lsec.data_ptr<float>(), idx, d, s, pdelta,
                                   plse);
-      if (use_tiled(d)) {
+      if (use_tiled(d, idx)) {
         backward_dq_tiled<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dq.data_ptr<scalar_t>());
         backward_dkv_tiled<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dk.data_ptr<scalar_t>(),
                                      dv.data_ptr<scalar_t>());
