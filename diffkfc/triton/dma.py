@@ -23,6 +23,7 @@ This module imports ``triton``; an ``ImportError`` here is reported by
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import struct
@@ -130,6 +131,22 @@ def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
+def _block_d(dh) -> int:
+    """Head size padded to a power of two >= 16 (a loop, so a SymInt ``dh`` only adds guards)."""
+    p = 16
+    while p < dh:
+        p *= 2
+    return p
+
+
+def _device(t: torch.Tensor):
+    """Launch on the tensors' GPU when it is not the current one (no-op otherwise, so the
+    op bodies stay simple to trace)."""
+    if t.device.type == "cuda" and t.device.index is not None and t.device.index != torch.cuda.current_device():
+        return torch.cuda.device(t.device)
+    return contextlib.nullcontext()
+
+
 def _strides(t: torch.Tensor) -> tuple[int, int, int, int]:
     return tuple(t.stride())  # type: ignore[return-value]
 
@@ -157,18 +174,19 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
     lse = torch.empty((b, h, n), dtype=_acc_dtype(q.dtype), device=q.device)
     if not launch or out.numel() == 0:
         return out, lse
-    block_d = max(16, triton.next_power_of_2(dh))
+    block_d = _block_d(dh)
     cfg = _blocks("fwd", q, block_d, window)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     grid = (triton.cdiv(n, cfg.block_m) * b * h,)
-    wrap_triton(_k._dma_fwd_kernel)[grid](
-        q, k, v, valid.to(torch.int8), out, lse,
-        *_strides(q), *_strides(k), *_strides(v), *_strides(out),
-        h, n, dh, window, qk_hi, qk_lo,
-        BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
-        F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q),
-        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
-    )
+    with _device(q):
+        wrap_triton(_k._dma_fwd_kernel)[grid](
+            q, k, v, valid.to(torch.int8), out, lse,
+            *_strides(q), *_strides(k), *_strides(v), *_strides(out),
+            h, n, dh, window, qk_hi, qk_lo,
+            BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
+            F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q),
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        )
     return out, lse
 
 
@@ -179,34 +197,35 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
     dv = torch.empty((b, h, n, dh), dtype=v.dtype, device=q.device)
     if not launch or dq.numel() == 0:
         return dq, dk, dv
-    block_d = max(16, triton.next_power_of_2(dh))
+    block_d = _block_d(dh)
     f64, prec, upcast = q.dtype == torch.float64, _precision(q.dtype), _upcast(q)
     valid8 = valid.to(torch.int8)
     s_hi, s_lo = _split(scale)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
 
-    pre_m = 16 if _interpreting(q) or block_d > 128 else 32  # rows per program
-    wrap_triton(_k._dma_bwd_preprocess_kernel)[(triton.cdiv(n, pre_m) * b * h,)](
-        out, grad_out, delta, *_strides(out), *_strides(grad_out), h, n, dh,
-        BLOCK_M=pre_m, BLOCK_D=block_d, num_warps=4, num_stages=1,
-    )
-    cfg = _blocks("dq", q, block_d, window)
-    wrap_triton(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
-        q, k, v, valid8, grad_out, lse, delta, dq,
-        *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),
-        h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
-        BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
-        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
-    )
-    cfg = _blocks("dkdv", q, block_d, window)
-    wrap_triton(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(n, cfg.block_n) * b * h,)](
-        q, k, v, valid8, grad_out, lse, delta, dk, dv,
-        *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dk), *_strides(dv),
-        h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
-        BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
-        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
-    )
+    with _device(q):
+        pre_m = 16 if _interpreting(q) or block_d > 128 else 32  # rows per program
+        wrap_triton(_k._dma_bwd_preprocess_kernel)[(triton.cdiv(n, pre_m) * b * h,)](
+            out, grad_out, delta, *_strides(out), *_strides(grad_out), h, n, dh,
+            BLOCK_M=pre_m, BLOCK_D=block_d, num_warps=4, num_stages=1,
+        )
+        cfg = _blocks("dq", q, block_d, window)
+        wrap_triton(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
+            q, k, v, valid8, grad_out, lse, delta, dq,
+            *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),
+            h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
+            BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        )
+        cfg = _blocks("dkdv", q, block_d, window)
+        wrap_triton(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(n, cfg.block_n) * b * h,)](
+            q, k, v, valid8, grad_out, lse, delta, dk, dv,
+            *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dk), *_strides(dv),
+            h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
+            BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        )
     return dq, dk, dv
 
 
