@@ -407,6 +407,7 @@ def _register_compiled_ops() -> None:
     def _dma_setup(ctx, inputs, output):
         q, k, v, valid, window, scale = inputs
         out, lse = output
+        ctx.mark_non_differentiable(lse)  # the backward formula covers out only
         ctx.save_for_backward(q, k, v, valid, out, lse)
         ctx.window, ctx.scale = window, scale
 
