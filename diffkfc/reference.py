@@ -89,7 +89,8 @@ def dct_smoothness(
         lengths = torch.full((b,), n, dtype=torch.long, device=dev)
     lengths = lengths.to(device=dev, dtype=torch.long)
     key_idx = key_idx.to(device=dev, dtype=torch.long)
-    lw = 2 * int(half_window) + 1
+    half_window = min(int(half_window), n)  # larger windows are the whole sequence too
+    lw = 2 * half_window + 1
 
     present = key_idx >= 0  # [B, K]
     length_k = lengths[:, None].expand_as(key_idx)

@@ -127,7 +127,9 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cpu(const at::Tensor& x, const
   if (B > 0) {
     const auto xc = x.to(acc).contiguous(), vc = key_val.to(acc).contiguous();
     AT_DISPATCH_FLOATING_TYPES(acc, "dct_smoothness_cpu", [&] {
-      dct_kernel<scalar_t>(xc.data_ptr<scalar_t>(), pk, vc.data_ptr<scalar_t>(), pl, B, N, D, K, half_window, n_basis,
+      // half_window >= N gives the same windows as N (each window is the whole sequence).
+      dct_kernel<scalar_t>(xc.data_ptr<scalar_t>(), pk, vc.data_ptr<scalar_t>(), pl, B, N, D, K,
+                           std::min(half_window, N), std::min(n_basis, N),
                            loss.data_ptr<scalar_t>(), grad.data_ptr<scalar_t>());
     });
   }

@@ -404,6 +404,7 @@ void check_cpu_float(const at::Tensor& q) {
 
 Dims dims_of(const at::Tensor& q, int64_t window) {
   const int64_t n = q.size(2);
+  TORCH_CHECK(n < std::numeric_limits<int32_t>::max(), "dilated_mask_attention: q's N = ", n, " is too long");
   return Dims{q.size(0), q.size(1), n, q.size(3), std::min<int64_t>(window, std::max<int64_t>(n - 1, 0))};
 }
 

@@ -154,6 +154,17 @@ def test_edges_and_overlaps(backend, device):
     torch.testing.assert_close(grad.cpu(), spec_grad)
 
 
+def test_huge_half_window(backend, device):
+    """half_window >= N: every window is the whole sequence (no O(half_window) work)."""
+    x, key_idx, key_val, _, n_basis, lengths = edge_case(device)
+    big = run(backend, x, key_idx, key_val, 10**12, n_basis, lengths)
+    same = run(backend, x, key_idx, key_val, x.shape[1], n_basis, lengths)
+    ref = reference.dct_smoothness(x, key_idx, key_val, 10**12, n_basis, lengths)
+    for a, b, c in zip(big, same, ref):
+        torch.testing.assert_close(a, b)
+        torch.testing.assert_close(a, c)
+
+
 def test_gradcheck_float64(backend, device):
     """loss wrt x; keyframe windows do not contain other keyframes (their rows are zeroed)."""
     if backend not in ("cpp", "cuda"):
