@@ -248,14 +248,11 @@ def test_opcheck_dma_backward(backend, device):
     torch.library.opcheck(torch.ops.diffkfc.dma_backward.default, (g, q, k, v, valid, out, lse, 2, 0.5))
 
 
-@pytest.mark.parametrize("compiler", ["aot_eager"])
+@pytest.mark.parametrize("compiler", ["aot_eager", "inductor"])
 def test_torch_compile_fullgraph(backend, device, small, compiler):
     """dilate_mask + dilated_mask_attention compile without graph breaks, forward and backward."""
-    if small:
-        pytest.xfail(
-            "triton_op under TRITON_INTERPRET=1 on CPU fails fake-tensor tracing (the interpreter reads "
-            "data pointers); compiled on the GPU machine instead"
-        )
+    if compiler == "inductor" and (small or backend == "triton"):
+        pytest.skip("inductor is exercised with the torch.ops.diffkfc ops; Triton ops go through aot_eager here")
     torch._dynamo.reset()
 
     def f(q, k, v, valid):
