@@ -129,8 +129,8 @@ def test_compiled_backend_present_when_built():
     """Guard against the whole file skipping: a built extension must give the cpp backend."""
     status = ops.extension_status()
     built = list(Path(diffkfc.__file__).parent.glob("_C*.so")) + list(Path(diffkfc.__file__).parent.glob("_C*.pyd"))
-    if not built:
-        pytest.skip(f"extension not built: {status['extension_reason']}")
+    if not built or status["extension_reason"] == "DIFFKFC_NO_EXT=1":
+        pytest.skip(f"extension not built or disabled: {status['extension_reason'] or 'no diffkfc/_C*.so'}")
     assert status["extension"], f"diffkfc._C is built but did not load: {status['extension_reason']}"
     for op in ("dilated_mask_attention", "dilate_mask", "dct_smoothness"):
         assert ("cpp", "cpu") in backend_device_pairs(op), op
