@@ -20,3 +20,19 @@ requires_gpu = pytest.mark.skipif(
 
 def pytest_report_header(config):
     return f"diffkfc backends: {ops.available_backends()}; status: {ops.extension_status()}"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread(request):
+    """Tiny models run fastest on one intra-op thread (far faster on a busy 2-core CI host).
+
+    The operator tests keep the default thread count, so the kernels' ``at::parallel_for``
+    splits are exercised.
+    """
+    if "ops" in request.node.path.parts:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -205,7 +205,7 @@ def test_bad_inputs():
 
 
 @pytest.mark.parametrize("backend", backends_for("cpu"))
-def test_model_same_on_every_backend(backend, any_backend):
+def test_model_same_on_every_backend(backend):
     model = tiny_model()
     x, t, text, kf, pad = inputs(model, b=2, n=12, lengths=[12, 7])
     with torch.no_grad():

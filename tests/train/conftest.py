@@ -41,17 +41,6 @@ def make_dataset(root, *, skeleton: str = "deepmimic", n_motions: int = 6, seed:
     return write_motion_dir(root, motions, captions, {"train": names, "val": names[:2], "test": names[:2]}, sk)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread, and far faster on a busy 2-core machine."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("data") / "synth")
