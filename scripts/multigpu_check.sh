@@ -36,7 +36,7 @@ train() {  # train NPROC OUTDIR
   local cfg
   cfg=$(printf '{"data": "%s", "out": "%s", "preset": "paper", "batch_size": 64, "max_steps": %d, "save_every": %d, "log_every": 50}' \
     "$DATA" "$2" "$STEPS" "$STEPS")
-  "$PY" -m torch.distributed.run --standalone --nproc_per_node="$1" scripts/ddp_digest.py "$cfg"
+  "$PY" -m torch.distributed.run --standalone --nproc_per_node="$1" -m diffkfc.training.digest "$cfg"
 }
 for n in 1 "$NGPU"; do
   [ "$n" = 1 ] && [ "$NGPU" = 1 ] && [ -d /tmp/ddp1 ] && continue

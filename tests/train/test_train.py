@@ -76,7 +76,7 @@ def test_torchrun_two_ranks_agree(tiny_data, tmp_path):
     out = tmp_path / "ddp"
     cfg = tiny_config(data, out, max_steps=4, save_every=2, log_every=2, batch_size=2, device="cpu").to_dict()
     proc = run_python(["-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
-                       "tests/train/_ddp_worker.py", json.dumps(cfg)], timeout=180)
+                       "-m", "diffkfc.training.digest", json.dumps(cfg)], timeout=180)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     r0, r1 = (json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1))
     assert r0["world_size"] == r1["world_size"] == 2 and r0["ddp"] == "DistributedDataParallel"
