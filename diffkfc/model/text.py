@@ -20,6 +20,8 @@ sampling need not load the language model.
 """
 from __future__ import annotations
 
+import abc
+
 import hashlib
 import json
 import os
@@ -56,7 +58,7 @@ def _check_texts(texts) -> list[str]:
     return texts
 
 
-class _CachedEncoder:
+class _CachedEncoder(abc.ABC):
     """Per-string cache, ``""`` → zeros, float32 output; subclasses implement ``_encode_new``."""
 
     name: str = ""
@@ -65,8 +67,9 @@ class _CachedEncoder:
     def __init__(self) -> None:
         self._cache: dict[str, torch.Tensor] = {}
 
+    @abc.abstractmethod
     def _encode_new(self, texts: list[str]) -> torch.Tensor:  # [K, E]
-        raise NotImplementedError
+        """Embeddings of texts not seen before."""
 
     @torch.no_grad()
     def encode(self, texts: list[str], device: torch.device | str | None = None) -> torch.Tensor:

@@ -59,9 +59,7 @@ def fk_motion(skeleton: Skeleton, frames: int = 60, seed: int = 0, amplitude_deg
 
 
 def registry_skeleton(name: str):
-    """``diffkfc.data.SKELETONS[name]`` when the data package provides it, else skip."""
-    data = pytest.importorskip("diffkfc.data.skeleton")
-    skeletons = getattr(data, "SKELETONS", None)
-    if not skeletons or name not in skeletons:
-        pytest.skip(f"diffkfc.data.SKELETONS[{name!r}] not available yet")
-    return skeletons[name]
+    """``diffkfc.data.SKELETONS[name]``."""
+    from diffkfc.data import SKELETONS
+
+    return SKELETONS[name]
