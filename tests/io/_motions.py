@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from diffkfc.data.skeleton import Skeleton
 from diffkfc.io._rotation import euler_to_matrix
