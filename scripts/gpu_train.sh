@@ -8,15 +8,17 @@
 # DATA_DIR: a converted DeepMimic directory with its text_cache.safetensors (default
 # .carry/deepmimic; build it on the CPU machine with `diffkfc convert deepmimic --out
 # .carry/deepmimic` and carry it). Results in $OUT: train.log, log.jsonl, pretrained
-# config.json + ema.safetensors (fp16), bench_train.json/.log, bench_sample.json/.log.
+# config.json + ema.safetensors (fp16), and train_results.tar.gz (train.log, log.jsonl,
+# bench_train*.json/.log, bench_sample.json/.log).
 set -u -o pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
-OUT=${OUT:-$ROOT/gpu_out}
+FINAL=${OUT:-$ROOT/gpu_out}
+OUT=/tmp/gpu_train_logs  # packed into $FINAL/train_results.tar.gz at the end (few files come back)
 DATA=${1:-.carry/deepmimic}
-SECS=${2:-240}
+SECS=${2:-150}
 PY=${PYTHON:-python}
-mkdir -p "$OUT"
+mkdir -p "$OUT" "$FINAL"
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 export PYTHONPATH=$ROOT${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0a}
 export MAX_JOBS=${MAX_JOBS:-16} DIFFKFC_FORCE_CUDA=1
@@ -42,14 +44,14 @@ tail -5 "$OUT/train.log"
 cp /tmp/run_small/log.jsonl "$OUT/log.jsonl" 2>/dev/null
 CK=$(ls -d /tmp/run_small/checkpoints/step-* 2>/dev/null | tail -1)
 if [ -n "$CK" ]; then
-  "$PY" - "$CK" "$OUT" <<'PYEOF' || FAILED=1
+  "$PY" - "$CK" "$OUT" "$FINAL" <<'PYEOF' || FAILED=1
 import json, shutil, sys
 from pathlib import Path
 from safetensors.torch import load_file, save_file
 ck, out = Path(sys.argv[1]), Path(sys.argv[2])
 ema = {k: v.half() if v.is_floating_point() else v for k, v in load_file(ck / "ema.safetensors").items()}
-save_file(ema, out / "ema.safetensors", metadata={"format": "pt", "note": "EMA weights stored as float16"})
-shutil.copy(ck / "config.json", out / "config.json")
+save_file(ema, Path(sys.argv[3]) / "ema.safetensors", metadata={"format": "pt", "note": "EMA weights stored as float16"})
+shutil.copy(ck / "config.json", Path(sys.argv[3]) / "config.json")
 print("exported", ck, "->", out)
 PYEOF
 fi
@@ -57,4 +59,5 @@ fi
 timeout 200 "$PY" benchmarks/bench_sample.py --preset small --batch 1,64,512 --json "$OUT/bench_sample.json" \
   >"$OUT/bench_sample.log" 2>&1 || FAILED=1
 tail -25 "$OUT/bench_sample.log"
+tar -czf "$FINAL/train_results.tar.gz" -C "$OUT" .
 exit $FAILED

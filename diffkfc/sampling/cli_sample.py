@@ -62,7 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--checkpoint", metavar="DIR", help=f"checkpoint directory (default: the shipped model, {default_checkpoint()})")
     o.add_argument("--device", default="auto", help="cpu, cuda, cuda:1, ... (auto: cuda:$LOCAL_RANK if available)")
     o.add_argument("--out", metavar="DIR", default="samples", help="output directory (default ./samples)")
-    o.add_argument("--formats", default="npz,bvh", help="comma list of npz,bvh,gif,mp4 (npz always written)")
+    o.add_argument("--formats", default="npz,bvh,gif",
+                   help="comma list of npz,bvh,gif,mp4 (npz always written; default npz,bvh,gif — use npz for fast batch work)")
     o.add_argument("--batch-size", type=int, default=64, help="jobs per batch (default 64)")
     o.add_argument("--data-root", metavar="DIR", help="dataset directory for dataset:<name> keyframes")
     o.add_argument("--overwrite", action="store_true", help="re-sample jobs whose outputs exist")
