@@ -88,7 +88,7 @@ assert s["cuda_kernels"], "the CUDA kernels are not in the extension"
 EOF
 
 # 2. Register / spill report of the kernels for the H100 target (cheap, no GPU needed).
-if command -v nvcc >/dev/null; then
+if command -v nvcc >/dev/null && [ "${GPU_CHECK_PTXAS:-1}" = 1 ]; then
   step ptxas 40 "$OUT/ptxas.log" bash -c '
     for f in csrc/cuda/*.cu; do
       echo "### $f"
@@ -100,12 +100,12 @@ if command -v nvcc >/dev/null; then
 fi
 
 # 3. Operator tests (all backends usable here: cpp on CPU, cuda and triton on the GPU).
-step tests 240 "$OUT/tests.log" "$PY" -m pytest -q -p no:cacheprovider tests/ops "$@"
+step tests "${GPU_CHECK_TEST_S:-240}" "$OUT/tests.log" "$PY" -m pytest -q -p no:cacheprovider tests/ops "$@"
 note "   tests: $(grep -E '(passed|failed|error)' "$OUT/tests.log" | tail -n 1)"
 
 # 4. Operator benchmark.
 if [ -f benchmarks/bench_ops.py ]; then
-  step bench 200 "$OUT/bench.log" "$PY" benchmarks/bench_ops.py --json "$OUT/bench_ops.json"
+  step bench "${GPU_CHECK_BENCH_S:-200}" "$OUT/bench.log" "$PY" benchmarks/bench_ops.py --json "$OUT/bench_ops.json" ${GPU_CHECK_BENCH_ARGS:-}
   tail -n 30 "$OUT/bench.log"
 else
   note "== bench: benchmarks/bench_ops.py not present, skipped"
