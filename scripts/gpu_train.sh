@@ -30,9 +30,9 @@ fi
 "$PY" -c "import diffkfc.ops as o; print(o.extension_status(), o.available_backends('cuda'))"
 
 # Train for SECS seconds worth of steps: measure steps/s first with the benchmark.
-timeout 150 "$PY" benchmarks/bench_train.py --preset small --batch-size 64 --data "$DATA" --steps 30 \
+timeout ${BENCH_TRAIN_S:-90} "$PY" benchmarks/bench_train.py --preset small --batch-size 64 --data "$DATA" --steps 30 \
   --json "$OUT/bench_train_small.json" >"$OUT/bench_train.log" 2>&1 || FAILED=1
-timeout 150 "$PY" benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20 \
+timeout ${BENCH_TRAIN_S:-90} "$PY" benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20 \
   --json "$OUT/bench_train_paper.json" >>"$OUT/bench_train.log" 2>&1 || FAILED=1
 cat "$OUT/bench_train.log" | tail -20
 SPS=$("$PY" -c "import json; d=json.load(open('$OUT/bench_train_small.json')); print(d['results'][0]['steps_per_s'])" 2>/dev/null || echo 10)
@@ -56,7 +56,7 @@ print("exported", ck, "->", out)
 PYEOF
 fi
 
-timeout 200 "$PY" benchmarks/bench_sample.py --preset small --batch 1,64,512 --json "$OUT/bench_sample.json" \
+timeout ${BENCH_SAMPLE_S:-100} "$PY" benchmarks/bench_sample.py --preset small --batch 1,64,512 --json "$OUT/bench_sample.json" \
   >"$OUT/bench_sample.log" 2>&1 || FAILED=1
 tail -25 "$OUT/bench_sample.log"
 tar -czf "$FINAL/train_results.tar.gz" -C "$OUT" .
