@@ -38,7 +38,7 @@ cat "$OUT/bench_train.log" | tail -20
 SPS=$("$PY" -c "import json; d=json.load(open('$OUT/bench_train_small.json')); print(d['results'][0]['steps_per_s'])" 2>/dev/null || echo 10)
 STEPS=$("$PY" -c "print(max(200, int(float('$SPS') * $SECS)))")
 echo "training small for $STEPS steps (measured ${SPS} steps/s)"
-timeout $((SECS + 120)) "$PY" -m diffkfc train --data "$DATA" --preset small --batch-size 64 --max-steps "$STEPS" \
+timeout $((SECS + 60)) "$PY" -m diffkfc train --data "$DATA" --preset small --batch-size 64 --max-steps "$STEPS" \
   --save-every "$STEPS" --log-every 100 --out /tmp/run_small >"$OUT/train.log" 2>&1 || FAILED=1
 tail -5 "$OUT/train.log"
 cp /tmp/run_small/log.jsonl "$OUT/log.jsonl" 2>/dev/null
