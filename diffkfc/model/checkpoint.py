@@ -150,9 +150,13 @@ def _read_safetensors(path: Path) -> dict[str, torch.Tensor]:
 
 
 def is_checkpoint(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a directory holding a ``config.json`` and ``model.safetensors``."""
+    """Whether ``path`` is a directory holding a ``config.json`` and weights.
+
+    The weights are ``model.safetensors`` and/or ``ema.safetensors`` (an inference-only
+    checkpoint, like the shipped model, holds only the EMA weights).
+    """
     path = Path(path)
-    return (path / CONFIG_FILE).is_file() and (path / MODEL_FILE).is_file()
+    return (path / CONFIG_FILE).is_file() and ((path / MODEL_FILE).is_file() or (path / EMA_FILE).is_file())
 
 
 def read_config(directory: str | os.PathLike) -> dict[str, Any]:
@@ -337,7 +341,8 @@ def load_checkpoint(
     """Build the ``DiffKFC`` described by ``config.json`` and load its weights.
 
     ``use_ema=True`` loads ``ema.safetensors`` when the checkpoint has one (the weights
-    to sample with) and ``model.safetensors`` otherwise.
+    to sample with) and ``model.safetensors`` otherwise (an inference-only checkpoint,
+    EMA weights alone, loads with ``use_ema=True``).
     """
     from .config import ModelConfig
     from .diffkfc import DiffKFC
