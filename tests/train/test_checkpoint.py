@@ -1,6 +1,7 @@
 """Checkpoints: round trip, exact trees, and clear errors on corrupt or mismatched files."""
 from __future__ import annotations
 
+import shutil
 import json
 import random
 
@@ -137,3 +138,19 @@ def test_save_is_atomic_replace(ckpt):
     assert load_checkpoint(path).config["step"] == 6
     assert not (path / EMA_FILE).exists()  # replaced as a whole, not merged
     assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary leftovers
+
+
+def test_inference_only_checkpoint(ckpt, tmp_path):
+    """config.json + ema.safetensors alone (how the shipped model is stored) load and sample."""
+    from diffkfc.model.checkpoint import is_checkpoint
+
+    path = ckpt[0]
+    only = tmp_path / "inference"
+    only.mkdir()
+    shutil.copy(path / CONFIG_FILE, only / CONFIG_FILE)
+    shutil.copy(path / EMA_FILE, only / EMA_FILE)
+    assert is_checkpoint(only) and not is_checkpoint(tmp_path)
+    full, slim = load_checkpoint(path), load_checkpoint(only)
+    assert slim.weights == "ema"
+    for (name, a), (_, b) in zip(full.model.state_dict().items(), slim.model.state_dict().items()):
+        assert torch.equal(a, b), name
