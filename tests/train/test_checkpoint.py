@@ -1,9 +1,9 @@
 """Checkpoints: round trip, exact trees, and clear errors on corrupt or mismatched files."""
 from __future__ import annotations
 
-import shutil
 import json
 import random
+import shutil
 
 import pytest
 import torch
