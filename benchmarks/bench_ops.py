@@ -124,7 +124,8 @@ def flex_impl(case: AttnCase, valid, device):
     return run, build_ms
 
 
-def attention_rows(cases, dtypes, device, min_run_time, with_flex) -> list[Row]:
+def attention_rows(cases, dtypes, device, min_run_time, with_flex, on_rows=None) -> list[Row]:
+    """Rows of every case; ``on_rows(rows so far)`` after each case (partial results survive a cut-off)."""
     rows = []
     backends = [b for b in ops.available_backends(device) if b != "reference"]
     for case in cases:
@@ -171,6 +172,8 @@ def attention_rows(cases, dtypes, device, min_run_time, with_flex) -> list[Row]:
                     row.note = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
                 rows.append(row)
             del q, k, v
+            if on_rows is not None:
+                on_rows(rows)
     return rows
 
 
@@ -246,14 +249,22 @@ def main(argv=None) -> int:
     dtypes = [getattr(torch, s) for s in args.dtypes.split(",") if s]
     mrt = args.min_run_time if args.min_run_time is not None else (0.2 if device.type == "cuda" else 0.5)
     dev_name = device_name(device)
-    rows = attention_rows(suites(device)[suite], dtypes, device, mrt, not args.no_flex)
+
+    def dump(rows: list[Row]) -> None:
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"device": dev_name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
+                           "backends": ops.available_backends(), "rows": [asdict(r) for r in rows]}, fh, indent=1)
+
+    rows = []
     if not args.no_dct:
         rows += dct_rows((64, 512), device, mrt)
+        dump(rows)
+    done = list(rows)
+    rows = done + attention_rows(suites(device)[suite], dtypes, device, mrt, not args.no_flex,
+                                 on_rows=lambda r: dump(done + r))
+    dump(rows)
     print_table(rows, dev_name)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"device": dev_name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
-                       "backends": ops.available_backends(), "rows": [asdict(r) for r in rows]}, fh, indent=1)
     return 0 if not any(r.note.startswith("WRONG") for r in rows) else 1
 
 

@@ -34,7 +34,9 @@ timeout ${BENCH_TRAIN_S:-90} "$PY" benchmarks/bench_train.py --preset small --ba
   --json "$OUT/bench_train_small.json" >"$OUT/bench_train.log" 2>&1 || FAILED=1
 timeout ${BENCH_TRAIN_S:-90} "$PY" benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20 \
   --json "$OUT/bench_train_paper.json" >>"$OUT/bench_train.log" 2>&1 || FAILED=1
-cat "$OUT/bench_train.log" | tail -20
+cp "$OUT/bench_train.log" "$FINAL/bench_train.log"  # comes back even if the call is cut short
+tail -20 "$OUT/bench_train.log"
+if [ "${SKIP_TRAIN:-0}" != 1 ]; then
 SPS=$("$PY" -c "import json; d=json.load(open('$OUT/bench_train_small.json')); print(d['results'][0]['steps_per_s'])" 2>/dev/null || echo 10)
 STEPS=$("$PY" -c "print(max(200, int(float('$SPS') * $SECS)))")
 echo "training small for $STEPS steps (measured ${SPS} steps/s)"
@@ -55,9 +57,11 @@ shutil.copy(ck / "config.json", Path(sys.argv[3]) / "config.json")
 print("exported", ck, "->", out)
 PYEOF
 fi
+fi  # SKIP_TRAIN
 
 timeout ${BENCH_SAMPLE_S:-100} "$PY" benchmarks/bench_sample.py --preset small --batch 1,64,512 --json "$OUT/bench_sample.json" \
   >"$OUT/bench_sample.log" 2>&1 || FAILED=1
+cp "$OUT/bench_sample.log" "$FINAL/bench_sample.log"
 tail -25 "$OUT/bench_sample.log"
 tar -czf "$FINAL/train_results.tar.gz" -C "$OUT" .
 exit $FAILED
