@@ -35,7 +35,8 @@ def _mm(a, b, acc, PREC: tl.constexpr, UPCAST: tl.constexpr):
     if UPCAST:  # interpreter only: its tl.dot multiplies bfloat16's raw uint16 bits
         acc = tl.dot(a.to(tl.float32), b.to(tl.float32), acc, input_precision="ieee")
     else:
-        acc = tl.dot(a, b, acc, input_precision=PREC)
+        # out_dtype = the accumulator's (float64 for float64 inputs: tl.dot defaults to float32)
+        acc = tl.dot(a, b, acc, input_precision=PREC, out_dtype=acc.dtype)
     return acc
 
 

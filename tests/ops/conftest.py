@@ -51,7 +51,7 @@ def takes_float64(backend: str, device: str) -> bool:
             with ops.backend("triton"):
                 ops.dilated_mask_attention(q, q, q, torch.ones(1, 2, dtype=torch.bool, device=device), 1)
             return True
-        except (TypeError, RuntimeError, ValueError):
+        except Exception:  # e.g. triton.compiler.errors.CompilationError where fp64 dot is unsupported
             return False
     return False
 
