@@ -46,16 +46,8 @@ tail -5 "$OUT/train.log"
 cp /tmp/run_small/log.jsonl "$OUT/log.jsonl" 2>/dev/null
 CK=$(ls -d /tmp/run_small/checkpoints/step-* 2>/dev/null | tail -1)
 if [ -n "$CK" ]; then
-  "$PY" - "$CK" "$OUT" "$FINAL" <<'PYEOF' || FAILED=1
-import json, shutil, sys
-from pathlib import Path
-from safetensors.torch import load_file, save_file
-ck, out = Path(sys.argv[1]), Path(sys.argv[2])
-ema = {k: v.half() if v.is_floating_point() else v for k, v in load_file(ck / "ema.safetensors").items()}
-save_file(ema, Path(sys.argv[3]) / "ema.safetensors", metadata={"format": "pt", "note": "EMA weights stored as float16"})
-shutil.copy(ck / "config.json", Path(sys.argv[3]) / "config.json")
-print("exported", ck, "->", out)
-PYEOF
+  "$PY" scripts/export_pretrained.py "$CK" "$FINAL" --fp16 --model-id diffkfc-deepmimic-small \
+    --note "small preset, diffkfc train on the embedded DeepMimic data ($STEPS steps, GPU)" || FAILED=1
 fi
 fi  # SKIP_TRAIN
 
