@@ -18,7 +18,8 @@ DEMO_JOBS = (
     ("walk_forward", "a person walks forward", "walker_0walk_forward", {"rate": 0.05}),
     ("turn_left", "a person walks and turns to the left", "walker_turn_left1", {"rate": 0.05}),
     ("dance", "a person dances energetically", "humanoid3d_dance_b", {"rate": 0.05}),
-    ("walk_keyframes", "a person walks forward", "walker_0walk_forward", {"frames": [0, 40, 80, 119]}),
+    # keyframes at these fractions of the motion's length (first, a third, two thirds, last)
+    ("walk_keyframes", "a person walks forward", "walker_0walk_forward", {"at": [0.0, 1 / 3, 2 / 3, 1.0]}),
 )
 
 
@@ -35,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def write_jobs(path: Path, length: int) -> Path:
     lines = []
     for seed, (job_id, text, clip, keys) in enumerate(DEMO_JOBS):
+        if "at" in keys:
+            keys = {"frames": sorted({round(f * (length - 1)) for f in keys["at"]})}
         spec = {"source": f"dataset:{clip}", **keys}
         lines.append(json.dumps({"id": job_id, "text": text, "length": length, "keyframes": spec, "seed": seed}))
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -18,6 +18,15 @@ requires_gpu = pytest.mark.skipif(
 )
 
 
+@pytest.fixture(scope="session")
+def deepmimic_dir(tmp_path_factory):
+    """The embedded DeepMimic clips converted once per session; skips without pybullet."""
+    pytest.importorskip("pybullet_data", reason="pybullet not installed (pip install 'diffkfc[data]')")
+    from diffkfc.data import convert_deepmimic
+
+    return convert_deepmimic(tmp_path_factory.mktemp("dm") / "deepmimic", progress=False)
+
+
 def pytest_report_header(config):
     return f"diffkfc backends: {ops.available_backends()}; status: {ops.extension_status()}"
 

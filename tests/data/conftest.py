@@ -14,11 +14,3 @@ def sample_dir() -> Path:
     if not (SAMPLE_DIR / "new_joint_vecs_012314.npy").is_file():
         pytest.skip(f"official HumanML3D sample not found at {SAMPLE_DIR}")
     return SAMPLE_DIR
-
-
-@pytest.fixture(scope="session")
-def deepmimic_dir(tmp_path_factory) -> Path:
-    pytest.importorskip("pybullet_data", reason="pybullet not installed (pip install 'diffkfc[data]')")
-    from diffkfc.data import convert_deepmimic
-
-    return convert_deepmimic(tmp_path_factory.mktemp("dm") / "deepmimic", progress=False)

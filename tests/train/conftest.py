@@ -46,17 +46,6 @@ def tiny_data(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("data") / "synth")
 
 
-@pytest.fixture(scope="session")
-def deepmimic_data(tmp_path_factory):
-    """The converted embedded DeepMimic clips (once per session); skips without pybullet."""
-    from diffkfc.data import MissingDependencyError, ensure_deepmimic
-
-    try:
-        return ensure_deepmimic(tmp_path_factory.mktemp("deepmimic") / "deepmimic", progress=False)
-    except MissingDependencyError as exc:
-        pytest.skip(f"deepmimic conversion needs pybullet: {exc}")
-
-
 def tiny_config(data, out, **kw):
     from diffkfc.train import TrainConfig
 

@@ -23,8 +23,8 @@ def _log(out):
     return [json.loads(line) for line in (Path(out) / "log.jsonl").read_text().splitlines()]
 
 
-def test_loss_goes_down_on_deepmimic(deepmimic_data, tmp_path):
-    cfg = tiny_config(deepmimic_data, tmp_path / "run", max_steps=50, batch_size=8, log_every=10, save_every=50,
+def test_loss_goes_down_on_deepmimic(deepmimic_dir, tmp_path):
+    cfg = tiny_config(deepmimic_dir, tmp_path / "run", max_steps=50, batch_size=8, log_every=10, save_every=50,
                       lr=1e-3, dataset_kwargs={"max_length": 64})
     ckpt = train(cfg)
     assert ckpt == tmp_path / "run" / "checkpoints" / "step-00000050"
@@ -39,7 +39,7 @@ def test_loss_goes_down_on_deepmimic(deepmimic_data, tmp_path):
     assert config["step"] == 50 and config["skeleton"] == "deepmimic" and config["text_encoder"] == "hash"
     assert config["feature_dim"] == 215 and len(config["mean"]) == len(config["std"]) == 215
     assert config["train"]["preset"] == "tiny" and config["model"]["feature_dim"] == 215
-    assert (Path(deepmimic_data) / "text_cache.safetensors").is_file()
+    assert (Path(deepmimic_dir) / "text_cache.safetensors").is_file()
 
 
 def test_resume_is_bitwise_exact(tiny_data, tmp_path):
