@@ -27,3 +27,25 @@ def backends_for(device: str, op: str = "dilated_mask_attention") -> list[str]:
 def backend_device_pairs(op: str = "dilated_mask_attention") -> list[tuple[str, str]]:
     """``(backend, device)`` for every compiled backend of ``op`` usable here."""
     return [(b, d) for d in DEVICES for b in backends_for(d, op)]
+
+
+def run_process_group(cmd: list[str], *, timeout: float, env=None, cwd=None):
+    """``subprocess.run(cmd)`` in its own process group, capturing text output.
+
+    On timeout the whole group is killed — a ``torchrun`` launcher *and* its workers, so
+    no orphaned rank lingers to meet a later run at its rendezvous — and
+    ``subprocess.TimeoutExpired`` carries what was printed until then.
+    """
+    import os
+    import signal
+    import subprocess
+
+    proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        raise subprocess.TimeoutExpired(cmd, timeout, output=out, stderr=err) from None
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)

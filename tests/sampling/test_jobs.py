@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import pytest
 
 from diffkfc.io import load_motion_npz
 from diffkfc.sampling import SampleSettings, Sampler
+from diffkfc.testing import run_process_group
 from diffkfc.sampling import jobs as J
 from diffkfc.sampling.cli_sample import add_arguments, run_from_args
 from diffkfc.sampling.keyframe_sources import load_reference, parse_keyframe_spec
@@ -114,7 +114,7 @@ def test_torchrun_shards_without_overlap(tmp_path, ckpt):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
            "-m", "diffkfc.sampling.cli_sample", "--jobs", str(jobs), "--out", str(out), "--checkpoint", str(ckpt),
            "--sampler", "ddim", "--steps", "2", "--no-progress", "--device", "cpu"]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    proc = run_process_group(cmd, env=env, timeout=240)
     assert proc.returncode in (0, 1), proc.stderr[-3000:]  # 1: the broken line is an error
     parts = [[json.loads(x) for x in (out / f"manifest.rank{r}.jsonl").read_text().splitlines()] for r in (0, 1)]
     lines = [sorted(m["line"] for m in p) for p in parts]

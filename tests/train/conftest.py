@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import os
 import socket
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from diffkfc.testing import run_process_group
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -64,5 +65,4 @@ def free_port() -> int:
 def run_python(args, *, timeout=120, env=None):
     full = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                 OMP_NUM_THREADS="1", **(env or {}))
-    return subprocess.run([sys.executable, *args], cwd=REPO, env=full, capture_output=True, text=True,
-                          timeout=timeout)
+    return run_process_group([sys.executable, *args], cwd=REPO, env=full, timeout=timeout)
