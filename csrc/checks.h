@@ -19,6 +19,18 @@ inline void check_dma_inputs(const at::Tensor& q, const at::Tensor& k, const at:
               "dilated_mask_attention: q, k, v, valid must be on one device");
 }
 
+// dma_backward's extra tensors, checked against q (after check_dma_inputs).
+inline void check_dma_backward_inputs(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& out,
+                                      const at::Tensor& lse) {
+  TORCH_CHECK(grad_out.sizes() == q.sizes(), "dma_backward: grad_out must have q's shape ", q.sizes(), ", got ",
+              grad_out.sizes());
+  TORCH_CHECK(out.sizes() == q.sizes(), "dma_backward: out must have q's shape ", q.sizes(), ", got ", out.sizes());
+  TORCH_CHECK(lse.dim() == 3 && lse.size(0) == q.size(0) && lse.size(1) == q.size(1) && lse.size(2) == q.size(2),
+              "dma_backward: lse must be [B, H, N] = [", q.size(0), ", ", q.size(1), ", ", q.size(2), "], got ",
+              lse.sizes());
+  TORCH_CHECK(lse.scalar_type() == at::kFloat, "dma_backward: lse must be float32, got ", lse.scalar_type());
+}
+
 inline void check_dct_inputs(const at::Tensor& x, const at::Tensor& key_idx, const at::Tensor& key_val,
                              const at::Tensor& lengths, int64_t half_window, int64_t n_basis) {
   TORCH_CHECK(x.dim() == 3, "dct_smoothness: x must be [B, N, D], got rank ", x.dim());
@@ -34,6 +46,10 @@ inline void check_dct_inputs(const at::Tensor& x, const at::Tensor& key_idx, con
               "dct_smoothness: lengths must be int64 [B] with B = ", x.size(0));
   TORCH_CHECK(half_window >= 0, "dct_smoothness: half_window must be >= 0, got ", half_window);
   TORCH_CHECK(n_basis >= 1, "dct_smoothness: n_basis must be >= 1, got ", n_basis);
+  const auto t = x.scalar_type();
+  TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
+              "dct_smoothness: x must be float32/float16/bfloat16/float64, got ", t);
+  TORCH_CHECK(key_val.scalar_type() == t, "dct_smoothness: key_val dtype ", key_val.scalar_type(), " != x's ", t);
 }
 
 }  // namespace diffkfc

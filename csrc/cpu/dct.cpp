@@ -103,9 +103,6 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cpu(const at::Tensor& x, const
                                                       int64_t half_window, int64_t n_basis) {
   check_dct_inputs(x, key_idx, key_val, lengths, half_window, n_basis);
   const auto t = x.scalar_type();
-  TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
-              "dct_smoothness: x must be float32/float16/bfloat16/float64, got ", t);
-  TORCH_CHECK(key_val.scalar_type() == t, "dct_smoothness: key_val dtype ", key_val.scalar_type(), " != x's ", t);
   TORCH_CHECK(x.device().is_cpu() && key_idx.device().is_cpu() && key_val.device().is_cpu() &&
                   lengths.device().is_cpu(),
               "dct_smoothness: the CPU kernel needs x, key_idx, key_val, lengths on the CPU");

@@ -436,13 +436,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cpu(const at::Tensor
                                                                 const at::Tensor& lse, int64_t window, double scale) {
   check_dma_inputs(q, k, v, valid, window);
   check_cpu_float(q);
-  TORCH_CHECK(grad_out.sizes() == q.sizes(), "dma_backward: grad_out must have q's shape ", q.sizes(), ", got ",
-              grad_out.sizes());
-  TORCH_CHECK(out.sizes() == q.sizes(), "dma_backward: out must have q's shape ", q.sizes(), ", got ", out.sizes());
-  TORCH_CHECK(lse.dim() == 3 && lse.size(0) == q.size(0) && lse.size(1) == q.size(1) && lse.size(2) == q.size(2),
-              "dma_backward: lse must be [B, H, N] = [", q.size(0), ", ", q.size(1), ", ", q.size(2), "], got ",
-              lse.sizes());
-  TORCH_CHECK(lse.scalar_type() == at::kFloat, "dma_backward: lse must be float32, got ", lse.scalar_type());
+  check_dma_backward_inputs(grad_out, q, out, lse);
   const auto acc = acc_type_of(q.scalar_type());
   const Dims d = dims_of(q, window);
   auto dq = at::empty(q.sizes(), q.options().dtype(acc));

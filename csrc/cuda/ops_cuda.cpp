@@ -105,13 +105,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tenso
                                                                  const at::Tensor& valid, const at::Tensor& out,
                                                                  const at::Tensor& lse, int64_t window, double scale) {
   check_dma_cuda(q, k, v, valid, window);
-  TORCH_CHECK(grad_out.sizes() == q.sizes(), "dma_backward: grad_out must have q's shape ", q.sizes(), ", got ",
-              grad_out.sizes());
-  TORCH_CHECK(out.sizes() == q.sizes(), "dma_backward: out must have q's shape ", q.sizes(), ", got ", out.sizes());
-  TORCH_CHECK(lse.dim() == 3 && lse.size(0) == q.size(0) && lse.size(1) == q.size(1) && lse.size(2) == q.size(2),
-              "dma_backward: lse must be [B, H, N] = [", q.size(0), ", ", q.size(1), ", ", q.size(2), "], got ",
-              lse.sizes());
-  TORCH_CHECK(lse.scalar_type() == at::kFloat, "dma_backward: lse must be float32, got ", lse.scalar_type());
+  check_dma_backward_inputs(grad_out, q, out, lse);
   TORCH_CHECK(grad_out.scalar_type() == q.scalar_type() && out.scalar_type() == q.scalar_type(),
               "dma_backward: grad_out and out must have q's dtype ", q.scalar_type(), ", got ",
               grad_out.scalar_type(), " and ", out.scalar_type());
@@ -187,10 +181,6 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
                                                        const at::Tensor& key_val, const at::Tensor& lengths,
                                                        int64_t half_window, int64_t n_basis) {
   check_dct_inputs(x, key_idx, key_val, lengths, half_window, n_basis);
-  const auto t = x.scalar_type();
-  TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
-              "dct_smoothness: x must be float32/float16/bfloat16/float64, got ", t);
-  TORCH_CHECK(key_val.scalar_type() == t, "dct_smoothness: key_val dtype ", key_val.scalar_type(), " != x's ", t);
   TORCH_CHECK(x.is_cuda() && key_idx.device() == x.device() && key_val.device() == x.device() &&
                   lengths.device() == x.device(),
               "dct_smoothness: the CUDA kernel needs x, key_idx, key_val, lengths on one CUDA device, got x on ",
