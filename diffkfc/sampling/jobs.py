@@ -53,6 +53,7 @@ __all__ = ["Job", "JobError", "validate_job_id", "parse_job", "read_jobs", "shar
            "read_manifest", "MANIFEST", "output_paths", "job_seed"]
 
 MANIFEST = "manifest.jsonl"
+MERGED = "manifest.merged"  # rank 0 writes the run token here once manifest.jsonl is complete
 _ID = re.compile(r"[A-Za-z0-9._-]+")
 _JOB_KEYS = {"id", "text", "length", "keyframes", "seed", "rate"}
 _SETTING_KEYS = {f.name for f in dataclasses.fields(SampleSettings)} - {"return_history"}
@@ -248,8 +249,27 @@ def read_manifest(out_dir: str | os.PathLike) -> list[dict]:
 
 
 def _run_token() -> str:
-    """Identifies this launch (torchrun's run id), so a stale ``.done`` of an earlier run is not taken."""
-    return os.environ.get("TORCHELASTIC_RUN_ID", "") + ":" + os.environ.get("WORLD_SIZE", "1")
+    """Identifies this launch, so a stale ``.done`` of an earlier run is not taken.
+
+    torchrun's run id is ``none`` unless a rendezvous id is given, so the launcher's pid
+    (the parent of every worker of one launch) is part of it too.
+    """
+    world = os.environ.get("WORLD_SIZE", "1")
+    parent = str(os.getppid()) if world != "1" else ""
+    return f"{os.environ.get('TORCHELASTIC_RUN_ID', '')}:{world}:{parent}"
+
+
+def _wait_for(path: Path, token: str, timeout: float) -> bool:
+    deadline = time.time() + timeout
+    while True:
+        try:
+            if path.read_text() == token:
+                return True
+        except OSError:
+            pass
+        if time.time() > deadline:
+            return False
+        time.sleep(0.2)
 
 
 def _merge(out_dir: Path, world: int, timeout: float) -> bool:
@@ -271,6 +291,7 @@ def _merge(out_dir: Path, world: int, timeout: float) -> bool:
         time.sleep(0.2)
     recs = read_manifest(out_dir)
     atomic_write_text(out_dir / MANIFEST, "".join(json.dumps(r, sort_keys=True) + "\n" for r in recs))
+    atomic_write_text(out_dir / MERGED, token)
     return True
 
 
@@ -313,6 +334,8 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / f"manifest.rank{rank}.done").unlink(missing_ok=True)
+    if rank == 0:
+        (out_dir / MERGED).unlink(missing_ok=True)
     entries = shard(read_jobs(jobs) if isinstance(jobs, (str, os.PathLike)) else list(jobs), rank, world)
     manifest = _Manifest(out_dir, rank)
     counts = {"ok": 0, "skipped": 0, "error": 0}
@@ -386,6 +409,10 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
     if rank == 0 and not _merge(out_dir, world, merge_timeout):
         print(f"diffkfc sample: not every rank finished within {merge_timeout}s; "
               f"read the parts with diffkfc.sampling.jobs.read_manifest({str(out_dir)!r})", file=sys.stderr)
+    elif rank != 0:
+        # Stay until rank 0 has merged: under torchrun a rank that exits first (non-zero
+        # when it recorded errors) gets its siblings killed mid-work.
+        _wait_for(out_dir / MERGED, _run_token(), merge_timeout)
     return counts
 
 
