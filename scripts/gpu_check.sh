@@ -12,6 +12,7 @@
 #   ptxas.log    nvcc --resource-usage of csrc/cuda/*.cu for sm_90a
 #   tests.log    python -m pytest -q tests/ops ARGS
 #   bench.log, bench_ops.json   benchmarks/bench_ops.py (if present)
+#   profile.log  benchmarks/profile_ops.py: per-kernel times (GPU_CHECK_PROFILE=0 skips)
 # Every step runs even if an earlier one failed; the exit status is non-zero if any failed.
 set -u -o pipefail
 
@@ -109,6 +110,11 @@ if [ -f benchmarks/bench_ops.py ]; then
   tail -n 30 "$OUT/bench.log"
 else
   note "== bench: benchmarks/bench_ops.py not present, skipped"
+fi
+
+# 5. Per-kernel profile of the automatic backend at the model's shape (where the time goes).
+if [ -f benchmarks/profile_ops.py ] && [ "${GPU_CHECK_PROFILE:-1}" = 1 ]; then
+  step profile 60 "$OUT/profile.log" bash -c "$PY benchmarks/profile_ops.py && $PY benchmarks/profile_ops.py --dtype bfloat16 --density 1.0"
 fi
 
 note "== total ${SECONDS}s; $([ $FAILED -eq 0 ] && echo 'ALL OK' || echo 'SOME STEPS FAILED')"
