@@ -51,8 +51,9 @@ class Report:
                 f"regs={self.regs} spill={self.spill_bytes} smem={self.shared_bytes} {self.mma}")
 
 
-def _source(fn, dtype: torch.dtype, consts: dict) -> ASTSource:
-    """The signature the JIT would build for contiguous, 16-byte aligned tensors."""
+def _source(fn, dtype: torch.dtype, consts: dict, scale_ty: str = "fp32") -> ASTSource:
+    """The signature the JIT would build for contiguous, 16-byte aligned tensors (Python
+    float scales as ``scale_ty``: ``fp32`` from the JIT, ``fp64`` from Inductor's launcher)."""
     acc = "fp64" if dtype == torch.float64 else "fp32"
     sig, cx, attrs = {}, {}, {}
     for i, name in enumerate(fn.arg_names):
@@ -67,7 +68,7 @@ def _source(fn, dtype: torch.dtype, consts: dict) -> ASTSource:
             sig[name] = "i32"
             attrs[(i,)] = [["tt.divisibility", 16]]
         else:
-            sig[name] = "fp32" if "scale" in name else "i32"
+            sig[name] = scale_ty if "scale" in name else "i32"
     return ASTSource(fn, sig, constexprs=cx, attrs=attrs)
 
 
@@ -87,7 +88,8 @@ def _resources(cubin: bytes) -> tuple[int, int, str]:
     return int(regs.group(1)), int(stack.group(1)), sass
 
 
-def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: int = 90) -> Report:
+def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: int = 90,
+                   scale_ty: str = "fp32") -> Report:
     """Compile one kernel with the production block sizes for ``arch`` and report."""
     block_d = max(16, triton.next_power_of_2(dh))
     fake_q = torch.empty(1, 1, 1, dh, dtype=dtype)
@@ -105,7 +107,7 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
     else:
         consts = dict(BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
                       F64=dtype == torch.float64, PREC=prec, UPCAST=False)
-    ck = triton.compile(_source(fn, dtype, consts), target=GPUTarget("cuda", arch, 32),
+    ck = triton.compile(_source(fn, dtype, consts, scale_ty), target=GPUTarget("cuda", arch, 32),
                         options=dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages))
     regs, spill, sass = _resources(ck.asm["cubin"])
     mma = next((m for m in ("HGMMA", "HMMA", "DMMA") if m in sass), "FMA")
@@ -119,12 +121,14 @@ def main(argv=None) -> None:
     p.add_argument("--dh", nargs="+", type=int, default=[16, 32, 64, 80, 128, 256])
     p.add_argument("--window", nargs="+", type=int, default=[2, 64])
     p.add_argument("--kind", nargs="+", default=list(KERNELS))
+    p.add_argument("--scale-type", default="fp32", choices=["fp32", "fp64"],
+                   help="type of the float scale arguments (fp64: as torch.compile / Inductor launches)")
     args = p.parse_args(argv)
     for dt in args.dtype:
         for dh in args.dh:
             for w in args.window:
                 for kind in args.kind:
-                    print(compile_kernel(kind, getattr(torch, dt), dh, w, args.arch), flush=True)
+                    print(compile_kernel(kind, getattr(torch, dt), dh, w, args.arch, args.scale_type), flush=True)
 
 
 if __name__ == "__main__":

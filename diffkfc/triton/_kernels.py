@@ -14,9 +14,9 @@ Conventions shared by all kernels:
   (natural lse · log2 e). A row with no allowed key has ``lse2 = -inf`` and output 0; the
   ``-inf - -inf`` of the textbook online softmax is avoided by shifting with 0 instead.
 * ``LSE.dtype.element_ty`` (float32, or float64 for float64 inputs) is the accumulator
-  dtype. float64 products also go through ``tl.dot`` (DMMA on sm_80/sm_90); ``F64`` only
-  splits the scale into two float32 parts (``hi + lo``), since Triton passes Python
-  floats as float32.
+  dtype. ``F64`` computes products as broadcast multiply + sum (no ``tl.dot``, whose
+  float64 form does not compile for sm_90 here) and splits the scale into two float32
+  parts (``hi + lo``), since Triton passes Python floats as float32.
 * ``UPCAST`` (set only under the interpreter, for bfloat16) feeds ``tl.dot`` float32
   copies of its operands, because the interpreter's ``tl.dot`` mishandles bfloat16.
 * ``PREC`` is ``tl.dot``'s ``input_precision`` for float32 inputs (``"tf32x3"``,
@@ -30,23 +30,31 @@ import triton.language as tl
 
 
 @triton.jit
-def _mm(a, b, acc, PREC: tl.constexpr, UPCAST: tl.constexpr):
-    """``acc + a @ b`` for ``a: [M, K]``, ``b: [K, N]``, ``acc: [M, N]`` (tensor cores)."""
-    if UPCAST:  # interpreter only: its tl.dot multiplies bfloat16's raw uint16 bits
+def _mm(a, b, acc, PREC: tl.constexpr, UPCAST: tl.constexpr, F64: tl.constexpr):
+    """``acc + a @ b`` for ``a: [M, K]``, ``b: [K, N]``, ``acc: [M, N]`` (tensor cores).
+
+    float64 (``F64``, meant for gradcheck on small tiles) is a broadcast multiply + sum:
+    Triton 3.6 fails to lower a float64 ``tl.dot`` (DMMA) of these tiles for sm_90 ("fp64
+    don't support largeK MMA").
+    """
+    if F64:
+        acc = acc + tl.sum(a.to(tl.float64)[:, :, None] * b.to(tl.float64)[None, :, :], axis=1)
+    elif UPCAST:  # interpreter only: its tl.dot multiplies bfloat16's raw uint16 bits
         acc = tl.dot(a.to(tl.float32), b.to(tl.float32), acc, input_precision="ieee")
     else:
-        # out_dtype = the accumulator's (float64 for float64 inputs: tl.dot defaults to float32)
-        acc = tl.dot(a, b, acc, input_precision=PREC, out_dtype=acc.dtype)
+        acc = tl.dot(a, b, acc, input_precision=PREC)
     return acc
 
 
 @triton.jit
 def _scaled(x, hi, lo, F64: tl.constexpr):
-    """``x · (hi + lo)``; the low part only matters (and is only used) for float64."""
+    """``x · (hi + lo)`` in ``x``'s dtype; the low part only matters (and is only used) for
+    float64. Under torch.compile, Inductor passes Python floats as float64 scalars: the cast
+    keeps the loop-carried softmax state in the accumulator dtype."""
     if F64:
         return x * hi + x * lo
     else:
-        return x * hi
+        return (x * hi).to(x.dtype)
 
 
 @triton.jit
@@ -108,7 +116,7 @@ def _dma_fwd_kernel(
         v = tl.load(_tile_ptrs(v_base, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
         key_ok = tl.load(valid_base + offs_n, mask=n_ok, other=0) != 0
 
-        qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST)
+        qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         allowed = key_ok[None, :] & _band(offs_m, offs_n, WINDOW)
         s = tl.where(allowed, _scaled(qk, qk_scale_hi, qk_scale_lo, F64), float("-inf"))
 
@@ -117,7 +125,7 @@ def _dma_fwd_kernel(
         p = tl.exp2(s - shift[:, None])
         alpha = tl.exp2(m_i - shift)
         l_i = l_i * alpha + tl.sum(p, 1)
-        acc = _mm(p.to(v.dtype), v, acc * alpha[:, None], PREC, UPCAST)
+        acc = _mm(p.to(v.dtype), v, acc * alpha[:, None], PREC, UPCAST, F64)
         m_i = m_new
 
     has_key = l_i > 0.0
@@ -210,13 +218,13 @@ def _dma_bwd_dq_kernel(
         v = tl.load(_tile_ptrs(v_base, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
         key_ok = tl.load(valid_base + offs_n, mask=n_ok, other=0) != 0
 
-        qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST)
+        qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         allowed = key_ok[None, :] & _band(offs_m, offs_n, WINDOW)
         s = tl.where(allowed, _scaled(qk, qk_scale_hi, qk_scale_lo, F64), float("-inf"))
         p = tl.exp2(s - lse2[:, None])  # masked: 2^-inf = 0 (lse2 is finite or +inf)
-        dp = _mm(do, tl.trans(v), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST)
+        dp = _mm(do, tl.trans(v), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         ds = p * (dp - delta[:, None])
-        dq = _mm(ds.to(k.dtype), k, dq, PREC, UPCAST)
+        dq = _mm(ds.to(k.dtype), k, dq, PREC, UPCAST, F64)
 
     dq = _scaled(dq, scale_hi, scale_lo, F64)
     tl.store(_tile_ptrs(DQ + b * s_dqb + h * s_dqh, offs_m, offs_d, s_dqn, s_dqd),
@@ -276,14 +284,14 @@ def _dma_bwd_dkdv_kernel(
         delta = tl.load(DELTA + row + offs_m, mask=m_ok, other=0.0)
 
         # Transposed scores [BLOCK_N, BLOCK_M]: keys on rows.
-        qk_t = _mm(k, tl.trans(q), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST)
+        qk_t = _mm(k, tl.trans(q), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
         allowed = key_ok[:, None] & _band(offs_n, offs_m, WINDOW)
         s_t = tl.where(allowed, _scaled(qk_t, qk_scale_hi, qk_scale_lo, F64), float("-inf"))
         p_t = tl.exp2(s_t - lse2[None, :])
-        dv = _mm(p_t.to(do.dtype), do, dv, PREC, UPCAST)
-        dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST)
+        dv = _mm(p_t.to(do.dtype), do, dv, PREC, UPCAST, F64)
+        dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
         ds_t = p_t * (dp_t - delta[None, :])
-        dk = _mm(ds_t.to(q.dtype), q, dk, PREC, UPCAST)
+        dk = _mm(ds_t.to(q.dtype), q, dk, PREC, UPCAST, F64)
 
     dk = _scaled(dk, scale_hi, scale_lo, F64)
     tl.store(_tile_ptrs(DK + b * s_dkb + h * s_dkh, offs_n, offs_d, s_dkn, s_dkd),

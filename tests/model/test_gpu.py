@@ -29,22 +29,29 @@ def _setup(preset: str = "paper", b: int = 8, n: int = 196):
 
 @requires_gpu
 def test_bf16_autocast_all_backends_cuda():
+    """bf16 autocast forward + backward of the paper model on every backend. Against the
+    float32 reference forward, each backend's error is at most 2x the error of the
+    reference backend under the same autocast (STYLE item 7). Dropout is off (eval), so
+    every run computes the same function."""
     import diffkfc.ops as ops
 
     model, x, t, text, kf, pad = _setup()
-    outs = {}
+    model.eval()
+    with torch.no_grad(), ops.backend("reference"):
+        truth = model(x, t, text, kf, pad).double()
+    errs = {}
     for name in ["reference"] + [bk for bk in ("triton", "cuda") if ops.can_run(bk, torch.device("cuda"))[0]]:
         with ops.backend(name), torch.autocast("cuda", dtype=torch.bfloat16):
             model.zero_grad()
             out = model(x, t, text, kf, pad)
             out.float().square().mean().backward()
-        assert out.dtype == torch.bfloat16 and torch.isfinite(out.float()).all()
-        outs[name] = out.float()
-        print(f"{name}: ok")
-    for name, out in outs.items():
-        err = (out - outs["reference"]).abs().max().item()
-        print(f"{name} vs reference: max abs diff {err:.3e}")
-        assert err < 0.1
+        assert out.dtype == torch.bfloat16 and torch.isfinite(out.float()).all(), name
+        grads = [p.grad for p in model.parameters() if p.requires_grad]
+        assert all(g is not None and torch.isfinite(g).all() for g in grads), name
+        errs[name] = ((out.double() - truth).norm() / truth.norm()).item()
+        print(f"{name}: bf16 relative error against the fp32 reference {errs[name]:.3e}")
+    for name, err in errs.items():
+        assert err <= 2 * errs["reference"] + 1e-3, (name, errs)
 
 
 @requires_gpu

@@ -230,6 +230,17 @@ def test_band_limits_the_work():
 # ----------------------------------------------------------------------------- compiled for Hopper
 
 
+def _nvidia_tools() -> bool:
+    """Whether the triton wheel ships ptxas and cuobjdump (what the AOT report needs); a
+    compile error with the tools present is a failure, not a skip."""
+    try:
+        import triton.backends.nvidia as nv
+    except ImportError:
+        return False
+    bin_dir = os.path.join(os.path.dirname(nv.__file__), "bin")
+    return all(os.path.exists(os.path.join(bin_dir, t)) for t in ("ptxas", "cuobjdump"))
+
+
 def _aot(args):
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     env["PYTHONWARNINGS"] = "ignore"
@@ -237,15 +248,15 @@ def _aot(args):
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     res = subprocess.run([sys.executable, "-m", "diffkfc.triton._aot", *args], capture_output=True, text=True,
                          env=env, timeout=300)
-    if res.returncode != 0 and ("ptxas" in res.stderr or "cuobjdump" in res.stderr or "nvidia" in res.stderr):
-        pytest.skip(f"no NVIDIA toolchain in the triton wheel: {res.stderr[-300:]}")
+    if res.returncode != 0 and not _nvidia_tools():
+        pytest.skip(f"no ptxas / cuobjdump in the triton wheel: {res.stderr[-300:]}")
     assert res.returncode == 0, res.stderr[-3000:]
     return [line for line in res.stdout.splitlines() if line.strip()]
 
 
 def test_kernels_compile_for_sm90_with_wgmma_and_no_spills():
     """Compiles (no GPU needed) the half-precision kernels at Dh = 64 for H100/H200: each
-    uses wgmma (HGMMA in the SASS) and spills no registers; float64 compiles to DMMA."""
+    uses wgmma (HGMMA in the SASS) and spills no registers; float64 compiles (FMA)."""
     lines = _aot(["--arch", "90", "--dtype", "float16", "--dh", "64", "--window", "2", "64", "--kind", "fwd", "dq", "dkdv"])
     lines += _aot(["--arch", "90", "--dtype", "bfloat16", "--dh", "128", "--window", "64"])
     assert len(lines) == 10, lines
@@ -253,8 +264,15 @@ def test_kernels_compile_for_sm90_with_wgmma_and_no_spills():
         if not line.startswith("pre"):
             assert "HGMMA" in line, line
         assert "spill=0" in line, line
-    lines = _aot(["--arch", "90", "--dtype", "float64", "--dh", "16", "--window", "2", "--kind", "fwd"])
-    assert "DMMA" in lines[0], lines
+    # torch.compile (Inductor) launches the kernels with the float scales typed fp64: the
+    # kernels must still compile (the softmax state stays in the accumulator dtype).
+    lines = _aot(["--arch", "90", "--dtype", "float16", "float32", "--dh", "64", "--window", "8",
+                  "--kind", "fwd", "dq", "dkdv", "--scale-type", "fp64"])
+    assert len(lines) == 6 and all("HGMMA" in line for line in lines), lines
+    # float64 (gradcheck only) avoids tl.dot, whose DMMA form Triton 3.6 fails to lower
+    # on sm_90: it must compile, on the FMA units.
+    lines = _aot(["--arch", "90", "--dtype", "float64", "--dh", "16", "--window", "2", "--kind", "fwd", "dq", "dkdv"])
+    assert len(lines) == 3 and all("FMA" in line for line in lines), lines
 
 
 # ----------------------------------------------------------------------------- GPU only
