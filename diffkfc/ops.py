@@ -288,7 +288,10 @@ def dilate_mask(valid: torch.Tensor, window: int, pad: torch.Tensor | None = Non
 # ----------------------------------------------------------------------------- DCT
 
 
-def _check_dct(x, key_idx, key_val, half_window, n_basis, lengths) -> torch.Tensor:
+def _check_dct(x, key_idx, key_val, half_window, n_basis, lengths, values: bool = True) -> torch.Tensor:
+    """Argument checks; ``values`` adds the data-dependent ones (``lengths`` / ``key_idx``
+    ranges), which read the tensors back to the host. The compiled ops make those checks
+    themselves (the CUDA one with a single 4-byte read), so they are skipped for them."""
     for name, t in (("x", x), ("key_idx", key_idx), ("key_val", key_val)):
         if not isinstance(t, torch.Tensor):
             raise TypeError(f"dct_smoothness: {name} must be a torch.Tensor, got {type(t).__name__}")
@@ -317,7 +320,7 @@ def _check_dct(x, key_idx, key_val, half_window, n_basis, lengths) -> torch.Tens
         if not isinstance(lengths, torch.Tensor) or lengths.shape != (b,):
             raise ValueError(f"dct_smoothness: lengths must be a [B] = [{b}] tensor")
         lengths = lengths.to(device=x.device, dtype=torch.long)
-    if not _is_compiling():
+    if values and not _is_compiling():
         if bool(((lengths < 1) | (lengths > n)).any()):
             raise ValueError(f"dct_smoothness: lengths must lie in [1, N={n}], got {lengths.tolist()}")
         bad = (key_idx < -1) | (key_idx >= lengths.to(key_idx.device)[:, None])
@@ -353,16 +356,24 @@ def dct_smoothness(
         ``loss`` ``[B]`` float32 (float64 for float64 ``x``) and ``grad = ∂ Σ_b loss[b] / ∂x`` (x's dtype), zero on
         keyframe rows and padding. ``loss`` is differentiable in ``x`` through ``grad``.
     """
-    lengths = _check_dct(x, key_idx, key_val, half_window, n_basis, lengths)
     name = choose_backend("dct_smoothness", x.device)
+    lengths = _check_dct(x, key_idx, key_val, half_window, n_basis, lengths, values=name == "reference")
     if name == "reference":
         loss, grad = reference.dct_smoothness(x.detach(), key_idx, key_val, half_window, n_basis, lengths)
         if x.requires_grad:
             loss = _ReferenceDCTGrad.apply(x, loss, grad)
         return loss, grad
-    return torch.ops.diffkfc.dct_smoothness(
-        x, key_idx.to(device=x.device, dtype=torch.long), key_val.to(x.dtype), lengths, int(half_window), int(n_basis)
-    )
+    args = (x, key_idx.to(device=x.device, dtype=torch.long), key_val.to(x.dtype), lengths, int(half_window),
+            int(n_basis))
+    if _is_compiling():
+        return torch.ops.diffkfc.dct_smoothness(*args)
+    try:
+        return torch.ops.diffkfc.dct_smoothness(*args)
+    except RuntimeError as exc:  # the op's range checks: the public error type is ValueError
+        msg = str(exc).splitlines()[0] if str(exc) else ""
+        if msg.startswith(("dct_smoothness: key_idx must lie", "dct_smoothness: lengths must lie")):
+            raise ValueError(msg) from None
+        raise
 
 
 class _ReferenceDCTGrad(torch.autograd.Function):
