@@ -157,9 +157,27 @@ def _forced_backend() -> str | None:
     return name
 
 
+def _cuda_max_window() -> int:
+    """Widest attention window the ``cuda`` DMA kernel is chosen for automatically
+    (``DIFFKFC_CUDA_MAX_WINDOW``, default 32)."""
+    env = os.environ.get("DIFFKFC_CUDA_MAX_WINDOW")
+    if not env:
+        return 32
+    try:
+        return int(env)
+    except ValueError:
+        raise ValueError(f"DIFFKFC_CUDA_MAX_WINDOW must be an int, got {env!r}") from None
+
+
 @torch.compiler.assume_constant_result
-def choose_backend(op: str, device: torch.device) -> str:
-    """The backend ``op`` will use on ``device`` (forced one, else the first that can run).
+def choose_backend(op: str, device: torch.device, window: int | None = None) -> str:
+    """The backend ``op`` will use on ``device`` (forced one, else the fastest that can run).
+
+    The automatic order is cuda → triton → cpp → reference, with one exception measured on
+    an H100 (``benchmarks/RESULTS.md``): the ``cuda`` DMA kernel visits the keys of a band
+    one by one, so for a wide ``window`` (> ``DIFFKFC_CUDA_MAX_WINDOW``, default 32; the
+    global window of the last encoder block) the tensor-core ``triton`` kernel, or else
+    dense SDPA (``reference``), is faster and is chosen instead.
 
     Under ``torch.compile`` the choice is made once, when the function is traced (the
     ``ContextVar`` holding a forced backend cannot be traced), and baked into the graph.
@@ -174,6 +192,9 @@ def choose_backend(op: str, device: torch.device) -> str:
     for name in implemented:
         if name == "triton" and torch.device(device).type == "cpu":
             continue  # the Triton interpreter is for tests: used on CPU only when forced
+        if name == "cuda" and window is not None and window > _cuda_max_window():
+            log.debug("%s: window %d > %d: skipping backend cuda", op, window, _cuda_max_window())
+            continue
         ok, why = can_run(name, device)
         if ok:
             return name
@@ -251,7 +272,7 @@ def dilated_mask_attention(
     n = q.shape[2]
     window = min(int(window), max(n - 1, 0))
     scale = float(q.shape[-1] ** -0.5 if scale is None else scale)
-    name = choose_backend("dilated_mask_attention", q.device)
+    name = choose_backend("dilated_mask_attention", q.device, window)
     if name == "reference":
         return reference.dilated_mask_attention(q, k, v, valid, window, scale)
     if name == "triton":

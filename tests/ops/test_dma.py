@@ -136,6 +136,32 @@ def test_compiled_backend_present_when_built():
         assert ("cpp", "cpu") in backend_device_pairs(op), op
 
 
+def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
+    """On a GPU the cuda kernel is chosen for narrow windows; a window wider than
+    DIFFKFC_CUDA_MAX_WINDOW goes to triton, or to reference without triton; a forced
+    backend is kept. (can_run is patched: the policy itself needs no GPU.)"""
+    gpu = torch.device("cuda")
+    present = {"cuda", "triton", "reference"}
+    monkeypatch.setattr(ops, "can_run", lambda name, device: (name in present, "patched"))
+    monkeypatch.delenv("DIFFKFC_BACKEND", raising=False)
+    monkeypatch.delenv("DIFFKFC_CUDA_MAX_WINDOW", raising=False)
+    choose = ops.choose_backend.__wrapped__ if hasattr(ops.choose_backend, "__wrapped__") else ops.choose_backend
+    op = "dilated_mask_attention"
+    assert choose(op, gpu, 2) == "cuda" and choose(op, gpu, 32) == "cuda" and choose(op, gpu) == "cuda"
+    assert choose(op, gpu, 33) == "triton" and choose(op, gpu, 195) == "triton"
+    monkeypatch.setenv("DIFFKFC_CUDA_MAX_WINDOW", "1000")
+    assert choose(op, gpu, 195) == "cuda"
+    monkeypatch.setenv("DIFFKFC_CUDA_MAX_WINDOW", "wide")
+    with pytest.raises(ValueError, match="DIFFKFC_CUDA_MAX_WINDOW"):
+        choose(op, gpu, 195)
+    monkeypatch.delenv("DIFFKFC_CUDA_MAX_WINDOW")
+    present.discard("triton")
+    assert choose(op, gpu, 195) == "reference"
+    with ops.backend("cuda"):
+        assert choose(op, gpu, 195) == "cuda"
+    assert choose("dct_smoothness", gpu) == "cuda"
+
+
 # ----------------------------------------------------------------------------- against reference
 
 
