@@ -11,6 +11,8 @@
 //   dv_j = sum_i P_ij dO_i,  dk_j = scale sum_i P_ij (dO_i.v_j - D_i) q_i
 // The band is symmetric, so a valid key j receives from exactly the queries in [j - w, j + w]
 // (each of which sees j, hence has a finite lse): dk / dv are computed per key, no atomics.
+// Wide bands run as block GEMMs (forward_tiled_kernel; backward in one pass per (b, h)
+// slice, backward_fused_tiled, or in a dq and a dk/dv pass where B·H is too small to split).
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -395,6 +397,83 @@ void backward_dkv_tiled(const T* go, const T* q, const T* k, const T* v, const T
   });
 }
 
+// Wide bands, backward in one pass per (b, h) slice (FlashAttention-2 order): per block of
+// kQueryBlock queries (keys: the block's compacted run) S, P, dP and dS as above, then
+//   dq = scale dS K (the block's rows), dv_run += P^T dO, dk_run += scale dS^T Q,
+// accumulated over the blocks in the slice's compacted key order and scattered to the keys'
+// rows at the end: five GEMMs per block instead of the two passes' seven. It parallelises
+// over B·H only, so it is used where that gives every thread work (see fused_pays).
+template <typename T>
+void backward_fused_tiled(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
+                          const ValidIndex& idx, const Dims& d, T scale, T* dq, T* dk, T* dv) {
+  const int64_t nqb = (d.N + kQueryBlock - 1) / kQueryBlock;
+  at::parallel_for(0, d.B * d.H, 1, [&](int64_t u0, int64_t u1) {
+    std::vector<T> kg, vg, s, dp, gk, gv;
+    for (int64_t bh = u0; bh < u1; ++bh) {
+      const int64_t b = bh / d.H, base = bh * d.N;
+      const int64_t nvalid = idx.count(b);
+      std::fill(dk + base * d.Dh, dk + (base + d.N) * d.Dh, T(0));
+      std::fill(dv + base * d.Dh, dv + (base + d.N) * d.Dh, T(0));
+      gk.assign(nvalid * d.Dh, T(0));
+      gv.assign(nvalid * d.Dh, T(0));
+      const int32_t* pos = idx.positions(b);
+      const T* kbh = k + base * d.Dh;
+      const T* vbh = v + base * d.Dh;
+      for (int64_t qb = 0; qb < nqb; ++qb) {
+        const int64_t i0 = qb * kQueryBlock, i1 = std::min(d.N, i0 + kQueryBlock), nq = i1 - i0;
+        const int64_t row0 = base + i0;
+        int32_t kfirst, klast, unused;
+        idx.band(b, i0, d.w, kfirst, unused);
+        idx.band(b, i1 - 1, d.w, unused, klast);
+        const int64_t nk = klast - kfirst;
+        T* g = dq + row0 * d.Dh;
+        if (nk == 0) {
+          std::fill(g, g + nq * d.Dh, T(0));
+          continue;
+        }
+        const KeyRun<T> run = key_run(kbh, vbh, pos, kfirst, klast, d.Dh, kg, vg);
+        s.resize(nq * nk);
+        dp.resize(nq * nk);
+        gemm_abt<T>(nq, nk, d.Dh, scale, q + row0 * d.Dh, d.Dh, run.k, d.Dh, T(0), s.data(), nk);
+        gemm_abt<T>(nq, nk, d.Dh, T(1), go + row0 * d.Dh, d.Dh, run.v, d.Dh, T(0), dp.data(), nk);
+        for (int64_t r = 0; r < nq; ++r) {
+          int32_t f, l;
+          idx.band(b, i0 + r, d.w, f, l);
+          T* sr = s.data() + r * nk;
+          T* dpr = dp.data() + r * nk;
+          const int64_t a = f - kfirst, e = l - kfirst;
+          const T li = lse[row0 + r], di = delta[row0 + r];
+          std::fill(sr, sr + a, T(0));
+          std::fill(sr + e, sr + nk, T(0));
+          std::fill(dpr, dpr + a, T(0));
+          std::fill(dpr + e, dpr + nk, T(0));
+          exp_shift_sum(sr + a, e - a, li);  // P
+#pragma omp simd
+          for (int64_t t = a; t < e; ++t) dpr[t] = sr[t] * (dpr[t] - di);  // dS
+        }
+        gemm_ab<T>(nq, d.Dh, nk, scale, dp.data(), nk, run.k, d.Dh, T(0), g, d.Dh);  // dq = scale dS K
+        gemm_atb<T>(nk, d.Dh, nq, T(1), s.data(), nk, go + row0 * d.Dh, d.Dh, T(1), gv.data() + kfirst * d.Dh,
+                    d.Dh);  // dv_run += P^T dO
+        gemm_atb<T>(nk, d.Dh, nq, scale, dp.data(), nk, q + row0 * d.Dh, d.Dh, T(1), gk.data() + kfirst * d.Dh,
+                    d.Dh);  // dk_run += scale dS^T Q
+      }
+      for (int64_t t = 0; t < nvalid; ++t) {
+        const int64_t j = pos[t];
+        std::copy(gk.data() + t * d.Dh, gk.data() + (t + 1) * d.Dh, dk + (base + j) * d.Dh);
+        std::copy(gv.data() + t * d.Dh, gv.data() + (t + 1) * d.Dh, dv + (base + j) * d.Dh);
+      }
+    }
+  });
+}
+
+// Whether the one-pass backward keeps every thread busy: at least two (b, h) slices per
+// thread. DIFFKFC_CPU_FUSED_BWD=0 / 1 forces it off / on.
+inline bool fused_pays(const Dims& d) {
+  static const char* env = std::getenv("DIFFKFC_CPU_FUSED_BWD");
+  if (env && *env) return env[0] != '0';
+  return d.B * d.H >= 2 * static_cast<int64_t>(at::get_num_threads());
+}
+
 void check_cpu_float(const at::Tensor& q) {
   const auto t = q.scalar_type();
   TORCH_CHECK(t == at::kFloat || t == at::kDouble || t == at::kHalf || t == at::kBFloat16,
@@ -458,7 +537,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cpu(const at::Tensor
       scalar_t* plse = lse_acc.data_ptr<scalar_t>();
       backward_prologue<scalar_t>(pgo, oc.data_ptr<scalar_t>(), pq, pk, lsec.data_ptr<float>(), idx, d, s, pdelta,
                                   plse);
-      if (use_tiled(d, idx)) {
+      if (use_tiled(d, idx) && fused_pays(d)) {
+        backward_fused_tiled<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dq.data_ptr<scalar_t>(),
+                                       dk.data_ptr<scalar_t>(), dv.data_ptr<scalar_t>());
+      } else if (use_tiled(d, idx)) {
         backward_dq_tiled<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dq.data_ptr<scalar_t>());
         backward_dkv_tiled<scalar_t>(pgo, pq, pk, pv, pdelta, plse, idx, d, s, dk.data_ptr<scalar_t>(),
                                      dv.data_ptr<scalar_t>());
