@@ -140,6 +140,10 @@ def attention_rows(cases, dtypes, device, min_run_time, with_flex, on_rows=None)
                         return ops.dilated_mask_attention(q, k, v, valid, window)
                 impls[b] = run
             notes = {}
+            if device.type == "cuda":  # what a call without a forced backend gets (window-dependent)
+                chosen = ops.choose_backend("dilated_mask_attention", device, window)
+                impls["auto"] = lambda q, k, v: ops.dilated_mask_attention(q, k, v, valid, window)
+                notes["auto"] = f"chose {chosen}"
             if with_flex and device.type == "cuda":
                 try:
                     impls["flex_attention"], build_ms = flex_impl(case, valid, device)
