@@ -10,7 +10,7 @@
 #   summary.txt  versions, devices and the status of every step
 #   build.log    python setup.py build_ext --inplace
 #   ptxas.log    nvcc --resource-usage of csrc/cuda/*.cu for sm_90a
-#   tests.log    python -m pytest -q tests/ops ARGS
+#   tests.log    python -m pytest -q tests/ops -k "$GPU_CHECK_K" ARGS (default: not cpu)
 #   bench.log, bench_ops.json   benchmarks/bench_ops.py (if present)
 #   profile.log  benchmarks/profile_ops.py: per-kernel times (GPU_CHECK_PROFILE=0 skips)
 # Every step runs even if an earlier one failed; the exit status is non-zero if any failed.
@@ -101,7 +101,11 @@ if command -v nvcc >/dev/null && [ "${GPU_CHECK_PTXAS:-1}" = 1 ]; then
 fi
 
 # 3. Operator tests (all backends usable here: cpp on CPU, cuda and triton on the GPU).
-step tests "${GPU_CHECK_TEST_S:-240}" "$OUT/tests.log" "$PY" -m pytest -q -p no:cacheprovider tests/ops "$@"
+# GPU_CHECK_K (default "not cpu") selects them: the CPU-device cases ran in CI already (a
+# -k among the script's arguments replaces it; GPU_CHECK_K="" runs everything).
+KSEL=()
+[ -n "${GPU_CHECK_K-not cpu}" ] && KSEL=(-k "${GPU_CHECK_K-not cpu}")
+step tests "${GPU_CHECK_TEST_S:-240}" "$OUT/tests.log" "$PY" -m pytest -q -p no:cacheprovider tests/ops "${KSEL[@]}" "$@"
 note "   tests: $(grep -E '(passed|failed|error)' "$OUT/tests.log" | tail -n 1)"
 
 # 4. Operator benchmark.
