@@ -3,7 +3,8 @@
 Imports numpy (and scipy inside functions) only; ``diffkfc eval`` lives in
 :mod:`diffkfc.metrics.cli_eval`.
 """
-from .evaluator import Evaluator, evaluator_metrics, load_evaluator
+from .contrastive import ContrastiveEvaluator, train_contrastive_evaluator
+from .evaluator import Evaluator, builtin_evaluator, evaluator_metrics, load_evaluator
 from .motion import (
     activation_statistics,
     ade,
@@ -27,5 +28,6 @@ __all__ = [
     "diversity", "multimodality", "activation_statistics", "fid", "frechet_distance", "r_precision",
     "matching_score", "euclidean_distance_matrix", "as_frame_mask",
     "MetricTable", "MetricSpec", "METRICS", "TABLE2_COLUMNS", "mean_ci",
-    "Evaluator", "evaluator_metrics", "load_evaluator",
+    "Evaluator", "evaluator_metrics", "load_evaluator", "builtin_evaluator",
+    "ContrastiveEvaluator", "train_contrastive_evaluator",
 ]

@@ -12,8 +12,9 @@ joint-space metrics of :mod:`diffkfc.metrics.motion`:
 * ``Div (joints)`` (m): Diversity of joint-space descriptors (not T2M's Diversity).
 
 The ``Real`` row scores the ground truth at the same keyframes (the "→" target of KS).
-FID, R-Precision and the T2M Diversity need a text–motion evaluator (``--evaluator``);
-without one they print ``n/a``.
+FID, R-Precision and the T2M Diversity need a text–motion evaluator (``--evaluator``). By
+default (``auto``) the shipped contrastive evaluator (:mod:`diffkfc.metrics.contrastive`)
+scores data of its skeleton (the embedded DeepMimic clips); otherwise they print ``n/a``.
 
 Modes: ``diffkfc`` (transition guidance on, the paper's "w/ TG"), ``diffkfc-notg``
 ("w/o TG"), ``inpaint`` and ``grad`` (the same network with its keyframe input dropped,
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 
 from . import motion as M
-from .evaluator import NO_EVALUATOR_NOTE, evaluator_metrics, load_evaluator, to_numpy
+from .evaluator import BUILTIN_NOTE, NO_EVALUATOR_NOTE, builtin_evaluator, evaluator_metrics, load_evaluator, to_numpy
 from .table import MetricTable
 
 __all__ = ["add_arguments", "run_from_args", "EvalConfig", "evaluate", "config_from_args", "sample_features",
@@ -68,7 +69,7 @@ class EvalConfig:
     seed: int = 0
     device: str = "auto"
     use_ema: bool = True
-    evaluator: str | None = None
+    evaluator: str | None = "auto"
     unit_scale: float | None = None
     diversity_pairs: int = 300
     out: str | None = None
@@ -117,8 +118,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1, ...")
     parser.add_argument("--ema", dest="use_ema", action=argparse.BooleanOptionalAction, default=True,
                         help="use the EMA weights when the checkpoint has them (default: yes)")
-    parser.add_argument("--evaluator", default=None, metavar="DIR",
-                        help="text–motion evaluator for FID / R-Precision / Diversity (default: none → n/a)")
+    parser.add_argument("--evaluator", default="auto", metavar="DIR",
+                        help="text–motion evaluator for FID / R-Precision / Diversity: a directory, 'builtin', "
+                             "'none', or 'auto' (default: the shipped contrastive evaluator on data of its "
+                             "skeleton, else none → n/a)")
     parser.add_argument("--unit-scale", type=float, default=None,
                         help="multiply joints by this to get metres (default: 0.001 for kit, else 1)")
     parser.add_argument("--out", default=None, metavar="FILE", help="write the table as markdown")
@@ -240,8 +243,14 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
         dataset = MotionDataset(cfg.data, cfg.split, normalize=False, random_crop=False, seed=cfg.seed, **kw)
     if getattr(dataset, "normalize", False):
         raise ValueError("dataset must be a MotionDataset with normalize=False (raw features)")
-    if evaluator is None and cfg.evaluator is not None:
-        evaluator = load_evaluator(cfg.evaluator)
+    builtin = False
+    if evaluator is None and cfg.evaluator not in (None, "none"):
+        if cfg.evaluator == "auto":
+            evaluator = builtin_evaluator(dataset.skeleton.name, int(dataset.feature_dim))
+            builtin = evaluator is not None
+        else:
+            evaluator = load_evaluator(cfg.evaluator)
+            builtin = cfg.evaluator == "builtin"
     skel = dataset.skeleton
     if sampler.skeleton and get_skeleton(sampler.skeleton).name != skel.name:
         raise ValueError(f"--checkpoint is for skeleton {sampler.skeleton!r} but --data {cfg.data} is {skel.name!r}")
@@ -343,6 +352,8 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
                    "inpainting / reconstruction-gradient guidance (MDM-inp / MDM-grad style), not MDM.")
     if evaluator is None:
         table.note(NO_EVALUATOR_NOTE)
+    elif builtin:
+        table.note(BUILTIN_NOTE)
     if cfg.out:
         Path(cfg.out).expanduser().write_text(table.to_markdown(), encoding="utf-8")
         log(f"eval: wrote {cfg.out}")

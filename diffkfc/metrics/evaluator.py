@@ -4,8 +4,10 @@ An evaluator embeds texts and motions in a shared space (the official T2M evalua
 Guo et al. 2022 for HumanML3D / KIT).  Anything with the two methods of
 :class:`Evaluator` works with :func:`evaluator_metrics` and ``diffkfc eval``.
 
-No evaluator ships with diffkfc yet: the official T2M weights are not on disk here, and
-:func:`load_evaluator` says so instead of guessing a format.
+diffkfc ships a small contrastive evaluator trained on the embedded DeepMimic clips
+(:mod:`diffkfc.metrics.contrastive`, ``diffkfc/assets/evaluator``), used by ``diffkfc eval``
+on data of its skeleton (SPEC §6); :func:`load_evaluator` reads evaluators of that format.
+Loading the official T2M evaluator (``finest.tar`` + GloVe) is not supported yet.
 """
 from __future__ import annotations
 
@@ -16,11 +18,11 @@ import numpy as np
 
 from . import motion as M
 
-__all__ = ["Evaluator", "load_evaluator", "evaluator_metrics", "NO_EVALUATOR_NOTE"]
+__all__ = ["Evaluator", "load_evaluator", "builtin_evaluator", "evaluator_metrics", "NO_EVALUATOR_NOTE", "BUILTIN_NOTE"]
 
 NO_EVALUATOR_NOTE = (
-    "FID / R-Precision / Diversity: n/a, since they need a text–motion evaluator (--evaluator DIR). "
-    "The official T2M evaluator weights are not available here, so these columns are not computed."
+    "FID / R-Precision / Diversity: n/a, since they need a text–motion evaluator (--evaluator DIR); the "
+    "shipped one covers the embedded DeepMimic skeleton only, and loading the official T2M evaluator is not supported yet."
 )
 
 
@@ -34,19 +36,49 @@ class Evaluator(Protocol):
     def encode_motion(self, features: Any, lengths: Any) -> Any: ...
 
 
-def load_evaluator(path: str | Path, *, device: str = "cpu") -> Evaluator:
-    """Load a text–motion evaluator from ``path``.
+BUILTIN_DIR = Path(__file__).resolve().parent.parent / "assets" / "evaluator"
 
-    Not implemented yet: raises ``ValueError`` naming ``path``.  (The official T2M
-    evaluator is ``text_mot_match/model/finest.tar`` plus GloVe vectors and its network
-    code; once that lands, it is loaded here.)
+
+def load_evaluator(path: str | Path, *, device: str = "cpu") -> Evaluator:
+    """Load a text–motion evaluator from ``path``: a directory written by
+    :meth:`diffkfc.metrics.contrastive.ContrastiveEvaluator.save`, or ``"builtin"`` for the
+    shipped one. Anything else raises ``ValueError`` naming ``path``.
     """
+    from .contrastive import FORMAT, load_contrastive_evaluator
+
+    if str(path) == "builtin":
+        return load_contrastive_evaluator(BUILTIN_DIR, device=device)
     p = Path(path).expanduser()
     if not p.exists():
         raise ValueError(f"--evaluator {p}: not found")
-    raise ValueError(f"--evaluator {p}: loading text–motion evaluators is not implemented yet "
-                     "(the official T2M evaluator is not supported by this version); run without --evaluator "
-                     "for the joint-space metrics, or pass an Evaluator object through the Python API")
+    if p.suffix == ".tar" or (p.is_dir() and any(p.rglob("finest.tar"))):
+        raise ValueError(f"--evaluator {p}: the official T2M evaluator (finest.tar) is not supported by this version; "
+                         "use a diffkfc contrastive evaluator (python -m diffkfc.metrics.contrastive) or pass an "
+                         "Evaluator object through the Python API")
+    cfg = p / "config.json"
+    if p.is_dir() and cfg.is_file():
+        return load_contrastive_evaluator(p, device=device)
+    raise ValueError(f"--evaluator {p}: not an evaluator directory (expected config.json with format {FORMAT!r} "
+                     "and weights.safetensors)")
+
+
+def builtin_evaluator(skeleton: str, feature_dim: int, *, device: str = "cpu") -> Evaluator | None:
+    """The shipped contrastive evaluator if it was trained on data of ``skeleton`` with
+    ``feature_dim`` features, else None."""
+    import json
+
+    cfg = BUILTIN_DIR / "config.json"
+    if not cfg.is_file():
+        return None
+    meta = json.loads(cfg.read_text()).get("config", {})
+    if meta.get("skeleton") != skeleton or int(meta.get("feature_dim", -1)) != int(feature_dim):
+        return None
+    return load_evaluator("builtin", device=device)
+
+
+BUILTIN_NOTE = ("FID / R-Precision / MM-Dist / Diversity: diffkfc's contrastive evaluator trained on the embedded "
+                "DeepMimic clips (all splits); use these to compare methods on this data, not against numbers "
+                "from the official T2M evaluator.")
 
 
 def evaluator_metrics(text_emb: Any, gen_emb: Any, gt_emb: Any | None = None, *, diversity_pairs: int = 300,

@@ -450,7 +450,9 @@ def fid(mu1: Any, sigma1: Any, mu2: Any, sigma2: Any, *, eps: float = 1e-6) -> f
             raise ValueError(f"{name} holds NaN/inf")
     diff = m1 - m2
     covmean = linalg.sqrtm(s1 @ s2)
-    if not np.isfinite(covmean).all():
+    if not np.isfinite(covmean).all() or (
+            np.iscomplexobj(covmean) and not np.allclose(np.diagonal(covmean).imag, 0, atol=1e-3)):
+        # singular covariances (fewer samples than dimensions): regularise, as the T2M code does
         off = np.eye(d) * eps
         covmean = linalg.sqrtm((s1 + off) @ (s2 + off))
     if np.iscomplexobj(covmean):

@@ -61,7 +61,8 @@ def test_eval_table_all_modes(setup, tmp_path, capsys):
     root, data, ck = setup
     out, js = tmp_path / "table.md", tmp_path / "table.json"
     args = _args(data, ck, "--num-samples", "3", "--modes", "diffkfc,diffkfc-notg,inpaint,grad", "--repeats", "2",
-                 "--samples-per-motion", "2", "--batch-size", "2", "--out", str(out), "--json", str(js))
+                 "--samples-per-motion", "2", "--batch-size", "2", "--out", str(out), "--json", str(js),
+                 "--evaluator", "none")
     assert cli_eval.run_from_args(args) == 0
     printed = capsys.readouterr().out
     for label in ("Real", "DiffKFC (w/ TG)", "DiffKFC (w/o TG)", "inpaint (MDM-inp)", "grad (MDM-grad)"):
@@ -104,6 +105,21 @@ def test_eval_is_deterministic_and_uses_an_evaluator(setup):
     assert np.isfinite(run["fid"]) and run["fid"] > 0 and np.isfinite(run["diversity"])
     assert np.isnan(run["rp3"])  # fewer than 32 motions: no full R-Precision batch
     assert not any("n/a" in n for n in t1.notes)
+
+
+def test_eval_uses_the_shipped_evaluator_by_default(setup, tmp_path):
+    """--evaluator auto (the default): data of the shipped evaluator's skeleton gets FID /
+    R-Precision / Diversity from it, with a note saying which evaluator scored them."""
+    from diffkfc.metrics.evaluator import BUILTIN_NOTE
+
+    root, data, ck = setup
+    js = tmp_path / "t.json"
+    table = evaluate(cli_eval.config_from_args(_args(data, ck, "--num-samples", "4", "--modes", "diffkfc",
+                                                     "--json", str(js))), log=lambda s: None)
+    run = table.runs("DiffKFC (w/ TG)")[0]
+    assert np.isfinite(run["fid"]) and run["fid"] >= 0 and np.isfinite(run["diversity"])
+    assert BUILTIN_NOTE in table.notes
+    assert "fid" in json.loads(js.read_text())["summary"]["DiffKFC (w/ TG)"]
 
 
 def test_eval_rejects_bad_config(setup):
