@@ -189,11 +189,12 @@ def choose_backend(op: str, device: torch.device, window: int | None = None) -> 
         if not ok:
             raise RuntimeError(f"{op}: forced backend {forced!r} cannot run: {why}")
         return forced
+    too_wide = window is not None and "cuda" in implemented and window > _cuda_max_window()
     for name in implemented:
         if name == "triton" and torch.device(device).type == "cpu":
             continue  # the Triton interpreter is for tests: used on CPU only when forced
-        if name == "cuda" and window is not None and window > _cuda_max_window():
-            log.debug("%s: window %d > %d: skipping backend cuda", op, window, _cuda_max_window())
+        if name == "cuda" and too_wide:
+            log.debug("%s: window %d > DIFFKFC_CUDA_MAX_WINDOW: skipping backend cuda", op, window)
             continue
         ok, why = can_run(name, device)
         if ok:

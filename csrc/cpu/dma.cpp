@@ -301,6 +301,34 @@ KeyRun<T> key_run(const T* kbh, const T* vbh, const int32_t* pos, int32_t first,
   return {kg.data(), vg.data()};
 }
 
+// One block of queries [i0, i0 + nq) (rows row0.. of the (b, h) slice) against its keys'
+// compacted run (kfirst, nk keys): s = P and dp = dS = P o (dP - D), [nq, nk] row-major,
+// zero outside each query's band.
+template <typename T>
+void query_block_grads(const T* go, const T* q, const KeyRun<T>& run, const T* delta, const T* lse,
+                       const ValidIndex& idx, const Dims& d, T scale, int64_t b, int64_t i0, int64_t nq,
+                       int64_t row0, int32_t kfirst, int64_t nk, std::vector<T>& s, std::vector<T>& dp) {
+  s.resize(nq * nk);
+  dp.resize(nq * nk);
+  gemm_abt<T>(nq, nk, d.Dh, scale, q + row0 * d.Dh, d.Dh, run.k, d.Dh, T(0), s.data(), nk);
+  gemm_abt<T>(nq, nk, d.Dh, T(1), go + row0 * d.Dh, d.Dh, run.v, d.Dh, T(0), dp.data(), nk);
+  for (int64_t r = 0; r < nq; ++r) {
+    int32_t f, l;
+    idx.band(b, i0 + r, d.w, f, l);
+    T* sr = s.data() + r * nk;
+    T* dpr = dp.data() + r * nk;
+    const int64_t a = f - kfirst, e = l - kfirst;
+    const T li = lse[row0 + r], di = delta[row0 + r];
+    std::fill(sr, sr + a, T(0));
+    std::fill(sr + e, sr + nk, T(0));
+    std::fill(dpr, dpr + a, T(0));
+    std::fill(dpr + e, dpr + nk, T(0));
+    exp_shift_sum(sr + a, e - a, li);  // P
+#pragma omp simd
+    for (int64_t t = a; t < e; ++t) dpr[t] = sr[t] * (dpr[t] - di);  // dS
+  }
+}
+
 template <typename T>
 void backward_dq_tiled(const T* go, const T* q, const T* k, const T* v, const T* delta, const T* lse,
                        const ValidIndex& idx, const Dims& d, T scale, T* dq) {
@@ -321,24 +349,8 @@ void backward_dq_tiled(const T* go, const T* q, const T* k, const T* v, const T*
         continue;
       }
       const KeyRun<T> run = key_run(k + bh * d.N * d.Dh, v + bh * d.N * d.Dh, idx.positions(b), kfirst, klast, d.Dh, kg, vg);
-      s.resize(nq * nk);
-      dp.resize(nq * nk);
-      gemm_abt<T>(nq, nk, d.Dh, scale, q + row0 * d.Dh, d.Dh, run.k, d.Dh, T(0), s.data(), nk);
-      gemm_abt<T>(nq, nk, d.Dh, T(1), go + row0 * d.Dh, d.Dh, run.v, d.Dh, T(0), dp.data(), nk);
-      for (int64_t r = 0; r < nq; ++r) {
-        int32_t f, l;
-        idx.band(b, i0 + r, d.w, f, l);
-        T* sr = s.data() + r * nk;
-        const T* dpr = dp.data() + r * nk;
-        const int64_t a = f - kfirst, e = l - kfirst;
-        const T li = lse[row0 + r], di = delta[row0 + r];
-        std::fill(sr, sr + a, T(0));
-        std::fill(sr + e, sr + nk, T(0));
-        exp_shift_sum(sr + a, e - a, li);  // P
-#pragma omp simd
-        for (int64_t t = a; t < e; ++t) sr[t] *= dpr[t] - di;  // dS
-      }
-      gemm_ab<T>(nq, d.Dh, nk, scale, s.data(), nk, run.k, d.Dh, T(0), g, d.Dh);
+      query_block_grads(go, q, run, delta, lse, idx, d, scale, b, i0, nq, row0, kfirst, nk, s, dp);
+      gemm_ab<T>(nq, d.Dh, nk, scale, dp.data(), nk, run.k, d.Dh, T(0), g, d.Dh);  // dq = scale dS K
     }
   });
 }
@@ -432,25 +444,7 @@ void backward_fused_tiled(const T* go, const T* q, const T* k, const T* v, const
           continue;
         }
         const KeyRun<T> run = key_run(kbh, vbh, pos, kfirst, klast, d.Dh, kg, vg);
-        s.resize(nq * nk);
-        dp.resize(nq * nk);
-        gemm_abt<T>(nq, nk, d.Dh, scale, q + row0 * d.Dh, d.Dh, run.k, d.Dh, T(0), s.data(), nk);
-        gemm_abt<T>(nq, nk, d.Dh, T(1), go + row0 * d.Dh, d.Dh, run.v, d.Dh, T(0), dp.data(), nk);
-        for (int64_t r = 0; r < nq; ++r) {
-          int32_t f, l;
-          idx.band(b, i0 + r, d.w, f, l);
-          T* sr = s.data() + r * nk;
-          T* dpr = dp.data() + r * nk;
-          const int64_t a = f - kfirst, e = l - kfirst;
-          const T li = lse[row0 + r], di = delta[row0 + r];
-          std::fill(sr, sr + a, T(0));
-          std::fill(sr + e, sr + nk, T(0));
-          std::fill(dpr, dpr + a, T(0));
-          std::fill(dpr + e, dpr + nk, T(0));
-          exp_shift_sum(sr + a, e - a, li);  // P
-#pragma omp simd
-          for (int64_t t = a; t < e; ++t) dpr[t] = sr[t] * (dpr[t] - di);  // dS
-        }
+        query_block_grads(go, q, run, delta, lse, idx, d, scale, b, i0, nq, row0, kfirst, nk, s, dp);
         gemm_ab<T>(nq, d.Dh, nk, scale, dp.data(), nk, run.k, d.Dh, T(0), g, d.Dh);  // dq = scale dS K
         gemm_atb<T>(nk, d.Dh, nq, T(1), s.data(), nk, go + row0 * d.Dh, d.Dh, T(1), gv.data() + kfirst * d.Dh,
                     d.Dh);  // dv_run += P^T dO
