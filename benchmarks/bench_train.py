@@ -109,7 +109,10 @@ def run(args) -> dict:
     if not (np.isfinite(terms["loss"]) and moved):
         raise RuntimeError(f"bench_train: the first step is broken (terms {terms}, weights moved: {moved})")
     del before
-    for i in range(1, args.warmup):
+    # Warm up on every prepared batch at least once: each padded length may need its own
+    # JIT specialisation (Triton kernels), which must not land in the timed steps.
+    warmup = max(args.warmup, len(prepared))
+    for i in range(1, warmup):
         one(i)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -118,10 +121,12 @@ def run(args) -> dict:
     t0 = time.perf_counter()
     for i in range(args.steps):
         frames += int(prepared[i % len(prepared)][0].lengths.sum())
-        terms = one(args.warmup + i)
+        terms = one(warmup + i)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     elapsed = time.perf_counter() - t0
+    if args.profile:
+        profile_steps(one, warmup + args.steps, args.profile, device)
     if device.type == "cuda":
         peak = torch.cuda.max_memory_allocated(device)
         peak_kind = "cuda_max_memory_allocated"
@@ -136,7 +141,7 @@ def run(args) -> dict:
         "precision": "bf16" if amp is not None else "fp32",
         "device": device_name(device),
         "steps": args.steps,
-        "warmup": args.warmup,
+        "warmup": warmup,
         "ms_per_step": 1e3 * elapsed / args.steps,
         "steps_per_s": args.steps / elapsed,
         "samples_per_s": args.steps * args.batch_size / elapsed,
@@ -145,6 +150,21 @@ def run(args) -> dict:
         "peak_memory_kind": peak_kind,
         "last_loss": terms["loss"],
     }
+
+
+def profile_steps(one, start: int, n: int, device: torch.device) -> None:
+    """Print the ops and kernels that take the time of ``n`` more steps (torch.profiler)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=acts) as prof:
+        for i in range(n):
+            one(start + i)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+    key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    print(f"profile of {n} steps, sorted by {key}:")
+    print(prof.key_averages().table(sort_by=key, row_limit=25, max_name_column_width=70))
 
 
 def print_table(row: dict) -> None:
@@ -165,7 +185,8 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="small", choices=["paper", "small", "tiny"])
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--steps", type=int, default=30, help="timed steps (default: 30)")
-    p.add_argument("--warmup", type=int, default=5, help="untimed steps first (default: 5)")
+    p.add_argument("--warmup", type=int, default=5,
+                   help="untimed steps first (default: 5; at least one per prepared batch)")
     p.add_argument("--data", default=None, help="a HumanML3D-format directory instead of synthetic batches")
     p.add_argument("--skeleton", default="t2m", help="skeleton of the synthetic batches (default: t2m, 263-d)")
     p.add_argument("--min-frames", type=int, default=40)
@@ -173,9 +194,13 @@ def main(argv=None) -> int:
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"])
     p.add_argument("--json", default=None, help="write the result here")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="after timing, profile N more steps and print the top ops/kernels")
     args = p.parse_args(argv)
     if args.steps < 1 or args.warmup < 1:
         p.error("--steps and --warmup must be >= 1")
+    if args.profile < 0:
+        p.error("--profile must be >= 0")
     row = run(args)
     print_table(row)
     if args.json:
