@@ -4,6 +4,10 @@
 # the operator benchmark. Run from the repository root:
 #
 #     bash scripts/gpu_check.sh [extra pytest args, e.g. more test paths]
+#     bash scripts/gpu_check.sh -n 6 tests/model/test_gpu.py   # pytest-xdist: 6 workers
+#
+# With `-n 6` (pytest-xdist is in the device image) tests/ops + tests/model/test_gpu.py
+# took 115 s on an H200 (2026-12-15); serially they do not fit 240 s.
 #
 # Needs: CUDA torch, nvcc, pytest, hypothesis (triton optional). No network.
 # Results go to $OUT (default ./gpu_out), at most 8 files:
