@@ -151,10 +151,11 @@ def attention_rows(cases, dtypes, device, min_run_time, with_flex, on_rows=None)
                         return ops.dilated_mask_attention(q, k, v, valid, window)
                 impls[b] = run
             notes = {}
-            if device.type == "cuda":  # what a call without a forced backend gets (window-dependent)
-                chosen = ops.choose_backend("dilated_mask_attention", device, window)
+            if device.type == "cuda":  # what a call without a forced backend gets (window and density)
+                chosen = ops.dma_backend(q, k, v, valid, window)
+                chosen_bwd = ops.dma_backend(q.detach().requires_grad_(), k, v, valid, window)
                 impls["auto"] = lambda q, k, v: ops.dilated_mask_attention(q, k, v, valid, window)
-                notes["auto"] = f"chose {chosen}"
+                notes["auto"] = f"chose {chosen} (forward), {chosen_bwd} (with backward)"
             if with_flex and device.type == "cuda":
                 try:
                     impls["flex_attention"], build_ms = flex_impl(case, valid, device)

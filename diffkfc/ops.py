@@ -30,6 +30,7 @@ __all__ = [
     "BACKENDS",
     "extension_status",
     "choose_backend",
+    "dma_backend",
 ]
 
 log = logging.getLogger(__name__)
@@ -177,7 +178,8 @@ def choose_backend(op: str, device: torch.device, window: int | None = None) -> 
     an H100 (``benchmarks/RESULTS.md``): the ``cuda`` DMA kernel visits the keys of a band
     one by one, so for a wide ``window`` (> ``DIFFKFC_CUDA_MAX_WINDOW``, default 32; the
     global window of the last encoder block) the tensor-core ``triton`` kernel, or else
-    dense SDPA (``reference``), is faster and is chosen instead.
+    dense SDPA (``reference``), is faster and is chosen instead — unless few tokens are
+    valid (:func:`dma_backend`, which :func:`dilated_mask_attention` calls).
 
     Under ``torch.compile`` the choice is made once, when the function is traced (the
     ``ContextVar`` holding a forced backend cannot be traced), and baked into the graph.
@@ -201,6 +203,43 @@ def choose_backend(op: str, device: torch.device, window: int | None = None) -> 
             return name
         log.debug("%s: skipping backend %s: %s", op, name, why)
     return "reference"
+
+
+def _cuda_max_density(backward: bool) -> float:
+    """Largest fraction of valid tokens for which the ``cuda`` DMA kernel is still chosen
+    for a wide window (``DIFFKFC_CUDA_MAX_DENSITY``; default 0.5 with a backward pass to
+    come, 0.25 forward only)."""
+    env = os.environ.get("DIFFKFC_CUDA_MAX_DENSITY")
+    if not env:
+        return 0.5 if backward else 0.25
+    try:
+        return float(env)
+    except ValueError:
+        raise ValueError(f"DIFFKFC_CUDA_MAX_DENSITY must be a number, got {env!r}") from None
+
+
+def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.Tensor, window: int) -> str:
+    """The backend :func:`dilated_mask_attention` uses for these inputs.
+
+    :func:`choose_backend`, refined for a wide window by the inputs: the ``cuda`` kernel
+    only visits valid keys (its cost grows with the valid fraction), the tensor-core
+    ``triton`` kernel and dense SDPA visit all of them. So a wide window still goes to
+    ``cuda`` when at most ``DIFFKFC_CUDA_MAX_DENSITY`` of ``valid`` is set (0.5 when a
+    backward pass follows, 0.25 forward only: the crossovers of the H100 benchmark,
+    ``benchmarks/RESULTS.md``). Reading the fraction costs one host sync, which the
+    ``cuda`` kernel makes anyway; a forced backend and ``torch.compile`` skip the check.
+    """
+    name = choose_backend("dilated_mask_attention", q.device, window)
+    if _is_compiling() or name == "cuda" or window <= _cuda_max_window() or _forced_backend() is not None:
+        return name
+    if not can_run("cuda", q.device)[0]:
+        return name
+    backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
+    frac = int(valid.count_nonzero()) / max(valid.numel(), 1)
+    if frac <= _cuda_max_density(backward):
+        log.debug("dilated_mask_attention: window %d but %.0f%% valid: backend cuda", window, 100 * frac)
+        return "cuda"
+    return name
 
 
 # ----------------------------------------------------------------------------- checks
@@ -273,7 +312,7 @@ def dilated_mask_attention(
     n = q.shape[2]
     window = min(int(window), max(n - 1, 0))
     scale = float(q.shape[-1] ** -0.5 if scale is None else scale)
-    name = choose_backend("dilated_mask_attention", q.device, window)
+    name = dma_backend(q, k, v, valid, window)
     if name == "reference":
         return reference.dilated_mask_attention(q, k, v, valid, window, scale)
     if name == "triton":

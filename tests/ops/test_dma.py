@@ -162,6 +162,48 @@ def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
     assert choose("dct_smoothness", gpu) == "cuda"
 
 
+def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monkeypatch):
+    """A wide window over a sparse ``valid`` still goes to cuda (it visits valid keys
+    only): up to DIFFKFC_CUDA_MAX_DENSITY of the tokens, 0.5 with a backward pass to come,
+    0.25 forward only; a forced backend is kept. (can_run is patched; the choice is made
+    from the inputs' values only, so CPU tensors stand in for GPU ones.)"""
+    present = {"cuda", "triton", "reference"}
+    monkeypatch.setattr(ops, "can_run", lambda name, device: (name in present, "patched"))
+    monkeypatch.setattr(ops, "choose_backend", lambda op, device, window=None: (
+        "cuda" if window is None or window <= 32 else ("triton" if "triton" in present else "reference")))
+    for var in ("DIFFKFC_BACKEND", "DIFFKFC_CUDA_MAX_WINDOW", "DIFFKFC_CUDA_MAX_DENSITY"):
+        monkeypatch.delenv(var, raising=False)
+    q = torch.zeros(2, 1, 100, 4)
+    qg = q.clone().requires_grad_(True)
+
+    def valid_with(count):
+        v = torch.zeros(2, 100, dtype=torch.bool)
+        v.view(-1)[torch.randperm(200)[:count]] = True
+        return v
+
+    assert ops.dma_backend(q, q, q, valid_with(200), 8) == "cuda"  # narrow: always cuda
+    assert ops.dma_backend(q, q, q, valid_with(50), 99) == "cuda"  # 25 %, forward only
+    assert ops.dma_backend(q, q, q, valid_with(52), 99) == "triton"
+    assert ops.dma_backend(qg, q, q, valid_with(100), 99) == "cuda"  # 50 %, backward to come
+    assert ops.dma_backend(qg, q, q, valid_with(102), 99) == "triton"
+    with torch.no_grad():
+        assert ops.dma_backend(qg, q, q, valid_with(100), 99) == "triton"
+    monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "0.9")
+    assert ops.dma_backend(q, q, q, valid_with(170), 99) == "cuda"
+    assert ops.dma_backend(q, q, q, valid_with(190), 99) == "triton"
+    monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "half")
+    with pytest.raises(ValueError, match="DIFFKFC_CUDA_MAX_DENSITY"):
+        ops.dma_backend(q, q, q, valid_with(10), 99)
+    monkeypatch.delenv("DIFFKFC_CUDA_MAX_DENSITY")
+    present.discard("triton")
+    assert ops.dma_backend(q, q, q, valid_with(10), 99) == "cuda"
+    assert ops.dma_backend(q, q, q, valid_with(190), 99) == "reference"
+    with ops.backend("reference"):
+        assert ops.dma_backend(q, q, q, valid_with(10), 99) == "reference"
+    present.discard("cuda")
+    assert ops.dma_backend(q, q, q, valid_with(10), 99) == "reference"
+
+
 # ----------------------------------------------------------------------------- against reference
 
 
