@@ -207,11 +207,11 @@ def choose_backend(op: str, device: torch.device, window: int | None = None) -> 
 
 def _cuda_max_density(backward: bool) -> float:
     """Largest fraction of valid tokens for which the ``cuda`` DMA kernel is still chosen
-    for a wide window (``DIFFKFC_CUDA_MAX_DENSITY``; default 0.5 with a backward pass to
-    come, 0.25 forward only)."""
+    for a wide window (``DIFFKFC_CUDA_MAX_DENSITY``; default 1.0 — always — with a backward
+    pass to come, 0.25 forward only)."""
     env = os.environ.get("DIFFKFC_CUDA_MAX_DENSITY")
     if not env:
-        return 0.5 if backward else 0.25
+        return 1.0 if backward else 0.25
     try:
         return float(env)
     except ValueError:
@@ -224,10 +224,13 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     :func:`choose_backend`, refined for a wide window by the inputs: the ``cuda`` kernel
     only visits valid keys (its cost grows with the valid fraction), the tensor-core
     ``triton`` kernel and dense SDPA visit all of them. So a wide window still goes to
-    ``cuda`` when at most ``DIFFKFC_CUDA_MAX_DENSITY`` of ``valid`` is set (0.5 when a
-    backward pass follows, 0.25 forward only: the crossovers of the H100 benchmark,
-    ``benchmarks/RESULTS.md``). Reading the fraction costs one host sync, which the
-    ``cuda`` kernel makes anyway; a forced backend and ``torch.compile`` skip the check.
+    ``cuda`` when at most ``DIFFKFC_CUDA_MAX_DENSITY`` of ``valid`` is set: 0.25 forward
+    only (the crossover of the H100 op benchmark), and always when a backward pass
+    follows — the ``paper`` training step measured 111.5 ms with ``cuda`` for the global
+    block against 258.2 ms with ``triton`` on an H200 (``benchmarks/RESULTS.md``), though
+    the op benchmark puts the two on par near the ~55 % valid tokens of training. Reading
+    the fraction costs one host sync, which the ``cuda`` kernel makes anyway; a forced
+    backend and ``torch.compile`` skip the check.
     """
     name = choose_backend("dilated_mask_attention", q.device, window)
     if _is_compiling() or name == "cuda" or window <= _cuda_max_window() or _forced_backend() is not None:

@@ -164,8 +164,8 @@ def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
 
 def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monkeypatch):
     """A wide window over a sparse ``valid`` still goes to cuda (it visits valid keys
-    only): up to DIFFKFC_CUDA_MAX_DENSITY of the tokens, 0.5 with a backward pass to come,
-    0.25 forward only; a forced backend is kept. (can_run is patched; the choice is made
+    only): up to DIFFKFC_CUDA_MAX_DENSITY of the tokens, 0.25 forward only and always with
+    a backward pass to come; a forced backend is kept. (can_run is patched; the choice is made
     from the inputs' values only, so CPU tensors stand in for GPU ones.)"""
     present = {"cuda", "triton", "reference"}
     monkeypatch.setattr(ops, "can_run", lambda name, device: (name in present, "patched"))
@@ -184,13 +184,13 @@ def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monk
     assert ops.dma_backend(q, q, q, valid_with(200), 8) == "cuda"  # narrow: always cuda
     assert ops.dma_backend(q, q, q, valid_with(50), 99) == "cuda"  # 25 %, forward only
     assert ops.dma_backend(q, q, q, valid_with(52), 99) == "triton"
-    assert ops.dma_backend(qg, q, q, valid_with(100), 99) == "cuda"  # 50 %, backward to come
-    assert ops.dma_backend(qg, q, q, valid_with(102), 99) == "triton"
+    assert ops.dma_backend(qg, q, q, valid_with(200), 99) == "cuda"  # backward to come: always
     with torch.no_grad():
         assert ops.dma_backend(qg, q, q, valid_with(100), 99) == "triton"
     monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "0.9")
     assert ops.dma_backend(q, q, q, valid_with(170), 99) == "cuda"
     assert ops.dma_backend(q, q, q, valid_with(190), 99) == "triton"
+    assert ops.dma_backend(qg, q, q, valid_with(190), 99) == "triton"
     monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "half")
     with pytest.raises(ValueError, match="DIFFKFC_CUDA_MAX_DENSITY"):
         ops.dma_backend(q, q, q, valid_with(10), 99)
