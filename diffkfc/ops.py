@@ -227,8 +227,9 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     ``cuda`` when at most ``DIFFKFC_CUDA_MAX_DENSITY`` of ``valid`` is set: 0.25 forward
     only (the crossover of the H100 op benchmark), and always when a backward pass
     follows — the ``paper`` training step measured 111.5 ms with ``cuda`` for the global
-    block against 258.2 ms with ``triton`` on an H200 (``benchmarks/RESULTS.md``), though
-    the op benchmark puts the two on par near the ~55 % valid tokens of training. Reading
+    block against 258.2 ms with ``triton`` on an H200 (``benchmarks/RESULTS.md``; likely
+    Triton JIT compiles in the timed steps), and the op benchmark puts the two on par near
+    the ~55 % valid tokens of training. Reading
     the fraction costs one host sync, which the ``cuda`` kernel makes anyway; a forced
     backend and ``torch.compile`` skip the check.
     """
