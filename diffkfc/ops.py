@@ -239,8 +239,11 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     if not can_run("cuda", q.device)[0]:
         return name
     backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
+    limit = _cuda_max_density(backward)
+    if limit >= 1.0:
+        return "cuda"  # no host read needed
     frac = int(valid.count_nonzero()) / max(valid.numel(), 1)
-    if frac <= _cuda_max_density(backward):
+    if frac <= limit:
         log.debug("dilated_mask_attention: window %d but %.0f%% valid: backend cuda", window, 100 * frac)
         return "cuda"
     return name
