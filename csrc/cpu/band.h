@@ -49,6 +49,12 @@ struct ValidIndex {
     first = c[std::max<int64_t>(0, i - w)];
     last = c[std::min<int64_t>(n, i + w + 1)];
   }
+  // Valid keys [first, last) that any query of the block [i0, i1) may attend (the union of their bands).
+  void block_band(int64_t b, int64_t i0, int64_t i1, int64_t w, int32_t& first, int32_t& last) const {
+    int32_t unused;
+    band(b, i0, w, first, unused);
+    band(b, i1 - 1, w, unused, last);
+  }
   int32_t count(int64_t b) const { return pre[b * (n + 1) + n]; }
 };
 

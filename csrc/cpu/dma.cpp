@@ -107,9 +107,8 @@ void forward_tiled_kernel(const T* q, const T* k, const T* v, const ValidIndex& 
       const int64_t bh = u / nqb, b = bh / d.H;
       const int64_t i0 = (u % nqb) * kQueryBlock, i1 = std::min(d.N, i0 + kQueryBlock), nq = i1 - i0;
       const int64_t row0 = bh * d.N + i0;
-      int32_t kfirst, klast, unused;
-      idx.band(b, i0, d.w, kfirst, unused);
-      idx.band(b, i1 - 1, d.w, unused, klast);
+      int32_t kfirst, klast;
+      idx.block_band(b, i0, i1, d.w, kfirst, klast);
       const int64_t nk = klast - kfirst;
       T* o = out + row0 * d.Dh;
       if (nk == 0) {
@@ -339,9 +338,8 @@ void backward_dq_tiled(const T* go, const T* q, const T* k, const T* v, const T*
       const int64_t bh = u / nqb, b = bh / d.H;
       const int64_t i0 = (u % nqb) * kQueryBlock, i1 = std::min(d.N, i0 + kQueryBlock), nq = i1 - i0;
       const int64_t row0 = bh * d.N + i0;
-      int32_t kfirst, klast, unused;
-      idx.band(b, i0, d.w, kfirst, unused);
-      idx.band(b, i1 - 1, d.w, unused, klast);
+      int32_t kfirst, klast;
+      idx.block_band(b, i0, i1, d.w, kfirst, klast);
       const int64_t nk = klast - kfirst;
       T* g = dq + row0 * d.Dh;
       if (nk == 0) {
@@ -434,9 +432,8 @@ void backward_fused_tiled(const T* go, const T* q, const T* k, const T* v, const
       for (int64_t qb = 0; qb < nqb; ++qb) {
         const int64_t i0 = qb * kQueryBlock, i1 = std::min(d.N, i0 + kQueryBlock), nq = i1 - i0;
         const int64_t row0 = base + i0;
-        int32_t kfirst, klast, unused;
-        idx.band(b, i0, d.w, kfirst, unused);
-        idx.band(b, i1 - 1, d.w, unused, klast);
+        int32_t kfirst, klast;
+        idx.block_band(b, i0, i1, d.w, kfirst, klast);
         const int64_t nk = klast - kfirst;
         T* g = dq + row0 * d.Dh;
         if (nk == 0) {
