@@ -171,15 +171,16 @@ def _cuda_max_window() -> int:
 
 
 @torch.compiler.assume_constant_result
-def choose_backend(op: str, device: torch.device, window: int | None = None) -> str:
+def choose_backend(op: str, device: torch.device, window: int | None = None, dense: bool = True) -> str:
     """The backend ``op`` will use on ``device`` (forced one, else the fastest that can run).
 
     The automatic order is cuda → triton → cpp → reference, with one exception measured on
     an H100 (``benchmarks/RESULTS.md``): the ``cuda`` DMA kernel visits the keys of a band
     one by one, so for a wide ``window`` (> ``DIFFKFC_CUDA_MAX_WINDOW``, default 32; the
     global window of the last encoder block) the tensor-core ``triton`` kernel, or else
-    dense SDPA (``reference``), is faster and is chosen instead — unless few tokens are
-    valid (:func:`dma_backend`, which :func:`dilated_mask_attention` calls).
+    dense SDPA (``reference``), is faster and is chosen instead — unless ``dense`` is False:
+    few tokens valid, as :func:`dma_backend` (which :func:`dilated_mask_attention` calls)
+    finds from the inputs.
 
     Under ``torch.compile`` the choice is made once, when the function is traced (the
     ``ContextVar`` holding a forced backend cannot be traced), and baked into the graph.
@@ -191,7 +192,7 @@ def choose_backend(op: str, device: torch.device, window: int | None = None) -> 
         if not ok:
             raise RuntimeError(f"{op}: forced backend {forced!r} cannot run: {why}")
         return forced
-    too_wide = window is not None and "cuda" in implemented and window > _cuda_max_window()
+    too_wide = dense and window is not None and "cuda" in implemented and window > _cuda_max_window()
     for name in implemented:
         if name == "triton" and torch.device(device).type == "cpu":
             continue  # the Triton interpreter is for tests: used on CPU only when forced
@@ -229,24 +230,17 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     follows — the ``paper`` training step measured 111.5 ms with ``cuda`` for the global
     block against 258.2 ms with ``triton`` on an H200 (``benchmarks/RESULTS.md``; likely
     Triton JIT compiles in the timed steps), and the op benchmark puts the two on par near
-    the ~55 % valid tokens of training. Reading
-    the fraction costs one host sync, which the ``cuda`` kernel makes anyway; a forced
-    backend and ``torch.compile`` skip the check.
+    the ~55 % valid tokens of training. Reading the fraction costs one host sync, which
+    the ``cuda`` kernel makes anyway; a forced backend, ``torch.compile`` and a limit of 1
+    skip it.
     """
-    name = choose_backend("dilated_mask_attention", q.device, window)
-    if _is_compiling() or name == "cuda" or window <= _cuda_max_window() or _forced_backend() is not None:
-        return name
-    if not can_run("cuda", q.device)[0]:
-        return name
-    backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
-    limit = _cuda_max_density(backward)
-    if limit >= 1.0:
-        return "cuda"  # no host read needed
-    frac = int(valid.count_nonzero()) / max(valid.numel(), 1)
-    if frac <= limit:
-        log.debug("dilated_mask_attention: window %d but %.0f%% valid: backend cuda", window, 100 * frac)
-        return "cuda"
-    return name
+    dense = True
+    if (window > _cuda_max_window() and not _is_compiling() and _forced_backend() is None
+            and can_run("cuda", q.device)[0]):
+        backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
+        limit = _cuda_max_density(backward)
+        dense = limit < 1.0 and int(valid.count_nonzero()) > limit * valid.numel()  # no host read at 1
+    return choose_backend("dilated_mask_attention", q.device, window, dense)
 
 
 # ----------------------------------------------------------------------------- checks

@@ -169,8 +169,9 @@ def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monk
     from the inputs' values only, so CPU tensors stand in for GPU ones.)"""
     present = {"cuda", "triton", "reference"}
     monkeypatch.setattr(ops, "can_run", lambda name, device: (name in present, "patched"))
-    monkeypatch.setattr(ops, "choose_backend", lambda op, device, window=None: (
-        "cuda" if window is None or window <= 32 else ("triton" if "triton" in present else "reference")))
+    monkeypatch.setattr(ops, "choose_backend", lambda op, device, window=None, dense=True: (
+        "cuda" if window is None or window <= 32 or (not dense and "cuda" in present)
+        else ("triton" if "triton" in present else "reference")))
     for var in ("DIFFKFC_BACKEND", "DIFFKFC_CUDA_MAX_WINDOW", "DIFFKFC_CUDA_MAX_DENSITY"):
         monkeypatch.delenv(var, raising=False)
     q = torch.zeros(2, 1, 100, 4)
