@@ -25,7 +25,8 @@ import numpy as np
 import torch
 
 from diffkfc.data import MotionBatch, get_skeleton
-from diffkfc.diffusion import LossWeights, NoiseSchedule
+from diffkfc.diffusion import NoiseSchedule
+from diffkfc.training.losses import LossWeights
 from diffkfc.model import DiffKFC, HashEncoder, model_config
 from diffkfc.training.data import ShardedBatches, StepBatches, step_generator, step_seed
 from diffkfc.training.ema import EMA

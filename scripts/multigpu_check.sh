@@ -73,7 +73,7 @@ PYEOF
 for n in 1 "$NGPU"; do
   rm -rf "/tmp/samples$n"
   t0=$(date +%s.%N)
-  timeout 420 "$PY" -m torch.distributed.run --standalone --nproc_per_node="$n" -m diffkfc.sampling.cli_sample \
+  timeout 420 "$PY" -m torch.distributed.run --standalone --nproc_per_node="$n" -m diffkfc.cli.sample \
     --checkpoint "$CK" --jobs /tmp/jobs.jsonl --out "/tmp/samples$n" --sampler ddim --steps 50 --formats npz \
     --batch-size 256 --no-progress >"$OUT/sample_$n.log" 2>&1 || { note "sample x$n FAILED"; tail -20 "$OUT/sample_$n.log"; FAILED=1; }
   t1=$(date +%s.%N)

@@ -7,7 +7,7 @@ import numpy as np
 from diffkfc.cli import main
 from diffkfc.io import load_motion_npz
 from diffkfc.model.checkpoint import is_checkpoint, load_checkpoint
-from diffkfc.sampling.cli_sample import default_checkpoint
+from diffkfc.cli.sample import default_checkpoint
 
 
 def test_shipped_checkpoint_loads():

@@ -14,7 +14,7 @@ from .features import (
     rotations_to_positions,
 )
 from .humanml3d import MotionBatch, MotionDataset, collate_motions, group_std, read_captions, write_motion_dir
-from .keyframes import body_part_mask, keyframe_count, sample_keyframes
+from .keyframe_masks import body_part_mask, keyframe_count, sample_keyframes
 from .deepmimic import (
     MissingDependencyError,
     convert_deepmimic,

@@ -1,5 +1,4 @@
-"""Diffusion: the cosine noise schedule, DDPM / respaced-DDIM schedulers, training losses."""
-from .losses import LossWeights, kinematic_losses, masked_mse, training_loss
+"""Diffusion: the cosine noise schedule and the DDPM / respaced-DDIM schedulers (training losses: :mod:`diffkfc.training.losses`)."""
 from .schedule import NoiseSchedule, cosine_betas
 from .schedulers import DDIMScheduler, DDPMScheduler, StepOutput, spaced_timesteps
 
@@ -10,8 +9,4 @@ __all__ = [
     "DDIMScheduler",
     "StepOutput",
     "spaced_timesteps",
-    "LossWeights",
-    "training_loss",
-    "kinematic_losses",
-    "masked_mse",
 ]

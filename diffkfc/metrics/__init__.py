@@ -1,7 +1,7 @@
 """Metrics (SPEC §6): ADE, K-Err, KS, foot skating, Diversity, FID, R-Precision, tables.
 
 Imports numpy (and scipy inside functions) only; ``diffkfc eval`` lives in
-:mod:`diffkfc.metrics.cli_eval`.
+:mod:`diffkfc.metrics.evaluate`.
 """
 from .contrastive import ContrastiveEvaluator, train_contrastive_evaluator
 from .evaluator import Evaluator, builtin_evaluator, evaluator_metrics, load_evaluator

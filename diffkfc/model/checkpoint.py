@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -53,6 +54,9 @@ __all__ = [
     "save_tree",
     "load_tree",
     "is_checkpoint",
+    "resolve_checkpoint",
+    "CHECKPOINTS",
+    "STEP_DIR",
 ]
 
 FORMAT = "diffkfc-checkpoint"
@@ -157,6 +161,32 @@ def is_checkpoint(path: str | os.PathLike) -> bool:
     """
     path = Path(path)
     return (path / CONFIG_FILE).is_file() and ((path / MODEL_FILE).is_file() or (path / EMA_FILE).is_file())
+
+
+CHECKPOINTS = "checkpoints"
+STEP_DIR = re.compile(r"^step-(\d+)$")
+
+
+def resolve_checkpoint(path: str | os.PathLike, *, what: str = "checkpoint") -> Path:
+    """The checkpoint directory ``path`` names: ``path`` itself when it is a checkpoint,
+    else the newest ``checkpoints/step-*`` (or ``step-*``) checkpoint in it (a training
+    run directory). ``what`` names the argument in the error, which lists what was looked for.
+    """
+    path = Path(path)
+    if is_checkpoint(path):
+        return path
+    found, looked = [], [f"{path}/{CONFIG_FILE} with {MODEL_FILE} or {EMA_FILE}"]
+    for root in (path / CHECKPOINTS, path):
+        looked.append(f"{root}/step-*/")
+        if root.is_dir():
+            for d in root.iterdir():
+                m = STEP_DIR.match(d.name)
+                if m and is_checkpoint(d):
+                    found.append((int(m.group(1)), d))
+    if not found:
+        state = "does not exist" if not path.exists() else "is not a checkpoint or training run directory"
+        raise FileNotFoundError(f"{what} {path} {state}; looked for: " + "; ".join(looked))
+    return max(found)[1]
 
 
 def read_config(directory: str | os.PathLike) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """Sampling: the loop (:func:`sample`, :class:`Sampler`), guidance, keyframe sources, jobs.
 
-``diffkfc sample`` (:mod:`diffkfc.sampling.cli_sample`) is the command line over it and
+``diffkfc sample`` (:mod:`diffkfc.cli.sample`) is the command line over it and
 :mod:`diffkfc.sampling.jobs` runs sharded, resumable batches of jobs.
 """
 from .sampler import Sampler, check_inputs, make_scheduler, sample

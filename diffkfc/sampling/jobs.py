@@ -46,7 +46,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import torch
 
-from .keyframe_sources import KeyframeSpec, frames_at_rate, keyframes_from_references, load_reference, parse_frames, parse_keyframe_spec
+from .references import KeyframeSpec, frames_at_rate, keyframes_from_references, load_reference, parse_frames, parse_keyframe_spec
 from .settings import SampleSettings
 
 __all__ = ["Job", "JobError", "validate_job_id", "parse_job", "read_jobs", "shard", "dist_env", "run_jobs",
@@ -218,9 +218,12 @@ class _Manifest:
         self.rank = rank
         self._f = open(self.path, "a", encoding="utf-8")
 
-    def write(self, line: int, job_id: str | None, status: str, message: str = "", files: Iterable[Path] = ()) -> None:
+    def write(self, line: int, job_id: str | None, status: str, message: str = "", files: Iterable[Path] = (),
+              seed: int | None = None) -> None:
         rec = {"line": line, "id": job_id, "status": status, "message": message,
                "files": [Path(p).name for p in files], "rank": self.rank, "time": round(time.time(), 3)}
+        if seed is not None:
+            rec["seed"] = int(seed)
         self._f.write(json.dumps(rec, sort_keys=True) + "\n")
         self._f.flush()
         os.fsync(self._f.fileno())
@@ -340,9 +343,9 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
     manifest = _Manifest(out_dir, rank)
     counts = {"ok": 0, "skipped": 0, "error": 0}
 
-    def record(line, job_id, status, message="", files=()):
+    def record(line, job_id, status, message="", files=(), seed=None):
         counts[status] += 1
-        manifest.write(line, job_id, status, message, files)
+        manifest.write(line, job_id, status, message, files, seed)
 
     try:
         todo: list[Job] = []
@@ -352,14 +355,18 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                 continue
             paths = output_paths(out_dir, e.id, formats)
             if not overwrite and _complete(paths):
-                record(e.line, e.id, "skipped", "outputs exist", paths.values())
+                record(e.line, e.id, "skipped", "outputs exist", paths.values(), e.seed)
             else:
                 todo.append(e)
         # load references once per source, resolve frames and settings; bad jobs recorded here
         refs: dict[tuple, Any] = {}
         ready: list[tuple[Job, SampleSettings, Any, tuple[int, ...] | None]] = []
+        max_length = getattr(sampler, "max_length", None)
         for job in todo:
             try:
+                if max_length is not None and job.length > max_length:
+                    raise ValueError(f"length {job.length} exceeds the model's maximum of {max_length} frames "
+                                     "(raise it deliberately with --max-length)")
                 st = settings.replace(**job.overrides) if job.overrides else settings
                 ref, frames = None, None
                 if job.keyframes is not None:
@@ -376,12 +383,12 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                 record(job.line, job.id, "error", f"line {job.line}: {e}")
         by_id = {j.id: (st, ref, fr) for j, st, ref, fr in ready}
         batches = _batches([j for j, *_ in ready], batch_size, max_pad)
-        bar = tqdm(total=len(ready), disable=not progress, desc=f"sample[rank {rank}/{world}]", unit="motion",
-                   file=sys.stderr)
+        bar = tqdm(total=len(ready), disable=None if progress else True, desc=f"sample[rank {rank}/{world}]",
+                   unit="motion", file=sys.stderr, smoothing=0.1)
         for batch in batches:
             st = by_id[batch[0].id][0]
             try:
-                results = _sample_batch(sampler, batch, st, by_id)
+                results = _sample_batch(sampler, batch, st, by_id, progress=progress and not bar.disable)
             except (KeyboardInterrupt, SystemExit):
                 raise
             except Exception as e:  # noqa: BLE001 — recorded, the rest proceed
@@ -398,7 +405,7 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                 except Exception as e:  # noqa: BLE001
                     record(job.line, job.id, "error", f"writing outputs: {type(e).__name__}: {e}")
                 else:
-                    record(job.line, job.id, "ok", "", files)
+                    record(job.line, job.id, "ok", "", files, job.seed)
                     if on_output is not None:
                         on_output(job)
                 bar.update(1)
@@ -426,14 +433,15 @@ def _check_formats(formats) -> tuple[str, ...]:
     return fmts
 
 
-def _sample_batch(sampler, batch: list[Job], st: SampleSettings, by_id) -> list[dict]:
+def _sample_batch(sampler, batch: list[Job], st: SampleSettings, by_id, progress: bool = False) -> list[dict]:
     lengths = [j.length for j in batch]
     refs = [by_id[j.id][1] for j in batch]
     frames = [by_id[j.id][2] for j in batch]
     kf = None
     if any(r is not None for r in refs):
         kf = keyframes_from_references(refs, frames, lengths, feature_dim=sampler.feature_dim, device=sampler.device)
-    res = sampler.sample([j.text for j in batch], lengths, keyframes=kf, settings=st, seeds=[j.seed for j in batch])
+    res = sampler.sample([j.text for j in batch], lengths, keyframes=kf, settings=st, seeds=[j.seed for j in batch],
+                         progress=progress)
     feats = res.features_raw if res.features_raw is not None else res.features
     out = []
     for i, job in enumerate(batch):

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -37,7 +38,11 @@ import torch
 from . import guidance as G
 from .settings import SampleResult, SampleSettings
 
-__all__ = ["Sampler", "sample", "make_scheduler", "check_inputs"]
+__all__ = ["Sampler", "sample", "make_scheduler", "check_inputs", "DEFAULT_MAX_LENGTH"]
+
+# HumanML3D's longest motion (196 frames at 20 fps): the limit of checkpoints that do not
+# record the longest motion they were trained on.
+DEFAULT_MAX_LENGTH = 196
 
 
 # ----------------------------------------------------------------------------- schedulers
@@ -138,7 +143,8 @@ def check_inputs(texts, lengths, keyframes, *, feature_dim: int, text_emb=None, 
     b = len(lengths)
     if max_length is not None and max(lengths) > max_length:
         i = max(range(b), key=lambda k: lengths[k])
-        raise ValueError(f"lengths[{i}] = {lengths[i]} exceeds the model's maximum of {max_length} frames")
+        raise ValueError(f"lengths[{i}] = {lengths[i]} exceeds the model's maximum of {max_length} frames "
+                         "(the longest motion it was trained on; raise it deliberately with max_length / --max-length)")
     if text_emb is None:
         if texts is None or isinstance(texts, str):
             raise TypeError("texts must be a list of str (one per motion)" + ("" if texts is None else ", got a single str"))
@@ -204,7 +210,9 @@ class Sampler:
             call passes ``text_emb``.
         mean, std: ``[D]`` dataset statistics, to return de-normalised features.
         skeleton: skeleton name (for joints / exports); model_id: recorded in outputs.
-        max_length: the longest motion accepted (default: none).
+        max_length: the longest motion accepted (default: none). ``from_checkpoint`` takes
+            the checkpoint's recorded ``max_length`` (the longest training motion), or
+            :data:`DEFAULT_MAX_LENGTH` for checkpoints that predate the record.
     """
 
     def __init__(self, model: torch.nn.Module, *, schedule=None, text_encoder=None, mean=None, std=None,
@@ -220,10 +228,16 @@ class Sampler:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device = "cpu", use_ema: bool = True,
-                        text_encoder=None) -> "Sampler":
-        """Load ``path`` (``diffkfc.model.checkpoint.load_checkpoint``) and its text encoder."""
-        from diffkfc.model.checkpoint import load_checkpoint
+                        text_encoder=None, max_length: int | None = None) -> "Sampler":
+        """Load ``path`` — a checkpoint directory, or a training run directory (its newest
+        checkpoint, :func:`~diffkfc.model.checkpoint.resolve_checkpoint`) — and its text encoder.
 
+        ``max_length`` raises (or lowers) the longest motion accepted, which defaults to
+        the checkpoint's recorded maximum.
+        """
+        from diffkfc.model.checkpoint import load_checkpoint, resolve_checkpoint
+
+        path = resolve_checkpoint(path, what="checkpoint")
         ck = load_checkpoint(path, device=device, use_ema=use_ema)
         cfg = ck.config
         if text_encoder is None:
@@ -232,7 +246,8 @@ class Sampler:
             text_encoder = make_text_encoder(_text_encoder_name(cfg, ck.model))
         model_id = str(cfg.get("model_id") or Path(path).resolve().name)
         return cls(ck.model, text_encoder=text_encoder, mean=cfg.get("mean"), std=cfg.get("std"),
-                   skeleton=cfg.get("skeleton"), model_id=model_id, max_length=cfg.get("max_length"))
+                   skeleton=cfg.get("skeleton"), model_id=model_id,
+                   max_length=int(max_length or cfg.get("max_length") or DEFAULT_MAX_LENGTH))
 
     @property
     def feature_dim(self) -> int:
@@ -245,8 +260,10 @@ class Sampler:
     def sample(self, texts: Sequence[str] | None, lengths, *, keyframes=None,
                settings: SampleSettings | None = None, text_emb: torch.Tensor | None = None,
                seeds: int | Sequence[int] | None = None, generator: torch.Generator | None = None,
-               scheduler=None, callback: Callable[[int, int], None] | None = None) -> SampleResult:
-        """Sample ``len(lengths)`` motions; see :func:`sample`."""
+               scheduler=None, callback: Callable[[int, int], None] | None = None,
+               progress: bool = False) -> SampleResult:
+        """Sample ``len(lengths)`` motions; see :func:`sample`. ``progress`` shows a tqdm bar
+        over the denoising steps (on a terminal only, as tqdm decides)."""
         settings = SampleSettings() if settings is None else settings
         if not isinstance(settings, SampleSettings):
             raise TypeError(f"settings must be a SampleSettings, got {type(settings).__name__}")
@@ -268,7 +285,20 @@ class Sampler:
         exact = (settings.tg_mode == "exact" and (settings.transition_guidance or settings.mode == "grad"))
         ctx = torch.no_grad() if exact else torch.inference_mode()
         with ctx:
-            return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback)
+            if not progress:
+                return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact,
+                                 callback)
+            from tqdm.auto import tqdm
+
+            total = len(_timesteps(scheduler))
+            with tqdm(total=total, desc=f"denoise[{len(lengths)}]", unit="step", leave=False, disable=None,
+                      file=sys.stderr) as bar:
+                def tick(i: int, n_steps: int) -> None:
+                    bar.update(1)
+                    if callback is not None:
+                        callback(i, n_steps)
+
+                return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, tick)
 
     # ------------------------------------------------------------------ the loop
     def _run(self, text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback):

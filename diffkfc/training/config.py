@@ -11,6 +11,10 @@ PRECISIONS = ("auto", "bf16", "fp32")
 TEXT_ENCODERS = ("minilm", "clip", "hash")
 
 
+DEFAULT_OUT = "runs/diffkfc"
+EMBEDDED_MAX_STEPS = 30_000
+
+
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """A training run (paper defaults: Adam, lr 1e-4, batch 64, 500K steps).
@@ -18,10 +22,16 @@ class TrainConfig:
     Attributes:
         data: HumanML3D-format data set directory; ``None`` = the embedded DeepMimic
             clips (:func:`diffkfc.data.ensure_deepmimic`).
-        out: run directory (``log.jsonl``, ``checkpoints/step-XXXXXXXX/``).
-        preset: model preset (``paper``, ``small``, ``tiny``).
+        out: run directory (``log.jsonl``, ``checkpoints/step-XXXXXXXX/``); ``None`` = the
+            run directory of ``resume``, else ``runs/diffkfc``. An existing non-empty run
+            directory is an error unless ``resume`` or ``overwrite`` is set.
+        preset: model preset (``paper``, ``small``, ``tiny``); ``None`` = the resumed run's,
+            else ``small`` on the embedded data (``data=None``, ~40 clips) and ``paper`` otherwise.
         batch_size: samples per process and step (global batch = ``batch_size · world``).
-        max_steps: total optimiser steps (a resumed run continues up to this).
+        max_steps: total optimiser steps (a resumed run continues up to this); ``None`` = the
+            resumed run's, else 30,000 on the embedded data and 500,000 otherwise.
+        overwrite: allow training into an existing run directory without ``resume`` (its
+            checkpoints and log are deleted first).
         lr: Adam learning rate (constant, as in the paper).
         ema_decay: EMA decay; ``ema_warmup`` uses ``min(decay, (1+t)/(10+t))``.
         grad_clip: max global gradient norm (``0`` = no clipping).
@@ -38,15 +48,15 @@ class TrainConfig:
         device: ``None``/``"auto"``, ``"cpu"``, ``"cuda"``.
         resume: a checkpoint directory, or a run directory (its newest checkpoint).
         model_overrides: :class:`~diffkfc.model.ModelConfig` fields to override.
-        loss_weights: :class:`~diffkfc.diffusion.LossWeights` fields to override.
+        loss_weights: :class:`~diffkfc.training.losses.LossWeights` fields to override.
         dataset_kwargs: extra keyword arguments for ``MotionDataset``.
     """
 
     data: str | None = None
-    out: str = "runs/diffkfc"
-    preset: str = "paper"
+    out: str | None = None
+    preset: str | None = None
     batch_size: int = 64
-    max_steps: int = 500_000
+    max_steps: int | None = None
     lr: float = 1e-4
     ema_decay: float = 0.9999
     ema_warmup: bool = True
@@ -65,6 +75,7 @@ class TrainConfig:
     precision: str = "auto"
     device: str | None = None
     resume: str | None = None
+    overwrite: bool = False
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
     loss_weights: Mapping[str, Any] = field(default_factory=dict)
     dataset_kwargs: Mapping[str, Any] = field(default_factory=dict)
@@ -72,6 +83,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_steps", "save_every", "log_every"):
             v = getattr(self, name)
+            if v is None and name == "max_steps":
+                continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
         for name in ("keep_last", "num_workers", "seed"):
@@ -94,10 +107,30 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.text_encoder must be one of {TEXT_ENCODERS}, got {self.text_encoder!r}")
         from ..model.config import PRESETS
 
-        if self.preset not in PRESETS:
+        if self.preset is not None and self.preset not in PRESETS:
             raise ValueError(f"TrainConfig.preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
         for name in ("model_overrides", "loss_weights", "dataset_kwargs"):
             object.__setattr__(self, name, dict(getattr(self, name)))
+
+    def resolved(self) -> "TrainConfig":
+        """This config with ``out``, ``preset`` and ``max_steps`` made concrete (see the
+        attributes); reads the resumed checkpoint's config when ``resume`` is set."""
+        from ..model.checkpoint import read_config, resolve_checkpoint
+
+        preset, max_steps, out = self.preset, self.max_steps, self.out
+        if self.resume is not None:
+            ckpt = resolve_checkpoint(self.resume, what="--resume")
+            train = read_config(ckpt).get("train") or {}
+            preset = preset or train.get("preset")
+            max_steps = max_steps or train.get("max_steps")
+            if out is None:
+                from .loop import run_dir_of
+
+                out = str(run_dir_of(ckpt))
+        embedded = self.data is None
+        preset = preset or ("small" if embedded else "paper")
+        max_steps = max_steps or (EMBEDDED_MAX_STEPS if embedded else 500_000)
+        return dataclasses.replace(self, preset=preset, max_steps=int(max_steps), out=out or DEFAULT_OUT)
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: (dict(v) if isinstance(v := getattr(self, f.name), Mapping) else v)

@@ -35,11 +35,13 @@ from ..io.atomic import atomic_write_text
 from ..model.checkpoint import (
     EMA_FILE,
     MODEL_FILE,
-    is_checkpoint,
+    CHECKPOINTS,
+    STEP_DIR,
     load_optimizer_state,
     load_train_state,
     load_weights,
     read_config,
+    resolve_checkpoint,
     save_checkpoint,
 )
 from .config import TrainConfig
@@ -51,11 +53,7 @@ from .text import ensure_text_cache
 
 __all__ = ["train", "Trainer", "TrainStep", "find_latest_checkpoint", "checkpoint_dir", "amp_dtype_for"]
 
-log = logging.getLogger("diffkfc.train")
-
-CHECKPOINTS = "checkpoints"
-_STEP_DIR = re.compile(r"^step-(\d+)$")
-
+log = logging.getLogger("diffkfc.cli.train")
 
 def checkpoint_dir(out: str | os.PathLike, step: int) -> Path:
     return Path(out) / CHECKPOINTS / f"step-{step:08d}"
@@ -63,19 +61,15 @@ def checkpoint_dir(out: str | os.PathLike, step: int) -> Path:
 
 def find_latest_checkpoint(path: str | os.PathLike) -> Path:
     """``path`` itself if it is a checkpoint, else the newest ``checkpoints/step-*`` in it."""
-    path = Path(path)
-    if is_checkpoint(path):
-        return path
-    found = []
-    for root in (path / CHECKPOINTS, path):
-        if root.is_dir():
-            for d in root.iterdir():
-                m = _STEP_DIR.match(d.name)
-                if m and is_checkpoint(d):
-                    found.append((int(m.group(1)), d))
-    if not found:
-        raise ValueError(f"--resume {path}: not a checkpoint directory and holds no checkpoints/step-* directory")
-    return max(found)[1]
+    return resolve_checkpoint(path, what="--resume")
+
+
+def run_dir_of(checkpoint: Path) -> Path:
+    """The training run directory a checkpoint belongs to (``RUN/checkpoints/step-*`` → ``RUN``)."""
+    checkpoint = Path(checkpoint)
+    if checkpoint.parent.name == CHECKPOINTS and STEP_DIR.match(checkpoint.name):
+        return checkpoint.parent.parent
+    return checkpoint.parent
 
 
 def amp_dtype_for(precision: str, device: torch.device) -> torch.dtype | None:
@@ -104,7 +98,7 @@ class TrainStep:
     grad_clip: float = 1.0
 
     def __call__(self, batch: Any, text_emb: torch.Tensor, generator: torch.Generator | None) -> dict[str, float]:
-        from ..diffusion import training_loss
+        from .losses import training_loss
 
         self.model.train()
         ctx = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None
@@ -189,7 +183,7 @@ def _trim_log(path: Path, step: int) -> None:
 def _prune(out: Path, keep_last: int) -> None:
     if keep_last <= 0:
         return
-    dirs = sorted(d for d in (out / CHECKPOINTS).iterdir() if _STEP_DIR.match(d.name))
+    dirs = sorted(d for d in (out / CHECKPOINTS).iterdir() if STEP_DIR.match(d.name))
     for d in dirs[:-keep_last]:
         shutil.rmtree(d, ignore_errors=True)
 
@@ -208,11 +202,31 @@ def train(cfg: TrainConfig) -> Path:
     """
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"train: cfg must be a TrainConfig, got {type(cfg).__name__}")
+    cfg = cfg.resolved()
+    check_run_dir(cfg)
     ctx = init_distributed(cfg.device)
     try:
         return Trainer(cfg, ctx).run()
     finally:
         ctx.close()
+
+
+def check_run_dir(cfg: TrainConfig) -> None:
+    """A run is never overwritten by accident: an existing non-empty ``cfg.out`` needs
+    ``resume`` (continue it) or ``overwrite`` (start it anew: its checkpoints and log are
+    deleted, nothing else)."""
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    if cfg.resume is not None or not out.is_dir() or not any(out.iterdir()):
+        return
+    if not cfg.overwrite:
+        raise ValueError(f"--out {out} already holds a run; continue it with --resume {out}, "
+                         f"or start it anew with --overwrite (deletes its checkpoints and log.jsonl)")
+    if int(os.environ.get("RANK", "0")) == 0:
+        shutil.rmtree(out / CHECKPOINTS, ignore_errors=True)
+        for name in ("log.jsonl", "train_config.json"):
+            (out / name).unlink(missing_ok=True)
 
 
 class Trainer:
@@ -224,10 +238,11 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, ctx: DistContext | None = None) -> None:
         from ..data import MotionDataset, collate_motions
-        from ..diffusion import LossWeights, NoiseSchedule
+        from ..diffusion import NoiseSchedule
+        from .losses import LossWeights
         from ..model import DiffKFC
 
-        self.cfg = cfg
+        cfg = self.cfg = cfg.resolved()
         self.ctx = ctx = ctx or DistContext(device=resolve_device(cfg.device))
         device = self.device = ctx.device
         self.out = Path(cfg.out)
@@ -291,6 +306,7 @@ class Trainer:
             "text_encoder": model_cfg.text_encoder,
             "text_dim": model_cfg.text_dim,
             "feature_dim": model_cfg.feature_dim,
+            "max_length": int(dataset.max_length),  # the longest motion trained on: sampling's limit
             "dataset": str(root),
             "text_cache": str(self.cache.path) if self.cache.path is not None else None,
             "train": cfg.to_dict(),
@@ -330,8 +346,6 @@ class Trainer:
             atomic_write_text(out / "train_config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
             if self.resume_dir is not None:
                 _trim_log(log_path, self.step)
-            elif log_path.exists():
-                log_path.unlink()
         ctx.barrier()
         loader = torch.utils.data.DataLoader(
             StepBatches(self.dataset, self.batches, self._collate, start=self.step, stop=cfg.max_steps),

@@ -18,7 +18,7 @@ from .ddp import DistContext
 
 __all__ = ["CACHE_FILE", "ensure_text_cache", "cache_candidates"]
 
-log = logging.getLogger("diffkfc.train")
+log = logging.getLogger("diffkfc.cli.train")
 
 CACHE_FILE = "text_cache.safetensors"
 

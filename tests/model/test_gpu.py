@@ -58,7 +58,8 @@ def test_bf16_autocast_all_backends_cuda():
 def test_training_step_cuda():
     from types import SimpleNamespace
 
-    from diffkfc.diffusion import LossWeights, NoiseSchedule, training_loss
+    from diffkfc.diffusion import NoiseSchedule
+    from diffkfc.training.losses import LossWeights, training_loss
     from diffkfc.model import Keyframes
 
     model, x, _, text, _, pad = _setup(b=64)

@@ -14,8 +14,8 @@ from diffkfc.io import load_motion_npz
 from diffkfc.sampling import SampleSettings, Sampler
 from diffkfc.testing import run_process_group
 from diffkfc.sampling import jobs as J
-from diffkfc.sampling.cli_sample import add_arguments, run_from_args
-from diffkfc.sampling.keyframe_sources import load_reference, parse_keyframe_spec
+from diffkfc.cli.sample import add_arguments, run_from_args
+from diffkfc.sampling.references import load_reference, parse_keyframe_spec
 
 from ._helpers import reference_npz, write_checkpoint
 
@@ -112,7 +112,7 @@ def test_torchrun_shards_without_overlap(tmp_path, ckpt):
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
-           "-m", "diffkfc.sampling.cli_sample", "--jobs", str(jobs), "--out", str(out), "--checkpoint", str(ckpt),
+           "-m", "diffkfc.cli.sample", "--jobs", str(jobs), "--out", str(out), "--checkpoint", str(ckpt),
            "--sampler", "ddim", "--steps", "2", "--no-progress", "--device", "cpu"]
     proc = run_process_group(cmd, env=env, timeout=240)
     assert proc.returncode in (0, 1), proc.stderr[-3000:]  # 1: the broken line is an error
@@ -164,7 +164,7 @@ def test_cli_bad_input(tmp_path, ckpt, argv, exc, match):
 
 
 def test_missing_default_checkpoint(tmp_path, monkeypatch):
-    import diffkfc.sampling.cli_sample as C
+    import diffkfc.cli.sample as C
 
     monkeypatch.setattr(C, "default_checkpoint", lambda: tmp_path / "nothing")
     with pytest.raises(FileNotFoundError, match="shipped model"):

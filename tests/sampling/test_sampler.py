@@ -187,8 +187,8 @@ def test_grad_mode_moves_towards_keyframes():
 
 
 def test_body_part_editing_keeps_lower_body():
-    from diffkfc.data.keyframes import body_part_mask
-    from diffkfc.sampling.keyframe_sources import body_part_keyframes
+    from diffkfc.data.keyframe_masks import body_part_mask
+    from diffkfc.sampling.references import body_part_keyframes
 
     ref = torch.randn(2, N, D)
     kf = body_part_keyframes(ref, LENGTHS, "deepmimic", keep="lower")

@@ -48,9 +48,9 @@ def tiny_data(tmp_path_factory):
 
 
 def tiny_config(data, out, **kw):
-    from diffkfc.train import TrainConfig
+    from diffkfc.training import TrainConfig
 
-    base = dict(data=str(data), out=str(out), preset="tiny", text_encoder="hash", batch_size=4, max_steps=10,
+    base = dict(data=str(data), out=None if out is None else str(out), preset="tiny", text_encoder="hash", batch_size=4, max_steps=10,
                 save_every=10, log_every=5, seed=0)
     base.update(kw)
     return TrainConfig(**base)

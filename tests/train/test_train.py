@@ -11,7 +11,7 @@ import torch
 from safetensors.torch import load_file
 
 from diffkfc.model.checkpoint import load_checkpoint, load_optimizer_state
-from diffkfc.train import TrainConfig, add_arguments, config_from_args, train
+from diffkfc.cli.train import TrainConfig, add_arguments, config_from_args, train
 from diffkfc.training.state import weights_digest
 
 from .conftest import free_port, run_python, tiny_config
@@ -91,7 +91,7 @@ def test_torchrun_two_ranks_agree(tiny_data, tmp_path):
 
 
 def test_resume_errors(tiny_data, tmp_path):
-    with pytest.raises(ValueError, match="no checkpoints"):
+    with pytest.raises(FileNotFoundError, match="looked for: .*checkpoints/step-"):
         train(tiny_config(tiny_data, tmp_path / "x", resume=str(tmp_path)))
     ckpt = train(tiny_config(tiny_data, tmp_path / "r", max_steps=2))
     with pytest.raises(ValueError, match="d_model"):
@@ -106,7 +106,12 @@ def test_cli_arguments_build_the_config():
     add_arguments(parser)
     default = config_from_args(parser.parse_args([]))
     assert default == TrainConfig()
-    assert (default.lr, default.batch_size, default.grad_clip, default.preset) == (1e-4, 64, 1.0, "paper")
+    assert (default.lr, default.batch_size, default.grad_clip) == (1e-4, 64, 1.0)
+    # defaults a user would pick: small for the ~40 embedded clips, the paper's size otherwise
+    embedded = default.resolved()
+    assert (embedded.preset, embedded.max_steps, embedded.out) == ("small", 30_000, "runs/diffkfc")
+    own = TrainConfig(data="d").resolved()
+    assert (own.preset, own.max_steps) == ("paper", 500_000)
     args = parser.parse_args(["--data", "d", "--preset", "small", "--batch-size", "8", "--max-steps", "7",
                               "--out", "o", "--resume", "r", "--no-ema-warmup", "--text-encoder", "hash"])
     cfg = config_from_args(args)
@@ -145,3 +150,25 @@ def test_text_cache_reused_and_never_clobbered(tiny_data, tmp_path, monkeypatch)
     assert ensure_text_cache(root, "minilm", caps).name == "minilm"  # carried cache used as is
     # a new caption extends this encoder's cache
     assert "a person jumps" in ensure_text_cache(root, "hash", caps + ["a person jumps"])
+
+
+def test_rerun_without_resume_leaves_the_run_intact(tiny_data, tmp_path):
+    run = tmp_path / "run"
+    ckpt = train(tiny_config(tiny_data, run, max_steps=2))
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    with pytest.raises(ValueError, match="--resume .*--overwrite"):
+        train(tiny_config(tiny_data, run, max_steps=4))
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # nothing lost
+    # --overwrite starts anew: the old checkpoints go
+    train(tiny_config(tiny_data, run, max_steps=1, save_every=1, overwrite=True))
+    assert not ckpt.exists() and (run / "checkpoints" / "step-00000001").is_dir()
+
+
+def test_resume_run_continues_in_that_run(tiny_data, tmp_path):
+    run = tmp_path / "run"
+    train(tiny_config(tiny_data, run, max_steps=2))
+    # --resume RUN without --out continues in RUN, up to the new max_steps
+    ckpt = train(tiny_config(tiny_data, None, max_steps=3, resume=str(run)))
+    assert ckpt == run / "checkpoints" / "step-00000003"
+    steps = [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()]
+    assert steps[-1] == 3 and steps == sorted(steps)

@@ -5,7 +5,8 @@ import pytest
 import torch
 from torch import nn
 
-from diffkfc.diffusion import LossWeights, NoiseSchedule, training_loss
+from diffkfc.diffusion import NoiseSchedule
+from diffkfc.training.losses import LossWeights, training_loss
 from diffkfc.model import DiffKFC, HashEncoder, Keyframes, model_config
 
 SCHEDULE = NoiseSchedule(1000)
@@ -65,7 +66,7 @@ def test_eq3_per_feature_mask():
 
 
 def test_sampled_keyframes_and_timesteps():
-    pytest.importorskip("diffkfc.data.keyframes")
+    pytest.importorskip("diffkfc.data.keyframe_masks")
     b = 400
     batch = _batch(b=b, n=60, f=4, lengths=[20 + (i % 41) for i in range(b)])
     rec = Recorder()

@@ -18,9 +18,9 @@ import argparse
 import os
 from pathlib import Path
 
-from .settings import MODES, SAMPLERS, TG_MODES, SampleSettings
+from diffkfc.sampling.settings import MODES, SAMPLERS, TG_MODES, SampleSettings
 
-__all__ = ["add_arguments", "run_from_args", "default_checkpoint", "settings_from_args"]
+__all__ = ["add_arguments", "run_from_args", "default_checkpoint", "settings_from_args", "load_sampler"]
 
 
 def default_checkpoint() -> Path:
@@ -57,9 +57,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--n-basis", type=int, default=d.n_basis, help=f"Eq. 4 DCT bases m (default {d.n_basis})")
     g.add_argument("--grad-scale", type=float, default=d.grad_scale, help="MDM-grad scale (mode grad)")
     g.add_argument("--paste-keyframes", action="store_true", help="write the given keyframes into the output")
-    g.add_argument("--seed", type=int, default=0, help="seed (single mode; jobs give their own, default 0)")
+    g.add_argument("--seed", type=int, default=None,
+                   help="seed (single mode; default: a random one, recorded in the npz and the manifest; jobs give "
+                        "their own or derive one from their id)")
     o = parser.add_argument_group("model and output")
-    o.add_argument("--checkpoint", metavar="DIR", help=f"checkpoint directory (default: the shipped model, {default_checkpoint()})")
+    o.add_argument("--checkpoint", metavar="DIR",
+                   help="checkpoint directory, or a training run directory (its newest checkpoint); "
+                        "default: the shipped model")
+    o.add_argument("--max-length", type=int, default=None, metavar="FRAMES",
+                   help="accept motions up to this many frames (default: the longest the model was trained on)")
     o.add_argument("--device", default="auto", help="cpu, cuda, cuda:1, ... (auto: cuda:$LOCAL_RANK if available)")
     o.add_argument("--out", metavar="DIR", default="samples", help="output directory (default ./samples)")
     o.add_argument("--formats", default="npz,bvh,gif",
@@ -67,7 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--batch-size", type=int, default=64, help="jobs per batch (default 64)")
     o.add_argument("--data-root", metavar="DIR", help="dataset directory for dataset:<name> keyframes")
     o.add_argument("--overwrite", action="store_true", help="re-sample jobs whose outputs exist")
-    o.add_argument("--no-progress", action="store_true", help="no progress bar")
+    o.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true",
+                   help="no progress bars (they show only on a terminal anyway)")
 
 
 def settings_from_args(args: argparse.Namespace) -> SampleSettings:
@@ -87,21 +94,29 @@ def _device(name: str) -> str:
     return name
 
 
+def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: int | None = None):
+    """The :class:`~diffkfc.sampling.Sampler` of ``checkpoint`` (a checkpoint or run directory;
+    default: the shipped model)."""
+    from diffkfc.model.checkpoint import resolve_checkpoint
+    from diffkfc.sampling.sampler import Sampler
+
+    if max_length is not None and max_length < 1:
+        raise ValueError(f"--max-length must be >= 1, got {max_length}")
+    try:
+        ckpt = resolve_checkpoint(checkpoint or default_checkpoint(), what="--checkpoint")
+    except FileNotFoundError as exc:
+        hint = "" if checkpoint else " (the shipped model is not installed; train one with `diffkfc train` and pass --checkpoint)"
+        raise FileNotFoundError(f"{exc}{hint}") from None
+    return Sampler.from_checkpoint(ckpt, device=_device(device), max_length=max_length)
+
+
 def _load_sampler(args):
-    from diffkfc.model.checkpoint import is_checkpoint
-
-    from .sampler import Sampler
-
-    ckpt = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
-    if not ckpt.is_dir() or not is_checkpoint(ckpt):
-        hint = "" if args.checkpoint else " (the shipped model is not installed; train one with `diffkfc train` and pass --checkpoint)"
-        raise FileNotFoundError(f"--checkpoint: no checkpoint at {ckpt}{hint}")
-    return Sampler.from_checkpoint(ckpt, device=_device(args.device))
+    return load_sampler(args.checkpoint, device=args.device, max_length=args.max_length)
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    from . import jobs as J
-    from .keyframe_sources import body_part_keyframes, frames_at_rate, keyframes_from_references, load_reference, parse_keyframe_spec
+    from diffkfc.sampling import jobs as J
+    from diffkfc.sampling.references import body_part_keyframes, frames_at_rate, keyframes_from_references, load_reference, parse_keyframe_spec
 
     settings = settings_from_args(args)  # ValueError names the setting
     formats = J._check_formats(args.formats.split(","))
@@ -114,7 +129,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"--jobs: file not found: {args.jobs}")
         sampler = _load_sampler(args)
         counts = J.run_jobs(sampler, args.jobs, args.out, settings=settings, formats=formats,
-                            batch_size=args.batch_size, data_root=args.data_root, progress=not args.no_progress,
+                            batch_size=args.batch_size, data_root=args.data_root, progress=not args.quiet,
                             overwrite=args.overwrite)
         print(f"diffkfc sample: {counts['ok']} ok, {counts['skipped']} skipped, {counts['error']} error(s) -> {args.out}")
         return 1 if counts["error"] else 0
@@ -127,6 +142,10 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.length is not None and args.length < 1:
         raise ValueError(f"--length must be >= 1, got {args.length}")
     J.validate_job_id(args.id, name="--id")
+    if args.seed is None:
+        import secrets
+
+        args.seed = secrets.randbelow(2**31)
     spec = parse_keyframe_spec(args.keyframes) if args.keyframes else None
     if args.rate is not None and not 0 < args.rate <= 1:
         raise ValueError(f"--rate must lie in (0, 1], got {args.rate}")
@@ -139,6 +158,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     if spec is not None and spec.kind in ("npz", "bvh") and not Path(spec.source).is_file():
         raise FileNotFoundError(f"--keyframes: file not found: {spec.source}")
     sampler = _load_sampler(args)
+    if args.length is not None and args.length > sampler.max_length:
+        raise ValueError(f"--length {args.length} exceeds the model's maximum of {sampler.max_length} frames "
+                         "(the longest motion it was trained on); raise it deliberately with --max-length")
     ref = frames = None
     if spec is not None:
         ref = load_reference(spec, skeleton=sampler.skeleton, mean=sampler.mean, std=sampler.std,
@@ -161,17 +183,17 @@ def run_from_args(args: argparse.Namespace) -> int:
     if not Path(args.out).exists():
         Path(args.out).mkdir(parents=True)
     counts = J.run_jobs(sampler, [job], args.out, settings=settings, formats=formats, rank=0, world=1,
-                        data_root=args.data_root, progress=False, overwrite=True)
+                        data_root=args.data_root, progress=not args.quiet, overwrite=True)
     rec = J.read_manifest(args.out)[-1]
     if counts["error"]:
         raise ValueError(rec["message"])
-    print("diffkfc sample: wrote " + ", ".join(str(Path(args.out) / f) for f in rec["files"]))
+    print("diffkfc sample: wrote " + ", ".join(str(Path(args.out) / f) for f in rec["files"]) + f" (seed {args.seed})")
     return 0
 
 
 def _single_direct(sampler, args, settings, formats, kf, frames, length) -> int:
     """Body-part editing: a per-feature keyframe mask, sampled and written directly."""
-    from . import jobs as J
+    from diffkfc.sampling import jobs as J
 
     res = sampler.sample([args.text], [length], keyframes=kf, settings=settings, seeds=[args.seed])
     feats = (res.features_raw if res.features_raw is not None else res.features)[0, :length].float().cpu()
@@ -183,7 +205,7 @@ def _single_direct(sampler, args, settings, formats, kf, frames, length) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m diffkfc.sampling.cli_sample`` (what ``diffkfc sample`` runs; handy under torchrun)."""
+    """``python -m diffkfc.cli.sample`` (what ``diffkfc sample`` runs; handy under torchrun)."""
     import sys
 
     parser = argparse.ArgumentParser(prog="diffkfc sample")

@@ -10,7 +10,7 @@ NAMES = ("ops", "sample", "train")
 
 
 def _bench_dir() -> Path:
-    return Path(__file__).resolve().parent.parent / "benchmarks"
+    return Path(__file__).resolve().parent.parent.parent / "benchmarks"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

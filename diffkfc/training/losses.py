@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import torch
 
 from ..model.keyframes import Keyframes
-from .schedule import NoiseSchedule
+from ..diffusion.schedule import NoiseSchedule
 
 __all__ = ["LossWeights", "training_loss", "masked_mse", "kinematic_losses"]
 
@@ -81,7 +81,7 @@ def _data_fn(name: str):
         if name == "features_to_positions":
             from ..data.features import features_to_positions as fn
         else:
-            from ..data.keyframes import sample_keyframes as fn
+            from ..data.keyframe_masks import sample_keyframes as fn
         return fn
 
 

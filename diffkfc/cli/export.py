@@ -13,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_from_args(args) -> int:
-    from .io import EXPORT_FORMATS, export_motion
+    from diffkfc.io import EXPORT_FORMATS, export_motion
 
     formats = [f.strip().lower() for f in args.formats.split(",") if f.strip()]
     bad = [f for f in formats if f not in EXPORT_FORMATS]

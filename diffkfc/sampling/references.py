@@ -95,7 +95,7 @@ def frames_at_rate(length: int, rate: float) -> tuple[int, ...]:
     """Evenly spaced keyframes, ``max(1, round(rate·length))`` of them, first and last included."""
     if not 0.0 < float(rate) <= 1.0:
         raise ValueError(f"rate must lie in (0, 1], got {rate}")
-    from diffkfc.data.keyframes import sample_keyframes
+    from diffkfc.data.keyframe_masks import sample_keyframes
 
     mask = sample_keyframes(torch.tensor([int(length)]), rate=float(rate), mode="uniform")[0]
     return tuple(int(i) for i in mask.nonzero().flatten().tolist())
@@ -231,7 +231,7 @@ def keyframes_from_references(refs: Sequence[ReferenceMotion | None], frames: Se
 def body_part_keyframes(reference: torch.Tensor, lengths: Sequence[int], skeleton, *, keep: str = "lower"):
     """Body-part editing: keep part ``keep`` of ``reference`` (``[B, N, D]`` normalised) on every
     real frame and regenerate the rest (paper: regenerate the upper body given the lower)."""
-    from diffkfc.data.keyframes import body_part_mask
+    from diffkfc.data.keyframe_masks import body_part_mask
     from diffkfc.model.keyframes import Keyframes
 
     if reference.dim() != 3:

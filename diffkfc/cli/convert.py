@@ -31,8 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def embed_captions(root: Path, encoder: str, *, encoder_path: str | None = None) -> Path | None:
     """Cache the embeddings of every caption of ``root``'s splits; returns the cache file."""
-    from .data import MotionDataset
-    from .training.text import ensure_text_cache
+    from diffkfc.data import MotionDataset
+    from diffkfc.training.text import ensure_text_cache
 
     captions: list[str] = []
     for split in SPLITS:
@@ -45,7 +45,7 @@ def embed_captions(root: Path, encoder: str, *, encoder_path: str | None = None)
 
 
 def run_from_args(args) -> int:
-    from .data import convert_deepmimic, default_data_dir
+    from diffkfc.data import convert_deepmimic, default_data_dir
 
     if args.source == "deepmimic":
         out = args.out or default_data_dir()

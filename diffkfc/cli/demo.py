@@ -25,7 +25,8 @@ DEMO_JOBS = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory (default out/demo)")
-    parser.add_argument("--checkpoint", type=Path, default=None, help="model directory (default: the shipped model)")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="checkpoint or training run directory (default: the shipped model)")
     parser.add_argument("--data-root", type=Path, default=None, help="converted DeepMimic directory (default: cache)")
     parser.add_argument("--steps", type=int, default=50, help="DDIM steps (default 50)")
     parser.add_argument("--length", type=int, default=120, help="frames per motion (default 120 = 6 s)")
@@ -48,17 +49,14 @@ def write_jobs(path: Path, length: int) -> Path:
 def run_from_args(args) -> int:
     import torch
 
-    from .data import ensure_deepmimic
-    from .sampling import Sampler, SampleSettings
-    from .sampling.cli_sample import default_checkpoint
-    from .sampling.jobs import read_manifest, run_jobs
+    from diffkfc.cli.sample import load_sampler
+    from diffkfc.data import ensure_deepmimic
+    from diffkfc.sampling import SampleSettings
+    from diffkfc.sampling.jobs import read_manifest, run_jobs
 
-    ckpt = args.checkpoint or default_checkpoint()
-    if not (Path(ckpt) / "config.json").is_file():
-        raise FileNotFoundError(f"no model at {ckpt}: train one with `diffkfc train` and pass --checkpoint DIR")
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    sampler = load_sampler(str(args.checkpoint) if args.checkpoint else None, device=device)
     data_root = ensure_deepmimic(args.data_root)
-    sampler = Sampler.from_checkpoint(ckpt, device=device)
     settings = SampleSettings(sampler="ddim", steps=args.steps)
     jobs = write_jobs(args.out / "jobs.jsonl", args.length)
     formats = [f for f in args.formats.split(",") if f]

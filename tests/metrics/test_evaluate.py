@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from diffkfc.metrics import cli_eval
-from diffkfc.metrics.cli_eval import EvalConfig, evaluate
+from diffkfc.cli import eval as cli_eval
+from diffkfc.metrics.evaluate import EvalConfig, evaluate
 
 SKELETON = "deepmimic"
 

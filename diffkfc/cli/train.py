@@ -2,7 +2,7 @@
 
 Python::
 
-    from diffkfc.train import TrainConfig, train
+    from diffkfc.cli.train import TrainConfig, train
     ckpt = train(TrainConfig(data="data/deepmimic", preset="small", max_steps=20_000, out="runs/small"))
 
 Command line (one process, or ``torchrun --nproc_per_node=G -m diffkfc train ...``)::
@@ -19,16 +19,10 @@ import argparse
 import logging
 from pathlib import Path
 
-from .training.config import PRECISIONS, TEXT_ENCODERS, TrainConfig
+from diffkfc.training import TrainConfig, train
+from diffkfc.training.config import PRECISIONS, TEXT_ENCODERS
 
 __all__ = ["TrainConfig", "train", "add_arguments", "run_from_args", "config_from_args"]
-
-
-def train(cfg: TrainConfig) -> Path:
-    """Run training; returns the final checkpoint directory (see :mod:`diffkfc.training.loop`)."""
-    from .training.loop import train as _train
-
-    return _train(cfg)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,11 +30,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("run")
     g.add_argument("--data", default=None, metavar="DIR",
                    help="HumanML3D-format data set directory (default: the embedded DeepMimic clips)")
-    g.add_argument("--out", default=d.out, metavar="DIR", help=f"run directory (default: {d.out})")
+    g.add_argument("--out", default=None, metavar="DIR",
+                   help="run directory (default: the --resume run's, else runs/diffkfc); an existing run there "
+                        "needs --resume or --overwrite")
+    g.add_argument("--overwrite", action="store_true",
+                   help="start anew in an existing run directory (deletes its checkpoints and log.jsonl)")
     g.add_argument("--resume", default=None, metavar="DIR",
-                   help="continue exactly from a checkpoint directory, or a run directory's newest checkpoint")
-    g.add_argument("--preset", default=d.preset, choices=["paper", "small", "tiny"],
-                   help=f"model size (default: {d.preset})")
+                   help="continue exactly from a checkpoint directory, or a run directory's newest checkpoint "
+                        "(the run continues in that run directory)")
+    g.add_argument("--preset", default=None, choices=["paper", "small", "tiny"],
+                   help="model size (default: the resumed run's; small on the embedded data, paper otherwise)")
     g.add_argument("--text-encoder", default=None, choices=TEXT_ENCODERS,
                    help="frozen text encoder (default: the preset's, minilm for paper/small); embeddings come from "
                         "<data>/text_cache.safetensors, built on first use")
@@ -53,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o = parser.add_argument_group("optimisation")
     o.add_argument("--batch-size", type=int, default=d.batch_size,
                    help=f"samples per process and step (default: {d.batch_size})")
-    o.add_argument("--max-steps", type=int, default=d.max_steps, help=f"total steps (default: {d.max_steps})")
+    o.add_argument("--max-steps", type=int, default=None,
+                   help="total steps (default: the resumed run's; 30000 on the embedded data, 500000 otherwise)")
     o.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default: {d.lr})")
     o.add_argument("--grad-clip", type=float, default=d.grad_clip, help="max gradient norm, 0 = off (default: 1.0)")
     o.add_argument("--ema-decay", type=float, default=d.ema_decay, help=f"EMA decay (default: {d.ema_decay})")
@@ -71,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(
-        data=args.data, out=args.out, resume=args.resume, preset=args.preset, text_encoder=args.text_encoder,
+        data=args.data, out=args.out, resume=args.resume, overwrite=args.overwrite, preset=args.preset, text_encoder=args.text_encoder,
         text_encoder_path=args.text_encoder_path, split=args.split, device=args.device, precision=args.precision,
         num_workers=args.num_workers, batch_size=args.batch_size, max_steps=args.max_steps, lr=args.lr,
         grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
