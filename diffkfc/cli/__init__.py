@@ -21,6 +21,7 @@ SUBCOMMANDS = {
     "export": ("diffkfc.cli.export", "convert a sampled .npz to BVH / gif / mp4"),
     "bench": ("diffkfc.cli.bench", "run the benchmarks"),
     "demo": ("diffkfc.cli.demo", "sample a few motions with the shipped model and write npz/BVH/gif"),
+    "view": ("diffkfc.cli.view", "write DIR/index.html, a browser viewer of DIR's motions (--serve to serve it)"),
 }
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS"]
