@@ -90,25 +90,57 @@ class _Scheduler:
         self._selected[steps] = True
         self.timesteps = steps.flip(0).to(device) if device is not None else steps.flip(0)
         self.num_inference_steps = int(steps.numel())
+        # host copies (Python floats) for an int ``t``: no tensor, no transfer, no sync
+        self._host = {name: table.tolist() for name, table in self._tables.items()}
+        self._host_selected = self._selected.tolist()
         self._device_cache: dict = {}
+
+    def _add_table(self, name: str, dense: torch.Tensor) -> None:
+        self._tables[name] = dense
+        self._host[name] = dense.tolist()
 
     def previous_timestep(self, t: int) -> int:
         """The step after ``t`` in the reverse chain (``-1`` after the last)."""
         return int(self._prev[int(t)])
 
-    def _coef(self, name: str, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        key = (name, like.device)
+    def _coef(self, name: str, t: "int | torch.Tensor", like: torch.Tensor) -> "float | torch.Tensor":
+        """The ``name`` coefficient at ``t``: a Python float for an int ``t`` (nothing moves to
+        the device), else ``[B, 1, …, 1]`` gathered from a table kept on ``like``'s device and
+        dtype (no host sync: a graph-capturable step)."""
+        if isinstance(t, int):
+            return self._host[name][t]
+        key = (name, like.device, like.dtype)
         table = self._device_cache.get(key)
         if table is None:
-            table = self._device_cache[key] = self._tables[name].to(like.device)
-        return table[t].to(like.dtype).view(-1, *([1] * (like.dim() - 1)))
+            table = self._device_cache[key] = self._tables[name].to(like.device).to(like.dtype)
+        return table[t].view(-1, *([1] * (like.dim() - 1)))
 
-    def _check(self, model_output, t, sample) -> torch.Tensor:
+    def _variance(self, t: "int | torch.Tensor", like: torch.Tensor) -> torch.Tensor:
+        var = self._coef("posterior_variance", t, like)
+        if isinstance(var, float):
+            return torch.full((like.shape[0],) + (1,) * (like.dim() - 1), var, dtype=like.dtype, device=like.device)
+        return var
+
+    def _check(self, model_output, t, sample) -> "int | torch.Tensor":
+        """``t`` as an int (a Python int, or a 0-d CPU tensor) or a ``[B]`` int64 tensor on
+        ``sample``'s device. Ints and CPU tensors are checked against the selected steps;
+        a tensor already on another device is not read back (that would be a host sync in
+        the loop: check such steps once, before it)."""
         if not isinstance(sample, torch.Tensor) or not isinstance(model_output, torch.Tensor):
             raise TypeError("step: model_output and sample must be tensors")
         if model_output.shape != sample.shape:
             raise ValueError(f"step: model_output {tuple(model_output.shape)} and sample {tuple(sample.shape)} differ")
-        t = torch.as_tensor(t, device=sample.device)
+        if isinstance(t, torch.Tensor) and t.dim() == 0 and t.device.type == "cpu" and not (
+                t.dtype.is_floating_point or t.dtype == torch.bool) and not torch.compiler.is_compiling():
+            t = int(t)
+        if isinstance(t, bool) or isinstance(t, float):
+            raise TypeError(f"step: t must be an int or an integer tensor, got {type(t).__name__}")
+        if isinstance(t, int):
+            if not (0 <= t < self.num_train_steps and self._host_selected[t]):
+                raise ValueError(f"step: t = {[t]} not among the {self.num_inference_steps} selected timesteps "
+                                 "(call set_timesteps first)")
+            return t
+        t = torch.as_tensor(t)
         if t.dtype.is_floating_point or t.dtype == torch.bool:
             raise TypeError(f"step: t must be an int or an integer tensor, got {t.dtype}")
         b = sample.shape[0]
@@ -117,14 +149,19 @@ class _Scheduler:
         if t.shape != (b,):
             raise ValueError(f"step: t must be a scalar or [B] = [{b}], got {tuple(t.shape)}")
         t = t.long()
-        if not torch.compiler.is_compiling():
-            tc = t.cpu()
-            if bool(((tc < 0) | (tc >= self.num_train_steps)).any()) or not bool(self._selected[tc].all()):
+        if t.device.type == "cpu" and not torch.compiler.is_compiling():
+            if bool(((t < 0) | (t >= self.num_train_steps)).any()) or not bool(self._selected[t].all()):
                 raise ValueError(
-                    f"step: t = {sorted(set(tc.tolist()))} not among the {self.num_inference_steps} selected timesteps "
+                    f"step: t = {sorted(set(t.tolist()))} not among the {self.num_inference_steps} selected timesteps "
                     "(call set_timesteps first)"
                 )
-        return t
+        return t.to(sample.device)
+
+    def add_noise(self, original_samples: torch.Tensor, noise: torch.Tensor,
+                  timesteps: "int | torch.Tensor") -> torch.Tensor:
+        """q(x_t | x_0) (DDPM Eq. 4), diffusers' signature: :meth:`NoiseSchedule.add_noise`
+        of this scheduler's schedule (training steps ``t``, any of ``[0, T)``)."""
+        return self.schedule.add_noise(original_samples, noise, timesteps)
 
     @staticmethod
     def _noise(sample: torch.Tensor, generator: torch.Generator | None, noise: torch.Tensor | None) -> torch.Tensor:
@@ -136,13 +173,13 @@ class _Scheduler:
         z = torch.randn(sample.shape, generator=generator, device=gen_device, dtype=sample.dtype)
         return z.to(sample.device)
 
-    def _finish(self, mean, variance, noise_var, model_output, sample, generator, mean_shift, noise) -> StepOutput:
+    def _finish(self, mean, variance, noise_std, model_output, sample, generator, mean_shift, noise) -> StepOutput:
         if mean_shift is not None:
             mean = mean + mean_shift  # Eq. 5: μ̂ = μ + r Σ ∇L_tr, the caller passes r·Σ·∇
-        if noise_var is None:  # deterministic step (DDIM, eta = 0): draw nothing
+        if noise_std is None:  # deterministic step (DDIM, eta = 0): draw nothing
             prev = mean
         else:
-            prev = mean + noise_var.sqrt() * self._noise(sample, generator, noise)
+            prev = mean + noise_std * self._noise(sample, generator, noise)
         return StepOutput(prev_sample=prev, pred_x0=model_output, mean=mean, variance=variance)
 
 
@@ -152,6 +189,10 @@ class DDPMScheduler(_Scheduler):
     Over all ``T`` steps this is the paper's sampler (Eq. 2); with ``set_timesteps(n < T)``
     it samples the respaced chain of improved-diffusion.
     """
+
+    def set_timesteps(self, n: int, device: torch.device | str | None = None) -> None:
+        super().set_timesteps(n, device)
+        self._add_table("posterior_std", self._tables["posterior_variance"].sqrt())
 
     def step(self, model_output: torch.Tensor, t, sample: torch.Tensor, *, generator: torch.Generator | None = None,
              mean_shift: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> StepOutput:
@@ -170,8 +211,8 @@ class DDPMScheduler(_Scheduler):
         t = self._check(model_output, t, sample)
         x0 = model_output
         mean = self._coef("coef_x0", t, sample) * x0 + self._coef("coef_xt", t, sample) * sample
-        var = self._coef("posterior_variance", t, sample)
-        return self._finish(mean, var, var, model_output, sample, generator, mean_shift, noise)
+        std = self._coef("posterior_std", t, sample)
+        return self._finish(mean, self._variance(t, sample), std, model_output, sample, generator, mean_shift, noise)
 
 
 class DDIMScheduler(_Scheduler):
@@ -188,6 +229,16 @@ class DDIMScheduler(_Scheduler):
         self.eta = float(eta)
         super().__init__(schedule)
 
+    def set_timesteps(self, n: int, device: torch.device | str | None = None) -> None:
+        super().set_timesteps(n, device)
+        ab, ab_prev, var = (self._tables[k] for k in ("alpha_bar", "alpha_bar_prev", "posterior_variance"))
+        sigma2 = (self.eta ** 2) * var
+        self._add_table("sqrt_alpha_bar", ab.sqrt())
+        self._add_table("sqrt_one_minus_alpha_bar", (1.0 - ab).sqrt())
+        self._add_table("sqrt_alpha_bar_prev", ab_prev.sqrt())
+        self._add_table("ddim_eps_coef", (1.0 - ab_prev - sigma2).clamp(min=0.0).sqrt())
+        self._add_table("ddim_std", sigma2.sqrt())
+
     def step(self, model_output: torch.Tensor, t, sample: torch.Tensor, *, generator: torch.Generator | None = None,
              mean_shift: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> StepOutput:
         """``x_t → x_{t'}`` by DDIM Eq. 12:
@@ -199,11 +250,7 @@ class DDIMScheduler(_Scheduler):
         """
         t = self._check(model_output, t, sample)
         x0 = model_output
-        ab_t = self._coef("alpha_bar", t, sample)
-        ab_prev = self._coef("alpha_bar_prev", t, sample)
-        var = self._coef("posterior_variance", t, sample)
-        eps = (sample - ab_t.sqrt() * x0) / (1.0 - ab_t).sqrt()
-        sigma2 = (self.eta**2) * var
-        mean = ab_prev.sqrt() * x0 + (1.0 - ab_prev - sigma2).clamp(min=0.0).sqrt() * eps
-        noise_var = sigma2 if self.eta > 0 else None
-        return self._finish(mean, var, noise_var, model_output, sample, generator, mean_shift, noise)
+        eps = (sample - self._coef("sqrt_alpha_bar", t, sample) * x0) / self._coef("sqrt_one_minus_alpha_bar", t, sample)
+        mean = self._coef("sqrt_alpha_bar_prev", t, sample) * x0 + self._coef("ddim_eps_coef", t, sample) * eps
+        std = self._coef("ddim_std", t, sample) if self.eta > 0 else None
+        return self._finish(mean, self._variance(t, sample), std, model_output, sample, generator, mean_shift, noise)

@@ -114,3 +114,32 @@ def test_respaced_ddpm_oracle():
     s = DDPMScheduler(SCHEDULE)
     s.set_timesteps(25)
     torch.testing.assert_close(_loop(s, x0, torch.Generator().manual_seed(1)), x0)
+
+
+@pytest.mark.parametrize("make", [lambda: DDPMScheduler(SCHEDULE), lambda: DDIMScheduler(SCHEDULE, eta=0.0),
+                                  lambda: DDIMScheduler(SCHEDULE, eta=0.7)])
+def test_int_step_equals_tensor_step(make):
+    """An int ``t`` uses host floats (no device tensor, no sync); a ``[B]`` tensor gathers
+    from the device table: the same step either way."""
+    s = make()
+    s.set_timesteps(20)
+    x0, xt, z = torch.randn(3, 4, 2), torch.randn(3, 4, 2), torch.randn(3, 4, 2)
+    for t in s.timesteps.tolist():
+        a = s.step(x0, t, xt, noise=z)
+        b = s.step(x0, torch.full((3,), t), xt, noise=z)
+        torch.testing.assert_close(a.prev_sample, b.prev_sample, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(a.variance, b.variance)
+        assert a.variance.shape == (3, 1, 1)
+    with pytest.raises(ValueError, match="selected timesteps"):
+        s.step(x0, 3, xt)
+
+
+def test_scheduler_add_noise_is_the_schedules():
+    s = DDIMScheduler(SCHEDULE)
+    x0, eps = torch.randn(4, 5, 3), torch.randn(4, 5, 3)
+    t = torch.tensor([0, 10, 500, 999])
+    torch.testing.assert_close(s.add_noise(x0, eps, t), SCHEDULE.add_noise(x0, eps, t))
+    one = s.add_noise(x0, eps, 500)  # an int: Python-float coefficients
+    torch.testing.assert_close(one, SCHEDULE.add_noise(x0, eps, torch.full((4,), 500)))
+    with pytest.raises(ValueError, match="lie in"):
+        s.add_noise(x0, eps, 1000)
