@@ -34,16 +34,16 @@ import triton
 
 from . import _kernels as _k
 
-__all__ = ["dilated_mask_attention", "supports", "MAX_HEAD_DIM"]
+__all__ = ["dilated_mask_attention", "supports", "MAX_HEAD_DIM", "DTYPES"]
 
 MAX_HEAD_DIM = 256
 _LOG2E = 1.0 / math.log(2.0)
-_DTYPES = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+DTYPES = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
 
 
 def supports(q: torch.Tensor) -> tuple[bool, str]:
     """Whether these kernels take ``q``'s dtype and head size (the backend's ``can_run``)."""
-    if q.dtype not in _DTYPES:
+    if q.dtype not in DTYPES:
         return False, f"triton dilated_mask_attention takes float32/float16/bfloat16/float64, got {q.dtype}"
     if q.shape[-1] > MAX_HEAD_DIM:
         return False, f"triton dilated_mask_attention takes head size <= {MAX_HEAD_DIM}, got {q.shape[-1]}"

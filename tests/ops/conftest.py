@@ -10,6 +10,7 @@ interpreter).
 from __future__ import annotations
 
 import os
+import re
 
 import pytest
 import torch
@@ -41,18 +42,43 @@ def budget(backend: str | None, device: str | None, examples: int = 30) -> int:
     return max(4, examples // 5) if interpreted(backend, device) else examples
 
 
+# The one documented case where a backend refuses float64: Triton's lowering of a float64
+# ``tl.dot`` (DMMA) for sm_90, "fp64 don't support largeK MMA" (Triton 3.6; docs/DESIGN.md
+# "Known gaps"). The kernels now multiply float64 tiles without tl.dot, so this should not
+# occur; if a Triton build raises it, the float64 cases skip with the message. Any other
+# error of the probe fails the test that asked.
+FP64_DOT_UNSUPPORTED = re.compile(r"fp64 don'?t support largeK MMA")
+
+
+def _documented_fp64_refusal(exc: BaseException) -> bool:
+    """``exc`` (or an exception it was raised from) is Triton's fp64 ``tl.dot`` lowering error."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if FP64_DOT_UNSUPPORTED.search(str(exc)):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def takes_float64(backend: str, device: str) -> bool:
-    """cpp, cuda (and reference) compute in double for float64; triton if its kernels allow."""
+    """cpp, cuda and triton compute in double for float64 inputs.
+
+    For triton a float64 probe runs first: it skips the calling test on the documented
+    refusal above and re-raises anything else (a regression in the float64 path must fail).
+    """
     if backend in ("cpp", "cuda"):
         return True
     if backend == "triton":
+        q = torch.zeros(1, 1, 2, 4, dtype=torch.float64, device=device)
         try:
-            q = torch.zeros(1, 1, 2, 4, dtype=torch.float64, device=device)
             with ops.backend("triton"):
                 ops.dilated_mask_attention(q, q, q, torch.ones(1, 2, dtype=torch.bool, device=device), 1)
-            return True
-        except Exception:  # e.g. triton.compiler.errors.CompilationError where fp64 dot is unsupported
-            return False
+        except Exception as exc:
+            if _documented_fp64_refusal(exc):
+                pytest.skip(f"triton on {device}: float64 tl.dot does not lower here ({exc})")
+            raise
+        return True
     return False
 
 

@@ -136,13 +136,22 @@ def test_compiled_backend_present_when_built():
         assert ("cpp", "cpu") in backend_device_pairs(op), op
 
 
+def patch_can_run(monkeypatch, present):
+    """Every backend's ``can_run`` says yes for the backends in ``present`` (a set the test
+    may change), no otherwise: the policy itself needs no GPU."""
+    for name in ops.BACKENDS:
+        module = ops.backends.get(name)
+        monkeypatch.setattr(module, "can_run", lambda op, inputs, name=name, module=module: (
+            name in present and op in module.OPS, "patched"))
+
+
 def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
     """On a GPU the cuda kernel is chosen for narrow windows; a window wider than
     DIFFKFC_CUDA_MAX_WINDOW goes to triton, or to reference without triton; a forced
     backend is kept. (can_run is patched: the policy itself needs no GPU.)"""
     gpu = torch.device("cuda")
     present = {"cuda", "triton", "reference"}
-    monkeypatch.setattr(ops, "can_run", lambda name, device: (name in present, "patched"))
+    patch_can_run(monkeypatch, present)
     monkeypatch.delenv("DIFFKFC_BACKEND", raising=False)
     monkeypatch.delenv("DIFFKFC_CUDA_MAX_WINDOW", raising=False)
     choose = ops.choose_backend.__wrapped__ if hasattr(ops.choose_backend, "__wrapped__") else ops.choose_backend
@@ -168,8 +177,8 @@ def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monk
     a backward pass to come; a forced backend is kept. (can_run is patched; the choice is made
     from the inputs' values only, so CPU tensors stand in for GPU ones.)"""
     present = {"cuda", "triton", "reference"}
-    monkeypatch.setattr(ops, "can_run", lambda name, device: (name in present, "patched"))
-    monkeypatch.setattr(ops, "choose_backend", lambda op, device, window=None, dense=True: (
+    patch_can_run(monkeypatch, present)
+    monkeypatch.setattr(ops.choice, "choose_backend", lambda op, device, window=None, dense=True, **inputs: (
         "cuda" if window is None or window <= 32 or (not dense and "cuda" in present)
         else ("triton" if "triton" in present else "reference")))
     for var in ("DIFFKFC_BACKEND", "DIFFKFC_CUDA_MAX_WINDOW", "DIFFKFC_CUDA_MAX_DENSITY"):

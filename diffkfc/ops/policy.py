@@ -1,0 +1,75 @@
+"""The automatic backend choice: order of preference and thresholds, each with its measurement.
+
+Every number the chooser (:mod:`diffkfc.ops.choice`) uses is here, with the environment
+variable that overrides it and the measurement it comes from (``benchmarks/RESULTS.md``,
+``docs/DESIGN.md`` "Backend choice").
+
+``PREFERENCE`` — ``cuda, triton, cpp, reference``: the first backend that implements the op
+  and can run on the inputs is taken. On a GPU, ``cuda`` is 5–12× dense masked SDPA forward
+  (fp32) for the model's narrow windows (2–8) and ``triton`` 1.4–3.4×
+  (RESULTS.md, "GPU — NVIDIA H100 … 2026-12-15"); on a CPU ``cpp`` is 6–60× SDPA forward
+  (RESULTS.md, "CPU — Intel Xeon, 2 cores … 2026-12-14").
+
+``TRITON_ON_CPU = False`` — the Triton interpreter (``TRITON_INTERPRET=1``) runs each tile in
+  NumPy; it is used on CPU tensors only when forced (tests), never chosen.
+
+:func:`cuda_max_window` — ``DIFFKFC_CUDA_MAX_WINDOW``, default 32: the widest attention
+  window sent to ``cuda`` over dense tokens. Its kernel visits a band's keys one by one and
+  measured 0.1–0.9× SDPA for the global window over all-valid tokens (B64 H8 N196 up to
+  B2 H8 N4096), where ``triton`` was 1.4–3.1× SDPA forward (RESULTS.md, H100 table, rows
+  "w=global valid=100%"); at windows 2 and 8 ``cuda`` wins everywhere. 32 sits between the
+  measured windows (8 and global); windows between were not measured.
+
+:func:`cuda_max_density` — ``DIFFKFC_CUDA_MAX_DENSITY``: a window wider than the limit above
+  still goes to ``cuda`` while at most this fraction of the tokens is valid (the ``cuda``
+  kernel visits valid keys only, so its cost grows with the fraction; ``triton`` and SDPA
+  visit all keys).
+  * forward only, 0.25: the H100 global-window rows (B64 H8 N196) give ``cuda`` 0.048 ms
+    at 5 % and 0.478 ms at 100 % valid in bf16 against ``triton``'s 0.132–0.147 ms: a cost
+    linear in the fraction crosses near 0.23 (fp32: 0.056 / 0.495 against 0.239, near
+    0.45; the lower crossing is kept).
+  * with a backward pass to come, 1.0 (always ``cuda``): the ``paper`` training step took
+    111.5 ms with ``cuda`` for the global block against 258.2 ms with ``triton`` on an H200
+    (RESULTS.md, "GPU — NVIDIA H200 … (later run)"; likely Triton JIT compiles in the timed
+    steps, a repeat is still to run), and the op benchmark puts the two on par at
+    training's ~55 % valid tokens.
+
+Thresholds inside the kernels stay with them: the CPU kernel's switch to blocked GEMMs
+(``csrc/cpu/dma.cpp``, measured crossover 12–17 keys on a Xeon) and the Triton tile sizes
+(``diffkfc/triton/dma.py``).
+"""
+from __future__ import annotations
+
+import os
+
+__all__ = ["PREFERENCE", "TRITON_ON_CPU", "cuda_max_window", "cuda_max_density"]
+
+PREFERENCE = ("cuda", "triton", "cpp", "reference")
+TRITON_ON_CPU = False
+
+CUDA_MAX_WINDOW = 32
+CUDA_MAX_DENSITY_FORWARD = 0.25
+CUDA_MAX_DENSITY_BACKWARD = 1.0
+
+
+def _env(name: str, default, kind):
+    value = os.environ.get(name)
+    if not value:
+        return default
+    try:
+        return kind(value)
+    except ValueError:
+        raise ValueError(f"{name} must be {'an int' if kind is int else 'a number'}, got {value!r}") from None
+
+
+def cuda_max_window() -> int:
+    """Widest window the ``cuda`` DMA kernel is chosen for over dense tokens
+    (``DIFFKFC_CUDA_MAX_WINDOW``, default 32)."""
+    return _env("DIFFKFC_CUDA_MAX_WINDOW", CUDA_MAX_WINDOW, int)
+
+
+def cuda_max_density(backward: bool) -> float:
+    """Largest valid-token fraction for which ``cuda`` keeps a wide window
+    (``DIFFKFC_CUDA_MAX_DENSITY``; default 1.0 with a backward pass to come, 0.25 forward only)."""
+    return _env("DIFFKFC_CUDA_MAX_DENSITY", CUDA_MAX_DENSITY_BACKWARD if backward else CUDA_MAX_DENSITY_FORWARD,
+                float)
