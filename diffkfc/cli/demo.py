@@ -3,7 +3,8 @@
 Writes a jobs file into ``--out`` and runs it: for held-out clips of the embedded
 DeepMimic data, a text prompt plus 5 % of the clip's frames as keyframes, and one prompt
 with hand-picked keyframes taken from another clip; each motion comes out as ``.npz``,
-``.bvh`` and ``.gif`` (keyframe poses in another colour), with ``manifest.jsonl``.
+``.bvh`` and ``.gif`` (keyframe poses in another colour), with ``manifest.jsonl`` and
+``index.html``, the browser viewer over all of them (:mod:`diffkfc.viewer`).
 The data directory is built from ``pybullet``'s clips on first use.
 """
 from __future__ import annotations
@@ -31,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=50, help="DDIM steps (default 50)")
     parser.add_argument("--length", type=int, default=120, help="frames per motion (default 120 = 6 s)")
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
-    parser.add_argument("--formats", default="npz,bvh,gif")
+    parser.add_argument("--formats", default="npz,bvh,gif,html",
+                        help="comma list of npz,bvh,gif,mp4,html (default npz,bvh,gif,html; html: OUT/index.html)")
 
 
 def write_jobs(path: Path, length: int) -> Path:
@@ -65,4 +67,6 @@ def run_from_args(args) -> int:
         print(f"{rec['id']:<16} {rec['status']:<8} {' '.join(Path(f).name for f in rec.get('files', []))}"
               f"{'  ' + rec['message'] if rec.get('message') else ''}")
     print(f"demo: {counts} -> {args.out}")
+    if "html" in formats and (args.out / "index.html").is_file():
+        print(f"demo: viewer {args.out / 'index.html'}")
     return 0 if counts.get("error", 0) == 0 else 1

@@ -69,7 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--device", default="auto", help="cpu, cuda, cuda:1, ... (auto: cuda:$LOCAL_RANK if available)")
     o.add_argument("--out", metavar="DIR", default="samples", help="output directory (default ./samples)")
     o.add_argument("--formats", default="npz,bvh,gif",
-                   help="comma list of npz,bvh,gif,mp4 (npz always written; default npz,bvh,gif — use npz for fast batch work)")
+                   help="comma list of npz,bvh,gif,mp4,html (npz always written; html: DIR/index.html, the browser viewer "
+                        "over every motion in --out; default npz,bvh,gif — use npz for fast batch work)")
     o.add_argument("--batch-size", type=int, default=64, help="jobs per batch (default 64)")
     o.add_argument("--data-root", metavar="DIR", help="dataset directory for dataset:<name> keyframes")
     o.add_argument("--overwrite", action="store_true", help="re-sample jobs whose outputs exist")
@@ -132,6 +133,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                             batch_size=args.batch_size, data_root=args.data_root, progress=not args.quiet,
                             overwrite=args.overwrite)
         print(f"diffkfc sample: {counts['ok']} ok, {counts['skipped']} skipped, {counts['error']} error(s) -> {args.out}")
+        _print_page(args.out, formats)
         return 1 if counts["error"] else 0
 
     # single motion: validate everything before loading the model
@@ -188,7 +190,15 @@ def run_from_args(args: argparse.Namespace) -> int:
     if counts["error"]:
         raise ValueError(rec["message"])
     print("diffkfc sample: wrote " + ", ".join(str(Path(args.out) / f) for f in rec["files"]) + f" (seed {args.seed})")
+    _print_page(args.out, formats)
     return 0
+
+
+def _print_page(out, formats) -> None:
+    """Print the viewer page's path where ``html`` was asked for (run_jobs wrote it)."""
+    page = Path(out) / "index.html"
+    if "html" in formats and page.is_file():
+        print(f"diffkfc sample: viewer {page}")
 
 
 def _single_direct(sampler, args, settings, formats, kf, frames, length) -> int:
@@ -201,6 +211,10 @@ def _single_direct(sampler, args, settings, formats, kf, frames, length) -> int:
     st = settings
     files = J._write_outputs(sampler, job, st, {"features": feats, "keyframe_idx": []}, Path(args.out), formats, {})
     print("diffkfc sample: wrote " + ", ".join(map(str, files)))
+    if "html" in formats:
+        from diffkfc.viewer import write_viewer
+
+        print(f"diffkfc sample: viewer {write_viewer(args.out)}")
     return 0
 
 

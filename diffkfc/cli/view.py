@@ -33,8 +33,10 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise ValueError(f"--port must lie in [0, 65535], got {args.port}")
     try:
         page = write_viewer(args.dir, out=args.out, title=args.title)
-    except (FileNotFoundError, NotADirectoryError, NoMotionsError) as e:
+    except (FileNotFoundError, NoMotionsError) as e:
         raise type(e)(f"DIR: {e}") from None
+    except NotADirectoryError as e:  # an OSError; the command reports ValueErrors
+        raise ValueError(f"DIR: {e}") from None
     print(page)
     if not args.serve:
         return 0

@@ -27,6 +27,8 @@ Rules:
   ``merge_timeout`` s) and writes ``manifest.jsonl``: the latest record of every line, in line
   order. :func:`read_manifest` reads the merged file or the parts together.
 * A malformed line or a failing job is recorded with its error; the rest proceed.
+* ``html`` in ``formats``: at the end rank 0 writes ``index.html``, the browser viewer
+  over every motion in ``out`` (:func:`diffkfc.viewer.write_viewer`).
 """
 from __future__ import annotations
 
@@ -197,7 +199,8 @@ def shard(items: Sequence, rank: int, world: int) -> list:
 
 
 def output_paths(out_dir: Path, job_id: str, formats: Sequence[str]) -> dict[str, Path]:
-    return {fmt: out_dir / f"{job_id}.{fmt}" for fmt in formats}
+    # html is one page per folder (written at the end of run_jobs), not a file per job
+    return {fmt: out_dir / f"{job_id}.{fmt}" for fmt in formats if fmt != "html"}
 
 
 def _complete(paths: dict[str, Path]) -> bool:
@@ -420,14 +423,21 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
         # Stay until rank 0 has merged: under torchrun a rank that exits first (non-zero
         # when it recorded errors) gets its siblings killed mid-work.
         _wait_for(out_dir / MERGED, _run_token(), merge_timeout)
+    if rank == 0 and "html" in formats:  # one page over every motion of out_dir
+        from diffkfc.viewer import NoMotionsError, write_viewer
+
+        try:
+            write_viewer(out_dir)
+        except NoMotionsError as e:
+            print(f"diffkfc sample: no viewer page: {e}", file=sys.stderr)
     return counts
 
 
 def _check_formats(formats) -> tuple[str, ...]:
     fmts = tuple(dict.fromkeys(str(f).strip().lower().lstrip(".") for f in formats if str(f).strip()))
-    bad = sorted(set(fmts) - {"npz", "bvh", "gif", "mp4"})
+    bad = sorted(set(fmts) - {"npz", "bvh", "gif", "mp4", "html"})
     if bad or not fmts:
-        raise ValueError(f"formats must be a comma list of npz,bvh,gif,mp4, got {','.join(fmts) or '(none)'}")
+        raise ValueError(f"formats must be a comma list of npz,bvh,gif,mp4,html, got {','.join(fmts) or '(none)'}")
     if "npz" not in fmts:
         fmts = ("npz",) + fmts  # the npz is the record every other file is made from
     return fmts
