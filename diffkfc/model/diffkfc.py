@@ -37,27 +37,40 @@ class Condition:
 
     Attributes:
         memory: ``[B, N, d]`` encoder tokens (cross-attention keys/values).
-        memory_mask: bool ``[B, N]``, True where the decoder may attend (real frames).
+        memory_mask: bool ``[B, N]``, True where the decoder may attend (real frames);
+            ``None`` after :meth:`DiffKFC.prepare_condition` with ``padded=False`` (every
+            frame real: attention runs without a mask).
         text: ``[B, d]`` projected text token ``y_c``.
+        kv: per decoder layer, the cross-attention ``(K, V)`` of ``memory`` (each
+            ``[B, H, N, Dh]``), or ``None``: :meth:`DiffKFC.prepare_condition` computes them
+            once per sample instead of once per step and layer.
     """
 
     memory: torch.Tensor
-    memory_mask: torch.Tensor
+    memory_mask: torch.Tensor | None
     text: torch.Tensor
+    kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None
 
     @staticmethod
     def cat(*conds: "Condition") -> "Condition":
         """Concatenate along the batch (batched guided passes)."""
         if not conds:
             raise ValueError("Condition.cat needs at least one Condition")
-        return Condition(
-            torch.cat([c.memory for c in conds]),
-            torch.cat([c.memory_mask for c in conds]),
-            torch.cat([c.text for c in conds]),
-        )
+        if all(c.memory_mask is None for c in conds):
+            mask = None
+        else:
+            mask = torch.cat([c.memory_mask if c.memory_mask is not None else
+                              torch.ones(c.memory.shape[:2], dtype=torch.bool, device=c.memory.device) for c in conds])
+        kv = None
+        if all(c.kv is not None for c in conds):
+            kv = tuple((torch.cat([c.kv[i][0] for c in conds]), torch.cat([c.kv[i][1] for c in conds]))
+                       for i in range(len(conds[0].kv)))
+        return Condition(torch.cat([c.memory for c in conds]), mask, torch.cat([c.text for c in conds]), kv)
 
     def __getitem__(self, index) -> "Condition":
-        return Condition(self.memory[index], self.memory_mask[index], self.text[index])
+        kv = None if self.kv is None else tuple((k[index], v[index]) for k, v in self.kv)
+        mask = None if self.memory_mask is None else self.memory_mask[index]
+        return Condition(self.memory[index], mask, self.text[index], kv)
 
     def repeat(self, times: int) -> "Condition":
         """The batch repeated ``times`` (``[c0, c1, c0, c1, ...]``)."""
@@ -114,7 +127,19 @@ class DiffKFC(nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
     def _positions(self, n: int, device) -> torch.Tensor:
-        return sinusoidal_embedding(torch.arange(n, device=device), self.config.d_model)
+        """``[N, d]`` sinusoidal positions in the weights' dtype (a bf16 model stays bf16)."""
+        return sinusoidal_embedding(torch.arange(n, device=device), self.config.d_model).to(
+            self.motion_embed.weight.dtype)
+
+    def prepare_condition(self, cond: Condition, *, padded: bool = True) -> Condition:
+        """``cond`` with every decoder layer's cross-attention K/V of the memory, computed
+        once per sample (the memory does not depend on the diffusion step). ``padded=False``
+        (the caller knows every frame is real, e.g. from the lengths on the host) drops the
+        memory mask, so cross-attention runs without a mask (Flash / efficient SDPA).
+        Run it under the same autocast as :meth:`denoise`. ``denoise`` gives the same result
+        with or without it."""
+        kv = self.decoder.project_memory(cond.memory)
+        return Condition(cond.memory, cond.memory_mask if padded else None, cond.text, kv)
 
     # ------------------------------------------------------------------ encoder
     def encode_condition(self, text_emb: torch.Tensor, keyframes: Keyframes,
@@ -152,6 +177,9 @@ class DiffKFC(nn.Module):
         """Decoder: predicted x0 ``[B, N, D]`` from ``x_t`` ``[B, N, D]``, steps ``t`` ``[B]`` and ``cond``.
 
         Padding frames (``pad_mask`` False) never influence real frames and come out 0.
+        ``pad_mask=None``: every frame is real, and self-attention runs without a mask (SDPA's
+        Flash / efficient kernels); cross-attention uses ``cond.memory_mask`` (``None`` after
+        ``prepare_condition(padded=False)``) and ``cond.kv`` when present.
         """
         c = self.config
         if not isinstance(x_t, torch.Tensor) or x_t.dim() != 3 or x_t.shape[-1] != c.feature_dim:
@@ -165,16 +193,16 @@ class DiffKFC(nn.Module):
         if t.shape != (b,) or t.dtype.is_floating_point:
             raise ValueError(f"t must be an integer [B] = [{b}] tensor, got {t.dtype} {tuple(t.shape)}")
         device = self.motion_embed.weight.device
-        pad = _check_pad(pad_mask, b, n, device)
+        pad = None if pad_mask is None else _check_pad(pad_mask, b, n, device)
         y_t = self.time_embed(t.to(device))  # [B, d]
         frames = self.motion_embed(x_t.to(device=device, dtype=self.motion_embed.weight.dtype))
         frames = frames + self._positions(n, device)
         tokens = torch.cat([y_t[:, None].to(frames.dtype), cond.text[:, None].to(frames.dtype), frames], dim=1)
         tokens = self.input_dropout(tokens)
-        key_mask = torch.cat([torch.ones(b, 2, dtype=torch.bool, device=device), pad], dim=1)
-        h = self.decoder(tokens, key_mask, cond.memory, cond.memory_mask)
+        key_mask = None if pad is None else torch.cat([torch.ones(b, 2, dtype=torch.bool, device=device), pad], dim=1)
+        h = self.decoder(tokens, key_mask, cond.memory, cond.memory_mask, cond.kv)
         out = self.head(h[:, 2:])
-        return out.masked_fill(~pad[..., None], 0.0)
+        return out if pad is None else out.masked_fill(~pad[..., None], 0.0)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, text_emb: torch.Tensor, keyframes: Keyframes,
                 pad_mask: torch.Tensor | None = None) -> torch.Tensor:

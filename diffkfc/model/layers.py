@@ -43,7 +43,7 @@ class TimestepEmbedding(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        return self.mlp(sinusoidal_embedding(t, self.d_model))
+        return self.mlp(sinusoidal_embedding(t, self.d_model).to(self.mlp[0].weight.dtype))
 
 
 # ----------------------------------------------------------------------------- encoder
@@ -114,8 +114,21 @@ class KeyframeEncoder(nn.Module):
 # ----------------------------------------------------------------------------- decoder
 
 
+def sdpa_key_mask(key_mask: torch.Tensor | None) -> torch.Tensor | None:
+    """A key mask ``[B, S]`` (True = attend) as SDPA's boolean ``attn_mask`` ``[B, 1, 1, S]``;
+    ``None`` (no padding) stays ``None``, so SDPA may take its Flash / efficient kernels.
+
+    Rows whose keys are all masked (cross-attention to an all-padding memory) would be
+    NaN; such rows attend everything instead (no host sync; real inputs never hit it).
+    """
+    if key_mask is None:
+        return None
+    return key_mask[:, None, None, :] | ~key_mask.any(-1)[:, None, None, None]
+
+
 class _Attention(nn.Module):
-    """Multi-head attention on ``F.scaled_dot_product_attention`` with a key mask ``[B, S]`` (True = attend)."""
+    """Multi-head attention on ``F.scaled_dot_product_attention`` with an SDPA-ready mask
+    (:func:`sdpa_key_mask`, ``None`` = attend every key)."""
 
     def __init__(self, *, d_model: int, num_heads: int, dropout: float, cross: bool) -> None:
         super().__init__()
@@ -129,20 +142,30 @@ class _Attention(nn.Module):
             self.qkv = nn.Linear(d_model, 3 * d_model)
         self.out = nn.Linear(d_model, d_model)
 
-    def forward(self, x: torch.Tensor, key_mask: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
+    def project_kv(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention keys and values of ``memory`` ``[B, S, d]``: each ``[B, H, S, Dh]``.
+        The memory does not depend on the diffusion step, so a sampler computes this once."""
+        b, s, d = memory.shape
+        h = self.num_heads
+        k, v = self.kv(memory).view(b, s, 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+        return k, v
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, memory: torch.Tensor | None = None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         b, n, d = x.shape
         h = self.num_heads
         if self.cross:
-            assert memory is not None
             q = self.q(x).view(b, n, h, d // h).transpose(1, 2)
-            k, v = self.kv(memory).view(b, memory.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+            if kv is None:
+                assert memory is not None
+                kv = self.project_kv(memory)
+            k, v = kv
+            if k.dtype != q.dtype:  # K/V cached outside the autocast region of this call
+                k, v = k.to(q.dtype), v.to(q.dtype)
         else:
             q, k, v = self.qkv(x).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
-        mask = key_mask[:, None, None, :]
-        # Rows whose keys are all masked (cross-attention to an all-padding memory) would be NaN.
-        # (no host sync: rows without any key attend everything instead, a case real inputs never hit).
-        mask = mask | ~key_mask.any(-1)[:, None, None, None]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
+                                             dropout_p=self.dropout if self.training else 0.0)
         return self.out(out.transpose(1, 2).reshape(b, n, d))
 
 
@@ -165,15 +188,17 @@ class DecoderLayer(nn.Module):
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d_model), nn.LayerNorm(d_model), nn.LayerNorm(d_model)
         self.drop1, self.drop2, self.drop3 = nn.Dropout(dropout), nn.Dropout(dropout), nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, key_mask: torch.Tensor, memory: torch.Tensor,
-                memory_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, self_mask: torch.Tensor | None, memory: torch.Tensor | None,
+                cross_mask: torch.Tensor | None, kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """``self_mask`` / ``cross_mask``: SDPA-ready masks (:func:`sdpa_key_mask`) or ``None``;
+        ``kv``: this layer's cached cross-attention K/V of ``memory`` (then ``memory`` may be ``None``)."""
         if self.norm_first:
-            x = x + self.drop1(self.self_attn(self.norm1(x), key_mask))
-            x = x + self.drop2(self.cross_attn(self.norm2(x), memory_mask, memory))
+            x = x + self.drop1(self.self_attn(self.norm1(x), self_mask))
+            x = x + self.drop2(self.cross_attn(self.norm2(x), cross_mask, memory, kv))
             x = x + self.drop3(self.ffn(self.norm3(x)))
         else:
-            x = self.norm1(x + self.drop1(self.self_attn(x, key_mask)))
-            x = self.norm2(x + self.drop2(self.cross_attn(x, memory_mask, memory)))
+            x = self.norm1(x + self.drop1(self.self_attn(x, self_mask)))
+            x = self.norm2(x + self.drop2(self.cross_attn(x, cross_mask, memory, kv)))
             x = self.norm3(x + self.drop3(self.ffn(x)))
         return x
 
@@ -191,8 +216,16 @@ class Decoder(nn.Module):
         )
         self.norm = nn.LayerNorm(d_model) if norm_first else nn.Identity()
 
-    def forward(self, x: torch.Tensor, key_mask: torch.Tensor, memory: torch.Tensor,
-                memory_mask: torch.Tensor) -> torch.Tensor:
-        for layer in self.layers:
-            x = layer(x, key_mask, memory, memory_mask)
+    def project_memory(self, memory: torch.Tensor) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
+        """Every layer's cross-attention K/V of ``memory`` (computed once per sample)."""
+        return tuple(layer.cross_attn.project_kv(memory) for layer in self.layers)
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None, memory: torch.Tensor | None,
+                memory_mask: torch.Tensor | None,
+                kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None) -> torch.Tensor:
+        """``key_mask`` ``[B, S]`` / ``memory_mask`` ``[B, M]`` bool (True = attend), ``None`` =
+        no padding (SDPA without a mask: the Flash path); ``kv``: :meth:`project_memory`."""
+        self_mask, cross_mask = sdpa_key_mask(key_mask), sdpa_key_mask(memory_mask)
+        for i, layer in enumerate(self.layers):
+            x = layer(x, self_mask, memory, cross_mask, None if kv is None else kv[i])
         return self.norm(x)

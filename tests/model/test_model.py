@@ -223,3 +223,34 @@ def test_post_norm_variant():
         out = model(x, t, text, kf, pad)
     assert torch.isfinite(out).all() and (out[~pad] == 0).all()
     assert isinstance(model.decoder.norm, torch.nn.Identity)
+
+
+def test_prepared_condition_equals_uncached():
+    """Cross-attention K/V cached once per sample (prepare_condition) and the unmasked path
+    for unpadded batches give the same prediction as the plain call."""
+    from diffkfc.model import DiffKFC, Keyframes, model_config
+
+    torch.manual_seed(0)
+    model = DiffKFC(model_config("tiny", feature_dim=12)).eval()
+    b, n = 3, 10
+    g = torch.Generator().manual_seed(1)
+    emb = torch.randn(b, model.config.text_dim, generator=g)
+    mask = torch.zeros(b, n, dtype=torch.bool)
+    mask[:, ::4] = True
+    kf = Keyframes(mask, torch.randn(b, n, 12, generator=g))
+    x = torch.randn(b, n, 12, generator=g)
+    t = torch.tensor([3, 500, 999])
+    with torch.no_grad():
+        pad = torch.arange(n)[None] < torch.tensor([10, 7, 4])[:, None]
+        cond = model.encode_condition(emb, Keyframes(mask & pad, kf.values), pad)
+        plain = model.denoise(x, t, cond, pad)
+        cached = model.denoise(x, t, model.prepare_condition(cond), pad)
+        torch.testing.assert_close(cached, plain, rtol=1e-5, atol=1e-6)
+        both = model.prepare_condition(Condition.cat(cond, cond))
+        torch.testing.assert_close(model.denoise(x.repeat(2, 1, 1), t.repeat(2), both, pad.repeat(2, 1))[b:], plain,
+                                   rtol=1e-5, atol=1e-6)
+        full = torch.ones(b, n, dtype=torch.bool)
+        cond = model.encode_condition(emb, kf, full)
+        masked = model.denoise(x, t, cond, full)
+        unmasked = model.denoise(x, t, model.prepare_condition(cond, padded=False), None)
+        torch.testing.assert_close(unmasked, masked, rtol=1e-5, atol=1e-6)
