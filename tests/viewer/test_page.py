@@ -67,3 +67,13 @@ def test_vendored_three_and_licence():
     assert "The MIT License" in licence and "three.js authors" in licence
     head = vendor.joinpath("three.viewer.min.js").read_text(encoding="utf-8")[:400]
     assert "three.js r187" in head and "MIT License" in head
+
+
+def test_the_bundle_exports_what_the_viewer_uses():
+    from importlib import resources
+
+    root = resources.files("diffkfc.viewer")
+    used = set(re.findall(r"\bTHREE\.(\w+)", root.joinpath("template/viewer.js").read_text(encoding="utf-8")))
+    entry = root.joinpath("vendor/three-entry.js").read_text(encoding="utf-8")
+    exported = set(re.findall(r"\b[A-Z]\w+\b", entry.split("export", 1)[1]))
+    assert used and used <= exported, sorted(used - exported)

@@ -164,10 +164,10 @@
       scene.add(this.trail);
       // keyframe ghosts at their frames and places, and the body
       const ghostMat = new THREE.MeshLambertMaterial({ color: KEY, transparent: true, opacity: 0.28, depthWrite: false });
-      this.ghosts = figure(m, m.meta.keyframes, ghostMat, 0.018 * s, 0.010 * s).group;
+      this.ghosts = figure(m, m.meta.keyframes, ghostMat, 0.022 * s, 0.013 * s).group;
       scene.add(this.ghosts);
       this.bodyMat = new THREE.MeshLambertMaterial({ color: BODY });
-      this.body = figure(m, [0], this.bodyMat, 0.024 * s, 0.014 * s);
+      this.body = figure(m, [0], this.bodyMat, 0.03 * s, 0.019 * s);
       scene.add(this.body.group);
       // camera: the gif's view (azimuth -60 deg, elevation 15 deg), fitting the motion
       this.camera = new THREE.PerspectiveCamera(35, 1, 0.01, 2000);
@@ -183,7 +183,7 @@
       const centre = follow ? this.rootAt(this.shownFrame()) : new THREE.Vector3((m.lo[0] + m.hi[0]) / 2, 0, (m.lo[2] + m.hi[2]) / 2);
       centre.y = m.floor + m.height * 0.45;
       const radius = follow ? Math.max(m.reach, m.height * 0.6) * 1.4
-        : 0.55 * Math.hypot(m.hi[0] - m.lo[0], m.hi[1] - m.lo[1], m.hi[2] - m.lo[2]) + 0.2;
+        : 0.4 * Math.hypot(m.hi[0] - m.lo[0], m.hi[1] - m.lo[1], m.hi[2] - m.lo[2]) + 0.1;
       const dist = radius / Math.sin((this.camera.fov * Math.PI) / 360);
       const az = (-60 * Math.PI) / 180, el = (15 * Math.PI) / 180;
       // matplotlib's view (x right, -z into the screen, y up) seen from azimuth az
@@ -318,7 +318,7 @@
     $("scrub").value = String(f);
     const fps = m.meta.fps, onKey = m.keys.has(f);
     $("readout").innerHTML = "";
-    $("readout").append(`frame ${f + 1} / ${T} · ${(f / fps).toFixed(2)} s`);
+    $("readout").append(`frame ${f} / ${T - 1} · ${(f / fps).toFixed(2)} s`);
     if (onKey) {
       const k = document.createElement("span");
       k.className = "key";
