@@ -15,9 +15,16 @@ never runs the loop (STYLE item 10); each step is
 5. ``scheduler.step`` (DDPM posterior, or DDIM) → ``x_{t−1}``.
 
 Noise. With ``seeds`` (one int per row, or one int: row ``b`` gets ``seed + b``) every row
-draws its noise from its own generator, in a fixed order (initial ``x_T``, then per step
-the inpainting draw, then the step noise), each draw ``[length_b, D]``: a row's motion does
-not depend on the batch it is in or on the padded length (up to float reduction order).
+draws its noise from its own counter-based stream (:mod:`diffkfc.sampling.noise`: Philox
+keyed by the row's seed, counter = draw number and element), in a fixed order (initial
+``x_T``, then per step the inpainting draw, then the step noise), all rows in one
+vectorised draw: a row's motion does not depend on the batch it is in or on the padded
+length (up to float reduction order).
+
+Precision. ``precision="bf16"`` (default on CUDA) runs the network under bf16 autocast;
+``x_t``, the noise, guidance and the scheduler stay float32. Nothing in the loop reads a
+device value back (scheduler coefficients are host floats per step; checks run once before
+the loop).
 With ``generator`` (one ``torch.Generator``) the whole batch is drawn at once (faster, but
 a row's noise then depends on the batch). Generators live on the sampling device.
 
@@ -38,7 +45,10 @@ import torch
 from . import guidance as G
 from .settings import SampleResult, SampleSettings
 
-__all__ = ["Sampler", "sample", "make_scheduler", "check_inputs", "DEFAULT_MAX_LENGTH"]
+__all__ = ["Sampler", "sample", "make_scheduler", "check_inputs", "resolve_precision", "PRECISIONS",
+           "DEFAULT_MAX_LENGTH"]
+
+PRECISIONS = ("fp32", "bf16")
 
 # HumanML3D's longest motion (196 frames at 20 fps): the limit of checkpoints that do not
 # record the longest motion they were trained on.
@@ -79,33 +89,51 @@ def _timesteps(scheduler) -> list[int]:
     return [int(t) for t in torch.as_tensor(scheduler.timesteps).tolist()]
 
 
+def resolve_precision(precision: str | None, device) -> str:
+    """``"fp32"`` or ``"bf16"``; ``None`` / ``"auto"``: bf16 on CUDA, fp32 elsewhere."""
+    if precision is None or precision == "auto":
+        return "bf16" if torch.device(device).type == "cuda" else "fp32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS} or 'auto', got {precision!r}")
+    return precision
+
+
 # ----------------------------------------------------------------------------- noise
 
 
 class _Noise:
-    """Standard normal draws ``[B, N, D]`` (zeros on padding), per row or per batch."""
+    """Standard normal draws ``[B, N, D]`` (zeros on padding), per row or per batch.
+
+    Per row (``seeds``): draw ``k`` of row ``b`` is :func:`diffkfc.sampling.noise.row_normal`
+    keyed by ``(seeds[b], k)`` — one vectorised counter-based draw for the whole batch; a
+    row's frames ``[0, length)`` do not depend on the batch or on ``N``.
+    """
 
     def __init__(self, *, lengths: list[int], n: int, d: int, device, dtype,
                  seeds: Sequence[int] | None, generator: torch.Generator | None) -> None:
         self.lengths, self.n, self.d, self.device, self.dtype = lengths, n, d, torch.device(device), dtype
         self.batch_gen = generator
-        self.row_gens = None
+        self.keys = None
+        self.count = 0
+        len_t = torch.tensor(lengths, device=self.device)
+        self.pad = (torch.arange(n, device=self.device)[None] < len_t[:, None])[..., None]
+        self.padded = any(length < n for length in lengths)
         if generator is None:
-            gdev = self.device if self.device.type != "mps" else torch.device("cpu")
-            self.row_gens = [torch.Generator(device=gdev).manual_seed(int(s)) for s in seeds]
-            self.gdev = gdev
+            from .noise import seed_keys
+
+            self.keys = seed_keys(seeds, self.device)
 
     def draw(self) -> torch.Tensor:
         b = len(self.lengths)
-        if self.row_gens is None:
+        if self.keys is None:
             g = self.batch_gen
             z = torch.randn(b, self.n, self.d, generator=g, device=g.device, dtype=self.dtype).to(self.device)
-            pad = torch.arange(self.n, device=self.device)[None] < torch.tensor(self.lengths, device=self.device)[:, None]
-            return z * pad[..., None]
-        z = torch.zeros(b, self.n, self.d, device=self.device, dtype=self.dtype)
-        for i, (g, length) in enumerate(zip(self.row_gens, self.lengths)):
-            z[i, :length] = torch.randn(length, self.d, generator=g, device=self.gdev, dtype=self.dtype).to(self.device)
-        return z
+        else:
+            from .noise import row_normal
+
+            z = row_normal(self.keys, self.count, self.n, self.d, self.dtype)
+            self.count += 1
+        return z * self.pad if self.padded else z
 
 
 # ----------------------------------------------------------------------------- checks
@@ -213,10 +241,19 @@ class Sampler:
         max_length: the longest motion accepted (default: none). ``from_checkpoint`` takes
             the checkpoint's recorded ``max_length`` (the longest training motion), or
             :data:`DEFAULT_MAX_LENGTH` for checkpoints that predate the record.
+        precision: ``"bf16"`` runs the network (encoder and decoder) under
+            ``torch.autocast(bfloat16)``, while ``x_t``, the noise, the guidance and the
+            scheduler maths stay float32; ``"fp32"`` runs everything in float32 (in the
+            weights' dtype for a model cast to bf16); ``None`` / ``"auto"``: bf16 on CUDA,
+            fp32 elsewhere. ``sample(precision=...)`` overrides it per call.
     """
 
     def __init__(self, model: torch.nn.Module, *, schedule=None, text_encoder=None, mean=None, std=None,
-                 skeleton: str | None = None, model_id: str = "", max_length: int | None = None) -> None:
+                 skeleton: str | None = None, model_id: str = "", max_length: int | None = None,
+                 precision: str | None = None) -> None:
+        if precision is not None:
+            resolve_precision(precision, "cpu")  # validate now
+        self.precision = precision
         self.model = model
         self.schedule = schedule
         self.text_encoder = text_encoder
@@ -228,7 +265,7 @@ class Sampler:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device = "cpu", use_ema: bool = True,
-                        text_encoder=None, max_length: int | None = None) -> "Sampler":
+                        text_encoder=None, max_length: int | None = None, precision: str | None = None) -> "Sampler":
         """Load ``path`` — a checkpoint directory, or a training run directory (its newest
         checkpoint, :func:`~diffkfc.model.checkpoint.resolve_checkpoint`) — and its text encoder.
 
@@ -247,7 +284,7 @@ class Sampler:
         model_id = str(cfg.get("model_id") or Path(path).resolve().name)
         return cls(ck.model, text_encoder=text_encoder, mean=cfg.get("mean"), std=cfg.get("std"),
                    skeleton=cfg.get("skeleton"), model_id=model_id,
-                   max_length=int(max_length or cfg.get("max_length") or DEFAULT_MAX_LENGTH))
+                   max_length=int(max_length or cfg.get("max_length") or DEFAULT_MAX_LENGTH), precision=precision)
 
     @property
     def feature_dim(self) -> int:
@@ -261,9 +298,11 @@ class Sampler:
                settings: SampleSettings | None = None, text_emb: torch.Tensor | None = None,
                seeds: int | Sequence[int] | None = None, generator: torch.Generator | None = None,
                scheduler=None, callback: Callable[[int, int], None] | None = None,
-               progress: bool = False) -> SampleResult:
+               progress: bool = False, precision: str | None = None) -> SampleResult:
         """Sample ``len(lengths)`` motions; see :func:`sample`. ``progress`` shows a tqdm bar
-        over the denoising steps (on a terminal only, as tqdm decides)."""
+        over the denoising steps (on a terminal only, as tqdm decides); ``precision``
+        overrides the sampler's (class doc)."""
+        precision = resolve_precision(precision if precision is not None else self.precision, self.device)
         settings = SampleSettings() if settings is None else settings
         if not isinstance(settings, SampleSettings):
             raise TypeError(f"settings must be a SampleSettings, got {type(settings).__name__}")
@@ -287,7 +326,7 @@ class Sampler:
         with ctx:
             if not progress:
                 return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact,
-                                 callback)
+                                 callback, precision)
             from tqdm.auto import tqdm
 
             total = len(_timesteps(scheduler))
@@ -298,13 +337,17 @@ class Sampler:
                     if callback is not None:
                         callback(i, n_steps)
 
-                return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, tick)
+                return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, tick,
+                                 precision)
 
     # ------------------------------------------------------------------ the loop
-    def _run(self, text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback):
+    def _run(self, text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback,
+             precision="fp32"):
         model, device = self.model, self.device
         d = self.feature_dim
-        dtype = next(model.parameters()).dtype
+        dtype = torch.float32  # x_t, noise, guidance and scheduler maths (the network: ``precision``)
+        amp = (torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16"
+               else contextlib.nullcontext())
         b = len(lengths)
         len_t = torch.tensor(lengths, device=device, dtype=torch.long)
         pad = torch.arange(n, device=device)[None] < len_t[:, None]
@@ -324,15 +367,21 @@ class Sampler:
         passes = G.plan_passes(settings, has_kf)
         null_text = torch.zeros_like(text_emb)
         inputs = {G.PASS_CK: (text_emb, keyframes), G.PASS_C0: (text_emb, no_kf), G.PASS_00: (null_text, no_kf)}
-        conds = [model.encode_condition(*inputs[p], pad) for p in passes]
-        cond = conds[0] if len(conds) == 1 else type(conds[0]).cat(*conds)
+        padded = any(length < n for length in lengths)  # known on the host: no mask when False
+        with amp:
+            conds = [model.encode_condition(*inputs[p], pad) for p in passes]
+            cond = conds[0] if len(conds) == 1 else type(conds[0]).cat(*conds)
+            if hasattr(model, "prepare_condition"):  # cross-attention K/V once per sample
+                cond = model.prepare_condition(cond, padded=padded)
         k = len(passes)
-        pad_k = pad.repeat(k, 1) if k > 1 else pad
+        pad_k = (pad.repeat(k, 1) if k > 1 else pad) if padded else None
 
         def predict(x: torch.Tensor, t: int) -> torch.Tensor:
             x_in = x.repeat(k, 1, 1) if k > 1 else x
             t_in = torch.full((k * b,), t, dtype=torch.long, device=device)
-            out = model.denoise(x_in, t_in, cond, pad_k)
+            with amp:
+                out = model.denoise(x_in, t_in, cond, pad_k)
+            out = out.to(dtype)
             if k == 1:
                 return out
             return G.combine(dict(zip(passes, out.chunk(k))), settings)
@@ -415,7 +464,7 @@ def sample(model: torch.nn.Module, texts: Sequence[str] | None, lengths, *, keyf
            settings: SampleSettings | None = None, text_encoder=None, text_emb: torch.Tensor | None = None,
            generator: torch.Generator | None = None, seed: int | Sequence[int] | None = None,
            device: str | torch.device | None = None, schedule=None, mean=None, std=None,
-           scheduler=None) -> SampleResult:
+           scheduler=None, precision: str | None = None) -> SampleResult:
     """Sample motions from text (+ keyframes) with ``model`` (a ``DiffKFC``).
 
     Args:
@@ -434,6 +483,8 @@ def sample(model: torch.nn.Module, texts: Sequence[str] | None, lengths, *, keyf
         schedule / scheduler: a ``NoiseSchedule`` (default 1000 cosine steps) or a ready
             scheduler with its timesteps set.
         mean, std: ``[D]`` statistics; when given, ``features_raw`` is de-normalised.
+        precision: ``"bf16"`` (the network under bf16 autocast; ``x_t`` and the scheduler
+            in float32), ``"fp32"``, or ``None``: bf16 on CUDA, fp32 elsewhere.
 
     Returns:
         :class:`SampleResult`. Raises ``ValueError``/``TypeError`` naming the bad argument
@@ -444,4 +495,4 @@ def sample(model: torch.nn.Module, texts: Sequence[str] | None, lengths, *, keyf
     model.eval()
     sampler = Sampler(model, schedule=schedule, text_encoder=text_encoder, mean=mean, std=std)
     return sampler.sample(texts, lengths, keyframes=keyframes, settings=settings, text_emb=text_emb,
-                          seeds=seed, generator=generator, scheduler=scheduler)
+                          seeds=seed, generator=generator, scheduler=scheduler, precision=precision)

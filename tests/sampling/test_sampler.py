@@ -25,7 +25,7 @@ FRAMES = [[0, 12, 23], [5, 20, 31]]
 # transition guidance x0 r=100, seeds [0, 1]; sum and sum of |x| of the normalised output,
 # rounded to 3 decimals (compared at rel 1e-4 for BLAS differences). To regenerate after an intended change of the model, scheduler or
 # sampler: run this test with DIFFKFC_PRINT_GOLDEN=1 and paste the printed values here.
-GOLDEN = (-74.246, 5282.383)
+GOLDEN = (-69.966, 5280.646)
 
 
 def _settings(**kw):
@@ -59,14 +59,13 @@ def test_plain_conditional_equals_model():
     counted = Counting(model)
     res = Sampler(counted, text_encoder=enc).sample(TEXTS, LENGTHS, keyframes=kf, settings=st, seeds=[0, 1])
     assert counted.denoise_calls == [2] * 10 and counted.encode_calls == [2]
-    # by hand: the same noise (row generators), model.forward, scheduler.step
+    # by hand: the same noise (each row's counter-based stream, draw 0), model.forward, scheduler.step
+    from diffkfc.sampling.noise import row_normal, seed_keys
+
     sched = DDIMScheduler(NoiseSchedule())
     sched.set_timesteps(10)
     pad = torch.arange(N)[None] < torch.tensor(LENGTHS)[:, None]
-    gens = [torch.Generator().manual_seed(s) for s in (0, 1)]
-    x = torch.zeros(2, N, D)
-    for i, g in enumerate(gens):
-        x[i, : LENGTHS[i]] = torch.randn(LENGTHS[i], D, generator=g)
+    x = row_normal(seed_keys([0, 1], "cpu"), 0, N, D) * pad[..., None]
     emb = enc.encode(TEXTS)
     with torch.no_grad():
         for t in sched.timesteps:
@@ -250,3 +249,37 @@ def test_settings_errors():
         SampleSettings(kf_scale=float("nan"))
     with pytest.raises(ValueError, match="tg_mode"):
         SampleSettings(tg_mode="full")
+
+
+def test_row_noise_independent_of_padding_and_batch():
+    """A row's counter-based noise on frames [0, length) does not depend on N or the batch."""
+    from diffkfc.sampling.noise import philox4x32, row_normal, seed_keys
+
+    words = philox4x32(*[torch.tensor([v]) for v in (0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344,
+                                                       0xa4093822, 0x299f31d0)])
+    assert [int(w) for w in words] == [0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1]  # Random123 KAT
+    big = row_normal(seed_keys([7, 2**40 + 3, 9], "cpu"), 5, 40, D)
+    small = row_normal(seed_keys([2**40 + 3], "cpu"), 5, 17, D)
+    assert torch.equal(small[0], big[1, :17])
+    assert not torch.equal(row_normal(seed_keys([7], "cpu"), 6, 17, D)[0], big[0, :17])  # a new draw
+    z = row_normal(seed_keys(list(range(16)), "cpu"), 0, 64, D)
+    assert abs(float(z.mean())) < 0.01 and abs(float(z.std()) - 1.0) < 0.01
+
+
+def test_bf16_precision_close_to_fp32():
+    """precision="bf16": the network under bf16 autocast, x_t and the scheduler in float32;
+    a bf16-cast model samples too."""
+    kf = keyframes(2, N, FRAMES)
+    st = SampleSettings(sampler="ddim", steps=5, kf_scale=2.5, tg_scale=100.0)
+    ref = sample(tiny_model(0), TEXTS, LENGTHS, keyframes=kf, settings=st, text_encoder=encoder(), seed=[0, 1],
+                 precision="fp32")
+    amp = sample(tiny_model(0), TEXTS, LENGTHS, keyframes=kf, settings=st, text_encoder=encoder(), seed=[0, 1],
+                 precision="bf16")
+    assert amp.features.dtype == torch.float32
+    rel = float((amp.features - ref.features).norm() / ref.features.norm())
+    assert rel < 0.05, rel
+    cast = sample(tiny_model(0).to(torch.bfloat16), TEXTS, LENGTHS, keyframes=kf, settings=st, text_encoder=encoder(),
+                  seed=[0, 1], precision="fp32")
+    assert cast.features.dtype == torch.float32 and torch.isfinite(cast.features).all()
+    with pytest.raises(ValueError, match="precision"):
+        sample(tiny_model(0), TEXTS, LENGTHS, settings=st, text_encoder=encoder(), seed=0, precision="fp16")
