@@ -178,3 +178,30 @@ def test_controls(page):
     px = _pixels(page, ".view canvas")
     assert _blue(px) > 100 or _orange(px) > 100, "the followed body is out of view"
     assert page.errors == []
+
+
+def test_odd_motions_load(browser, tmp_path):
+    """A skeleton the registry does not know (joints only) and a one-frame motion."""
+    from diffkfc.io import save_motion_npz
+
+    rng = np.random.default_rng(0)
+    save_motion_npz(tmp_path / "rig.npz", features=None, joints=rng.normal(size=(12, 5, 3)) + [0, 1, 0], text="rig",
+                    keyframe_idx=[11], settings={}, seed=0, model_id="m", skeleton="my_rig", fps=30.0, length=12)
+    save_motion_npz(tmp_path / "still.npz", features=None, joints=rng.normal(size=(1, 22, 3)), text="still",
+                    keyframe_idx=[0], settings={}, seed=0, model_id="m", skeleton="t2m", fps=20.0, length=1)
+    pg = browser.new_page(viewport={"width": 800, "height": 600})
+    errors = []
+    pg.on("console", lambda m: m.type == "error" and errors.append(m.text))
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.goto(write_viewer(tmp_path).as_uri())
+    pg.wait_for_function("window.diffkfc !== undefined", timeout=20000)
+    pg.evaluate("diffkfc.pause(); diffkfc.select('rig'); diffkfc.setFrame(11)")
+    assert _orange(_pixels(pg, ".view canvas")) > 20  # the joints, on their keyframe
+    pg.evaluate("diffkfc.select('still')")
+    assert pg.evaluate("diffkfc.setFrame(5)") == 0  # clamped to the one frame
+    np.testing.assert_allclose(pg.evaluate("diffkfc.pose(0)"), load_motion_npz(tmp_path / "still.npz").joints[0],
+                               rtol=0, atol=MM)
+    pg.evaluate("diffkfc.setMode('grid')")
+    assert pg.locator("canvas").count() == 2
+    pg.close()
+    assert errors == []
