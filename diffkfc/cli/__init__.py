@@ -20,7 +20,7 @@ SUBCOMMANDS = {
     "convert": ("diffkfc.cli.convert", "prepare a dataset directory (e.g. the embedded deepmimic clips)"),
     "export": ("diffkfc.cli.export", "convert a sampled .npz to BVH / gif / mp4"),
     "bench": ("diffkfc.cli.bench", "run the benchmarks"),
-    "demo": ("diffkfc.cli.demo", "sample a few motions with the shipped model and write npz/BVH/gif"),
+    "demo": ("diffkfc.cli.demo", "sample a few motions with the shipped model and write npz/BVH/gif and the viewer page"),
     "view": ("diffkfc.cli.view", "write DIR/index.html, a browser viewer of DIR's motions (--serve to serve it)"),
 }
 
