@@ -347,7 +347,11 @@
     const m = typeof which === "number" ? motions[which] : motions.find((x) => x.meta.id === which);
     if (!m) throw new RangeError(`no motion ${JSON.stringify(which)}; have ${motions.map((x) => x.meta.id).join(", ")}`);
     state.current = m.index;
-    if (state.mode === "grid" && !state.grid.has(m.index)) { state.grid.add(m.index); syncChecks(); }
+    if (state.mode === "grid" && !state.grid.has(m.index)) {
+      if (state.grid.size >= MAX_VIEWS) state.grid.delete(state.grid.values().next().value); // the oldest goes
+      state.grid.add(m.index);
+      syncChecks();
+    }
     if (state.mode === "single" || state.views.every((v) => v.m !== m)) buildViews(); else { buildTimeline(); refresh(); }
     return m.meta.id;
   }
