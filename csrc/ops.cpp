@@ -18,16 +18,55 @@ PyObject* PyInit__C(void) {
 }
 }
 
-namespace {
-std::string build_info() {
-  std::string info = "torch=" TORCH_VERSION;
-#ifdef DIFFKFC_WITH_CUDA
-  info += ";cuda=1";
-#else
-  info += ";cuda=0";
+// The build record: what this library was compiled for. setup.py generates
+// diffkfc_build_config.h (full torch version, CUDA architectures, CPU level); other builds
+// (CMake) record what the headers say. The record is one string literal with a marker, so
+// diffkfc/ops/extension.py can also read it from the file of a library that does not load
+// (built for another torch): fields "k=v" separated by ';', lists by ','.
+#if defined(__has_include)
+#if __has_include("diffkfc_build_config.h")
+#include "diffkfc_build_config.h"
 #endif
-  return info;
-}
+#endif
+#ifndef DIFFKFC_BUILD_TORCH
+#define DIFFKFC_BUILD_TORCH TORCH_VERSION
+#endif
+#ifndef DIFFKFC_BUILD_CUDA_ARCHS
+#define DIFFKFC_BUILD_CUDA_ARCHS "unknown"
+#endif
+#ifndef DIFFKFC_BUILD_CPU_ARCH
+#define DIFFKFC_BUILD_CPU_ARCH "unknown"
+#endif
+#define DIFFKFC_STR_(x) #x
+#define DIFFKFC_STR(x) DIFFKFC_STR_(x)
+#ifdef DIFFKFC_WITH_CUDA
+#include <cuda.h>  // CUDA_VERSION, e.g. 13000 for CUDA 13.0
+#define DIFFKFC_BUILD_CUDA DIFFKFC_STR(CUDA_VERSION)
+#else
+#define DIFFKFC_BUILD_CUDA "none"
+#undef DIFFKFC_BUILD_CUDA_ARCHS
+#define DIFFKFC_BUILD_CUDA_ARCHS ""
+#endif
+#ifdef NDEBUG
+#define DIFFKFC_BUILD_DEBUG "0"
+#else
+#define DIFFKFC_BUILD_DEBUG "1"
+#endif
+#ifdef __VERSION__
+#define DIFFKFC_BUILD_CXX __VERSION__
+#else
+#define DIFFKFC_BUILD_CXX "unknown"
+#endif
+
+// External linkage and `used`: the whole literal, marker included, stays in the library.
+extern "C" __attribute__((used)) const char diffkfc_build_record[] =
+    "diffkfc-build-info:torch=" DIFFKFC_BUILD_TORCH ";cuda=" DIFFKFC_BUILD_CUDA ";archs=" DIFFKFC_BUILD_CUDA_ARCHS
+    ";cpu_arch=" DIFFKFC_BUILD_CPU_ARCH ";cxx=" DIFFKFC_BUILD_CXX ";debug=" DIFFKFC_BUILD_DEBUG;
+
+namespace {
+constexpr size_t kMarkerLength = sizeof("diffkfc-build-info:") - 1;
+
+std::string build_info() { return std::string(diffkfc_build_record + kMarkerLength); }
 }  // namespace
 
 TORCH_LIBRARY(diffkfc, m) {
@@ -47,6 +86,6 @@ TORCH_LIBRARY(diffkfc, m) {
   m.def(
       "dct_smoothness(Tensor x, Tensor key_idx, Tensor key_val, Tensor lengths, int half_window, "
       "int n_basis) -> (Tensor, Tensor)");
-  // Build information, for the import-time check in diffkfc/ops.py.
+  // The build record above (without its marker), for the check in diffkfc/ops/extension.py.
   m.def("build_info() -> str", &build_info);
 }

@@ -30,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1, ...")
+    parser.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
+                        help="network precision while sampling: bf16 autocast or fp32 (default auto: bf16 on CUDA)")
     parser.add_argument("--ema", dest="use_ema", action=argparse.BooleanOptionalAction, default=True,
                         help="use the EMA weights when the checkpoint has them (default: yes)")
     parser.add_argument("--evaluator", default="auto", metavar="DIR",
@@ -49,7 +51,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         checkpoint=args.checkpoint, data=args.data, split=args.split, num_samples=args.num_samples, rate=args.rate,
         keyframe_mode=args.keyframe_mode, modes=modes, sampler=args.sampler, steps=steps, eta=args.eta,
         repeats=args.repeats, samples_per_motion=args.samples_per_motion, batch_size=args.batch_size, seed=args.seed,
-        device=args.device, use_ema=args.use_ema, evaluator=args.evaluator, unit_scale=args.unit_scale,
+        device=args.device, precision=args.precision, use_ema=args.use_ema, evaluator=args.evaluator, unit_scale=args.unit_scale,
         out=args.out, json=args.json)
 
 

@@ -67,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--max-length", type=int, default=None, metavar="FRAMES",
                    help="accept motions up to this many frames (default: the longest the model was trained on)")
     o.add_argument("--device", default="auto", help="cpu, cuda, cuda:1, ... (auto: cuda:$LOCAL_RANK if available)")
+    o.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
+                   help="network precision: bf16 autocast (x_t and the scheduler stay fp32) or fp32 "
+                        "(default auto: bf16 on CUDA, fp32 on CPU)")
     o.add_argument("--out", metavar="DIR", default="samples", help="output directory (default ./samples)")
     o.add_argument("--formats", default="npz,bvh,gif",
                    help="comma list of npz,bvh,gif,mp4,html (npz always written; html: DIR/index.html, the browser viewer "
@@ -95,7 +98,8 @@ def _device(name: str) -> str:
     return name
 
 
-def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: int | None = None):
+def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: int | None = None,
+                 precision: str | None = None):
     """The :class:`~diffkfc.sampling.Sampler` of ``checkpoint`` (a checkpoint or run directory;
     default: the shipped model)."""
     from diffkfc.model.checkpoint import resolve_checkpoint
@@ -108,11 +112,12 @@ def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: in
     except FileNotFoundError as exc:
         hint = "" if checkpoint else " (the shipped model is not installed; train one with `diffkfc train` and pass --checkpoint)"
         raise FileNotFoundError(f"{exc}{hint}") from None
-    return Sampler.from_checkpoint(ckpt, device=_device(device), max_length=max_length)
+    return Sampler.from_checkpoint(ckpt, device=_device(device), max_length=max_length, precision=precision)
 
 
 def _load_sampler(args):
-    return load_sampler(args.checkpoint, device=args.device, max_length=args.max_length)
+    return load_sampler(args.checkpoint, device=args.device, max_length=args.max_length,
+                        precision=getattr(args, "precision", None))
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -67,6 +67,7 @@ class EvalConfig:
     batch_size: int = 32
     seed: int = 0
     device: str = "auto"
+    precision: str = "auto"
     use_ema: bool = True
     evaluator: str | None = "auto"
     unit_scale: float | None = None
@@ -88,6 +89,8 @@ class EvalConfig:
             raise ValueError(f"--num-samples must be >= 1, got {self.num_samples}")
         if not 0.0 <= self.rate <= 1.0:
             raise ValueError(f"--rate must be in [0, 1], got {self.rate}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"--precision must be auto, bf16 or fp32, got {self.precision!r}")
         if self.unit_scale is not None and not self.unit_scale > 0:
             raise ValueError(f"--unit-scale must be > 0, got {self.unit_scale}")
 
@@ -134,7 +137,8 @@ def load_sampler(cfg: EvalConfig):
     """``Sampler.from_checkpoint`` (``diffkfc.model.checkpoint.load_checkpoint`` + text encoder)."""
     from diffkfc.sampling import Sampler
 
-    return Sampler.from_checkpoint(cfg.checkpoint, device=_device(cfg.device), use_ema=cfg.use_ema)
+    return Sampler.from_checkpoint(cfg.checkpoint, device=_device(cfg.device), use_ema=cfg.use_ema,
+                                   precision=cfg.precision)
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -51,11 +51,13 @@ def _parse(record: str) -> dict:
         cuda = None
     elif cuda == "1":  # records written before the CUDA version was kept
         cuda = "unknown"
+    elif cuda.isdigit():  # CUDA_VERSION: 13000 is CUDA 13.0
+        cuda = f"{int(cuda) // 1000}.{int(cuda) % 1000 // 10}"
     archs = raw.get("archs", "")
     return {
         "torch": raw.get("torch", "?"),
         "cuda": cuda,
-        "cuda_archs": tuple(a for a in re.split(r"[;, ]+", archs) if a) if cuda else (),
+        "cuda_archs": tuple(a for a in re.split(r"[;, ]+", archs) if a) if cuda else (),  # "" / "unknown"
         "cpu_arch": raw.get("cpu_arch", "unknown"),
         "compiler": raw.get("cxx", "unknown"),
         "debug": raw.get("debug", "0") == "1",
