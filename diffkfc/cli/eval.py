@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ema", dest="use_ema", action=argparse.BooleanOptionalAction, default=True,
                         help="use the EMA weights when the checkpoint has them (default: yes)")
     parser.add_argument("--evaluator", default="auto", metavar="DIR",
-                        help="text–motion evaluator for FID / R-Precision / Diversity: a directory, 'builtin', "
+                        help="text–motion evaluator for FID / R-Precision / Diversity: a directory, 'builtin', 't2m:DIR' / 'kit:DIR' (the official T2M evaluator's files), "
                              "'none', or 'auto' (default: the shipped contrastive evaluator on data of its "
                              "skeleton, else none → n/a)")
     parser.add_argument("--unit-scale", type=float, default=None,

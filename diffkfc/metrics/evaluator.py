@@ -7,7 +7,8 @@ Guo et al. 2022 for HumanML3D / KIT).  Anything with the two methods of
 diffkfc ships a small contrastive evaluator trained on the embedded DeepMimic clips
 (:mod:`diffkfc.metrics.contrastive`, ``diffkfc/assets/evaluator``), used by ``diffkfc eval``
 on data of its skeleton (SPEC §6); :func:`load_evaluator` reads evaluators of that format.
-Loading the official T2M evaluator (``finest.tar`` + GloVe) is not supported yet.
+``t2m:DIR`` / ``kit:DIR`` load the official T2M evaluator (``finest.tar`` + GloVe) from
+the benchmark's files (:mod:`diffkfc.metrics.t2m`).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ __all__ = ["Evaluator", "load_evaluator", "builtin_evaluator", "evaluator_metric
 
 NO_EVALUATOR_NOTE = (
     "FID / R-Precision / Diversity: n/a, since they need a text–motion evaluator (--evaluator DIR); the "
-    "shipped one covers the embedded DeepMimic skeleton only, and loading the official T2M evaluator is not supported yet."
+    "shipped one covers the embedded DeepMimic skeleton only; for HumanML3D / KIT pass --evaluator t2m:DIR (the official T2M evaluator)."
 )
 
 
@@ -41,20 +42,26 @@ BUILTIN_DIR = Path(__file__).resolve().parent.parent / "assets" / "evaluator"
 
 def load_evaluator(path: str | Path, *, device: str = "cpu") -> Evaluator:
     """Load a text–motion evaluator from ``path``: a directory written by
-    :meth:`diffkfc.metrics.contrastive.ContrastiveEvaluator.save`, or ``"builtin"`` for the
-    shipped one. Anything else raises ``ValueError`` naming ``path``.
+    :meth:`diffkfc.metrics.contrastive.ContrastiveEvaluator.save`, ``"builtin"`` for the
+    shipped one, or ``"t2m:DIR"`` / ``"kit:DIR"`` for the official T2M evaluator's files
+    (:func:`diffkfc.metrics.t2m.load_t2m_evaluator`). Anything else raises ``ValueError``
+    naming ``path``.
     """
     from .contrastive import FORMAT, load_contrastive_evaluator
 
+    for prefix in ("t2m:", "kit:"):
+        if str(path).startswith(prefix):
+            from .t2m import load_t2m_evaluator
+
+            return load_t2m_evaluator(str(path)[len(prefix):], dataset=prefix[:-1], device=device)
     if str(path) == "builtin":
         return load_contrastive_evaluator(BUILTIN_DIR, device=device)
     p = Path(path).expanduser()
     if not p.exists():
         raise ValueError(f"--evaluator {p}: not found")
     if p.suffix == ".tar" or (p.is_dir() and any(p.rglob("finest.tar"))):
-        raise ValueError(f"--evaluator {p}: the official T2M evaluator (finest.tar) is not supported by this version; "
-                         "use a diffkfc contrastive evaluator (python -m diffkfc.metrics.contrastive) or pass an "
-                         "Evaluator object through the Python API")
+        raise ValueError(f"--evaluator {p}: for the official T2M evaluator (finest.tar) pass --evaluator t2m:DIR "
+                         "(or kit:DIR), DIR holding t2m/text_mot_match/model/finest.tar and glove/")
     cfg = p / "config.json"
     if p.is_dir() and cfg.is_file():
         return load_contrastive_evaluator(p, device=device)
