@@ -1,30 +1,56 @@
-"""Sampling throughput: motions/s for DDIM-50 and DDPM-1000 at several batch sizes, with
-and without guidance (keyframe + text CFG and transition guidance), STYLE item 14.
+"""Sampling throughput of the path users get, against the pure-PyTorch path, same run (STYLE item 14).
 
-    python benchmarks/bench_sample.py --preset small --batch 1,64,512 --json out.json
+    python benchmarks/bench_sample.py --presets paper,small --batch 1,512 --json out.json
     python benchmarks/bench_sample.py --quick          # tiny model, CPU-friendly
 
-Checks first that the guided sampler runs and gives finite output, warms up, times whole
-sampling calls (CUDA-synchronised), prints a table with the device name, writes JSON.
+What is timed: ``Sampler.sample`` with per-row seeds (row ``b`` seed ``b``: the path of
+``diffkfc sample --jobs`` and of every seeded call), N = ``--length`` frames, ~10 %
+keyframes, **random (untrained) weights** (the cost does not depend on the weights).
+Two paths per case, in the same process:
+
+* ``reference``: ``ops.backend("reference")`` (pure PyTorch, as ``DIFFKFC_BACKEND=reference``),
+  ``precision="fp32"``, eager;
+* ``fast``: automatic backends, ``precision="bf16"`` (autocast; x_t and the scheduler in
+  fp32) on CUDA, fp32 on CPU.
+
+Guidance configs: ``plain`` (1 pass), ``paper`` (keyframe CFG 2.5 + transition guidance
+r = 100, x0 mode: 2 passes), ``paper+text`` (text CFG 1.5 too: 3 passes). Each timed call
+follows a warm-up call of the same shapes (3 steps), checked finite; the row says so. The
+card's bf16 matmul rate is measured in the run (8192² products, CUDA events); the
+denoiser's FLOPs per step are counted with ``torch.utils.flop_counter`` on the prepared
+condition (cross-attention K/V excluded: computed once per sample), and each row reports
+the denoiser's achieved rate over the whole sampling call (``loop TF/s``) and, for
+``--denoiser-rows``, the denoiser alone (``net TF/s``), both as a fraction of the matmul
+rate. ``--budget-s`` skips the remaining cases once the run has taken that long (cases
+run in the order given: most important first). ``--jobs N`` also times
+``diffkfc.sampling.jobs.run_jobs`` on N text-only jobs (npz output) with the fast path.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
+import statistics
+import sys
+import tempfile
 import time
 
 import torch
 
+from diffkfc import ops
 from diffkfc.model import DiffKFC, Keyframes, model_config
 from diffkfc.sampling import SampleSettings, Sampler
 
 CONFIGS = {
     "plain": dict(kf_scale=1.0, text_scale=1.0, tg_scale=0.0),
-    "guided": dict(kf_scale=2.5, text_scale=1.5, tg_scale=100.0, tg_mode="x0"),
+    "paper": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="x0"),
+    "paper+text": dict(kf_scale=2.5, text_scale=1.5, tg_scale=100.0, tg_mode="x0"),
     "guided-exact": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="exact"),
 }
+PASSES = {"plain": 1, "paper": 2, "paper+text": 3, "guided-exact": 2}
 SAMPLERS = {"ddim50": dict(sampler="ddim", steps=50), "ddpm1000": dict(sampler="ddpm", steps=None)}
+STEPS = {"ddim50": 50, "ddpm1000": 1000}
 
 
 def _sync(device):
@@ -32,57 +58,265 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+
+
+def matmul_rate(device: torch.device) -> dict:
+    """Measured dense matmul rate (TFLOP/s): bf16 8192² on CUDA (median of 20, CUDA events);
+    on CPU a float32 1024² product (bf16 matmul has no fast path on most CPUs)."""
+    if device.type == "cuda":
+        n, dtype = 8192, torch.bfloat16
+        a = torch.randn(n, n, device=device, dtype=dtype)
+        b = torch.randn(n, n, device=device, dtype=dtype)
+        for _ in range(3):
+            a @ b
+        times = []
+        for _ in range(20):
+            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            s.record()
+            a @ b
+            e.record()
+            e.synchronize()
+            times.append(s.elapsed_time(e) / 1e3)
+        t = statistics.median(times)
+    else:
+        n, dtype = 1024, torch.float32
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        a @ b
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            a @ b
+            times.append(time.perf_counter() - t0)
+        t = statistics.median(times)
+    return {"tflops": 2 * n**3 / t / 1e12, "n": n, "dtype": str(dtype).replace("torch.", "")}
+
+
+def make_inputs(cfg, bs: int, n: int, device, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    emb = torch.randn(bs, cfg.text_dim, generator=g).to(device)
+    mask = torch.zeros(bs, n, dtype=torch.bool)
+    mask[:, :: max(1, n // 10)] = True  # ~10 % keyframes, the first frame included
+    kf = Keyframes(mask.to(device), torch.randn(bs, n, cfg.feature_dim, generator=g).to(device))
+    return emb, kf
+
+
+@contextlib.contextmanager
+def path_context(path: str):
+    if path == "reference":
+        with ops.backend("reference"):
+            yield
+    else:
+        yield
+
+
+def path_precision(path: str, device) -> str:
+    return "fp32" if path == "reference" or device.type != "cuda" else "bf16"
+
+
+def denoiser_flops(model, cfg, passes: int, n: int, device, precision: str) -> float:
+    """FLOPs of one denoising step's network call for ONE motion (``passes`` rows), prepared
+    condition (cross-attention K/V cached), counted by torch's FlopCounterMode."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    emb, kf = make_inputs(cfg, passes, n, device, seed=1)
+    pad = torch.ones(passes, n, dtype=torch.bool, device=device)
+    amp = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+    with torch.inference_mode(), amp:
+        cond = model.prepare_condition(model.encode_condition(emb, kf, pad), padded=False)
+        x = torch.randn(passes, n, cfg.feature_dim, device=device)
+        t = torch.full((passes,), 500, dtype=torch.long, device=device)
+        counter = FlopCounterMode(display=False)
+        with counter:
+            model.denoise(x, t, cond, None)
+    return float(counter.get_total_flops())
+
+
+def time_denoiser(model, cfg, rows: int, n: int, device, precision: str, reps: int = 10) -> float:
+    """Median seconds of one denoiser call over ``rows`` rows (prepared condition, no padding)."""
+    emb, kf = make_inputs(cfg, rows, n, device, seed=2)
+    pad = torch.ones(rows, n, dtype=torch.bool, device=device)
+    amp = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+    with torch.inference_mode(), amp:
+        cond = model.prepare_condition(model.encode_condition(emb, kf, pad), padded=False)
+        x = torch.randn(rows, n, cfg.feature_dim, device=device)
+        t = torch.full((rows,), 500, dtype=torch.long, device=device)
+        for _ in range(3):
+            model.denoise(x, t, cond, None)
+        _sync(device)
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            model.denoise(x, t, cond, None)
+            _sync(device)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def time_jobs(sampler, cfg, n_jobs: int, settings, device, min_len: int, max_len: int) -> dict:
+    """``run_jobs`` on ``n_jobs`` text-only jobs (random lengths), npz output, fast path."""
+    from diffkfc.sampling import jobs as J
+
+    g = torch.Generator().manual_seed(0)
+    lengths = torch.randint(min_len, max_len + 1, (n_jobs,), generator=g).tolist()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = f"{tmp}/jobs.jsonl"
+        with open(path, "w") as f:
+            for i, length in enumerate(lengths):
+                f.write(json.dumps({"id": f"j{i}", "text": f"a person does motion {i % 37}", "length": length,
+                                    "seed": i}) + "\n")
+        # warm-up on a copy of the first batch's worth (different out dir: nothing skipped)
+        J.run_jobs(sampler, path, f"{tmp}/warm", settings=settings.replace(steps=3), batch_size=64,
+                   rank=0, world=1, progress=False)
+        _sync(device)
+        t0 = time.perf_counter()
+        counts = J.run_jobs(sampler, path, f"{tmp}/out", settings=settings, batch_size=512, rank=0, world=1,
+                            progress=False)
+        _sync(device)
+        dt = time.perf_counter() - t0
+    return {"jobs": n_jobs, "seconds": dt, "motions_per_s": n_jobs / dt, "counts": counts,
+            "lengths": f"{min_len}..{max_len}"}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="small", choices=("paper", "small", "tiny"))
+    p.add_argument("--presets", "--preset", default="small", help="comma list of paper, small, tiny")
     p.add_argument("--batch", default="1,64,512")
     p.add_argument("--length", type=int, default=196)
-    p.add_argument("--samplers", default="ddim50,ddpm1000")
-    p.add_argument("--configs", default="plain,guided")
+    p.add_argument("--samplers", default="ddim50", help="comma list of ddim50, ddpm1000")
+    p.add_argument("--configs", default="paper,paper+text", help=f"comma list of {', '.join(CONFIGS)}")
+    p.add_argument("--paths", default="fast,reference", help="comma list of fast, reference")
+    p.add_argument("--reference-batches", default=None,
+                   help="batch sizes that also run the reference path (default: all)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"))
-    p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--quick", action="store_true", help="tiny model, batch 1,8, length 60, ddim50 only")
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
+                   help="weights dtype of the fast path's model (default float32 + autocast)")
+    p.add_argument("--budget-s", type=float, default=0.0, help="skip the remaining cases past this many seconds")
+    p.add_argument("--jobs", type=int, default=0, metavar="N", help="also time run_jobs on N text-only jobs")
+    p.add_argument("--quick", action="store_true", help="tiny model, batch 1,4, length 40, ddim50, CPU-friendly")
     p.add_argument("--json", help="write results here")
     a = p.parse_args(argv)
     if a.quick:
-        a.preset, a.batch, a.length, a.samplers = "tiny", "1,8", 60, "ddim50"
+        a.presets, a.batch, a.length, a.samplers = "tiny", "1,4", 40, "ddim50"
     device = torch.device(a.device)
-    dtype = getattr(torch, a.dtype)
-    torch.manual_seed(0)
-    cfg = model_config(a.preset, feature_dim=263, dropout=0.0)
-    model = DiffKFC(cfg).to(device=device, dtype=dtype).eval()
-    sampler = Sampler(model)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or "cpu")
-    rows = []
-    for bs in [int(b) for b in a.batch.split(",")]:
+    t_start = time.perf_counter()
+    name = device_name(device)
+    rate = matmul_rate(device)
+    print(f"device: {name}   torch {torch.__version__}   measured matmul rate {rate['tflops']:.1f} TFLOP/s "
+          f"({rate['dtype']} {rate['n']}²)   weights: random (untrained)", flush=True)
+    batches = [int(b) for b in a.batch.split(",")]
+    ref_batches = batches if a.reference_batches is None else [int(b) for b in a.reference_batches.split(",")]
+    rows, skipped, jobs_rows, denoiser_rows = [], [], [], []
+    for preset in a.presets.split(","):
+        cfg = model_config(preset, feature_dim=263, dropout=0.0)
+        torch.manual_seed(0)
+        model = DiffKFC(cfg).to(device=device).eval()
+        fast_model = model if a.dtype == "float32" else DiffKFC(cfg).to(device=device, dtype=torch.bfloat16).eval()
+        params = model.num_parameters()
         n = a.length
-        emb = torch.randn(bs, cfg.text_dim, device=device)
-        mask = torch.zeros(bs, n, dtype=torch.bool, device=device)
-        mask[:, :: max(1, n // 10)] = True  # ~5-10 % keyframes
-        kf = Keyframes(mask, torch.randn(bs, n, cfg.feature_dim, device=device, dtype=dtype))
+        flops = {}
         for sname in a.samplers.split(","):
             for cname in a.configs.split(","):
-                st = SampleSettings(**SAMPLERS[sname], **CONFIGS[cname])
-                gen = torch.Generator(device=device).manual_seed(0)
-                # correctness first + warm-up: a short run of the same settings
-                warm = st.replace(steps=2)
-                out = sampler.sample(None, [n] * bs, keyframes=kf, settings=warm, text_emb=emb, generator=gen)
-                assert torch.isfinite(out.features).all(), "non-finite sample"
-                _sync(device)
-                times = []
-                for _ in range(a.repeats):
-                    t0 = time.perf_counter()
-                    sampler.sample(None, [n] * bs, keyframes=kf, settings=st, text_emb=emb, generator=gen)
-                    _sync(device)
-                    times.append(time.perf_counter() - t0)
-                best = min(times)
-                rows.append(dict(batch=bs, length=n, sampler=sname, config=cname, seconds=best,
-                                 motions_per_s=bs / best, steps=50 if sname == "ddim50" else 1000))
-                r = rows[-1]
-                print(f"{name:>24} {a.preset:>6} B={bs:<4} {sname:>9} {cname:>13} {best:9.3f} s  "
-                      f"{r['motions_per_s']:9.2f} motions/s", flush=True)
-    result = dict(device=name, torch=torch.__version__, preset=a.preset, dtype=a.dtype, rows=rows)
+                for bs in batches:
+                    for path in a.paths.split(","):
+                        if path == "reference" and bs not in ref_batches:
+                            continue
+                        case = f"{preset} B={bs} {sname} {cname} {path}"
+                        if a.budget_s and time.perf_counter() - t_start > a.budget_s:
+                            skipped.append(case)
+                            continue
+                        prec = path_precision(path, device)
+                        m = model if path == "reference" else fast_model
+                        sampler = Sampler(m, precision=prec)
+                        st = SampleSettings(**SAMPLERS[sname], **CONFIGS[cname])
+                        emb, kf = make_inputs(cfg, bs, n, device)
+                        seeds = list(range(bs))
+                        with path_context(path):
+                            out = sampler.sample(None, [n] * bs, keyframes=kf, settings=st.replace(steps=3),
+                                                 text_emb=emb, seeds=seeds)
+                            assert torch.isfinite(out.features).all(), f"{case}: non-finite sample"
+                            _sync(device)
+                            t0 = time.perf_counter()
+                            sampler.sample(None, [n] * bs, keyframes=kf, settings=st, text_emb=emb, seeds=seeds)
+                            _sync(device)
+                            dt = time.perf_counter() - t0
+                        key = (cname, prec)
+                        if key not in flops:
+                            flops[key] = denoiser_flops(model, cfg, PASSES[cname], n, device, prec)
+                        steps = STEPS[sname]
+                        achieved = flops[key] * bs * steps / dt / 1e12
+                        row = dict(preset=preset, parameters=params, batch=bs, length=n, sampler=sname,
+                                   steps=steps, config=cname, passes=PASSES[cname], path=path, precision=prec,
+                                   backend="reference" if path == "reference" else "auto", seconds=dt,
+                                   ms_per_motion=1e3 * dt / bs, motions_per_s=bs / dt,
+                                   denoiser_gflop_per_motion_step=flops[key] / 1e9,
+                                   loop_tflops=achieved, loop_fraction_of_matmul=achieved / rate["tflops"],
+                                   warmup="one 3-step call of the same shapes, then 1 timed call",
+                                   seeds="per row (row b: seed b)", weights="random")
+                        rows.append(row)
+                        print(f"{preset:>6} B={bs:<4} {sname:>8} {cname:>10} {path:>9} {prec:>4} "
+                              f"{dt:8.3f} s {row['ms_per_motion']:9.2f} ms/motion {row['motions_per_s']:9.1f} motions/s "
+                              f"loop {achieved:6.1f} TF/s ({100 * row['loop_fraction_of_matmul']:4.1f} %)", flush=True)
+        if a.jobs and not (a.budget_s and time.perf_counter() - t_start > a.budget_s):
+            from diffkfc.model import HashEncoder
+
+            prec = path_precision("fast", device)
+            sampler = Sampler(fast_model, text_encoder=HashEncoder(dim=cfg.text_dim), skeleton="t2m",
+                              mean=torch.zeros(263), std=torch.ones(263), precision=prec)
+            sname = a.samplers.split(",")[0]
+            st = SampleSettings(**SAMPLERS[sname], **CONFIGS["paper+text"])
+            try:
+                r = time_jobs(sampler, cfg, a.jobs, st, device, 40, n)
+                r.update(preset=preset, sampler=sname, config="paper+text (text-only jobs: text CFG only)",
+                         precision=prec, warmup="one 3-step run_jobs of the same jobs")
+                jobs_rows.append(r)
+                print(f"{preset:>6} jobs={a.jobs} {sname} run_jobs (npz) {r['seconds']:8.3f} s "
+                      f"{r['motions_per_s']:9.1f} motions/s", flush=True)
+            except Exception as exc:  # report, do not lose the table
+                print(f"{preset:>6} jobs: failed: {type(exc).__name__}: {exc}", flush=True)
+        for cname in a.configs.split(","):
+            if device.type != "cuda" or not batches or (a.budget_s and time.perf_counter() - t_start > a.budget_s):
+                break
+            prec = path_precision("fast", device)
+            bs = max(batches)
+            rows_n = PASSES[cname] * bs
+            dt = time_denoiser(fast_model, cfg, rows_n, n, device, prec)
+            f = denoiser_flops(model, cfg, PASSES[cname], n, device, prec) * bs
+            denoiser_rows.append(dict(preset=preset, config=cname, rows=rows_n, length=n, precision=prec,
+                                      ms=1e3 * dt, tflops=f / dt / 1e12, fraction_of_matmul=f / dt / 1e12 / rate["tflops"],
+                                      warmup="3 calls, median of 10"))
+            r = denoiser_rows[-1]
+            print(f"{preset:>6} denoiser alone {cname:>10} rows={rows_n} {prec}: {r['ms']:.2f} ms/call "
+                  f"{r['tflops']:.1f} TF/s ({100 * r['fraction_of_matmul']:.1f} % of measured matmul)", flush=True)
+        del model, fast_model
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+
+    # summary: fast / reference ratios at equal cases
+    print("\nsummary (same run; ratio = reference time / fast time):")
+    print(f"{'preset':>6} {'batch':>5} {'sampler':>8} {'config':>10} {'fast ms/motion':>15} "
+          f"{'ref ms/motion':>14} {'ratio':>6} {'fast loop % matmul':>18}")
+    ratios = []
+    for r in rows:
+        if r["path"] != "fast":
+            continue
+        ref = next((q for q in rows if q["path"] == "reference" and all(
+            q[k] == r[k] for k in ("preset", "batch", "sampler", "config"))), None)
+        ratio = ref["seconds"] / r["seconds"] if ref else None
+        if ratio:
+            ratios.append(dict(preset=r["preset"], batch=r["batch"], sampler=r["sampler"], config=r["config"],
+                               ratio=ratio))
+        print(f"{r['preset']:>6} {r['batch']:>5} {r['sampler']:>8} {r['config']:>10} {r['ms_per_motion']:15.2f} "
+              f"{(ref['ms_per_motion'] if ref else float('nan')):14.2f} {(ratio or float('nan')):6.2f} "
+              f"{100 * r['loop_fraction_of_matmul']:17.1f}%")
+    if skipped:
+        print(f"skipped (past --budget-s {a.budget_s:.0f} s): {'; '.join(skipped)}")
+    result = dict(device=name, torch=torch.__version__, date=time.strftime("%Y-%m-%d"), matmul=rate, rows=rows,
+                  ratios=ratios, denoiser=denoiser_rows, jobs=jobs_rows, skipped=skipped,
+                  seconds=time.perf_counter() - t_start, argv=sys.argv[1:] if argv is None else list(argv))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(result, f, indent=2)
