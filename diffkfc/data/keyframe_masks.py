@@ -93,3 +93,42 @@ def body_part_mask(skeleton: "Skeleton | str", part: str) -> torch.Tensor:
         raise ValueError(f"part must be 'upper' or 'lower', got {part!r}")
     lower = np.isin(joint_feature_index(sk), np.asarray(sk.lower_body))
     return torch.from_numpy(lower if part == "lower" else ~lower)
+
+
+def keyframe_counts(lengths: torch.Tensor, rate: float = 0.05, min_count: int = 1) -> torch.Tensor:
+    """:func:`keyframe_count` of every length, on ``lengths``' device (int64 ``[B]``, no host sync)."""
+    lengths = lengths.long()
+    k = torch.floor(lengths.to(torch.float64) * float(rate) + 0.5).long().clamp_min(int(min_count))
+    return torch.minimum(k, lengths).clamp_min(0)
+
+
+def sample_keyframes_device(lengths: torch.Tensor, rate: float = 0.05, min_count: int = 1,
+                            generator: "torch.Generator | None" = None,
+                            n_frames: "int | None" = None) -> torch.Tensor:
+    """``sample_keyframes(mode="random")`` drawn on ``lengths``' device, vectorised, no host sync.
+
+    Row ``b`` gets ``keyframe_count(lengths[b], rate, min_count)`` distinct frames of
+    ``[0, lengths[b])``, a uniformly random subset (the same distribution as
+    ``randperm(length)[:k]``, not the same draws): one uniform key per frame, padding keys
+    set to 2, and the ``k`` smallest keys are the keyframes (their rank comes from one
+    ``argsort``). ``generator`` must live on ``lengths``' device. ``N = n_frames`` or
+    ``max(lengths)`` (the latter reads one value back: pass ``n_frames`` to avoid it).
+    """
+    if not 0.0 <= float(rate) <= 1.0:
+        raise ValueError(f"rate must be in [0, 1], got {rate}")
+    if min_count < 0:
+        raise ValueError(f"min_count must be >= 0, got {min_count}")
+    lengths = torch.as_tensor(lengths)
+    if lengths.ndim != 1 or lengths.is_floating_point():
+        raise ValueError(f"lengths must be an integer tensor [B], got {lengths.dtype} {tuple(lengths.shape)}")
+    device = lengths.device
+    n = int(n_frames) if n_frames is not None else int(lengths.max()) if lengths.numel() else 0
+    b = lengths.shape[0]
+    frames = torch.arange(n, device=device)[None]
+    real = frames < lengths[:, None]
+    keys = torch.rand(b, n, generator=generator, device=device)
+    keys = torch.where(real, keys, torch.full_like(keys, 2.0))
+    order = keys.argsort(dim=-1)
+    rank = torch.empty_like(order)
+    rank.scatter_(1, order, frames.expand(b, n).contiguous())
+    return (rank < keyframe_counts(lengths, rate, min_count)[:, None]) & real

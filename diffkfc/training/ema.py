@@ -32,18 +32,30 @@ class EMA:
             return self.decay
         return min(self.decay, (1.0 + num_updates) / (10.0 + num_updates))
 
+    def _lists(self, model: torch.nn.Module):
+        """``(shadows, params, shadow buffers, buffers)`` of ``model``, built once per model
+        (parameters are updated in place by the optimiser, so the lists stay valid)."""
+        cached = getattr(self, "_cached", None)
+        if cached is not None and cached[0] is model:
+            return cached[1]
+        params = dict(model.named_parameters())
+        param_set = set(self._param_names)
+        buffers = [(n, b) for n, b in model.state_dict(keep_vars=True).items() if n not in param_set]
+        lists = ([self.shadow[n] for n in self._param_names], [params[n] for n in self._param_names],
+                 [self.shadow[n] for n, _ in buffers], [b for _, b in buffers])
+        self._cached = (model, lists)
+        return lists
+
     @torch.no_grad()
     def update(self, model: torch.nn.Module) -> None:
+        """One EMA step: ``torch._foreach_lerp_`` over cached parameter lists (one fused
+        launch per dtype/device group, no ``state_dict()`` rebuilt); buffers copied."""
         d = self.decay_at(self.num_updates)
-        params = dict(model.named_parameters())
-        shadows = [self.shadow[n] for n in self._param_names]
-        current = [params[n].detach() for n in self._param_names]
+        shadows, current, shadow_bufs, bufs = self._lists(model)
         if shadows:
-            torch._foreach_lerp_(shadows, current, 1.0 - d)
-        param_set = set(self._param_names)
-        for name, buf in model.state_dict().items():
-            if name not in param_set:
-                self.shadow[name].copy_(buf)
+            torch._foreach_lerp_(shadows, [p.detach() for p in current], 1.0 - d)
+        if bufs:
+            torch._foreach_copy_(shadow_bufs, [b.detach() for b in bufs])
         self.num_updates += 1
 
     def state_dict(self) -> dict[str, torch.Tensor]:

@@ -53,3 +53,20 @@ def test_body_part_masks_partition(name):
         assert int(lo.sum()) == 4 + 8 * 9 + 9 * 3 + 4
     with pytest.raises(ValueError, match="part"):
         body_part_mask(sk, "left")
+
+
+def test_sample_keyframes_device_distribution():
+    """The vectorised on-device sampler: exact counts inside each length, and the same
+    (uniform) distribution over frames as the randperm sampler."""
+    from diffkfc.data.keyframe_masks import keyframe_count, sample_keyframes, sample_keyframes_device
+
+    lengths = torch.tensor([1, 5, 19, 40, 196, 0])
+    g = torch.Generator().manual_seed(0)
+    m = sample_keyframes_device(lengths, rate=0.1, generator=g, n_frames=200)
+    assert m.shape == (6, 200) and m.dtype == torch.bool
+    assert m.sum(-1).tolist() == [keyframe_count(int(n), 0.1) for n in lengths]
+    assert not (m & (torch.arange(200)[None] >= lengths[:, None])).any()
+    ln = torch.full((4000,), 20)
+    dev = sample_keyframes_device(ln, rate=0.1, generator=torch.Generator().manual_seed(1)).float().mean(0)
+    ref = sample_keyframes(ln, rate=0.1, generator=torch.Generator().manual_seed(2)).float().mean(0)
+    assert torch.allclose(dev, torch.full((20,), 0.1), atol=0.02) and torch.allclose(ref, dev, atol=0.03)
