@@ -121,7 +121,7 @@ def run_from_args(args) -> int:
     elif args.source == "deepmimic" and args.extra:
         from diffkfc.data.mocap.extra import convert_extra, default_extra_dir
 
-        root = convert_extra(args.out or default_extra_dir(), fps=args.fps, overwrite=True)
+        root = convert_extra(args.out or default_extra_dir(), src=args.src, fps=args.fps, overwrite=True)
         print(f"wrote {root}")
     elif args.source == "deepmimic":
         out = args.out or default_data_dir()
