@@ -8,6 +8,13 @@ gives a finite loss and changes the weights, warms up, then times ``--steps`` st
 (CUDA-synchronised). Peak memory is ``torch.cuda.max_memory_allocated`` over the timed
 steps on GPU (the process's peak RSS on CPU).
 
+Two paths in the same run (``--paths``): ``fast`` (automatic backends, ``--precision``,
+optionally ``--compile``) and ``reference`` (``ops.backend("reference")``: pure PyTorch,
+fp32, eager), with their ratio. The model's FLOPs per step (forward + backward) are counted
+with ``torch.utils.flop_counter`` on every prepared batch during the warm-up; the card's
+matmul rate is measured in the run (``bench_sample.matmul_rate``: bf16 8192² on CUDA), and
+each row reports the achieved fraction. Random (untrained) weights.
+
     python benchmarks/bench_train.py --preset small --batch-size 64
     python benchmarks/bench_train.py --preset paper --batch-size 64 --json paper.json
     python benchmarks/bench_train.py --preset tiny --batch-size 8 --steps 5 --device cpu
@@ -15,15 +22,18 @@ steps on GPU (the process's peak RSS on CPU).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import resource
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from diffkfc import ops
 from diffkfc.data import MotionBatch, get_skeleton
 from diffkfc.diffusion import NoiseSchedule
 from diffkfc.training.losses import LossWeights
@@ -69,8 +79,14 @@ def dataset_batches(root: str, batch: int, text_dim: int, seed: int = 0):
     # (never returns)
 
 
-def run(args) -> dict:
+def run(args, path: str = "fast") -> dict:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    ctx = ops.backend("reference") if path == "reference" else contextlib.nullcontext()
+    with ctx:
+        return _run(args, path, device)
+
+
+def _run(args, path: str, device: torch.device) -> dict:
     if args.data:
         from diffkfc.data import MotionDataset
 
@@ -84,9 +100,12 @@ def run(args) -> dict:
     net = DiffKFC(cfg).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-4, fused=device.type == "cuda")
     ema = EMA(net, decay=0.9999)
-    amp = amp_dtype_for(args.precision, device)
+    amp = amp_dtype_for("fp32" if path == "reference" else args.precision, device)
+    model = net
+    if path == "fast" and args.compile:
+        model = torch.compile(net)
     step = TrainStep(
-        model=net, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
+        model=model, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
         amp_dtype=amp, grad_clip=1.0,
         loss_kwargs=dict(skeleton=skeleton, mean=torch.as_tensor(mean, device=device),
                          std=torch.as_tensor(std, device=device), weights=LossWeights()),
@@ -107,21 +126,37 @@ def run(args) -> dict:
     before = [p.detach().clone() for p in net.parameters()]
     terms = one(0)
     moved = any(not torch.equal(a, p.detach()) for a, p in zip(before, net.parameters()))
-    if not (np.isfinite(terms["loss"]) and moved):
+    if not (np.isfinite(float(terms["loss"])) and moved):
         raise RuntimeError(f"bench_train: the first step is broken (terms {terms}, weights moved: {moved})")
     del before
     # Warm up on every prepared batch at least once: each padded length may need its own
     # JIT specialisation (Triton kernels), which must not land in the timed steps.
+    from torch.utils.flop_counter import FlopCounterMode
+
     warmup = max(args.warmup, len(prepared))
+    flops = [0.0] * len(prepared)
     for i in range(1, warmup):
-        one(i)
+        if i < len(prepared) or (i == warmup - 1 and len(prepared) == 1):
+            counter = FlopCounterMode(display=False)
+            with counter:
+                one(i)
+            flops[i % len(prepared)] = float(counter.get_total_flops())
+        else:
+            one(i)
+    if len(prepared) > 1 and not flops[0]:
+        counter = FlopCounterMode(display=False)
+        with counter:
+            one(warmup)  # batch 0's count (an extra untimed step)
+        flops[0] = float(counter.get_total_flops())
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         torch.cuda.reset_peak_memory_stats(device)
     frames = 0
+    step_flops = 0.0
     t0 = time.perf_counter()
     for i in range(args.steps):
         frames += int(prepared[i % len(prepared)][0].lengths.sum())
+        step_flops += flops[i % len(prepared)]
         terms = one(warmup + i)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -140,6 +175,12 @@ def run(args) -> dict:
         "batch_size": args.batch_size,
         "data": args.data or f"synthetic {skeleton.name} {args.min_frames}..{args.max_frames} frames",
         "precision": "bf16" if amp is not None else "fp32",
+        "path": path,
+        "backend": "reference" if path == "reference" else "auto",
+        "compiled": bool(path == "fast" and args.compile),
+        "weights": "random",
+        "model_tflop_per_step": step_flops / args.steps / 1e12,
+        "model_tflops": step_flops / elapsed / 1e12,
         "device": device_name(device),
         "steps": args.steps,
         "warmup": warmup,
@@ -149,7 +190,7 @@ def run(args) -> dict:
         "frames_per_s": frames / elapsed,
         "peak_memory_mib": peak / 2**20,
         "peak_memory_kind": peak_kind,
-        "last_loss": terms["loss"],
+        "last_loss": float(terms["loss"]),
     }
 
 
@@ -170,15 +211,15 @@ def profile_steps(one, start: int, n: int, device: torch.device) -> None:
 
 def print_table(row: dict) -> None:
     print(f"device: {row['device']}   torch {torch.__version__}")
-    cols = [("preset", "{}"), ("parameters", "{:,}"), ("batch_size", "{}"), ("precision", "{}"),
+    cols = [("preset", "{}"), ("path", "{}"), ("parameters", "{:,}"), ("batch_size", "{}"), ("precision", "{}"),
             ("ms_per_step", "{:.1f}"), ("steps_per_s", "{:.2f}"), ("samples_per_s", "{:.1f}"),
-            ("peak_memory_mib", "{:.0f}")]
+            ("model_tflops", "{:.2f}"), ("fraction_of_matmul", "{:.3f}"), ("peak_memory_mib", "{:.0f}")]
     cells = [fmt.format(row[k]) for k, fmt in cols]
     widths = [max(len(k), len(c)) for (k, _), c in zip(cols, cells)]
     print("  ".join(k.ljust(w) for (k, _), w in zip(cols, widths)))
     print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
-    print(f"data: {row['data']}; {row['steps']} timed steps after {row['warmup']} warm-up; "
-          f"peak memory = {row['peak_memory_kind']}")
+    print(f"data: {row['data']}; {row['steps']} timed steps after {row['warmup']} warm-up (every prepared batch "
+          f"at least once); peak memory = {row['peak_memory_kind']}; weights random")
 
 
 def main(argv=None) -> int:
@@ -193,7 +234,10 @@ def main(argv=None) -> int:
     p.add_argument("--min-frames", type=int, default=40)
     p.add_argument("--max-frames", type=int, default=196)
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"])
+    p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"],
+                   help="the fast path's precision (the reference path is always fp32)")
+    p.add_argument("--paths", default="fast,reference", help="comma list of fast, reference (same run)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the model on the fast path")
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after timing, profile N more steps and print the top ops/kernels")
@@ -202,12 +246,30 @@ def main(argv=None) -> int:
         p.error("--steps and --warmup must be >= 1")
     if args.profile < 0:
         p.error("--profile must be >= 0")
-    row = run(args)
-    print_table(row)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_sample import matmul_rate
+
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    rate = matmul_rate(device)
+    print(f"measured matmul rate: {rate['tflops']:.1f} TFLOP/s ({rate['dtype']} {rate['n']}²)")
+    rows = []
+    for path in [x.strip() for x in args.paths.split(",") if x.strip()]:
+        if path not in ("fast", "reference"):
+            p.error(f"--paths: unknown path {path!r}")
+        row = run(args, path)
+        row["fraction_of_matmul"] = row["model_tflops"] / rate["tflops"]
+        print_table(row)
+        rows.append(row)
+    fast = next((r for r in rows if r["path"] == "fast"), None)
+    ref = next((r for r in rows if r["path"] == "reference"), None)
+    ratio = ref["ms_per_step"] / fast["ms_per_step"] if fast and ref else None
+    if ratio:
+        print(f"fast path {fast['ms_per_step']:.1f} ms/step vs reference {ref['ms_per_step']:.1f} ms/step: "
+              f"{ratio:.2f}x (same run)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "python": sys.version.split()[0],
-                       "results": [row]}, fh, indent=2)
+                       "matmul": rate, "ratio_reference_over_fast": ratio, "results": rows}, fh, indent=2)
     return 0
 
 

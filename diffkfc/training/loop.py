@@ -51,7 +51,7 @@ from .ema import EMA
 from .state import capture_rng, restore_rng, weights_digest
 from .text import ensure_text_cache
 
-__all__ = ["train", "Trainer", "TrainStep", "find_latest_checkpoint", "checkpoint_dir", "amp_dtype_for"]
+__all__ = ["train", "Trainer", "TrainStep", "read_terms", "find_latest_checkpoint", "checkpoint_dir", "amp_dtype_for"]
 
 log = logging.getLogger("diffkfc.cli.train")
 
@@ -84,7 +84,10 @@ class TrainStep:
     """One optimisation step: loss under autocast, backward, clip, Adam, EMA.
 
     ``model`` is what the loss calls (possibly DDP-wrapped); ``net`` the bare network.
-    Shared by :func:`train` and ``benchmarks/bench_train.py``.
+    Shared by :func:`train` and ``benchmarks/bench_train.py``. Returns the loss terms as
+    detached 0-d tensors on the device (nothing is read back here: the loop accumulates
+    them on the device and reads them every ``log_every`` steps); terms the loss already
+    gives as Python floats stay floats.
     """
 
     model: torch.nn.Module
@@ -97,7 +100,8 @@ class TrainStep:
     amp_dtype: torch.dtype | None = None
     grad_clip: float = 1.0
 
-    def __call__(self, batch: Any, text_emb: torch.Tensor, generator: torch.Generator | None) -> dict[str, float]:
+    def __call__(self, batch: Any, text_emb: torch.Tensor,
+                 generator: torch.Generator | None) -> dict[str, "torch.Tensor | float"]:
         from .losses import training_loss
 
         self.model.train()
@@ -112,14 +116,24 @@ class TrainStep:
         if self.grad_clip > 0:
             grad_norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
         else:
-            grad_norm = torch.linalg.vector_norm(torch.stack([p.grad.detach().norm() for p in params]))
+            grad_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm([p.grad.detach() for p in params])))
         self.optimizer.step()
         if self.ema is not None:
             self.ema.update(self.net)
-        out = {"loss": float(loss.detach())}
-        out.update({k: float(v) for k, v in terms.items() if k != "loss"})
-        out["grad_norm"] = float(grad_norm)
+        out: dict[str, Any] = {"loss": loss.detach().float()}
+        out.update({k: (v.detach().float() if isinstance(v, torch.Tensor) else v)
+                    for k, v in terms.items() if k != "loss"})
+        out["grad_norm"] = grad_norm.detach().float()
         return out
+
+
+def read_terms(sums: dict[str, Any], count: int) -> dict[str, float]:
+    """Means over ``count`` steps of accumulated terms (device tensors or floats): ONE host
+    read for all of them."""
+    keys = sorted(sums)
+    tensors = [k for k in keys if isinstance(sums[k], torch.Tensor)]
+    values = dict(zip(tensors, torch.stack([sums[k].float() for k in tensors]).tolist())) if tensors else {}
+    return {k: float(values.get(k, sums[k])) / count for k in keys}
 
 
 def _batch_to(batch: Any, device: torch.device) -> Any:
@@ -364,19 +378,21 @@ class Trainer:
                 generator = step_generator(seed, device)
                 batch = _batch_to(batch, device)
                 text_emb = self.cache.encode(list(batch.texts)).to(device, non_blocking=True)
-                terms = self.step_fn(batch, text_emb, generator)
-                if not math.isfinite(terms["loss"]):
-                    raise FloatingPointError(f"training loss is {terms['loss']} at step {step} (rank {ctx.rank})")
+                terms = self.step_fn(batch, text_emb, generator)  # device tensors: no host read per step
                 self.step = done = step + 1
                 for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + v
+                    sums[k] = sums[k] + v if k in sums else v
                 count += 1
                 bar.update(1)
-                if show:
-                    bar.set_postfix(loss=f"{terms['loss']:.4f}", refresh=False)
                 if done % cfg.log_every == 0 or done == cfg.max_steps:
                     keys = sorted(sums)
-                    means = ctx.all_reduce_mean([sums[k] / count for k in keys])
+                    local = read_terms(sums, count)
+                    if not math.isfinite(local["loss"]):
+                        raise FloatingPointError(f"training loss is {local['loss']} over steps {done - count + 1}..{done} "
+                                                 f"(rank {ctx.rank})")
+                    if show:
+                        bar.set_postfix(loss=f"{local['loss']:.4f}", refresh=False)
+                    means = ctx.all_reduce_mean([local[k] for k in keys])
                     sps = count / max(time.perf_counter() - t_last, 1e-9)
                     if ctx.is_main:
                         record: dict[str, Any] = {"step": done, "loss": None}
