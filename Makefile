@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 export MAX_JOBS ?= 2
 
-.PHONY: venv install ext test test-fast demo bench clean
+.PHONY: venv install ext test test-fast wheel-check demo bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -25,8 +25,14 @@ install: $(PY)
 ext: $(PY)
 	$(PIP) install -q --no-build-isolation -e .
 
+# tests/test_wheel.py is the wheel check below (about 40 s warm, a few minutes cold).
 test: install
 	$(PY) -m pytest -q tests
+
+# Build the CPU wheel and sdist, install into a fresh venv, smoke-test it (scripts/wheel_check.py;
+# cached in build/wheel-check/).
+wheel-check: install
+	$(PY) scripts/wheel_check.py
 
 demo: install
 	$(VENV)/bin/diffkfc demo --out out/demo
