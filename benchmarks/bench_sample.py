@@ -269,7 +269,7 @@ def main(argv=None) -> int:
             sname = a.samplers.split(",")[0]
             st = SampleSettings(**SAMPLERS[sname], **CONFIGS["paper+text"])
             try:
-                r = time_jobs(sampler, cfg, a.jobs, st, device, 40, n)
+                r = time_jobs(sampler, cfg, a.jobs, st, device, min(40, n), n)
                 r.update(preset=preset, sampler=sname, config="paper+text (text-only jobs: text CFG only)",
                          precision=prec, warmup="one 3-step run_jobs of the same jobs")
                 jobs_rows.append(r)
