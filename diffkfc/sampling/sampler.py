@@ -406,9 +406,8 @@ class Sampler:
         for i, t in enumerate(timesteps):
             t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
             if inpaint:  # MDM-inp: impose q(x_t | x0 = kf) on the keyframe entries
-                a = float(acp[t])
                 z = noise.draw()
-                x = torch.where(fmask, math.sqrt(a) * kf_values + math.sqrt(1.0 - a) * z, x)
+                x = torch.where(fmask, scheduler.add_noise(kf_values, z, t), x)  # q_sample (host floats)
             guide = (tg_on or grad_on) and active[i]
             var = G.step_variance(acp, t, t_prev)
             mean_shift = None
