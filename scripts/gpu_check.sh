@@ -17,6 +17,11 @@
 #   tests.log    python -m pytest -q tests/ops -k "$GPU_CHECK_K" ARGS (default: not cpu)
 #   bench.log, bench_ops.json   benchmarks/bench_ops.py (if present)
 #   profile.log  benchmarks/profile_ops.py: per-kernel times (GPU_CHECK_PROFILE=0 skips)
+#   wheel.log    scripts/gpu_wheel_check.sh: the CUDA wheel built, installed into a clean
+#                venv, tests/ops and a guided sample run from it (its status lines and
+#                build_info() go to summary.txt; GPU_CHECK_WHEEL=0 skips; about 3-4 min,
+#                so with the benchmark it may not fit one 600 s call: run
+#                `bash scripts/gpu_wheel_check.sh -n 6` as a call of its own then)
 # Every step runs even if an earlier one failed; the exit status is non-zero if any failed.
 set -u -o pipefail
 
@@ -123,6 +128,15 @@ fi
 # 5. Per-kernel profile of the automatic backend at the model's shape (where the time goes).
 if [ -f benchmarks/profile_ops.py ] && [ "${GPU_CHECK_PROFILE:-1}" = 1 ]; then
   step profile 60 "$OUT/profile.log" bash -c "$PY benchmarks/profile_ops.py && $PY benchmarks/profile_ops.py --dtype bfloat16 --density 1.0"
+fi
+
+# 6. The CUDA wheel in a clean environment (its own timeouts per step).
+if [ "${GPU_CHECK_WHEEL:-1}" = 1 ]; then
+  note "== wheel: bash scripts/gpu_wheel_check.sh ${GPU_CHECK_WHEEL_ARGS:--n 6}"
+  # The wheel gets build_wheel.sh's default architectures, not this script's 9.0a
+  # (GPU_CHECK_WHEEL_ARCHS sets them), and imports nothing from the checkout.
+  WHEEL_SUMMARY=$SUMMARY TORCH_CUDA_ARCH_LIST="${GPU_CHECK_WHEEL_ARCHS:-}" env -u PYTHONPATH \
+    bash scripts/gpu_wheel_check.sh ${GPU_CHECK_WHEEL_ARGS:--n 6} >/dev/null 2>&1 || FAILED=1
 fi
 
 note "== total ${SECONDS}s; $([ $FAILED -eq 0 ] && echo 'ALL OK' || echo 'SOME STEPS FAILED')"
