@@ -37,4 +37,8 @@ endif()
 target_compile_options(diffkfc_ops PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -fopenmp-simd>)
 if(DIFFKFC_WITH_CUDA)
   target_compile_definitions(diffkfc_ops PRIVATE DIFFKFC_WITH_CUDA=1)
+  find_package(CUDAToolkit REQUIRED)  # cuda.h: csrc/ops.cpp records CUDA_VERSION in its build record
+  target_link_libraries(diffkfc_ops PRIVATE CUDA::cudart)
 endif()
+# The build record (diffkfc.ops.build_info()) of a CMake build names the torch headers'
+# version; CUDA architectures and CPU level read "unknown" (setup.py records them).
