@@ -20,8 +20,8 @@ def compiled_backends() -> list[str]:
 
 def backends_for(device: str, op: str = "dilated_mask_attention") -> list[str]:
     """Compiled backends implementing ``op`` that can run on ``device``."""
-    implemented = ops._OP_BACKENDS[op]
-    return [b for b in compiled_backends() if b in implemented and ops.can_run(b, torch.device(device))[0]]
+    implemented = ops.op_backends(op)
+    return [b for b in compiled_backends() if b in implemented and ops.can_run(b, torch.device(device), op)[0]]
 
 
 def backend_device_pairs(op: str = "dilated_mask_attention") -> list[tuple[str, str]]:

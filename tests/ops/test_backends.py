@@ -129,3 +129,27 @@ def test_float64_probe_skips_only_on_the_documented_refusal(monkeypatch):
     with pytest.raises(ValueError, match="a regression"):
         conftest.takes_float64("triton", "cpu")
     assert conftest.takes_float64("cpp", "cpu") and not conftest.takes_float64("reference", "cpu")
+
+
+def test_backward_of_every_backend_matches_the_reference():
+    """Each backend's ``backward`` (the formula its autograd registration calls) against the
+    reference's, for the ops with a backward, on the backends usable here."""
+    gen = torch.Generator().manual_seed(3)
+    q, k, v = (torch.randn(2, 2, 9, 4, generator=gen) for _ in range(3))
+    valid = torch.rand(2, 9, generator=gen) < 0.6
+    grad_out = torch.randn(2, 2, 9, 4, generator=gen)
+    want = backends.get("reference").backward(OP, grad_out, q, k, v, valid, 2, 0.5)
+    with torch.enable_grad():
+        leaves = [t.clone().requires_grad_(True) for t in (q, k, v)]
+        expected = torch.autograd.grad(ops.reference.dilated_mask_attention(*leaves, valid, 2, 0.5), leaves, grad_out)
+    for a, b in zip(want, expected):
+        torch.testing.assert_close(a, b)
+    if ops.can_run("cpp", "cpu", OP)[0]:
+        out, lse = torch.ops.diffkfc.dma_forward(q, k, v, valid, 2, 0.5)
+        got = backends.get("cpp").backward(OP, grad_out, q, k, v, valid, out, lse, 2, 0.5)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+    grad_loss, grad = torch.tensor([2.0, -1.0]), torch.randn(2, 5, 3, generator=gen)
+    for name in ("reference", "cpp", "cuda"):
+        torch.testing.assert_close(backends.get(name).backward("dct_smoothness", grad_loss, grad),
+                                   grad_loss[:, None, None] * grad)

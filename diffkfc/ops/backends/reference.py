@@ -37,9 +37,20 @@ def forward(op: str, *args):
 
 
 def backward(op: str, *args):
-    """``dct_smoothness(grad_loss, grad)``: ``∂ Σ_b grad_loss[b] · loss[b] / ∂x`` from the
-    returned gradient. The attention's backward is autograd's (through SDPA)."""
+    """The gradients, by the definitions' autograd:
+
+    * ``dilated_mask_attention(grad_out, q, k, v, valid, window, scale) -> (dq, dk, dv)``
+      (through dense SDPA; the forward is recomputed);
+    * ``dct_smoothness(grad_loss, grad) -> ∂ Σ_b grad_loss[b] · loss[b] / ∂x`` from the
+      gradient the op returned.
+    """
+    if op == "dilated_mask_attention":
+        grad_out, q, k, v, valid, window, scale = args
+        with torch.enable_grad():
+            leaves = [t.detach().requires_grad_(True) for t in (q, k, v)]
+            out = definitions.dilated_mask_attention(*leaves, valid, window, scale)
+            return torch.autograd.grad(out, leaves, grad_out)
     if op == "dct_smoothness":
         grad_loss, grad = args
         return grad_loss.to(grad.dtype)[:, None, None] * grad
-    raise ValueError(f"reference {op}: its backward is autograd's")
+    raise ValueError(f"reference does not implement {op}")
