@@ -197,6 +197,27 @@ def test_opcheck(backend, device):
     torch.library.opcheck(torch.ops.diffkfc.dct_smoothness.default, (x.detach(), key_idx, key_val, lengths, 40, 1))
 
 
+def test_reference_op_opcheck_and_backward():
+    """The reference path is the custom op diffkfc::dct_smoothness_reference (no hand-written
+    autograd.Function): opcheck passes, and autograd through its loss gives the grad it returns."""
+    x, key_idx, key_val, hw, n_basis, lengths = edge_case("cpu", torch.float32)
+    key_idx = key_idx.long()
+    op = torch.ops.diffkfc.dct_smoothness_reference.default
+    torch.library.opcheck(op, (x.clone().requires_grad_(True), key_idx, key_val, lengths, hw, n_basis))
+    torch.library.opcheck(op, (x.double(), key_idx, key_val.double(), lengths, 40, 1))
+    xg = x.clone().requires_grad_(True)
+    with ops.backend("reference"):
+        loss, grad = ops.dct_smoothness(xg, key_idx, key_val, hw, n_basis, lengths)
+    assert loss.requires_grad and not grad.requires_grad
+    w = torch.arange(1.0, 1.0 + loss.numel())
+    (gx,) = torch.autograd.grad((loss * w).sum(), xg)
+    torch.testing.assert_close(gx, w[:, None, None] * grad)
+    with torch.inference_mode(), ops.backend("reference"):  # the sampler's loop
+        loss_i, grad_i = ops.dct_smoothness(x, key_idx, key_val, hw, n_basis, lengths)
+    torch.testing.assert_close(loss_i, loss.detach())
+    torch.testing.assert_close(grad_i, grad)
+
+
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["fp16", "bf16"])
 def test_low_precision_error_bound(backend, device, dtype):
     """STYLE 7: error vs fp32 <= 2x the reference's own error in that precision (+ slack)."""
