@@ -19,7 +19,8 @@ import torch
 import diffkfc.ops as ops
 from diffkfc import reference
 
-dma = pytest.importorskip("diffkfc.triton.dma", reason="triton kernels unavailable")
+pytest.importorskip("triton", reason="triton is not installed (pip install 'diffkfc[triton]')")
+from diffkfc.triton import dma  # noqa: E402  (with triton present, an import error of the kernels fails)
 
 HAS_CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if HAS_CUDA else "cpu"
