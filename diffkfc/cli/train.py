@@ -63,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--keyframe-rate", type=float, default=d.keyframe_rate, help="keyframe fraction (default: 0.05)")
     o.add_argument("--keyframe-drop", type=float, default=d.keyframe_drop, help="P(no keyframes) (default: 0.1)")
     o.add_argument("--text-drop", type=float, default=d.text_drop, help="P(no text) (default: 0.1)")
+    o.add_argument("--placement-drop", type=float, default=d.placement_drop,
+                   help="P(a keyframe is given without its placement, pose only) (default: 0.2)")
+    o.add_argument("--augment", default=None, choices=["none", "clips"],
+                   help="clips: crops of every length + speed 0.8-1.25 (default on the embedded data); none")
+    o.add_argument("--kf-world-weight", type=float, default=None,
+                   help="weight of the world-space keyframe loss (default: LossWeights.kf_world)")
     s = parser.add_argument_group("logging and checkpoints")
     s.add_argument("--save-every", type=int, default=d.save_every, help=f"steps between checkpoints (default: {d.save_every})")
     s.add_argument("--log-every", type=int, default=d.log_every, help=f"steps between log.jsonl lines (default: {d.log_every})")
@@ -77,6 +83,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
         keyframe_rate=args.keyframe_rate, keyframe_drop=args.keyframe_drop, text_drop=args.text_drop,
         save_every=args.save_every, log_every=args.log_every, keep_last=args.keep_last,
+        placement_drop=args.placement_drop, augment=args.augment,
+        loss_weights={} if args.kf_world_weight is None else {"kf_world": args.kf_world_weight},
     )
 
 

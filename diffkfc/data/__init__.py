@@ -7,11 +7,15 @@ from .features import (
     facing_angles,
     feature_size,
     feature_slices,
+    features_to_placement,
     features_to_positions,
     joint_feature_index,
     mirror_positions,
+    placed_positions,
     positions_to_features,
     rotations_to_positions,
+    PLACEMENT_CHANNELS,
+    PLACEMENT_DIM,
 )
 from .humanml3d import MotionBatch, MotionDataset, collate_motions, group_std, read_captions, write_motion_dir
 from .keyframe_masks import body_part_mask, keyframe_count, sample_keyframes
@@ -27,6 +31,7 @@ __all__ = [
     "canonicalize_positions", "facing_angles", "feature_size", "feature_slices",
     "features_to_positions", "joint_feature_index", "mirror_positions",
     "positions_to_features", "rotations_to_positions",
+    "features_to_placement", "placed_positions", "PLACEMENT_CHANNELS", "PLACEMENT_DIM",
     "MotionBatch", "MotionDataset", "collate_motions", "group_std", "read_captions",
     "write_motion_dir",
     "body_part_mask", "keyframe_count", "sample_keyframes",

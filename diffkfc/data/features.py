@@ -258,6 +258,55 @@ def features_to_positions(features: torch.Tensor, skeleton: "Skeleton | str") ->
     return torch.cat([root[..., None, :], joints], dim=-2).to(dtype)
 
 
+# Where a keyframe puts the body (SPEC §3 "placed keyframes"), in the motion's canonical
+# frame (frame 0's root at the xz origin, facing +z; the frame features_to_positions
+# returns): root x, root z, root height, and the heading as the (sin, cos) that rotate the
+# facing-frame joints ("ric") into the world.
+PLACEMENT_CHANNELS = ("root_x", "root_z", "root_y", "heading_sin", "heading_cos")
+PLACEMENT_DIM = len(PLACEMENT_CHANNELS)
+
+
+def features_to_placement(features: torch.Tensor, skeleton: "Skeleton | str") -> torch.Tensor:
+    """Un-normalised features ``[..., T, F]`` -> placement ``[..., T, 5]`` (:data:`PLACEMENT_CHANNELS`).
+
+    The root trajectory of :func:`features_to_positions` (the integrated heading and xz
+    velocity), so ``placed_positions(features, placement)`` gives back the same world
+    joints. Differentiable; any skeleton.
+    """
+    sk = get_skeleton(skeleton)
+    x = _check_features(features, sk)
+    dtype = x.dtype
+    if dtype in (torch.float16, torch.bfloat16):
+        x = x.float()
+    cos, sin, root = _root_trajectory(x)
+    return torch.stack([root[..., 0], root[..., 2], root[..., 1], sin, cos], dim=-1).to(dtype)
+
+
+def placed_positions(features: torch.Tensor, placement: torch.Tensor, skeleton: "Skeleton | str") -> torch.Tensor:
+    """World joints ``[..., T, J, 3]`` of poses ``features`` ``[..., T, F]`` (un-normalised; only
+    their facing-frame joints are read) put where ``placement`` ``[..., T, 5]`` says.
+
+    This is what a placed keyframe asks for: each frame on its own, without integrating
+    any velocity. For a whole motion and its own :func:`features_to_placement` it equals
+    :func:`features_to_positions`.
+    """
+    sk = get_skeleton(skeleton)
+    x = _check_features(features, sk)
+    if placement.shape[-1] != PLACEMENT_DIM or placement.shape[:-1] != x.shape[:-1]:
+        raise ValueError(f"placement must be [..., T, {PLACEMENT_DIM}] matching features {tuple(x.shape[:-1])}, "
+                         f"got {tuple(placement.shape)}")
+    dtype = x.dtype
+    x, pl = x.float(), placement.float()
+    j = sk.num_joints
+    ric = x[..., 4:4 + 3 * (j - 1)].unflatten(-1, (j - 1, 3))
+    sin, cos = pl[..., 3, None], pl[..., 4, None]
+    joints = rotate_y_torch(ric, cos, sin)
+    zero = torch.zeros_like(pl[..., 0])
+    joints = joints + torch.stack([pl[..., 0], zero, pl[..., 1]], -1)[..., None, :]
+    root = torch.stack([pl[..., 0], pl[..., 2], pl[..., 1]], -1)[..., None, :]
+    return torch.cat([root, joints], dim=-2).to(dtype)
+
+
 def rotations_to_positions(features: torch.Tensor, skeleton: "Skeleton | str") -> torch.Tensor:
     """Forward kinematics from the 6D rotation features and the skeleton's bone lengths
     (HumanML3D's ``recover_from_rot`` for our IK): ``[..., T, F]`` -> ``[..., T, J, 3]``."""

@@ -169,6 +169,16 @@ class MotionDataset(torch.utils.data.Dataset):
 
     ``__getitem__`` returns ``{"name", "features" (float32 [T, F], normalised when
     ``normalize``), "length", "text"}``.
+
+    Augmentation (training; both off by default, so HumanML3D runs match the official
+    loader): ``crop="uniform"`` draws the crop length uniformly over
+    ``[min_length, min(T, max_length)]`` (multiples of ``unit_length``) instead of the
+    official near-full-length crop — for a few long clips, motions of every length;
+    ``speed=(lo, hi)`` plays each draw at a random speed factor in that range (log-uniform):
+    the features are linearly resampled in time and the velocity channels (root angular and
+    linear velocity, joint velocities) multiplied by the factor, foot contacts re-thresholded
+    at 0.5 — an approximation of re-deriving the features from resampled joints that is
+    close for nearby frames at 20 fps.
     """
 
     def __init__(
@@ -183,7 +193,16 @@ class MotionDataset(torch.utils.data.Dataset):
         skeleton: "Skeleton | str | None" = None,
         random_crop: bool = True,
         seed: "int | None" = None,
+        crop: str = "official",
+        speed: "tuple[float, float] | None" = None,
     ):
+        if crop not in ("official", "uniform"):
+            raise ValueError(f"crop must be 'official' or 'uniform', got {crop!r}")
+        if speed is not None:
+            speed = (float(speed[0]), float(speed[1]))
+            if not 0 < speed[0] <= speed[1]:
+                raise ValueError(f"speed must be (lo, hi) with 0 < lo <= hi, got {speed}")
+        self.crop, self.speed = crop, speed
         self.root = Path(root).expanduser()
         if not self.root.is_dir():
             raise FileNotFoundError(f"dataset directory not found: {self.root}")
@@ -330,14 +349,35 @@ class MotionDataset(torch.utils.data.Dataset):
             self._rng_owner = owner
         return self._rng
 
+    def _at_speed(self, motion: np.ndarray, factor: float) -> np.ndarray:
+        """``motion`` (raw features ``[T, F]``) played ``factor`` times as fast (see the class doc)."""
+        n = len(motion)
+        m = max(2, int(round((n - 1) / factor)) + 1)
+        t = np.minimum(np.arange(m) * factor, n - 1)
+        i0 = np.floor(t).astype(np.int64)
+        i1 = np.minimum(i0 + 1, n - 1)
+        w = (t - i0)[:, None].astype(np.float32)
+        out = motion[i0] * (1 - w) + motion[i1] * w
+        vel, contacts = _speed_channels(self._skeleton)
+        out[:, vel] *= factor
+        out[:, contacts] = (out[:, contacts] > 0.5).astype(np.float32)
+        return out.astype(np.float32)
+
     def __getitem__(self, index: int) -> dict:
         item = self._items[index]
         motion = item["motion"]
         rng = self._generator()
         texts = self._texts[item["name"]]
         text = texts[int(rng.integers(len(texts)))]
+        if self.random_crop and self.speed is not None:
+            motion = self._at_speed(motion, float(np.exp(rng.uniform(*np.log(self.speed)))))
         n, u = len(motion), self.unit_length
-        if self.random_crop:
+        if self.random_crop and self.crop == "uniform":
+            lo = max(u, (self.min_length + u - 1) // u * u)
+            hi = min(n // u * u, (self.max_length // u) * u)
+            m = int(rng.integers(lo // u, hi // u + 1)) * u if hi >= lo else hi
+            start = int(rng.integers(n - m + 1))
+        elif self.random_crop:
             units = n // u
             if u < 10 and rng.integers(3) == 2 and units > 1:  # official "double" coin
                 units -= 1
@@ -351,6 +391,16 @@ class MotionDataset(torch.utils.data.Dataset):
             x = (x - self._mean) / self._std
         return {"name": item["name"], "features": torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)),
                 "length": int(m), "text": text}
+
+
+def _speed_channels(skeleton) -> tuple[np.ndarray, slice]:
+    from .features import feature_slices
+
+    sl = feature_slices(skeleton)
+    vel = np.zeros(skeleton.feature_size, dtype=bool)
+    for name in ("root_rot_vel", "root_lin_vel", "vel"):
+        vel[sl[name]] = True
+    return vel, sl["contacts"]
 
 
 def write_motion_dir(

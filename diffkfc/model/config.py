@@ -6,9 +6,9 @@ encoder dimension; the frozen text encoder itself is not part of the model):
 ==========  =====  =====  =====  ==========  ===========================  ==========
 preset      d      heads  FFN    enc + dec   windows                      parameters
 ==========  =====  =====  =====  ==========  ===========================  ==========
-``paper``   512    8      1024   8 + 8       2, 2, 4, 4, 6, 6, 8, global  45,401,863
-``small``   256    4      512    4 + 4       2, 4, 8, global               6,030,343
-``tiny``    32     2      64     2 + 2       2, global                        82,791
+``paper``   512    8      1024   8 + 8       2, 2, 4, 4, 6, 6, 8, global  45,404,935
+``small``   256    4      512    4 + 4       2, 4, 8, global               6,031,879
+``tiny``    32     2      64     2 + 2       2, global                        82,983
 ==========  =====  =====  =====  ==========  ===========================  ==========
 
 ``paper`` follows the paper's implementation details (decoder: 8 layers, 8 heads,
@@ -54,6 +54,10 @@ class ModelConfig:
         activation: ``"gelu"`` or ``"relu"``.
         norm_first: pre-norm decoder layers (``True``, with a final LayerNorm) or
             post-norm as in MDM / ``nn.TransformerDecoderLayer`` (``False``).
+        placement: keyframe tokens carry the placement channels (root x, z, height,
+            heading sin, cos, and a placed flag: 6 more inputs, SPEC §3 "placed
+            keyframes"). A config without this key (a checkpoint from before placed
+            keyframes) reads as ``False``, so such checkpoints still load.
     """
 
     feature_dim: int = 263
@@ -68,6 +72,7 @@ class ModelConfig:
     dropout: float = 0.1
     activation: str = "gelu"
     norm_first: bool = True
+    placement: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "windows", tuple(int(w) for w in self.windows))
@@ -101,11 +106,13 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
-        """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``."""
+        """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``. A config without
+        ``placement`` predates placed keyframes and reads as ``placement=False``."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"ModelConfig.from_dict: unknown keys {unknown}; known: {sorted(known)}")
+        data = {"placement": False, **data}
         return cls(**data)
 
     def replace(self, **changes: Any) -> "ModelConfig":

@@ -3,10 +3,13 @@
 Two halves:
 
 * :meth:`DiffKFC.encode_condition` — the keyframe encoder (blue in Fig. 2). Tokens are
-  ``Linear([where(M, X^kf, 0) ‖ M])`` per frame (``M`` the per-feature keyframe mask, so
-  the network knows exactly which features are given; a per-frame mask is the same with
-  all features of a keyframe set), plus the projected text embedding, plus a sinusoidal
-  position encoding. A stack of DMA blocks (Eq. 8) with valid-token dilation turns the
+  ``Linear([where(M, X^kf, 0) ‖ M ‖ where(P, place, 0) ‖ P])`` per frame (``M`` the
+  per-feature keyframe mask, so the network knows exactly which features are given; a
+  per-frame mask is the same with all features of a keyframe set; ``place`` the 5
+  placement channels — root x, z, height, heading sin, cos in the motion's canonical
+  frame — and ``P`` the placed flag; the placement part only when
+  ``config.placement``), plus the projected text embedding, plus a sinusoidal position
+  encoding. Token layout per frame: ``D`` values, ``D`` mask, 5 placement, 1 flag. A stack of DMA blocks (Eq. 8) with valid-token dilation turns the
   sparse keyframes into a dense memory. It does not see the diffusion step: its
   :class:`Condition` is computed once per sample and reused at every denoising step.
 * :meth:`DiffKFC.denoise` — the transformer decoder (orange). Tokens
@@ -28,7 +31,11 @@ from .config import ModelConfig
 from .keyframes import Keyframes
 from .layers import Decoder, KeyframeEncoder, TimestepEmbedding, sinusoidal_embedding
 
-__all__ = ["DiffKFC", "Condition"]
+__all__ = ["DiffKFC", "Condition", "PLACEMENT_TOKENS"]
+
+# Placement inputs per keyframe token: root x, z, height, heading sin, cos, and the placed
+# flag (``diffkfc.data.PLACEMENT_CHANNELS`` + 1).
+PLACEMENT_TOKENS = 6
 
 
 @dataclass(frozen=True)
@@ -107,7 +114,8 @@ class DiffKFC(nn.Module):
         c = config
         d = c.d_model
         # feature extraction
-        self.keyframe_embed = nn.Linear(2 * c.feature_dim, d)
+        # [values·M ‖ M] (+ [placement·P ‖ P] for placed keyframes, see encode_condition)
+        self.keyframe_embed = nn.Linear(2 * c.feature_dim + (PLACEMENT_TOKENS if c.placement else 0), d)
         self.text_embed = nn.Linear(c.text_dim, d)
         self.motion_embed = nn.Linear(c.feature_dim, d)
         self.time_embed = TimestepEmbedding(d_model=d)
@@ -163,7 +171,12 @@ class DiffKFC(nn.Module):
         pad = _check_pad(pad_mask, b, n, device)
         fmask = keyframes.feature_mask().to(device)
         values = keyframes.masked_values().to(device=device, dtype=self.keyframe_embed.weight.dtype)
-        tokens = torch.cat([values, fmask.to(values.dtype)], dim=-1)
+        parts = [values, fmask.to(values.dtype)]
+        if c.placement:
+            placed = keyframes.placed_mask().to(device)
+            parts += [keyframes.placement_or_zeros().to(device=device, dtype=values.dtype),
+                      placed[..., None].to(values.dtype)]
+        tokens = torch.cat(parts, dim=-1)
         text = self.text_embed(text_emb.to(device=device, dtype=self.text_embed.weight.dtype))  # y_c  [B, d]
         z0 = self.keyframe_embed(tokens) + text[:, None, :] + self._positions(n, device)
         z0 = self.input_dropout(z0)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 
@@ -22,13 +23,24 @@ class Keyframes:
         values: ``[B, N, D]`` normalised features; read only where ``mask`` is True
             (other entries may hold anything, NaN included).
 
+        placement: ``[B, N, 5]`` where each keyframe puts the body in the motion's
+            canonical frame (frame 0's root at the origin, facing +z): root x, z, height,
+            heading sin, cos (:data:`diffkfc.data.PLACEMENT_CHANNELS`, from
+            :func:`diffkfc.data.features_to_placement`), in metres; read only where
+            ``placed``. ``None`` = no keyframe is placed.
+        placed: bool ``[B, N]``: keyframes whose placement is given (a subset of the
+            keyframe frames); the others are pose-only keyframes. ``None`` with
+            ``placement``.
+
     A per-frame mask is the per-feature mask with every feature of a keyframe set; the
-    model embeds ``[where(mask, values, 0) ‖ mask]`` per frame, so both forms take the
-    same path.
+    model embeds ``[where(mask, values, 0) ‖ mask ‖ where(placed, placement, 0) ‖ placed]``
+    per frame, so both forms take the same path.
     """
 
     mask: torch.Tensor
     values: torch.Tensor
+    placement: Optional[torch.Tensor] = None
+    placed: Optional[torch.Tensor] = None
 
     def __post_init__(self) -> None:
         mask, values = self.mask, self.values
@@ -49,14 +61,64 @@ class Keyframes:
             raise ValueError(f"Keyframes.mask is on {mask.device}, values on {values.device}")
         if not _is_compiling() and bool(torch.isnan(values).logical_and(self.feature_mask()).any()):
             raise ValueError("Keyframes.values holds NaN where mask is True (keyframe poses must be finite)")
+        pl, placed = self.placement, self.placed
+        if (pl is None) != (placed is None):
+            raise ValueError("Keyframes.placement and Keyframes.placed must be given together")
+        if pl is not None:
+            if not isinstance(pl, torch.Tensor) or not pl.dtype.is_floating_point or pl.shape != (*values.shape[:2], 5):
+                raise ValueError(f"Keyframes.placement must be a float [B, N, 5] = {(*values.shape[:2], 5)} tensor, "
+                                 f"got {getattr(pl, 'dtype', type(pl).__name__)} {tuple(getattr(pl, 'shape', ()))}")
+            if not isinstance(placed, torch.Tensor) or placed.dtype != torch.bool or placed.shape != values.shape[:2]:
+                raise ValueError(f"Keyframes.placed must be a bool [B, N] = {tuple(values.shape[:2])} tensor")
+            if pl.device != values.device or placed.device != values.device:
+                raise ValueError("Keyframes.placement / placed must be on values' device")
+            if not _is_compiling():
+                if bool((placed & ~self.frame_mask()).any()):
+                    raise ValueError("Keyframes.placed marks a frame that is not a keyframe (placed must be within mask)")
+                if bool((~torch.isfinite(pl)).any(-1).logical_and(placed).any()):
+                    raise ValueError("Keyframes.placement holds NaN/inf where placed is True")
 
     @classmethod
-    def _derived(cls, mask: torch.Tensor, values: torch.Tensor) -> "Keyframes":
-        """Build from tensors derived from checked ones, skipping the (host-syncing) NaN check."""
+    def _derived(cls, mask: torch.Tensor, values: torch.Tensor, placement: torch.Tensor | None = None,
+                 placed: torch.Tensor | None = None) -> "Keyframes":
+        """Build from tensors derived from checked ones, skipping the (host-syncing) checks."""
         out = object.__new__(cls)
         object.__setattr__(out, "mask", mask)
         object.__setattr__(out, "values", values)
+        object.__setattr__(out, "placement", placement)
+        object.__setattr__(out, "placed", placed)
         return out
+
+    @property
+    def has_placement(self) -> bool:
+        return self.placement is not None
+
+    def placed_mask(self) -> torch.Tensor:
+        """bool ``[B, N]``: placed keyframes (all False without placement)."""
+        if self.placed is None:
+            return torch.zeros(self.values.shape[:2], dtype=torch.bool, device=self.values.device)
+        return self.placed
+
+    def placement_or_zeros(self) -> torch.Tensor:
+        """``[B, N, 5]`` placement with every entry not placed set to 0."""
+        if self.placement is None:
+            return self.values.new_zeros((*self.values.shape[:2], 5))
+        return torch.where(self.placed[..., None], self.placement.to(self.values.dtype),
+                           torch.zeros((), dtype=self.values.dtype, device=self.values.device))
+
+    def with_placement(self, placement: torch.Tensor, placed: torch.Tensor | None = None) -> "Keyframes":
+        """These keyframes with ``placement`` ``[B, N, 5]`` given at ``placed`` (default: every keyframe frame)."""
+        placed = self.frame_mask() if placed is None else placed
+        return Keyframes(self.mask, self.values, placement, placed & self.frame_mask())
+
+    def without_placement(self, which: torch.Tensor | None = None) -> "Keyframes":
+        """Pose-only keyframes for rows ``which`` (bool ``[B]``; default all rows)."""
+        if self.placed is None:
+            return self
+        if which is None:
+            return Keyframes._derived(self.mask, self.values)
+        keep = ~which.to(self.placed.device)[:, None]
+        return Keyframes._derived(self.mask, self.values, self.placement, self.placed & keep)
 
     # ------------------------------------------------------------------ views
     @property
@@ -91,11 +153,14 @@ class Keyframes:
         if not isinstance(which, torch.Tensor) or which.dtype != torch.bool or which.shape != self.mask.shape[:1]:
             raise ValueError(f"Keyframes.drop: which must be a bool [B] = [{self.mask.shape[0]}] tensor")
         keep = ~which.to(self.mask.device)
+        placed = None if self.placed is None else self.placed & keep[:, None]
         keep = keep.view(-1, *([1] * (self.mask.dim() - 1)))
-        return Keyframes._derived(self.mask & keep, self.values)
+        return Keyframes._derived(self.mask & keep, self.values, self.placement, placed)
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "Keyframes":
-        return Keyframes._derived(self.mask.to(device), self.values.to(device=device, dtype=dtype))
+        pl = None if self.placement is None else self.placement.to(device=device, dtype=dtype)
+        placed = None if self.placed is None else self.placed.to(device)
+        return Keyframes._derived(self.mask.to(device), self.values.to(device=device, dtype=dtype), pl, placed)
 
     @staticmethod
     def cat(*items: "Keyframes") -> "Keyframes":
@@ -106,7 +171,11 @@ class Keyframes:
             masks = [k.feature_mask() for k in items]
         else:
             masks = [k.mask for k in items]
-        return Keyframes._derived(torch.cat(masks), torch.cat([k.values for k in items]))
+        pl = placed = None
+        if any(k.has_placement for k in items):
+            pl = torch.cat([k.placement_or_zeros() for k in items])
+            placed = torch.cat([k.placed_mask() for k in items])
+        return Keyframes._derived(torch.cat(masks), torch.cat([k.values for k in items]), pl, placed)
 
     # ------------------------------------------------------------------ builders
     @classmethod

@@ -40,7 +40,8 @@ from .. import ops
 from .settings import SampleSettings
 
 __all__ = ["PASS_CK", "PASS_C0", "PASS_00", "plan_passes", "combine", "keyframe_targets",
-           "transition_loss", "reconstruction_loss", "x0_mean_coef", "step_variance"]
+           "transition_loss", "reconstruction_loss", "x0_mean_coef", "step_variance", "WorldTargets",
+           "world_keyframe_step", "x0_to_xt_coef"]
 
 PASS_CK, PASS_C0, PASS_00 = "C,kf", "C,0", "0,0"
 
@@ -128,3 +129,144 @@ def guided_step_indices(n_steps: int, tg_steps: int | None) -> Sequence[bool]:
     """Per step index (0 = first, noisiest): whether transition guidance acts there."""
     k = n_steps if tg_steps is None else min(tg_steps, n_steps)
     return [i >= n_steps - k for i in range(n_steps)]
+
+
+# ----------------------------------------------------------------------------- world space
+
+
+class WorldTargets:
+    """Where the placed keyframes put the body: the world-space keyframe guidance targets.
+
+    Attributes:
+        idx: int64 ``[B, K]`` frames of the placed keyframes (``0`` where ``ok`` is False).
+        joints: ``[B, K, J, 3]`` target world joints (:func:`diffkfc.data.placed_positions`
+            of the keyframe pose at its placement), metres.
+        ok: bool ``[B, K]``.
+        mean, std: ``[D]`` feature statistics (the sampler works on normalised features).
+        skeleton: the skeleton name.
+    """
+
+    def __init__(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton) -> None:
+        # built outside inference mode (its tensors enter the autograd of every guided step)
+        with torch.inference_mode(False):
+            self._build(keyframes, mean.clone(), std.clone(), skeleton)
+
+    def _build(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton) -> None:
+        from diffkfc.data.features import placed_positions
+
+        placed = (keyframes.placed_mask() & keyframes.frame_mask()).clone()
+        b, n = placed.shape
+        k = int(placed.sum(-1).max()) if placed.numel() else 0  # once, before the loop
+        pos = torch.arange(n, device=placed.device).expand(b, n)
+        idx = torch.where(placed, pos, torch.full_like(pos, n)).sort(-1).values[:, :k]
+        self.ok = idx < n
+        self.idx = torch.where(self.ok, idx, torch.zeros_like(idx))
+        self.mean = mean.to(placed.device, torch.float32)
+        self.std = std.to(placed.device, torch.float32)
+        self.skeleton = skeleton
+        raw = keyframes.values.float().clone() * self.std + self.mean
+        gather = lambda t: torch.gather(t, 1, self.idx[..., None].expand(b, k, t.shape[-1]))  # noqa: E731
+        place = keyframes.placement_or_zeros().float().clone()
+        self.joints = placed_positions(gather(raw), gather(place), skeleton)
+        self.count = self.ok.sum(-1)
+
+    @property
+    def active(self) -> bool:
+        return self.idx.shape[1] > 0
+
+    def _offsets(self, x0: torch.Tensor) -> torch.Tensor:
+        from diffkfc.data.features import features_to_positions
+
+        joints = features_to_positions(x0 * self.std.to(x0.dtype) + self.mean.to(x0.dtype), self.skeleton)
+        b, k = self.idx.shape
+        at = torch.gather(joints, 1, self.idx[:, :, None, None].expand(b, k, *joints.shape[2:]))
+        return (at - self.joints.to(at.dtype)) * self.ok[..., None, None]
+
+    def residual(self, x0: torch.Tensor) -> torch.Tensor:
+        """``[B, K, J, 3]``: world joints of ``x0`` (normalised ``[B, N, D]``) at the placed
+        keyframes minus the targets (0 where no keyframe), the root's row weighted by
+        ``√(J − 1)``: the facing-frame joint features can move every other joint at once,
+        so with equal weights a wrong root position (pelvis off the body) would cost only
+        ``1/J`` of the error; weighted, the root counts as much as the rest together."""
+        r = self._offsets(x0)
+        w = torch.ones(r.shape[2], device=r.device, dtype=r.dtype)
+        w[0] = math.sqrt(max(r.shape[2] - 1, 1))
+        return r * w[:, None]
+
+    def error(self, x0: torch.Tensor) -> torch.Tensor:
+        """``[B]`` mean joint distance (m) at the placed keyframes (0 for rows without any)."""
+        dist = self._offsets(x0).norm(dim=-1).mean(-1)  # [B, K]
+        return dist.sum(-1) / self.count.clamp_min(1)
+
+
+_GUIDANCE_DTYPE = torch.float64
+# Levenberg–Marquardt damping of world_keyframe_step, relative to the curvature of the
+# keyframe error along its gradient (bounds the step's condition number by ~1/DAMPING).
+DAMPING = 0.0
+
+
+def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float, iters: int,
+                        outer: int = 1) -> torch.Tensor:
+    """World-space keyframe guidance on the predicted ``x0`` (GMD / OmniControl style).
+
+    ``L(x0) = ‖r(x0)‖²`` with ``r`` the world joints of ``x0`` at the placed keyframes
+    minus their targets (:meth:`WorldTargets.residual`, through the differentiable root
+    integration of :func:`diffkfc.data.features_to_positions`). Plain gradient steps on
+    ``L`` converge slowly — a keyframe's joints depend on its own pose features (large
+    effect) and on the root velocity of every earlier frame (small effect each) — so each
+    of the ``outer`` steps is a damped Gauss–Newton (Levenberg–Marquardt) step: ``iters``
+    conjugate-gradient iterations (CGLS, per row, started at 0: a small correction in the
+    normalised-feature metric, spread evenly over the frames before each keyframe) on the
+    linearised problem ``min_δ ‖r + J δ‖² + λ‖δ‖²``, with ``J δ`` by forward-mode and
+    ``Jᵀ r`` by reverse-mode AD and ``λ`` = :data:`DAMPING` × the curvature along the
+    gradient (without damping the directions of tiny curvature get huge steps: unnatural
+    motion, and a result that amplifies float rounding of the input 10⁵-fold);
+    then ``x0 ← x0 + scale · δ`` (``scale = 1``: the whole linearised correction). The
+    step needs no tuning to the data's units, is the same for DDPM and DDIM, and runs on
+    the device with no host read, in float64: CG amplifies rounding, and in float32 the
+    summation order of a padded batch would make a row's motion depend on its batch.
+    """
+    if not targets.active or iters <= 0 or scale <= 0 or outer <= 0:
+        return x0
+    dims = (1, 2)
+    xd = None
+    with torch.inference_mode(False), torch.enable_grad():
+        x = x0.detach().to(_GUIDANCE_DTYPE).clone()
+        for _ in range(int(outer)):
+            r, vjp_fn = torch.func.vjp(targets.residual, x)
+            xd = x.detach()
+
+            def jvp_fn(v: torch.Tensor) -> torch.Tensor:
+                return torch.func.jvp(targets.residual, (xd,), (v,))[1]
+
+            with torch.no_grad():
+                delta = torch.zeros_like(x)
+                res = r.detach().clone()                      # residual of the linear model
+                sdir = -vjp_fn(res)[0]                        # −Jᵀ r
+                pdir = sdir.clone()
+                gamma = sdir.square().sum(dims)
+                lam = None
+                for _ in range(int(iters)):
+                    q = jvp_fn(pdir)
+                    qq = q.flatten(1).square().sum(-1)
+                    pp = pdir.square().sum(dims)
+                    if lam is None:  # damping: DAMPING × the curvature of L along the gradient
+                        lam = DAMPING * qq / pp.clamp_min(1e-30)
+                    den = qq + lam * pp
+                    alpha = torch.where(den > 0, gamma / den.clamp_min(1e-30), torch.zeros_like(den))
+                    delta = delta + alpha[:, None, None] * pdir
+                    res = res + alpha[:, None, None, None] * q
+                    sdir = -vjp_fn(res)[0] - lam[:, None, None] * delta
+                    g_new = sdir.square().sum(dims)
+                    beta = torch.where(gamma > 0, g_new / gamma.clamp_min(1e-30), torch.zeros_like(g_new))
+                    pdir = sdir + beta[:, None, None] * pdir
+                    gamma = g_new
+                x = x + float(scale) * delta
+    return x.to(x0.dtype)
+
+
+def x0_to_xt_coef(alphas_cumprod: torch.Tensor, t: int) -> float:
+    """``∂x̂0/∂x_t ≈ √ᾱ_t`` (exact for unit-Gaussian data — normalised features — whose
+    optimal denoiser is ``x̂0 = √ᾱ_t x_t``): turns a gradient on ``x̂0`` into the
+    ``∇_{x_t} L`` of Eq. 5 in transition guidance's ``x0`` mode."""
+    return math.sqrt(_acp(alphas_cumprod, t))

@@ -47,10 +47,14 @@ class KeyframeSpec:
 
 @dataclass(frozen=True, eq=False)
 class ReferenceMotion:
-    """Normalised features ``[T, F]`` (the model's statistics) of a reference motion."""
+    """Normalised features ``[T, F]`` (the model's statistics) of a reference motion, and
+    its placement ``[T, 5]`` (:func:`diffkfc.data.features_to_placement`: where each frame
+    puts the body in the reference's canonical frame — frame 0's root at the origin,
+    facing +z; a BVH is put in the canonical frame of its first frame), or ``None``."""
 
     name: str
     features: np.ndarray
+    placement: np.ndarray | None = None
 
     @property
     def length(self) -> int:
@@ -141,7 +145,6 @@ def load_reference(spec: KeyframeSpec, *, skeleton, mean=None, std=None, data_ro
                 raise ValueError(f"{spec.source}: motion has {rec.joints.shape[1]} joints, the model's skeleton "
                                  f"{sk.name!r} has {sk.num_joints}")
             raw = positions_to_features(np.asarray(rec.joints[:n], np.float64), sk)
-        feats = _normalise(raw, mean, std, spec.source)
     elif spec.kind == "bvh":
         from diffkfc.io import bvh_to_skeleton, read_bvh
 
@@ -156,16 +159,26 @@ def load_reference(spec: KeyframeSpec, *, skeleton, mean=None, std=None, data_ro
         pos = _resample(np.asarray(pos, np.float64), float(motion.fps), float(sk.fps))
         if len(pos) < 2:
             raise ValueError(f"{spec.source}: BVH has {len(pos)} frame(s); need at least 2")
-        feats = _normalise(positions_to_features(pos, sk), mean, std, spec.source)
+        raw = positions_to_features(pos, sk)
     elif spec.kind == _DATASET:
-        feats = _dataset_clip(spec.source, data_root, mean, std)
+        raw, mean, std = _dataset_clip(spec.source, data_root, mean, std)
     else:
         raise ValueError(f"unknown keyframe source kind {spec.kind!r}")
+    feats = _normalise(raw, mean, std, spec.source)
     if feats.ndim != 2 or feats.shape[1] != feature_dim:
         raise ValueError(f"{spec.source}: reference features must be [T, {feature_dim}], got {tuple(feats.shape)}")
     if not np.isfinite(feats).all():
         raise ValueError(f"{spec.source}: reference motion holds NaN/inf values")
-    return ReferenceMotion(name=spec.source, features=feats.astype(np.float32))
+    placement = reference_placement(raw, sk) if raw.shape[-1] == sk.feature_size else None
+    return ReferenceMotion(name=spec.source, features=feats.astype(np.float32), placement=placement)
+
+
+def reference_placement(raw: np.ndarray, skeleton) -> np.ndarray:
+    """``[T, 5]`` placement of un-normalised features ``[T, F]`` in their canonical frame
+    (the one function every keyframe source goes through)."""
+    from diffkfc.data.features import features_to_placement
+
+    return features_to_placement(torch.from_numpy(np.array(raw, np.float32)), skeleton).numpy()
 
 
 def _dataset_clip(name: str, data_root, mean, std) -> np.ndarray:
@@ -185,15 +198,16 @@ def _dataset_clip(name: str, data_root, mean, std) -> np.ndarray:
             continue
         ds = MotionDataset(root, split, min_length=1, max_length=10**6, normalize=False, random_crop=False)
         if name in ds.names:
-            return _normalise(ds.motion(name), mean if mean is not None else ds.mean,
-                              std if std is not None else ds.std, f"dataset:{name}")
+            return (np.asarray(ds.motion(name), np.float32), mean if mean is not None else ds.mean,
+                    std if std is not None else ds.std)
     raise ValueError(f"dataset:{name}: unknown clip in {root} (no split lists it)")
 
 
 def keyframes_from_references(refs: Sequence[ReferenceMotion | None], frames: Sequence[Sequence[int] | None],
                               lengths: Sequence[int], *, n_frames: int | None = None, feature_dim: int,
-                              device=None):
-    """``Keyframes`` ``[B, N, D]``: row ``b`` has the reference's pose at each frame of ``frames[b]``.
+                              device=None, place: bool = True):
+    """``Keyframes`` ``[B, N, D]``: row ``b`` has the reference's pose at each frame of ``frames[b]``,
+    placed where the reference has it (``place=False``: pose-only keyframes).
 
     A ``None`` reference (or frame list) gives a row without keyframes. Raises
     ``ValueError`` naming the row for an index beyond the target length or the reference.
@@ -206,6 +220,8 @@ def keyframes_from_references(refs: Sequence[ReferenceMotion | None], frames: Se
     n = int(n_frames or max(lengths))
     mask = torch.zeros(b, n, dtype=torch.bool)
     values = torch.zeros(b, n, feature_dim)
+    placement = torch.zeros(b, n, 5)
+    placed = torch.zeros(b, n, dtype=torch.bool)
     for i, (ref, fr, length) in enumerate(zip(refs, frames, lengths)):
         if ref is None or not fr:
             continue
@@ -225,7 +241,12 @@ def keyframes_from_references(refs: Sequence[ReferenceMotion | None], frames: Se
             raise ValueError(f"keyframes[{i}]: reference {ref.name} holds NaN/inf at the keyframes")
         mask[i, idx] = True
         values[i, idx] = vals
-    return Keyframes(mask, values).to(device)
+        if place and ref.placement is not None:
+            placement[i, idx] = torch.from_numpy(np.ascontiguousarray(ref.placement[list(fr)]))
+            placed[i, idx] = True
+    if not bool(placed.any()):
+        return Keyframes(mask, values).to(device)
+    return Keyframes(mask, values, placement, placed).to(device)
 
 
 def body_part_keyframes(reference: torch.Tensor, lengths: Sequence[int], skeleton, *, keep: str = "lower"):

@@ -394,10 +394,16 @@ class Sampler:
             tg_on = key_idx.shape[1] > 0
         grad_on = settings.mode == "grad" and has_kf and settings.grad_scale > 0
         inpaint = settings.mode == "inpaint" and has_kf
+        world = None
+        if (settings.world_guidance and has_kf and keyframes.has_placement and self.skeleton
+                and self.mean is not None and self.std is not None):
+            world = G.WorldTargets(keyframes, self.mean, self.std, self.skeleton)
+            world = world if world.active else None
 
         timesteps = _timesteps(scheduler)
         acp = _alphas_cumprod(scheduler)
         active = G.guided_step_indices(len(timesteps), settings.tg_steps)
+        world_active = G.guided_step_indices(len(timesteps), settings.kf_guidance_steps)
         noise = _Noise(lengths=lengths, n=n, d=d, device=device, dtype=dtype, seeds=seeds, generator=generator)
         stochastic = settings.sampler == "ddpm" or settings.eta > 0
 
@@ -411,29 +417,34 @@ class Sampler:
             guide = (tg_on or grad_on) and active[i]
             var = G.step_variance(acp, t, t_prev)
             mean_shift = None
-            if guide and var > 0:
-                scale_x0 = settings.tg_scale if tg_on else settings.grad_scale
+            scale_x0 = settings.tg_scale if tg_on else settings.grad_scale
 
-                def x0_grad(x0):
-                    if tg_on:
-                        return G.transition_loss(x0.detach(), key_idx, key_val, len_t, settings)[1]
-                    return G.reconstruction_loss(x0.detach(), fmask, kf_values)[1]
+            def x0_grad(x0):
+                if tg_on:
+                    return G.transition_loss(x0.detach(), key_idx, key_val, len_t, settings)[1]
+                return G.reconstruction_loss(x0.detach(), fmask, kf_values)[1]
 
-                if exact:
-                    with torch.enable_grad():
-                        x_in = x.detach().requires_grad_(True)
-                        x0 = predict(x_in, t)
-                        g_x0 = x0_grad(x0)
-                        (g_xt,) = torch.autograd.grad(x0, x_in, grad_outputs=g_x0.to(x0.dtype))
-                    x0 = x0.detach()
-                    mean_shift = (-scale_x0 * var) * g_xt  # Eq. 5, descending ∇_{x_t} L
-                else:
-                    x0 = predict(x, t)
-                    c0 = G.x0_mean_coef(acp, t, t_prev, settings.sampler, settings.eta)
-                    mean_shift = (-scale_x0 * var * c0) * x0_grad(x0)  # Eq. 5 with ∂μ/∂x̂0 · ∇_{x̂0} L
-                mean_shift = mean_shift * pad[..., None]
+            if guide and var > 0 and exact:
+                with torch.enable_grad():
+                    x_in = x.detach().requires_grad_(True)
+                    x0 = predict(x_in, t)
+                    g_x0 = x0_grad(x0)
+                    (g_xt,) = torch.autograd.grad(x0, x_in, grad_outputs=g_x0.to(x0.dtype))
+                x0 = x0.detach()
+                mean_shift = (-scale_x0 * var) * g_xt  # Eq. 5, descending ∇_{x_t} L
             else:
                 x0 = predict(x, t)
+            if world is not None:  # world-space keyframe guidance on x̂0, then the final refinement
+                if world_active[i]:
+                    x0 = G.world_keyframe_step(x0, world, scale=settings.kf_guidance, iters=settings.kf_guidance_iters)
+                if t_prev < 0:
+                    x0 = G.world_keyframe_step(x0, world, scale=1.0, iters=settings.kf_guidance_iters,
+                                               outer=settings.kf_refine_iters)
+            if guide and var > 0 and not exact:
+                # Eq. 5 with ∇_{x_t} L ≈ √ᾱ_t · ∇_{x̂0} L (G.x0_to_xt_coef)
+                mean_shift = (-scale_x0 * var * G.x0_to_xt_coef(acp, t)) * x0_grad(x0)
+            if mean_shift is not None:
+                mean_shift = mean_shift * pad[..., None]
             if history is not None:
                 history.append(x0.detach().to("cpu", torch.float32).clone())
             # each row's own draw (zeros at the last step, whose variance is 0)

@@ -55,6 +55,15 @@ class SampleSettings:
         half_window: ``l`` of Eq. 4 (windows of ``2 l + 1`` frames).
         n_basis: ``m`` of Eq. 4 (low-frequency DCT bases kept).
         grad_scale: MDM-grad's scale on the keyframe reconstruction gradient.
+        kf_guidance: world-space keyframe guidance on placed keyframes (beyond the paper,
+            GMD/OmniControl style, :func:`diffkfc.sampling.guidance.world_keyframe_step`):
+            the fraction of the Gauss–Newton step toward the keyframes' world joints taken
+            on the predicted x0 at each guided step (0 = off, 1 = the whole linearised
+            correction). Default: see ``docs/QUALITY.md`` for the measured sweep.
+        kf_guidance_iters: guidance iterations per denoising step.
+        kf_guidance_steps: world guidance acts on the last ``kf_guidance_steps`` steps
+            (``None`` = all).
+        kf_refine_iters: extra iterations (scale 1) on the final x0, after the last step.
         paste_keyframes: write the given keyframe entries into the output (off by default,
             so K-Err measures the model). ``mode="inpaint"`` always pastes (it is inpainting).
         return_history: keep every step's guided ``pred_x0`` (on the CPU).
@@ -72,6 +81,10 @@ class SampleSettings:
     half_window: int = 5
     n_basis: int = 4
     grad_scale: float = 100.0
+    kf_guidance: float = 1.0
+    kf_guidance_iters: int = 8
+    kf_guidance_steps: int | None = None
+    kf_refine_iters: int = 5
     paste_keyframes: bool = False
     return_history: bool = False
 
@@ -83,7 +96,10 @@ class SampleSettings:
         _num("tg_steps", self.tg_steps, low=0, integer=True, allow_none=True)
         _num("half_window", self.half_window, low=0, integer=True)
         _num("n_basis", self.n_basis, low=1, integer=True)
-        for name in ("eta", "kf_scale", "text_scale", "tg_scale", "grad_scale"):
+        _num("kf_guidance_iters", self.kf_guidance_iters, low=0, integer=True)
+        _num("kf_refine_iters", self.kf_refine_iters, low=0, integer=True)
+        _num("kf_guidance_steps", self.kf_guidance_steps, low=0, integer=True, allow_none=True)
+        for name in ("eta", "kf_scale", "text_scale", "tg_scale", "grad_scale", "kf_guidance"):
             _num(name, getattr(self, name), low=0.0)
         for name in ("paste_keyframes", "return_history"):
             if not isinstance(getattr(self, name), bool):
@@ -100,6 +116,11 @@ class SampleSettings:
     @property
     def transition_guidance(self) -> bool:
         return self.mode == "diffkfc" and self.tg_mode != "off" and self.tg_scale > 0
+
+    @property
+    def world_guidance(self) -> bool:
+        """World-space keyframe guidance acts (placed keyframes, ``diffkfc`` mode)."""
+        return self.mode == "diffkfc" and (self.kf_guidance > 0 or self.kf_refine_iters > 0)
 
     def replace(self, **changes: Any) -> "SampleSettings":
         return dataclasses.replace(self, **changes)

@@ -12,6 +12,7 @@ TEXT_ENCODERS = ("minilm", "clip", "hash")
 
 
 DEFAULT_OUT = "runs/diffkfc"
+AUGMENTS: dict[str, dict[str, Any]] = {"none": {}, "clips": {"crop": "uniform", "speed": (0.8, 1.25)}}
 EMBEDDED_MAX_STEPS = 30_000
 
 
@@ -50,6 +51,13 @@ class TrainConfig:
         model_overrides: :class:`~diffkfc.model.ModelConfig` fields to override.
         loss_weights: :class:`~diffkfc.training.losses.LossWeights` fields to override.
         dataset_kwargs: extra keyword arguments for ``MotionDataset``.
+        augment: ``MotionDataset`` augmentation: ``"none"``, or ``"clips"`` — crops of
+            every length and speed factors 0.8–1.25 (``crop="uniform"``,
+            ``speed=(0.8, 1.25)``), for a few long clips; ``None`` = ``"clips"`` on the
+            embedded data, ``"none"`` otherwise (HumanML3D's own crops). Mirroring is part
+            of the embedded data (mirrored copies with mirrored captions).
+        placement_drop: probability that a training keyframe is given without its
+            placement (pose only), for models with placed keyframes.
     """
 
     data: str | None = None
@@ -79,6 +87,8 @@ class TrainConfig:
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
     loss_weights: Mapping[str, Any] = field(default_factory=dict)
     dataset_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    augment: str | None = None
+    placement_drop: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_steps", "save_every", "log_every"):
@@ -97,7 +107,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_decay must lie in [0, 1], got {self.ema_decay}")
         if self.grad_clip < 0:
             raise ValueError(f"TrainConfig.grad_clip must be >= 0, got {self.grad_clip}")
-        for name in ("keyframe_rate", "keyframe_drop", "text_drop"):
+        if self.augment is not None and self.augment not in AUGMENTS:
+            raise ValueError(f"TrainConfig.augment must be one of {tuple(AUGMENTS)}, got {self.augment!r}")
+        for name in ("keyframe_rate", "keyframe_drop", "text_drop", "placement_drop"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"TrainConfig.{name} must lie in [0, 1], got {v}")
@@ -130,7 +142,13 @@ class TrainConfig:
         embedded = self.data is None
         preset = preset or ("small" if embedded else "paper")
         max_steps = max_steps or (EMBEDDED_MAX_STEPS if embedded else 500_000)
-        return dataclasses.replace(self, preset=preset, max_steps=int(max_steps), out=out or DEFAULT_OUT)
+        augment = self.augment or ("clips" if embedded else "none")
+        return dataclasses.replace(self, preset=preset, max_steps=int(max_steps), out=out or DEFAULT_OUT,
+                                   augment=augment)
+
+    def dataset_options(self) -> dict[str, Any]:
+        """``MotionDataset`` keyword arguments: the augmentation's, then ``dataset_kwargs``."""
+        return {**AUGMENTS[self.augment or "none"], **self.dataset_kwargs}
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: (dict(v) if isinstance(v := getattr(self, f.name), Mapping) else v)

@@ -265,7 +265,7 @@ class Trainer:
 
         # ---- data + text cache
         root = self.root = _prepare_data(cfg, ctx)
-        dataset = self.dataset = MotionDataset(root, cfg.split, **cfg.dataset_kwargs)
+        dataset = self.dataset = MotionDataset(root, cfg.split, **cfg.dataset_options())
         text_name = cfg.text_encoder
         if text_name is None and resume_cfg is not None:
             text_name = resume_cfg["model"].get("text_encoder")
@@ -307,6 +307,7 @@ class Trainer:
             amp_dtype=amp_dtype_for(cfg.precision, device), grad_clip=cfg.grad_clip,
             loss_kwargs=dict(skeleton=dataset.skeleton, mean=mean, std=std, weights=LossWeights(**cfg.loss_weights),
                              keyframe_rate=cfg.keyframe_rate, keyframe_drop=cfg.keyframe_drop,
+                             placement_drop=cfg.placement_drop,
                              text_drop=cfg.text_drop),
         )
         self.batches = ShardedBatches(len(dataset), batch_size=cfg.batch_size, world_size=ctx.world_size,

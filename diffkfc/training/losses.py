@@ -25,6 +25,18 @@ Terms (each a mean over the entries it covers; padding never counts):
   - ``vel``: the same on joint velocities ``p[t+1] - p[t]`` (both frames real);
   - ``foot``: ``‖(p̃[t+1] - p̃[t])_feet · c_t‖²`` with ``c_t`` the ground-truth foot contact
     label (last ``len(skeleton.feet)`` feature channels, > 0.5): feet in contact don't move.
+  - ``kf_world``: ``‖FK(x̃0) - FK(x0)‖²`` per joint coordinate on the *placed* keyframe
+    frames only: the keyframe's pose is put back, so what this measures is whether the
+    predicted root trajectory (heading and velocity integrated from frame 0) brings the
+    body to where the keyframe's placement says. ``pos`` covers those frames too, but
+    diluted by every other frame (~5 % keyframes); this term weighs the keyframes'
+    world placement as a task of its own (weight: see :class:`LossWeights`).
+
+Placed keyframes (models with ``config.placement``): each sampled keyframe carries its
+placement (:func:`diffkfc.data.features_to_placement` of the ground truth, in the crop's
+canonical frame), dropped per keyframe with probability ``placement_drop`` (default 0.2)
+so that pose-only keyframes stay possible at sampling. Without ``skeleton``/``mean``/``std``
+(e.g. ``LossWeights.simple_only()``) keyframes are pose-only.
 
 Default weights are MDM's ``λ_pos = λ_vel = λ_foot = 1`` (MDM's HumanAct12 / UESTC
 setting; the paper adopts the kinematic losses without giving weights).
@@ -49,20 +61,21 @@ class LossWeights:
     pos: float = 1.0
     vel: float = 1.0
     foot: float = 1.0
+    kf_world: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("simple", "pos", "vel", "foot"):
+        for name in ("simple", "pos", "vel", "foot", "kf_world"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"LossWeights.{name} must be a number >= 0, got {v!r}")
 
     @property
     def kinematic(self) -> bool:
-        return self.pos > 0 or self.vel > 0 or self.foot > 0
+        return self.pos > 0 or self.vel > 0 or self.foot > 0 or self.kf_world > 0
 
     @classmethod
     def simple_only(cls) -> "LossWeights":
-        return cls(pos=0.0, vel=0.0, foot=0.0)
+        return cls(pos=0.0, vel=0.0, foot=0.0, kf_world=0.0)
 
 
 def masked_mse(diff: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -80,14 +93,17 @@ def _data_fn(name: str):
     except (ImportError, AttributeError):
         if name == "features_to_positions":
             from ..data.features import features_to_positions as fn
+        elif name == "features_to_placement":
+            from ..data.features import features_to_placement as fn
         else:
             from ..data.keyframe_masks import sample_keyframes as fn
         return fn
 
 
 def kinematic_losses(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor, *, skeleton, mean: torch.Tensor,
-                     std: torch.Tensor) -> dict[str, torch.Tensor]:
-    """``pos``, ``vel``, ``foot`` (see the module docstring) for normalised features ``[B, N, F]``."""
+                     std: torch.Tensor, placed: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """``pos``, ``vel``, ``foot`` and, given ``placed`` (bool ``[B, N]``, the placed keyframes),
+    ``kf_world`` (see the module docstring) for normalised features ``[B, N, F]``."""
     features_to_positions = _data_fn("features_to_positions")
     mean = torch.as_tensor(mean, dtype=torch.float32, device=pred.device)
     std = torch.as_tensor(std, dtype=torch.float32, device=pred.device)
@@ -101,11 +117,18 @@ def kinematic_losses(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor
     feet = list(_skeleton(skeleton).feet)
     contact = gt[:, :-1, gt.shape[-1] - len(feet):] > 0.5  # [B, N-1, K], label of displacement t -> t+1
     foot_w = (contact & pair_w[..., 0, 0, None])[..., None]  # [B, N-1, K, 1]
-    return {
+    out = {
         "pos": masked_mse(p_pred - p_gt, frame_w),
         "vel": masked_mse(v_pred - v_gt, pair_w),
         "foot": masked_mse(v_pred[:, :, feet], foot_w),
     }
+    if placed is not None:
+        out["kf_world"] = masked_mse(p_pred - p_gt, (placed & pad)[:, :, None, None])
+    return out
+
+
+def _stat(v, device) -> torch.Tensor:
+    return torch.as_tensor(v, dtype=torch.float32, device=device)
 
 
 def _skeleton(skeleton):
@@ -141,6 +164,7 @@ def training_loss(
     generator: torch.Generator | None = None,
     keyframes: Keyframes | None = None,
     t: torch.Tensor | None = None,
+    placement_drop: float = 0.2,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss of one batch (module docstring). Returns ``(loss, terms)``.
 
@@ -159,6 +183,8 @@ def training_loss(
         keyframes: use these keyframes (before dropout) instead of sampling them —
             e.g. per-feature masks for body-part training.
         t: use these steps instead of drawing them.
+        placement_drop: for a model with ``config.placement``, the probability that a
+            sampled keyframe is given without its placement (pose only).
 
     ``terms`` holds floats: ``loss``, ``simple`` and the enabled kinematic terms.
     """
@@ -177,10 +203,18 @@ def training_loss(
         raise ValueError(f"training_loss: text_emb must have B = {b} rows, got {tuple(text_emb.shape)}")
 
     # 1. keyframes (paper: 5 % of the frames at random, at least one)
+    # placed keyframes need the skeleton and statistics; without them keyframes stay pose-only
+    placement_on = (bool(getattr(getattr(getattr(model, "module", model), "config", None), "placement", False))
+                    and skeleton is not None and mean is not None and std is not None)
     if keyframes is None:
         sample_keyframes = _data_fn("sample_keyframes")
         key_mask = sample_keyframes(batch.lengths.cpu(), keyframe_rate, generator=_cpu_gen(generator), n_frames=n)
-        keyframes = Keyframes(key_mask.to(device), x0)
+        keyframes = Keyframes._derived(key_mask.to(device), x0)
+    if placement_on and not keyframes.has_placement:
+        raw = x0.float() * _stat(std, device) + _stat(mean, device)
+        placement = _data_fn("features_to_placement")(raw, skeleton).to(x0.dtype)
+        keep = _draw("rand", (b, n), generator, device) >= placement_drop
+        keyframes = Keyframes._derived(keyframes.mask, keyframes.values, placement, keyframes.frame_mask() & keep)
     # 2. condition dropout, independent: keyframes (CFG on keyframes, paper) and text
     drop_kf = _draw("rand", (b,), generator, device) < keyframe_drop
     drop_txt = _draw("rand", (b,), generator, device) < text_drop
@@ -201,8 +235,11 @@ def training_loss(
     loss = weights.simple * terms["simple"]
     if weights.kinematic:
         composed = torch.where(fmask, x0.float(), pred)
-        kin = kinematic_losses(composed, x0, pad, skeleton=skeleton, mean=mean, std=std)
-        for name in ("pos", "vel", "foot"):
+        placed = keyframes.placed if weights.kf_world > 0 and keyframes.has_placement else None
+        kin = kinematic_losses(composed, x0, pad, skeleton=skeleton, mean=mean, std=std, placed=placed)
+        for name in ("pos", "vel", "foot", "kf_world"):
+            if name not in kin:
+                continue
             w = getattr(weights, name)
             if w > 0:
                 terms[name] = kin[name]

@@ -13,7 +13,7 @@ from diffkfc.model import PRESETS, Condition, DiffKFC, Keyframes, ModelConfig, m
 from ._helpers import D, inputs, tiny_model
 
 # measured, and written in diffkfc/model/config.py's docstring
-PARAMS = {"paper": 45_401_863, "small": 6_030_343, "tiny": 82_791}
+PARAMS = {"paper": 45_404_935, "small": 6_031_879, "tiny": 82_983}
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))

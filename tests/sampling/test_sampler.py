@@ -25,7 +25,7 @@ FRAMES = [[0, 12, 23], [5, 20, 31]]
 # transition guidance x0 r=100, seeds [0, 1]; sum and sum of |x| of the normalised output,
 # rounded to 3 decimals (compared at rel 1e-4 for BLAS differences). To regenerate after an intended change of the model, scheduler or
 # sampler: run this test with DIFFKFC_PRINT_GOLDEN=1 and paste the printed values here.
-GOLDEN = (-69.966, 5280.646)
+GOLDEN = (-146.677, 5656.939)
 
 
 def _settings(**kw):
