@@ -101,6 +101,10 @@ def _library_path() -> str | None:
     return spec.origin if spec is not None else None
 
 
+def _describe(torch_version: str, cuda: str | None) -> str:
+    return f"torch {torch_version}" + (f", CUDA {cuda}" if cuda else "")
+
+
 def _recorded() -> str:
     """The build record compiled into the loaded library."""
     return torch.ops.diffkfc.build_info()
@@ -118,11 +122,10 @@ def load() -> _State:
         from .. import _C  # noqa: F401  (registers the kernels)
     except (ImportError, OSError) as exc:  # built against another torch, or a missing library
         info = _record_from_file(path)
-        built = f"torch {info['torch']}" + (f", CUDA {info['cuda']}" if info and info["cuda"] else "") if info else \
-            "an unknown torch"
-        running = f"torch {torch.__version__}" + (f", CUDA {torch.version.cuda}" if torch.version.cuda else "")
-        return _State(False, True, f"diffkfc._C (built for {built}) does not load into {running}: "
-                      f"{type(exc).__name__}: {exc}; {REBUILD}", info)
+        built = _describe(info["torch"], info["cuda"]) if info else "an unknown torch"
+        return _State(False, True, f"diffkfc._C (built for {built}) does not load into "
+                      f"{_describe(torch.__version__, torch.version.cuda)}: {type(exc).__name__}: {exc}; {REBUILD}",
+                      info)
     info = _parse(_recorded())
     why = _mismatch(info)
     return _State(not why, True, why, info)
