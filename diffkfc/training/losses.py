@@ -186,7 +186,8 @@ def training_loss(
         placement_drop: for a model with ``config.placement``, the probability that a
             sampled keyframe is given without its placement (pose only).
 
-    ``terms`` holds floats: ``loss``, ``simple`` and the enabled kinematic terms.
+    ``terms`` holds detached 0-d tensors on the loss's device (read them back only when
+    logging: no host sync per step): ``loss``, ``simple`` and the enabled kinematic terms.
     """
     x0 = batch.features
     pad = batch.mask.to(x0.device)
@@ -207,8 +208,10 @@ def training_loss(
     placement_on = (bool(getattr(getattr(getattr(model, "module", model), "config", None), "placement", False))
                     and skeleton is not None and mean is not None and std is not None)
     if keyframes is None:
-        sample_keyframes = _data_fn("sample_keyframes")
-        key_mask = sample_keyframes(batch.lengths.cpu(), keyframe_rate, generator=_cpu_gen(generator), n_frames=n)
+        from ..data.keyframe_masks import sample_keyframes_device
+
+        lengths = batch.lengths.to(generator.device if generator is not None else device)
+        key_mask = sample_keyframes_device(lengths, keyframe_rate, generator=generator, n_frames=n)
         keyframes = Keyframes._derived(key_mask.to(device), x0)
     if placement_on and not keyframes.has_placement:
         raw = x0.float() * _stat(std, device) + _stat(mean, device)
@@ -244,14 +247,6 @@ def training_loss(
             if w > 0:
                 terms[name] = kin[name]
                 loss = loss + w * kin[name]
-    out = {"loss": float(loss.detach())}
-    out.update({k: float(v.detach()) for k, v in terms.items()})
+    out = {"loss": loss.detach()}
+    out.update({k: v.detach() for k, v in terms.items()})
     return loss, out
-
-
-def _cpu_gen(generator: torch.Generator | None) -> torch.Generator | None:
-    """sample_keyframes draws on the CPU; derive a CPU generator from a device one."""
-    if generator is None or generator.device.type == "cpu":
-        return generator
-    seed = int(torch.randint(2**62, (1,), generator=generator, device=generator.device).item())
-    return torch.Generator().manual_seed(seed)
