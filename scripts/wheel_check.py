@@ -18,6 +18,7 @@ unchanged. ``DIFFKFC_WHEEL_CHECK_CACHE`` moves the cache.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import shutil
@@ -140,6 +141,8 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     log: list[str] = []
     t0 = time.perf_counter()
+    lock = open(work / ".lock", "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)  # one check at a time per cache (parallel test runs wait)
     try:
         sdist = build_sdist(work, log)
         src, key = unpack(sdist, work)
@@ -149,6 +152,7 @@ def main() -> int:
         venv = make_venv(wheel, work, log)
         smoke(venv, log)
     finally:
+        lock.close()
         log.append(f"wheel check: {time.perf_counter() - t0:.1f} s")
         print("\n".join(log))
     print(f"sdist {sdist.name}, wheel {wheel.name}: OK")
