@@ -61,7 +61,13 @@ esac
 # 2. A clean environment with the wheel.
 VENV=$WORK/venv
 export VENV WORK DEVICE
-"$PY" -m venv --system-site-packages "$VENV"
+if "$PY" -m venv --system-site-packages "$VENV" >>"$DETAIL" 2>&1; then
+  INSTALL=("$VENV/bin/python" -m pip install)
+else  # no ensurepip in the image: a venv without pip, filled by this python's pip
+  rm -rf "$VENV"
+  "$PY" -m venv --system-site-packages --without-pip "$VENV" || { note "== venv: FAILED"; exit 1; }
+  INSTALL=("$PY" -m pip install --prefix "$VENV")
+fi
 if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
   # $PY is itself a virtual environment (not the image's python): its packages, after the
   # venv's own, through a path entry (its .pth files, e.g. an editable install, stay off).
@@ -70,7 +76,7 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
   note "   torch from $PY's site-packages (a path entry in the venv)"
 fi
 section "install"
-"$VENV/bin/python" -m pip install --no-deps --no-index --quiet "$WHEEL" >>"$DETAIL" 2>&1 \
+"${INSTALL[@]}" --no-deps --no-index --quiet "$WHEEL" >>"$DETAIL" 2>&1 \
   || { note "== wheel install: FAILED"; exit 1; }
 note "== wheel install: ok into $VENV"
 for dep in numpy safetensors tqdm; do  # the wheel's dependencies, from the image (--no-deps)
