@@ -16,7 +16,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test", help="split file to evaluate (default: test)")
     parser.add_argument("--num-samples", type=int, default=None, metavar="N",
                         help="evaluate N motions of the split, drawn with --seed (default: all)")
-    parser.add_argument("--rate", type=float, default=0.05, help="keyframe rate (default 0.05, at least 1 keyframe)")
+    parser.add_argument("--rate", type=float, default=0.05,
+                        help="keyframe rate (default 0.05, at least 1 keyframe; 0 = no keyframes)")
+    parser.add_argument("--crops", type=int, default=None, metavar="N",
+                        help="evaluate N random crops of every length of the split (drawn with --seed), e.g. to "
+                             "fill R-Precision's batch of 32 from a small held-out set (default: each motion once)")
+    parser.add_argument("--pose-only", dest="placed", action="store_false",
+                        help="keyframes without their placement (pose only); default: placed keyframes")
     parser.add_argument("--keyframe-mode", default="random", choices=("random", "uniform", "ends"))
     parser.add_argument("--modes", default="diffkfc,inpaint,grad",
                         help=f"comma list of {','.join(MODE_LABELS)} (default: diffkfc,inpaint,grad)")
@@ -52,7 +58,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         keyframe_mode=args.keyframe_mode, modes=modes, sampler=args.sampler, steps=steps, eta=args.eta,
         repeats=args.repeats, samples_per_motion=args.samples_per_motion, batch_size=args.batch_size, seed=args.seed,
         device=args.device, precision=args.precision, use_ema=args.use_ema, evaluator=args.evaluator, unit_scale=args.unit_scale,
-        out=args.out, json=args.json)
+        out=args.out, json=args.json, crops=args.crops, placed=args.placed)
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -43,9 +43,10 @@ MODE_LABELS = {
     "diffkfc-notg": "DiffKFC (w/o TG)",
     "inpaint": "inpaint (MDM-inp)",
     "grad": "grad (MDM-grad)",
+    "none": "no keyframes",
 }
 REAL = "Real"
-COLUMNS = ("fid", "rp3", "diversity", "ade", "kerr", "ks", "skate", "div_joints")
+COLUMNS = ("fid", "rp3", "diversity", "ade", "kerr", "kerr_pose", "ks", "skate", "div_joints")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,6 +76,8 @@ class EvalConfig:
     out: str | None = None
     json: str | None = None
     extra_settings: dict = field(default_factory=dict)
+    placed: bool = True
+    crops: int | None = None
 
     def __post_init__(self) -> None:
         bad = [m for m in self.modes if m not in MODE_LABELS]
@@ -91,6 +94,8 @@ class EvalConfig:
             raise ValueError(f"--rate must be in [0, 1], got {self.rate}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"--precision must be auto, bf16 or fp32, got {self.precision!r}")
+        if self.crops is not None and self.crops < 1:
+            raise ValueError(f"--crops must be >= 1, got {self.crops}")
         if self.unit_scale is not None and not self.unit_scale > 0:
             raise ValueError(f"--unit-scale must be > 0, got {self.unit_scale}")
 
@@ -100,7 +105,7 @@ def mode_settings(mode: str, cfg: EvalConfig):
     from diffkfc.sampling import SampleSettings
 
     kw: dict[str, Any] = dict(sampler=cfg.sampler, steps=cfg.steps, eta=cfg.eta, **cfg.extra_settings)
-    if mode == "diffkfc":
+    if mode in ("diffkfc", "none"):
         kw["mode"] = "diffkfc"
     elif mode == "diffkfc-notg":
         kw.update(mode="diffkfc", tg_mode="off")
@@ -179,7 +184,8 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
     ``normalize=False``) and ``evaluator`` (:class:`~diffkfc.metrics.evaluator.Evaluator`)
     may be given instead of being loaded from ``cfg``.
     """
-    from diffkfc.data import MotionDataset, collate_motions, features_to_positions, get_skeleton, sample_keyframes
+    from diffkfc.data import (MotionDataset, collate_motions, features_to_placement, features_to_positions, get_skeleton,
+                              sample_keyframes)
     from diffkfc.model.keyframes import Keyframes
 
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
@@ -187,7 +193,9 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
         sampler = load_sampler(cfg)
     if dataset is None:
         kw = {} if getattr(sampler, "max_length", None) is None else {"max_length": int(sampler.max_length)}
-        dataset = MotionDataset(cfg.data, cfg.split, normalize=False, random_crop=False, seed=cfg.seed, **kw)
+        if cfg.crops:  # random crops of every length (a held-out set smaller than the R-Precision batch)
+            kw.update(crop="uniform")
+        dataset = MotionDataset(cfg.data, cfg.split, normalize=False, random_crop=bool(cfg.crops), seed=cfg.seed, **kw)
     if getattr(dataset, "normalize", False):
         raise ValueError("dataset must be a MotionDataset with normalize=False (raw features)")
     builtin = False
@@ -210,7 +218,12 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
     feet = _foot_joints(skel)
 
     n_all = len(dataset)
-    order = np.random.default_rng(cfg.seed).permutation(n_all)[: cfg.num_samples] if cfg.num_samples else np.arange(n_all)
+    if cfg.crops:
+        order = np.random.default_rng(cfg.seed).integers(0, n_all, cfg.crops)
+    elif cfg.num_samples:
+        order = np.random.default_rng(cfg.seed).permutation(n_all)[: cfg.num_samples]
+    else:
+        order = np.arange(n_all)
     items = [dataset[int(i)] for i in order]
     batches = [items[i:i + cfg.batch_size] for i in range(0, len(items), cfg.batch_size)]
     settings = {m: mode_settings(m, cfg) for m in cfg.modes}
@@ -218,6 +231,12 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
 
     def joints(feats: torch.Tensor) -> np.ndarray:
         return features_to_positions(feats.float(), skel).double().numpy() * scale
+
+    def pose_only(j: np.ndarray) -> np.ndarray:
+        """Joints minus the root's ground position (x, z): K-Err of the pose, not the placement."""
+        ground = j[..., :1, :].copy()
+        ground[..., 1] = 0.0
+        return j - ground
 
     # ground truth, once
     gt = []
@@ -238,13 +257,17 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
         for g in gt:
             lengths = g["lengths"]
             kf = sample_keyframes(lengths, rate=cfg.rate, mode=cfg.keyframe_mode, generator=kf_gen,
-                                  n_frames=g["raw"].shape[1])
+                                  n_frames=g["raw"].shape[1], min_count=1 if cfg.rate > 0 else 0)
             g["kf"] = kf.numpy()
-            real.add("ks", M.keyframe_smoothness(g["joints"], g["kf"], lengths, fps=fps, reduce=False))
+            if cfg.rate > 0:
+                real.add("ks", M.keyframe_smoothness(g["joints"], g["kf"], lengths, fps=fps, reduce=False))
             real.add("skate", M.foot_skating_ratio(g["joints"], feet, fps, lengths=lengths, reduce=False))
             real.desc.append(M.motion_descriptor(g["joints"], lengths))
             values = (g["raw"] - mean) / std * _pad(lengths, g["raw"].shape[1])[..., None]
-            g["keyframes"] = Keyframes(mask=kf, values=values.float()).to(device)
+            keys = Keyframes(mask=kf, values=values.float())
+            if cfg.placed:  # where each keyframe puts the body, in the clip's canonical frame
+                keys = keys.with_placement(features_to_placement(g["raw"].float(), skel))
+            g["keyframes"] = keys.to(device) if cfg.rate > 0 else None
         for mode in cfg.modes:
             t0 = time.perf_counter()
             acc = accs[mode]
@@ -254,14 +277,19 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
                 samples, raw0 = [], None
                 for s in range(cfg.samples_per_motion):
                     base = cfg.seed * 1_000_003 + rep * 10_007 + s * 1_000_000_007 + g["offset"]
-                    raw = sample_features(sampler, g["texts"], lens, g["keyframes"], settings[mode],
+                    keys = None if mode == "none" else g["keyframes"]
+                    st = settings[mode] if keys is not None else settings[mode].replace(mode="diffkfc")
+                    raw = sample_features(sampler, g["texts"], lens, keys, st,
                                           [base + i for i in range(len(lens))], mean=mean, std=std)
                     raw0 = raw if raw0 is None else raw0
                     samples.append(joints(raw))
                 pred = np.stack(samples)  # [S, B, N, J, 3]
                 acc.add("ade", M.ade(pred, g["joints"], g["kf"], lengths, reduce=False))
-                acc.add("kerr", M.keyframe_error(pred, g["joints"], g["kf"], lengths, reduce=False))
-                acc.add("ks", M.keyframe_smoothness(pred, g["kf"], lengths, fps=fps, reduce=False))
+                if cfg.rate > 0:
+                    acc.add("kerr", M.keyframe_error(pred, g["joints"], g["kf"], lengths, reduce=False))
+                    acc.add("kerr_pose", M.keyframe_error(pose_only(pred), pose_only(g["joints"]), g["kf"], lengths,
+                                                          reduce=False))
+                    acc.add("ks", M.keyframe_smoothness(pred, g["kf"], lengths, fps=fps, reduce=False))
                 acc.add("skate", M.foot_skating_ratio(pred[0], feet, fps, lengths=lengths, reduce=False))
                 acc.desc.append(M.motion_descriptor(pred[0], lengths))
                 if evaluator is not None:
@@ -287,10 +315,14 @@ def evaluate(cfg: EvalConfig, *, sampler=None, dataset=None, evaluator=None,
             table.add(MODE_LABELS[mode], row)
 
     steps = cfg.steps if cfg.steps is not None else "all"
-    table.note(f"{len(items)} motions of {cfg.split}, keyframe rate {cfg.rate:g} ({cfg.keyframe_mode}, ≥ 1 per motion), "
+    what = f"{len(items)} random crops" if cfg.crops else f"{len(items)} motions"
+    placed = "placed" if cfg.placed else "pose-only"
+    table.note(f"{what} of {cfg.split}, keyframe rate {cfg.rate:g} ({cfg.keyframe_mode}, ≥ 1 per motion, {placed}), "
                f"{cfg.sampler} {steps} steps, {cfg.repeats} repeat(s)"
                + ("; mean ± 1.96·std/√n over repeats" if cfg.repeats > 1 else ""))
-    table.note(f"ADE (best of {cfg.samples_per_motion} sample(s), non-keyframe frames), K-Err: mean joint L2, metres. "
+    table.note(f"ADE (best of {cfg.samples_per_motion} sample(s), non-keyframe frames), K-Err: mean joint L2 at the "
+               "keyframes in world space, metres; K-Err (pose): the same with each frame's root ground position "
+               "(x, z) subtracted. "
                f"KS: mean joint acceleration at each keyframe and its two neighbours, m/s² at {fps:g} fps "
                "(→: closer to Real is better). Skate: GMD foot-skating ratio (feet < 5 cm, > 0.5 m/s). "
                "Div (joints): Diversity of joint-space descriptors, metres (not T2M's Diversity).")

@@ -38,6 +38,7 @@ METRICS: dict[str, MetricSpec] = {s.key: s for s in (
     MetricSpec("div_joints", "Div (joints)", "→"),
     MetricSpec("ade", "ADE", "↓"),
     MetricSpec("kerr", "K-Err", "↓"),
+    MetricSpec("kerr_pose", "K-Err (pose)", "↓"),
     MetricSpec("ks", "KS", "→"),
     MetricSpec("skate", "Skate", "↓"),
 )}

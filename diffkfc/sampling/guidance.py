@@ -146,10 +146,27 @@ class WorldTargets:
         skeleton: the skeleton name.
     """
 
-    def __init__(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton) -> None:
+    def __init__(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton, *,
+                 pad: torch.Tensor | None = None, smooth: float = 0.0) -> None:
         # built outside inference mode (its tensors enter the autograd of every guided step)
         with torch.inference_mode(False):
             self._build(keyframes, mean.clone(), std.clone(), skeleton)
+            b, n = keyframes.values.shape[:2]
+            dev = keyframes.values.device
+            self.pad = (torch.ones(b, n, dtype=torch.bool, device=dev) if pad is None else pad.to(dev).clone())
+            self.kernel = _gaussian_kernel(smooth, dev)
+
+    def smooth(self, v: torch.Tensor) -> torch.Tensor:
+        """A correction ``[B, N, D]`` blurred over time (Gaussian, ``smooth`` frames) within
+        each row's real frames (``P S P v``)."""
+        if self.kernel is None:
+            return v * self.pad[..., None]
+        m = self.pad[..., None].to(v.dtype)
+        d = v.shape[-1]
+        k = self.kernel.to(v.dtype)
+        vm = v * m
+        y = torch.nn.functional.conv1d(vm.transpose(1, 2), k.expand(d, 1, -1), padding=k.shape[-1] // 2, groups=d)
+        return (SMOOTH_KEEP * vm + (1.0 - SMOOTH_KEEP) * y.transpose(1, 2)) * m
 
     def _build(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton) -> None:
         from diffkfc.data.features import placed_positions
@@ -200,9 +217,23 @@ class WorldTargets:
 
 
 _GUIDANCE_DTYPE = torch.float64
+
+
+def _gaussian_kernel(sigma: float, device) -> torch.Tensor | None:
+    if sigma <= 0:
+        return None
+    half = max(1, int(math.ceil(3 * sigma)))
+    t = torch.arange(-half, half + 1, dtype=torch.float64, device=device)
+    k = torch.exp(-0.5 * (t / sigma) ** 2)
+    return (k / k.sum())[None, None]
 # Levenberg–Marquardt damping of world_keyframe_step, relative to the curvature of the
 # keyframe error along its gradient (bounds the step's condition number by ~1/DAMPING).
 DAMPING = 0.0
+# The blur of world_keyframe_step is SMOOTH_KEEP·I + (1 − SMOOTH_KEEP)·Gaussian (0: the
+# smoothest transitions, KS 21.7 against 44 with 0.2 on an untrained tiny model).
+SMOOTH_KEEP = 0.0
+# CG stops on a row once its normal-equation residual falls below CG_TOL of the first one.
+CG_TOL = 1e-10
 
 
 def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float, iters: int,
@@ -214,13 +245,15 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
     integration of :func:`diffkfc.data.features_to_positions`). Plain gradient steps on
     ``L`` converge slowly — a keyframe's joints depend on its own pose features (large
     effect) and on the root velocity of every earlier frame (small effect each) — so each
-    of the ``outer`` steps is a damped Gauss–Newton (Levenberg–Marquardt) step: ``iters``
-    conjugate-gradient iterations (CGLS, per row, started at 0: a small correction in the
-    normalised-feature metric, spread evenly over the frames before each keyframe) on the
-    linearised problem ``min_δ ‖r + J δ‖² + λ‖δ‖²``, with ``J δ`` by forward-mode and
-    ``Jᵀ r`` by reverse-mode AD and ``λ`` = :data:`DAMPING` × the curvature along the
-    gradient (without damping the directions of tiny curvature get huge steps: unnatural
-    motion, and a result that amplifies float rounding of the input 10⁵-fold);
+    of the ``outer`` steps is a (damped, :data:`DAMPING`) Gauss–Newton step: ``iters``
+    conjugate-gradient iterations (CGLS, per row, started at 0: the smallest correction in
+    the normalised-feature metric, spread evenly over the frames before each keyframe) on
+    the linearised problem ``min_δ ‖r + J δ‖² + λ‖δ‖²``, with ``J δ`` by forward-mode and
+    ``Jᵀ r`` by reverse-mode AD; the correction is then blurred over time
+    (:meth:`WorldTargets.smooth`, ``smooth`` frames), so a keyframe is reached by a smooth
+    bump rather than a jump at one frame, and the next step re-linearises and corrects
+    what the blur left. (Solving through the blur instead, ``min ‖r + J S u‖²``, is
+    ill-conditioned: it amplified float rounding of the input to 1e-1 of the features.)
     then ``x0 ← x0 + scale · δ`` (``scale = 1``: the whole linearised correction). The
     step needs no tuning to the data's units, is the same for DDPM and DDIM, and runs on
     the device with no host read, in float64: CG amplifies rounding, and in float32 the
@@ -236,32 +269,36 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
             r, vjp_fn = torch.func.vjp(targets.residual, x)
             xd = x.detach()
 
-            def jvp_fn(v: torch.Tensor) -> torch.Tensor:
+            def jvp_fn(v: torch.Tensor) -> torch.Tensor:  # J v
                 return torch.func.jvp(targets.residual, (xd,), (v,))[1]
+
+            def vjp_s(res: torch.Tensor) -> torch.Tensor:  # Jᵀ res (real frames only)
+                return vjp_fn(res)[0] * targets.pad[..., None]
 
             with torch.no_grad():
                 delta = torch.zeros_like(x)
                 res = r.detach().clone()                      # residual of the linear model
-                sdir = -vjp_fn(res)[0]                        # −Jᵀ r
+                sdir = -vjp_s(res)                            # −(J S)ᵀ r
                 pdir = sdir.clone()
                 gamma = sdir.square().sum(dims)
-                lam = None
+                gamma0 = gamma.clone()
+                lam = torch.full_like(gamma, DAMPING)
                 for _ in range(int(iters)):
                     q = jvp_fn(pdir)
                     qq = q.flatten(1).square().sum(-1)
                     pp = pdir.square().sum(dims)
-                    if lam is None:  # damping: DAMPING × the curvature of L along the gradient
-                        lam = DAMPING * qq / pp.clamp_min(1e-30)
                     den = qq + lam * pp
-                    alpha = torch.where(den > 0, gamma / den.clamp_min(1e-30), torch.zeros_like(den))
+                    # converged rows stop (CG on round-off would take O(1) steps in noise directions)
+                    live = (gamma > CG_TOL * gamma0) & (den > 0)
+                    alpha = torch.where(live, gamma / den.clamp_min(1e-300), torch.zeros_like(den))
                     delta = delta + alpha[:, None, None] * pdir
                     res = res + alpha[:, None, None, None] * q
-                    sdir = -vjp_fn(res)[0] - lam[:, None, None] * delta
+                    sdir = -vjp_s(res) - lam[:, None, None] * delta
                     g_new = sdir.square().sum(dims)
-                    beta = torch.where(gamma > 0, g_new / gamma.clamp_min(1e-30), torch.zeros_like(g_new))
+                    beta = torch.where(live, g_new / gamma.clamp_min(1e-300), torch.zeros_like(g_new))
                     pdir = sdir + beta[:, None, None] * pdir
                     gamma = g_new
-                x = x + float(scale) * delta
+                x = x + float(scale) * targets.smooth(delta)
     return x.to(x0.dtype)
 
 

@@ -397,7 +397,8 @@ class Sampler:
         world = None
         if (settings.world_guidance and has_kf and keyframes.has_placement and self.skeleton
                 and self.mean is not None and self.std is not None):
-            world = G.WorldTargets(keyframes, self.mean, self.std, self.skeleton)
+            world = G.WorldTargets(keyframes, self.mean, self.std, self.skeleton, pad=pad,
+                                   smooth=settings.kf_guidance_smooth)
             world = world if world.active else None
 
         timesteps = _timesteps(scheduler)

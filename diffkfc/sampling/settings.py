@@ -63,7 +63,10 @@ class SampleSettings:
         kf_guidance_iters: guidance iterations per denoising step.
         kf_guidance_steps: world guidance acts on the last ``kf_guidance_steps`` steps
             (``None`` = all).
-        kf_refine_iters: extra iterations (scale 1) on the final x0, after the last step.
+        kf_refine_iters: extra Gauss–Newton steps (scale 1) on the final x0, after the last step.
+        kf_guidance_smooth: the correction is solved for through a Gaussian blur over time of
+            this many frames (σ), so a keyframe is reached by a smooth bump in the motion, not
+            a jump at one frame (0 = no blur).
         paste_keyframes: write the given keyframe entries into the output (off by default,
             so K-Err measures the model). ``mode="inpaint"`` always pastes (it is inpainting).
         return_history: keep every step's guided ``pred_x0`` (on the CPU).
@@ -85,6 +88,7 @@ class SampleSettings:
     kf_guidance_iters: int = 8
     kf_guidance_steps: int | None = None
     kf_refine_iters: int = 5
+    kf_guidance_smooth: float = 3.0
     paste_keyframes: bool = False
     return_history: bool = False
 
@@ -99,7 +103,7 @@ class SampleSettings:
         _num("kf_guidance_iters", self.kf_guidance_iters, low=0, integer=True)
         _num("kf_refine_iters", self.kf_refine_iters, low=0, integer=True)
         _num("kf_guidance_steps", self.kf_guidance_steps, low=0, integer=True, allow_none=True)
-        for name in ("eta", "kf_scale", "text_scale", "tg_scale", "grad_scale", "kf_guidance"):
+        for name in ("eta", "kf_scale", "text_scale", "tg_scale", "grad_scale", "kf_guidance", "kf_guidance_smooth"):
             _num(name, getattr(self, name), low=0.0)
         for name in ("paste_keyframes", "return_history"):
             if not isinstance(getattr(self, name), bool):

@@ -69,7 +69,7 @@ def test_eval_table_all_modes(setup, tmp_path, capsys):
         assert label in printed
     assert "n/a" in printed and "evaluator" in printed
     md = out.read_text()
-    assert md.startswith("**diffkfc eval") and "| ADE ↓ | K-Err ↓ | KS → |" in md
+    assert md.startswith("**diffkfc eval") and "| ADE ↓ | K-Err ↓ | K-Err (pose) ↓ | KS → |" in md
     data_json = json.loads(js.read_text())
     summary = data_json["summary"]
     for label in ("DiffKFC (w/ TG)", "grad (MDM-grad)"):

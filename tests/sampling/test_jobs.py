@@ -90,11 +90,15 @@ def test_kill_and_resume(tmp_path, sampler):
     assert rec.model_id == "tiny-test" and rec.settings["kf_scale"] == 2.5 and rec.joints.shape[0] == 20
 
 
-def test_output_independent_of_batch(tmp_path, sampler):
+@pytest.mark.parametrize("world", [False, True])
+def test_output_independent_of_batch(tmp_path, sampler, world):
+    """A job's motion does not depend on its batch (up to float reduction order), with and
+    without the world-space keyframe solve."""
     jobs = _jobs_file(tmp_path, 4)
     a, b = tmp_path / "a", tmp_path / "b"
-    J.run_jobs(sampler, jobs, a, settings=FAST, batch_size=4, rank=0, world=1, progress=False)
-    J.run_jobs(sampler, jobs, b, settings=FAST, batch_size=1, rank=0, world=1, progress=False)
+    st = FAST if world else FAST.replace(kf_guidance=0.0, kf_refine_iters=0)
+    J.run_jobs(sampler, jobs, a, settings=st, batch_size=4, rank=0, world=1, progress=False)
+    J.run_jobs(sampler, jobs, b, settings=st, batch_size=1, rank=0, world=1, progress=False)
     for i in range(4):
         fa, fb = load_motion_npz(a / f"job{i}.npz").features, load_motion_npz(b / f"job{i}.npz").features
         np.testing.assert_allclose(fa, fb, rtol=1e-4, atol=1e-5)

@@ -148,8 +148,9 @@ def test_world_guidance_lowers_world_kerr_monotonically():
         errs.append(float(targets.error(out.features).mean()))
     assert all(a > b for a, b in zip(errs, errs[1:])), errs
     assert errs[-1] < 0.5 * errs[0], errs
-    refined = float(targets.error(_sample(sampler, kf, kf_guidance=1.0, kf_refine_iters=10).features).mean())
-    assert refined < min(errs) and refined < 0.02, (refined, errs)  # hits within 2 cm
+    refined = [float(targets.error(_sample(sampler, kf, kf_guidance=1.0, kf_refine_iters=k).features).mean())
+               for k in (5, 20)]
+    assert refined[0] < min(errs) and refined[1] < refined[0] and refined[1] < 0.05 * errs[0], (refined, errs)
 
 
 def test_world_guidance_step_is_gauss_newton():
