@@ -1,9 +1,12 @@
-"""Small rotation helpers (numpy for data preparation, torch where gradients are needed).
+"""Small rotation helpers (numpy float64 for data preparation and the BVH reader/writer,
+torch where gradients are needed).
 
-Conventions: y is up; a *heading* angle ``theta`` is the rotation about +y that takes +z to
-the facing direction, so a facing vector is ``(sin theta, 0, cos theta)``.  Quaternions are
-``(w, x, y, z)``.  The 6D rotation ("cont6d") of a matrix is its first two *columns*
-concatenated, ``[m00, m10, m20, m01, m11, m21]``, as in HumanML3D.
+Conventions: matrices act on column vectors (``v' = R @ v``); y is up; a *heading* angle
+``theta`` is the rotation about +y that takes +z to the facing direction, so a facing
+vector is ``(sin theta, 0, cos theta)``.  Quaternions are ``(w, x, y, z)``.  The 6D rotation
+("cont6d") of a matrix is its first two *columns* concatenated,
+``[m00, m10, m20, m01, m11, m21]``, as in HumanML3D.  An Euler order ``"ZYX"`` with angles
+``(a, b, c)`` means ``R = Rz(a) @ Ry(b) @ Rx(c)`` (intrinsic, as BVH lists its channels).
 """
 from __future__ import annotations
 
@@ -49,11 +52,22 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
-def minimal_rotation(a: np.ndarray, b: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices ``[..., 3, 3]`` of ``v [..., 3]``: ``_skew(v) @ u == cross(v, u)``."""
+    k = np.zeros(v.shape + (3,))
+    k[..., 0, 1], k[..., 0, 2] = -v[..., 2], v[..., 1]
+    k[..., 1, 0], k[..., 1, 2] = v[..., 2], -v[..., 0]
+    k[..., 2, 0], k[..., 2, 1] = -v[..., 1], v[..., 0]
+    return k
+
+
+def minimal_rotation(a: np.ndarray, b: np.ndarray, eps: float = 1e-9,
+                     opposite_tol: float = 1e-7) -> np.ndarray:
     """Rotation matrices ``[..., 3, 3]`` of the smallest rotation taking direction ``a`` to ``b``.
 
-    Zero-length inputs give the identity; opposite directions give a half turn about an
-    axis perpendicular to ``a`` (the only place the choice is arbitrary).
+    Zero-length inputs give the identity; opposite directions (``cos < -1 + opposite_tol``)
+    give a half turn about an axis perpendicular to ``a`` (the only place the choice is
+    arbitrary).
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -66,11 +80,8 @@ def minimal_rotation(a: np.ndarray, b: np.ndarray, eps: float = 1e-9) -> np.ndar
     v = np.cross(a, b)
     c = (a * b).sum(-1)
     eye = np.broadcast_to(np.eye(3), a.shape[:-1] + (3, 3))
-    kx = np.zeros(a.shape[:-1] + (3, 3))
-    kx[..., 0, 1], kx[..., 0, 2] = -v[..., 2], v[..., 1]
-    kx[..., 1, 0], kx[..., 1, 2] = v[..., 2], -v[..., 0]
-    kx[..., 2, 0], kx[..., 2, 1] = -v[..., 1], v[..., 0]
-    opposite = c < -1.0 + 1e-7
+    kx = _skew(v)
+    opposite = c < -1.0 + opposite_tol
     denom = np.where(opposite, 1.0, 1.0 + c)[..., None, None]
     r = eye + kx + kx @ kx / denom
     if np.any(opposite & ok):
@@ -124,3 +135,130 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     w1 = np.where(small, t, np.sin(t * theta) / np.where(small, 1.0, s))
     out = w0 * q0 + w1 * q1
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+# Euler angles and bone rotations (the BVH writer and the mocap readers)
+
+_AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+
+def axis_rotation(axis: str, angle: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``[..., 3, 3]`` about ``axis`` (``"X"|"Y"|"Z"``, either case) by
+    ``angle`` radians (right-handed)."""
+    angle = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.zeros(angle.shape + (3, 3))
+    i = _AXIS[axis.upper()]
+    j, k = (i + 1) % 3, (i + 2) % 3
+    out[..., i, i] = 1.0
+    out[..., j, j] = c
+    out[..., k, k] = c
+    out[..., j, k] = -s
+    out[..., k, j] = s
+    return out
+
+
+def euler_to_matrix(angles: np.ndarray, order: str) -> np.ndarray:
+    """``angles [..., n]`` radians about the axes of ``order`` (e.g. ``"ZYX"``) -> ``[..., 3, 3]``."""
+    angles = np.asarray(angles, dtype=np.float64)
+    out = np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3)).copy()
+    for n, axis in enumerate(order):
+        out = out @ axis_rotation(axis, angles[..., n])
+    return out
+
+
+def _check_order(order: str) -> tuple[int, int, int]:
+    if len(order) != 3 or set(order) != {"X", "Y", "Z"}:
+        raise ValueError(f"order must be a permutation of 'XYZ' (e.g. 'ZYX'), got {order!r}")
+    return _AXIS[order[0]], _AXIS[order[1]], _AXIS[order[2]]
+
+
+def matrix_to_euler(rot: np.ndarray, order: str) -> np.ndarray:
+    """Inverse of :func:`euler_to_matrix` for Tait-Bryan orders: ``[..., 3, 3] -> [..., 3]``.
+
+    The middle angle lies in ``[-pi/2, pi/2]``; at gimbal lock the last angle is 0.
+    """
+    i, j, k = _check_order(order)
+    s = 1.0 if (j - i) % 3 == 1 else -1.0  # +1 for cyclic orders (XYZ, YZX, ZXY)
+    r = np.asarray(rot, dtype=np.float64)
+    sb = np.clip(s * r[..., i, k], -1.0, 1.0)
+    b = np.arcsin(sb)
+    a = np.arctan2(-s * r[..., j, k], r[..., k, k])
+    c = np.arctan2(-s * r[..., i, j], r[..., i, i])
+    lock = np.abs(sb) > 1.0 - 1e-10
+    if np.any(lock):
+        a = np.where(lock, np.arctan2(s * r[..., k, j], r[..., j, j]), a)
+        c = np.where(lock, 0.0, c)
+    return np.stack([a, b, c], axis=-1)
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Rotations ``R [T, 3, 3]`` minimising ``sum_c w_c |R src_c - dst[t, c]|^2``.
+
+    ``src [C, 3]`` (fixed), ``dst [T, C, 3]``, ``weights [C]``; proper rotations (det +1).
+    """
+    h = np.einsum("c,ci,tcj->tij", weights, src, dst)  # sum_c w src dst^T
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+    d = np.where(d == 0, 1.0, d)
+    fix = np.ones(h.shape[:-1])
+    fix[..., 2] = d
+    return np.swapaxes(vt, -1, -2) @ (fix[..., :, None] * np.swapaxes(u, -1, -2))
+
+
+def continuous_euler(angles: np.ndarray) -> np.ndarray:
+    """Make Tait-Bryan angles ``[T, ..., 3]`` continuous in time (axis 0).
+
+    Each frame takes, of its two equivalent solutions ``(a, b, c)`` and
+    ``(a + pi, pi - b, c + pi)``, each shifted by multiples of 2 pi, the one closest to the
+    previous frame. This removes the 360-degree wraps and the flips near gimbal lock.
+    """
+    angles = np.asarray(angles, np.float64)
+    out = angles.copy()
+    alt = angles + np.pi
+    alt[..., 1] = np.pi - angles[..., 1]
+    for t in range(1, angles.shape[0]):
+        prev = out[t - 1]
+        cands = np.stack([angles[t], alt[t]])
+        cands = prev + (cands - prev + np.pi) % (2 * np.pi) - np.pi
+        dist = np.abs(cands - prev).sum(-1)
+        out[t] = np.where((dist[0] <= dist[1])[..., None], cands[0], cands[1])
+    return out
+
+
+def axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotation ``[..., 3, 3]`` about unit ``axis [..., 3]`` by ``angle [...]`` radians (Rodrigues)."""
+    k = _skew(np.asarray(axis, np.float64))
+    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+    return np.eye(3) + s * k + (1 - c) * (k @ k)
+
+
+def swing_rotations(rest: np.ndarray, target: np.ndarray, *, safe_deg: float = 120.0,
+                    limit_deg: float = 170.0, max_step_deg: float = 10.0) -> np.ndarray:
+    """Rotations ``[T, 3, 3]`` taking unit ``rest [3]`` to unit ``target [T, 3]``, continuous in time.
+
+    Where the angle between ``rest`` and ``target`` stays below ``safe_deg`` this is the
+    smallest rotation (no twist about the bone). Near the antipode the smallest rotation's
+    axis, hence its twist, turns fast or is undefined, so from the first such frame on, the
+    previous frame's rotation is carried forward by the smallest change that reaches the
+    target (parallel transport) and its twist is pulled towards the no-twist solution by at
+    most ``max_step_deg`` per frame, with a weight falling from 1 at ``safe_deg`` to 0 at
+    ``limit_deg``; once it has caught up below ``safe_deg`` it is the smallest rotation again.
+    """
+    rot = minimal_rotation(rest, target, opposite_tol=1e-8)
+    theta = np.degrees(np.arccos(np.clip(target @ rest, -1.0, 1.0)))
+    max_step = np.radians(max_step_deg)
+    carrying = False
+    for t in range(1, len(target)):
+        if not carrying and theta[t] <= safe_deg:
+            continue
+        prev = rot[t - 1]
+        carried = minimal_rotation(prev @ rest, target[t], opposite_tol=1e-8) @ prev
+        q = rot[t] @ carried.T  # a rotation about target[t]
+        sin = 0.5 * target[t] @ np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]])
+        delta = np.arctan2(sin, 0.5 * (np.trace(q) - 1.0))
+        weight = np.clip((limit_deg - theta[t]) / (limit_deg - safe_deg), 0.0, 1.0)
+        step = np.clip(weight * delta, -max_step, max_step)
+        rot[t] = axis_angle(target[t], step) @ carried
+        carrying = not (theta[t] <= safe_deg and abs(step - delta) < 1e-9)
+    return rot

@@ -1,6 +1,7 @@
 """Motion files in and out: our ``.npz``, BVH (write and read), stick-figure gif/mp4.
 
-Importing this package needs only numpy; matplotlib is imported when rendering and the
+Importing this package needs only numpy; matplotlib is imported when rendering, the
+rotation helpers (``diffkfc.data.rotations``) when a BVH is written or read, and the
 skeleton registry (``diffkfc.data``) when :func:`export_motion` looks a skeleton up.
 """
 from __future__ import annotations

@@ -22,7 +22,7 @@ Writer choices (:func:`positions_to_bvh`):
   smallest rotation, in its parent's frame, taking the rest bone direction to the observed
   one (zero twist relative to the parent: deterministic, no drift); where the bone turns
   more than 120 degrees from rest, where that choice becomes unstable, the previous frame's
-  rotation is carried forward and eased back (see ``_rotation.swing_rotations``).
+  rotation is carried forward and eased back (see :func:`diffkfc.data.rotations.swing_rotations`).
 * Bones are aimed from the already reconstructed parent joint at the observed child, so
   bone-length errors of non-rigid motions do not add up along chains.
 
@@ -41,7 +41,6 @@ from typing import Mapping, NamedTuple
 import numpy as np
 
 from ._checks import check_fps, check_joints
-from ._rotation import axis_rotation, continuous_euler, kabsch, matrix_to_euler, swing_rotations
 from .atomic import atomic_write_text
 
 __all__ = ["BvhMotion", "positions_to_bvh", "read_bvh", "bvh_to_skeleton"]
@@ -84,6 +83,7 @@ def _bvh_names(names) -> list[str]:
 
 def _solve(pos: np.ndarray, skeleton, children):
     """Rest offsets ``[J, 3]`` (metres) and local rotations ``[T, J, 3, 3]``."""
+    from diffkfc.data.rotations import kabsch, swing_rotations  # here: importing io needs only numpy
     t, nj, _ = pos.shape
     parents = skeleton.parents
     rest = np.asarray(skeleton.offsets, np.float64).reshape(nj, 3)
@@ -131,6 +131,7 @@ _ORDERS = ("ZYX", "ZXY", "YXZ", "YZX", "XYZ", "XZY")  # preference on ties
 
 def _euler(local: np.ndarray, order: str) -> tuple[list[str], np.ndarray]:
     """Per-joint orders and continuous angles in degrees ``[T, J, 3]``."""
+    from diffkfc.data.rotations import continuous_euler, matrix_to_euler
     nj = local.shape[1]
     if order == "AUTO":
         cands = {o: matrix_to_euler(local, o) for o in _ORDERS}
@@ -301,6 +302,8 @@ def read_bvh(path, *, scale: float = 100.0, include_end_sites: bool = False) -> 
     if data.size < n_frames * n_chan:
         raise ValueError(f"{path}: expected {n_frames} frames x {n_chan} channels, found {data.size} values")
     data = data[: n_frames * n_chan].reshape(n_frames, n_chan)
+
+    from diffkfc.data.rotations import axis_rotation
 
     t = n_frames
     world_pos = np.zeros((t, len(nodes), 3))

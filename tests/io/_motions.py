@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from diffkfc.data.skeleton import Skeleton
-from diffkfc.io._rotation import euler_to_matrix
+from diffkfc.data.rotations import euler_to_matrix
 
 _T2M_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
 _T2M_NAMES = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from diffkfc.io import bvh_to_skeleton, positions_to_bvh, read_bvh
-from diffkfc.io._rotation import continuous_euler, euler_to_matrix, matrix_to_euler, swing_rotations
+from diffkfc.data.rotations import continuous_euler, euler_to_matrix, matrix_to_euler, swing_rotations
 from tests.io._motions import CHAIN, ODD, SKELETONS, T2M_LIKE, fk_motion, registry_skeleton
 
 ORDERS = ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"]

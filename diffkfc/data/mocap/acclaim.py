@@ -22,7 +22,7 @@ import numpy as np
 
 from .clip import MocapClip
 from .errors import MocapError
-from .euler import axis_matrix
+from ..rotations import axis_rotation
 
 __all__ = ["read_asf", "read_amc", "read_acclaim_clip"]
 
@@ -33,7 +33,7 @@ def _extrinsic(angles: np.ndarray, axes: str) -> np.ndarray:
     """Rotation applying ``angles[..., k]`` about ``axes[k]`` first to last (fixed axes)."""
     out = np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3)).copy()
     for k, a in enumerate(axes):
-        out = axis_matrix(a, angles[..., k]) @ out
+        out = axis_rotation(a, angles[..., k]) @ out
     return out
 
 

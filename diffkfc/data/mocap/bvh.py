@@ -17,7 +17,7 @@ import numpy as np
 
 from .clip import MocapClip
 from .errors import MocapError
-from .euler import axis_matrix
+from ..rotations import axis_rotation
 
 __all__ = ["read_bvh_clip"]
 
@@ -160,7 +160,7 @@ def read_bvh_clip(path: "str | Path") -> MocapClip:
             if ch.endswith("position"):
                 trans[:, "XYZ".index(axis)] = data[:, col]
             else:
-                r = r @ axis_matrix(axis, np.radians(data[:, col]))
+                r = r @ axis_rotation(axis, np.radians(data[:, col]))
             col += 1
         if parent < 0:
             pos[:, j], rot[:, j] = trans, r
