@@ -23,16 +23,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .captions import CAPTIONS, mirror_caption
 from .features import mirror_positions, positions_to_features
-from .humanml3d import write_motion_dir
+from .humanml3d import replacing_dir, write_motion_dir
 from .rotations import quat_slerp, quat_to_matrix, rotate_y, wrap_angle
 from .skeleton import SKELETONS
 
@@ -245,19 +243,8 @@ def convert_deepmimic(
             "tile_seconds": tile_seconds, "mirror": mirror, "pybullet": pb_version,
             "clips": source, "test_clips": list(TEST_CLIPS)}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with replacing_dir(out) as tmp:
         write_motion_dir(tmp, motions, captions, splits, sk, meta=meta)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     if progress:
         print(f"[diffkfc] wrote {len(motions)} motions to {out}", file=sys.stderr)
     return out

@@ -27,8 +27,12 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -401,6 +405,27 @@ def _speed_channels(skeleton) -> tuple[np.ndarray, slice]:
     for name in ("root_rot_vel", "root_lin_vel", "vel"):
         vel[sl[name]] = True
     return vel, sl["contacts"]
+
+
+@contextmanager
+def replacing_dir(out: "str | Path") -> Iterator[Path]:
+    """A fresh temporary directory beside ``out`` (whose parent must exist) to write a
+    dataset into; when the block ends without error it takes ``out``'s place (an existing
+    ``out`` is moved aside first, then removed), otherwise it is removed."""
+    out = Path(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        yield tmp
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def write_motion_dir(

@@ -17,9 +17,7 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -28,7 +26,7 @@ import numpy as np
 
 from ..captions import mirror_caption
 from ..features import canonicalize_positions, mirror_positions, positions_to_features
-from ..humanml3d import write_motion_dir
+from ..humanml3d import replacing_dir, write_motion_dir
 from ..skeleton import get_skeleton
 from .caption_files import CaptionSource
 from .clip import MocapClip
@@ -107,16 +105,6 @@ def _split(groups: list[str], cfg: MocapConvertConfig) -> tuple[dict[str, list[s
     if not val:
         val, note = list(test), "by source file; val = test"
     return {"train": order[n_test + n_val:], "val": val, "test": test}, note
-
-
-def _place(tmp: Path, out: Path) -> None:
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
 
 
 def _check_out(out: Path, overwrite: bool) -> None:
@@ -227,17 +215,12 @@ def convert_mocap(sources: Sequence[MocapSource], out_dir: "str | os.PathLike", 
     meta = {"source": fmt, "format_version": FORMAT_VERSION, "fps": cfg.fps, "min_length": cfg.min_length,
             "split_rule": note, "caption_source": sorted({c["caption_source"] for c in report["converted"]}),
             "clips_by_source_file": by_source, **(meta_extra or {})}
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with replacing_dir(out) as tmp:
         write_motion_dir(tmp, motions, texts, splits, sk, meta=meta)
         (tmp / "new_joints").mkdir()
         for n, j in joints.items():
             np.save(tmp / "new_joints" / f"{n}.npy", j)
         (tmp / REPORT_NAME).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-        _place(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     if progress:
         print(f"[diffkfc] wrote {len(motions)} clips from {len(report['converted'])} file(s) to {out} "
               f"({len(report['failed'])} failed, {len(report['skipped'])} skipped: see {REPORT_NAME})",
