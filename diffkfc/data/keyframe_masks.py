@@ -19,6 +19,18 @@ def keyframe_count(length: int, rate: float = 0.05, min_count: int = 1) -> int:
     return int(min(length, max(min_count, math.floor(rate * length + 0.5))))
 
 
+def _checked_lengths(lengths, rate: float, min_count: int) -> torch.Tensor:
+    """The checks shared by the samplers; returns ``lengths`` as a tensor."""
+    if not 0.0 <= float(rate) <= 1.0:
+        raise ValueError(f"rate must be in [0, 1], got {rate}")
+    if min_count < 0:
+        raise ValueError(f"min_count must be >= 0, got {min_count}")
+    lengths = torch.as_tensor(lengths)
+    if lengths.ndim != 1 or lengths.is_floating_point():
+        raise ValueError(f"lengths must be an integer tensor [B], got {lengths.dtype} {tuple(lengths.shape)}")
+    return lengths
+
+
 def sample_keyframes(
     lengths: torch.Tensor,
     rate: float = 0.05,
@@ -43,13 +55,7 @@ def sample_keyframes(
     """
     if mode not in _MODES:
         raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
-    if not 0.0 <= float(rate) <= 1.0:
-        raise ValueError(f"rate must be in [0, 1], got {rate}")
-    if min_count < 0:
-        raise ValueError(f"min_count must be >= 0, got {min_count}")
-    lengths_t = torch.as_tensor(lengths)
-    if lengths_t.ndim != 1 or lengths_t.is_floating_point():
-        raise ValueError(f"lengths must be an integer tensor [B], got {lengths_t.dtype} {tuple(lengths_t.shape)}")
+    lengths_t = _checked_lengths(lengths, rate, min_count)
     lens = lengths_t.detach().cpu().tolist()
     if any(n < 0 for n in lens):
         raise ValueError(f"lengths must be >= 0, got {lens}")
@@ -114,13 +120,7 @@ def sample_keyframes_device(lengths: torch.Tensor, rate: float = 0.05, min_count
     ``argsort``). ``generator`` must live on ``lengths``' device. ``N = n_frames`` or
     ``max(lengths)`` (the latter reads one value back: pass ``n_frames`` to avoid it).
     """
-    if not 0.0 <= float(rate) <= 1.0:
-        raise ValueError(f"rate must be in [0, 1], got {rate}")
-    if min_count < 0:
-        raise ValueError(f"min_count must be >= 0, got {min_count}")
-    lengths = torch.as_tensor(lengths)
-    if lengths.ndim != 1 or lengths.is_floating_point():
-        raise ValueError(f"lengths must be an integer tensor [B], got {lengths.dtype} {tuple(lengths.shape)}")
+    lengths = _checked_lengths(lengths, rate, min_count)
     device = lengths.device
     n = int(n_frames) if n_frames is not None else int(lengths.max()) if lengths.numel() else 0
     b = lengths.shape[0]
