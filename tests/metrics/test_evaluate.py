@@ -10,23 +10,9 @@ import torch
 
 from diffkfc.cli import eval as cli_eval
 from diffkfc.metrics.evaluate import EvalConfig, evaluate
+from tests.sampling._helpers import smooth_positions
 
 SKELETON = "deepmimic"
-
-
-def _positions(length: int, seed: int) -> np.ndarray:
-    from diffkfc.data import get_skeleton
-
-    sk = get_skeleton(SKELETON)
-    rng = np.random.default_rng(seed)
-    offs = np.array(sk.offsets)
-    pos = np.zeros((length + 1, sk.num_joints, 3))
-    for j, p in enumerate(sk.parents):
-        pos[:, j] = (pos[:, p] if p >= 0 else np.array([0, 0.9, 0])) + offs[j]
-    t = np.linspace(0, 2 * np.pi, length + 1)[:, None, None]
-    pos = pos + 0.05 * np.sin(t + rng.normal(size=(1, sk.num_joints, 3)))
-    pos[:, :, 0] += np.linspace(0, 1, length + 1)[:, None]
-    return pos
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +23,7 @@ def setup(tmp_path_factory):
     from diffkfc.model.checkpoint import save_checkpoint
 
     root = tmp_path_factory.mktemp("eval")
-    motions = {f"m{i}": positions_to_features(_positions(44 + 4 * i, i), SKELETON) for i in range(5)}
+    motions = {f"m{i}": positions_to_features(smooth_positions(44 + 4 * i, i), SKELETON) for i in range(5)}
     caps = {k: [f"a person walks forward number {i}"] for i, k in enumerate(motions)}
     data = write_motion_dir(root / "data", motions, caps, {"train": list(motions), "test": list(motions)[:4]},
                             SKELETON)

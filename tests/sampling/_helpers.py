@@ -62,11 +62,9 @@ def write_checkpoint(path: Path, seed: int = 0) -> Path:
     return path
 
 
-def reference_npz(path: Path, length: int = 60, seed: int = 3) -> Path:
-    """A motion file we wrote: smooth random joints on the deepmimic skeleton."""
-    from diffkfc.data.features import positions_to_features
+def smooth_positions(length: int, seed: int) -> np.ndarray:
+    """``[length + 1, J, 3]`` smooth random joints on the deepmimic skeleton, walking along +x."""
     from diffkfc.data.skeleton import get_skeleton
-    from diffkfc.io import save_motion_npz
 
     sk = get_skeleton(SKELETON)
     rng = np.random.default_rng(seed)
@@ -77,7 +75,16 @@ def reference_npz(path: Path, length: int = 60, seed: int = 3) -> Path:
     t = np.linspace(0, 2 * np.pi, length + 1)[:, None, None]
     pos = pos + 0.05 * np.sin(t + rng.normal(size=(1, sk.num_joints, 3)))
     pos[:, :, 0] += np.linspace(0, 1, length + 1)[:, None]
-    feats = positions_to_features(pos, sk)
+    return pos
+
+
+def reference_npz(path: Path, length: int = 60, seed: int = 3) -> Path:
+    """A motion file we wrote: :func:`smooth_positions` on the deepmimic skeleton."""
+    from diffkfc.data.features import positions_to_features
+    from diffkfc.io import save_motion_npz
+
+    pos = smooth_positions(length, seed)
+    feats = positions_to_features(pos, SKELETON)
     save_motion_npz(path, features=feats, joints=pos[:-1], text="ref", keyframe_idx=[], settings={}, seed=0,
                     model_id="ref", skeleton=SKELETON, fps=20.0, length=length)
     return path
