@@ -29,6 +29,24 @@ def _floats(text: str) -> list[float]:
     return [float(v) for v in text.split(",") if v.strip()]
 
 
+def _sampler(args):
+    """The checkpoint's sampler; captions come from the dataset's caption cache when it has
+    one for the model's text encoder (GPU machines may lack the MiniLM package)."""
+    from diffkfc.model.checkpoint import read_config, resolve_checkpoint
+    from diffkfc.model.text import TextCache
+    from diffkfc.sampling import Sampler
+
+    ckpt = resolve_checkpoint(args.checkpoint)
+    name = read_config(ckpt)["model"].get("text_encoder")
+    cache = Path(args.data) / "text_cache.safetensors"
+    encoder = None
+    if cache.is_file():
+        loaded = TextCache.load(cache)
+        encoder = loaded if loaded.name == name else None
+    device = args.device if args.device != "auto" else ("cuda" if __import__("torch").cuda.is_available() else "cpu")
+    return Sampler.from_checkpoint(ckpt, device=device, text_encoder=encoder)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
@@ -43,6 +61,7 @@ def main(argv=None) -> int:
     p.add_argument("--budget-s", type=float, default=None, help="stop starting new cells after this many seconds")
     args = p.parse_args(argv)
     cells = [("ddim", 50, r) for r in _floats(args.rates)] + [("ddpm", None, r) for r in _floats(args.ddpm_rates)]
+    sampler = _sampler(args)
     records, t_start = [], time.perf_counter()
     for sampler, steps, rate in cells:
         if args.budget_s is not None and time.perf_counter() - t_start > args.budget_s:
@@ -53,7 +72,7 @@ def main(argv=None) -> int:
                          sampler=sampler, steps=steps, repeats=args.repeats, crops=args.crops, batch_size=args.crops,
                          device=args.device, seed=0)
         t0 = time.perf_counter()
-        table = evaluate(cfg, log=lambda s: None)
+        table = evaluate(cfg, sampler=sampler, log=lambda s: None)
         dt = time.perf_counter() - t0
         records.append({"sampler": sampler, "steps": steps or 1000, "rate": rate, "seconds": round(dt, 1),
                         "summary": json.loads(table.to_json())["summary"], "markdown": table.to_markdown()})
