@@ -117,40 +117,43 @@ def path_precision(path: str, device) -> str:
     return "fp32" if path == "reference" or device.type != "cuda" else "bf16"
 
 
-def denoiser_flops(model, cfg, passes: int, n: int, device, precision: str) -> float:
-    """FLOPs of one denoising step's network call for ONE motion (``passes`` rows), prepared
-    condition (cross-attention K/V cached), counted by torch's FlopCounterMode."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    emb, kf = make_inputs(cfg, passes, n, device, seed=1)
-    pad = torch.ones(passes, n, dtype=torch.bool, device=device)
-    amp = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
-    with torch.inference_mode(), amp:
-        cond = model.prepare_condition(model.encode_condition(emb, kf, pad), padded=False)
-        x = torch.randn(passes, n, cfg.feature_dim, device=device)
-        t = torch.full((passes,), 500, dtype=torch.long, device=device)
-        counter = FlopCounterMode(display=False)
-        with counter:
-            model.denoise(x, t, cond, None)
-    return float(counter.get_total_flops())
-
-
-def time_denoiser(model, cfg, rows: int, n: int, device, precision: str, reps: int = 10) -> float:
-    """Median seconds of one denoiser call over ``rows`` rows (prepared condition, no padding)."""
-    emb, kf = make_inputs(cfg, rows, n, device, seed=2)
+@contextlib.contextmanager
+def denoiser_call(model, cfg, rows: int, n: int, device, precision: str, seed: int):
+    """Inside inference mode (and bf16 autocast for ``precision="bf16"``): a function making
+    one denoiser call on ``rows`` random rows of ``n`` frames at t = 500, with the condition
+    prepared once (cross-attention K/V cached) and no padding."""
+    emb, kf = make_inputs(cfg, rows, n, device, seed=seed)
     pad = torch.ones(rows, n, dtype=torch.bool, device=device)
     amp = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
     with torch.inference_mode(), amp:
         cond = model.prepare_condition(model.encode_condition(emb, kf, pad), padded=False)
         x = torch.randn(rows, n, cfg.feature_dim, device=device)
         t = torch.full((rows,), 500, dtype=torch.long, device=device)
+        yield lambda: model.denoise(x, t, cond, None)
+
+
+def denoiser_flops(model, cfg, passes: int, n: int, device, precision: str) -> float:
+    """FLOPs of one denoising step's network call for ONE motion (``passes`` rows), prepared
+    condition (cross-attention K/V cached), counted by torch's FlopCounterMode."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with denoiser_call(model, cfg, passes, n, device, precision, seed=1) as call:
+        counter = FlopCounterMode(display=False)
+        with counter:
+            call()
+    return float(counter.get_total_flops())
+
+
+def time_denoiser(model, cfg, rows: int, n: int, device, precision: str, reps: int = 10) -> float:
+    """Median seconds of one denoiser call over ``rows`` rows (prepared condition, no padding)."""
+    with denoiser_call(model, cfg, rows, n, device, precision, seed=2) as call:
         for _ in range(3):
-            model.denoise(x, t, cond, None)
+            call()
         _sync(device)
         times = []
         for _ in range(reps):
             t0 = time.perf_counter()
-            model.denoise(x, t, cond, None)
+            call()
             _sync(device)
             times.append(time.perf_counter() - t0)
     return statistics.median(times)
