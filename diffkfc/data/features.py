@@ -238,6 +238,18 @@ def _check_features(features, sk: Skeleton) -> torch.Tensor:
     return features
 
 
+def _decode_root(features, skeleton):
+    """What the decoders share: ``(sk, x, dtype, (cos, sin, root))``: the skeleton, the
+    checked features (half precision computed in float32), the dtype to cast back to and
+    :func:`_root_trajectory`."""
+    sk = get_skeleton(skeleton)
+    x = _check_features(features, sk)
+    dtype = x.dtype
+    if dtype in (torch.float16, torch.bfloat16):
+        x = x.float()
+    return sk, x, dtype, _root_trajectory(x)
+
+
 def features_to_positions(features: torch.Tensor, skeleton: "Skeleton | str") -> torch.Tensor:
     """Un-normalised features ``[..., T, F]`` -> joint positions ``[..., T, J, 3]``.
 
@@ -245,13 +257,8 @@ def features_to_positions(features: torch.Tensor, skeleton: "Skeleton | str") ->
     places the ric joint positions around it.  Batched, differentiable, any device; half
     precision inputs are computed in float32 and cast back.
     """
-    sk = get_skeleton(skeleton)
-    x = _check_features(features, sk)
-    dtype = x.dtype
-    if dtype in (torch.float16, torch.bfloat16):
-        x = x.float()
+    sk, x, dtype, (cos, sin, root) = _decode_root(features, skeleton)
     j = sk.num_joints
-    cos, sin, root = _root_trajectory(x)
     ric = x[..., 4:4 + 3 * (j - 1)].unflatten(-1, (j - 1, 3))
     joints = rotate_y_torch(ric, cos[..., None], sin[..., None])
     joints = joints + torch.stack([root[..., 0], torch.zeros_like(root[..., 0]), root[..., 2]], -1)[..., None, :]
@@ -273,12 +280,7 @@ def features_to_placement(features: torch.Tensor, skeleton: "Skeleton | str") ->
     velocity), so ``placed_positions(features, placement)`` gives back the same world
     joints. Differentiable; any skeleton.
     """
-    sk = get_skeleton(skeleton)
-    x = _check_features(features, sk)
-    dtype = x.dtype
-    if dtype in (torch.float16, torch.bfloat16):
-        x = x.float()
-    cos, sin, root = _root_trajectory(x)
+    sk, x, dtype, (cos, sin, root) = _decode_root(features, skeleton)
     return torch.stack([root[..., 0], root[..., 2], root[..., 1], sin, cos], dim=-1).to(dtype)
 
 
@@ -310,13 +312,8 @@ def placed_positions(features: torch.Tensor, placement: torch.Tensor, skeleton: 
 def rotations_to_positions(features: torch.Tensor, skeleton: "Skeleton | str") -> torch.Tensor:
     """Forward kinematics from the 6D rotation features and the skeleton's bone lengths
     (HumanML3D's ``recover_from_rot`` for our IK): ``[..., T, F]`` -> ``[..., T, J, 3]``."""
-    sk = get_skeleton(skeleton)
-    x = _check_features(features, sk)
-    dtype = x.dtype
-    if dtype in (torch.float16, torch.bfloat16):
-        x = x.float()
+    sk, x, dtype, (cos, sin, root) = _decode_root(features, skeleton)
     j = sk.num_joints
-    cos, sin, root = _root_trajectory(x)
     s = feature_slices(sk)["rot"]
     loc = cont6d_to_matrix(x[..., s].unflatten(-1, (j - 1, 6)))  # [..., T, J-1, 3, 3]
     offsets = torch.as_tensor(sk.offsets, dtype=x.dtype, device=x.device)
