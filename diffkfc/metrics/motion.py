@@ -376,6 +376,20 @@ def _emb(x: Any, name: str, ndim: int = 2) -> np.ndarray:
     return a
 
 
+def _pair_indices(count: Any, name: str, limit: int, what: str, generator: Any) -> tuple[np.ndarray, np.ndarray]:
+    """T2M's pair draw: two index sets of ``count`` distinct indices of ``[0, limit)``, drawn
+    independently, after checking that ``count`` is an int in ``[1, limit]`` (``what``
+    names the limit in the error)."""
+    if isinstance(count, bool) or int(count) != count or count < 1:
+        raise ValueError(f"{name} must be a positive int, got {count!r}")
+    if count > limit:
+        raise ValueError(f"{name} ({count}) must not exceed {what}")
+    rng = _rng(generator)
+    first = rng.choice(limit, int(count), replace=False)
+    second = rng.choice(limit, int(count), replace=False)
+    return first, second
+
+
 def diversity(features: Any, n_pairs: int = 300, generator: Any = None) -> float:
     """Diversity as in T2M: mean L2 distance between ``n_pairs`` random pairs.
 
@@ -389,13 +403,7 @@ def diversity(features: Any, n_pairs: int = 300, generator: Any = None) -> float
     """
     a = _emb(features, "features")
     n = a.shape[0]
-    if isinstance(n_pairs, bool) or int(n_pairs) != n_pairs or n_pairs < 1:
-        raise ValueError(f"n_pairs must be a positive int, got {n_pairs!r}")
-    if n_pairs > n:
-        raise ValueError(f"n_pairs ({n_pairs}) must not exceed the number of features N = {n}")
-    rng = _rng(generator)
-    first = rng.choice(n, int(n_pairs), replace=False)
-    second = rng.choice(n, int(n_pairs), replace=False)
+    first, second = _pair_indices(n_pairs, "n_pairs", n, f"the number of features N = {n}", generator)
     return float(np.linalg.norm(a[first] - a[second], axis=1).mean())
 
 
@@ -406,13 +414,7 @@ def multimodality(features: Any, n_times: int = 10, generator: Any = None) -> fl
     """
     a = _emb(features, "features", ndim=3)
     m = a.shape[1]
-    if isinstance(n_times, bool) or int(n_times) != n_times or n_times < 1:
-        raise ValueError(f"n_times must be a positive int, got {n_times!r}")
-    if n_times > m:
-        raise ValueError(f"n_times ({n_times}) must not exceed motions per text N_per_text = {m}")
-    rng = _rng(generator)
-    first = rng.choice(m, int(n_times), replace=False)
-    second = rng.choice(m, int(n_times), replace=False)
+    first, second = _pair_indices(n_times, "n_times", m, f"motions per text N_per_text = {m}", generator)
     return float(np.linalg.norm(a[:, first] - a[:, second], axis=2).mean())
 
 
