@@ -407,22 +407,28 @@ def _speed_channels(skeleton) -> tuple[np.ndarray, slice]:
     return vel, sl["contacts"]
 
 
+def replace_dir(tmp: Path, out: Path) -> None:
+    """Move the finished directory ``tmp`` to ``out`` (same file system); an existing ``out``
+    is moved aside first, then removed."""
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
 @contextmanager
 def replacing_dir(out: "str | Path") -> Iterator[Path]:
     """A fresh temporary directory beside ``out`` (whose parent must exist) to write a
-    dataset into; when the block ends without error it takes ``out``'s place (an existing
-    ``out`` is moved aside first, then removed), otherwise it is removed."""
+    dataset into; when the block ends without error it takes ``out``'s place
+    (:func:`replace_dir`), otherwise it is removed."""
     out = Path(out)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         yield tmp
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        replace_dir(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

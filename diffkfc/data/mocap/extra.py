@@ -153,10 +153,10 @@ def _merge(parts: list[Path], out: Path, *, overwrite: bool) -> Path:
     import json
     import shutil
 
-    from ..humanml3d import group_std
+    from ..humanml3d import group_std, replace_dir
     from ..skeleton import get_skeleton
 
-    from .build import REPORT_NAME, _check_out, _place
+    from .build import REPORT_NAME, _check_out
 
     _check_out(out, overwrite)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -192,7 +192,7 @@ def _merge(parts: list[Path], out: Path, *, overwrite: bool) -> Path:
                   "skipped": [c for r in reports for c in r["skipped"]]}
         (tmp / REPORT_NAME).write_text(json.dumps(merged, indent=2) + "\n")
         (tmp / "README.md").write_text(PROVENANCE)
-        _place(tmp, out)
+        replace_dir(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
