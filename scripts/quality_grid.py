@@ -63,22 +63,22 @@ def main(argv=None) -> int:
     cells = [("ddim", 50, r) for r in _floats(args.rates)] + [("ddpm", None, r) for r in _floats(args.ddpm_rates)]
     sampler = _sampler(args)
     records, t_start = [], time.perf_counter()
-    for sampler, steps, rate in cells:
+    for kind, steps, rate in cells:
         if args.budget_s is not None and time.perf_counter() - t_start > args.budget_s:
-            print(f"quality_grid: budget of {args.budget_s:.0f} s spent; skipping {sampler} rate {rate}", file=sys.stderr)
+            print(f"quality_grid: budget of {args.budget_s:.0f} s spent; skipping {kind} rate {rate}", file=sys.stderr)
             continue
         modes = ("none",) if rate == 0 else ALL_MODES
         cfg = EvalConfig(checkpoint=args.checkpoint, data=args.data, split=args.split, rate=rate, modes=modes,
-                         sampler=sampler, steps=steps, repeats=args.repeats, crops=args.crops, batch_size=args.crops,
+                         sampler=kind, steps=steps, repeats=args.repeats, crops=args.crops, batch_size=args.crops,
                          device=args.device, seed=0)
         t0 = time.perf_counter()
         table = evaluate(cfg, sampler=sampler, log=lambda s: None)
         dt = time.perf_counter() - t0
-        records.append({"sampler": sampler, "steps": steps or 1000, "rate": rate, "seconds": round(dt, 1),
+        records.append({"sampler": kind, "steps": steps or 1000, "rate": rate, "seconds": round(dt, 1),
                         "summary": json.loads(table.to_json())["summary"], "markdown": table.to_markdown()})
         args.out.write_text(json.dumps({"checkpoint": args.checkpoint, "crops": args.crops, "repeats": args.repeats,
                                         "cells": records}, indent=1) + "\n")
-        print(f"quality_grid: {sampler} rate {rate:g}: {dt:.1f} s", file=sys.stderr, flush=True)
+        print(f"quality_grid: {kind} rate {rate:g}: {dt:.1f} s", file=sys.stderr, flush=True)
     return 0
 
 
