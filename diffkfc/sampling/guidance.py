@@ -166,7 +166,8 @@ class WorldTargets:
         k = self.kernel.to(v.dtype)
         vm = v * m
         y = torch.nn.functional.conv1d(vm.transpose(1, 2), k.expand(d, 1, -1), padding=k.shape[-1] // 2, groups=d)
-        return (SMOOTH_KEEP * vm + (1.0 - SMOOTH_KEEP) * y.transpose(1, 2)) * m
+        y = y.transpose(1, 2)
+        return (SMOOTH_KEEP * vm + (1.0 - SMOOTH_KEEP) * y) * m
 
     def _build(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton) -> None:
         from diffkfc.data.features import placed_positions

@@ -63,7 +63,9 @@ class SampleSettings:
         kf_guidance_iters: guidance iterations per denoising step.
         kf_guidance_steps: world guidance acts on the last ``kf_guidance_steps`` steps
             (``None`` = all).
-        kf_refine_iters: extra Gauss–Newton steps (scale 1) on the final x0, after the last step.
+        kf_refine_iters: extra Gauss–Newton steps (scale 1) on the final x0, after the last step
+            (15: on the shipped model at 5 % keyframes, 16 held-out crops, K-Err 0.071 m with
+            5 and 0.020 m with 15, KS 16.5 and 17.5 m/s², ADE and FID unchanged).
         kf_guidance_smooth: the correction is solved for through a Gaussian blur over time of
             this many frames (σ), so a keyframe is reached by a smooth bump in the motion, not
             a jump at one frame (0 = no blur).
@@ -87,7 +89,7 @@ class SampleSettings:
     kf_guidance: float = 1.0
     kf_guidance_iters: int = 8
     kf_guidance_steps: int | None = None
-    kf_refine_iters: int = 5
+    kf_refine_iters: int = 15
     kf_guidance_smooth: float = 3.0
     paste_keyframes: bool = False
     return_history: bool = False
