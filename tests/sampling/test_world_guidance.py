@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +19,8 @@ from diffkfc.sampling.references import keyframes_from_references, load_referenc
 
 from ._helpers import D, SKELETON, reference_npz
 
-SAMPLE = "/work/shared/data/humanml3d_sample/new_joint_vecs_012314.npy"
+SAMPLE = Path(os.environ.get("DIFFKFC_HUMANML3D_SAMPLE", Path(__file__).resolve().parents[2].parent / "shared" / "data"
+                             / "humanml3d_sample")) / "new_joint_vecs_012314.npy"
 
 
 def _deepmimic_features(length=60, seed=3):
@@ -42,6 +45,8 @@ def _deepmimic_features(length=60, seed=3):
 def test_placement_round_trip(which):
     """features → placement → the same world root and joints as features_to_positions."""
     if which == "t2m":
+        if not SAMPLE.is_file():
+            pytest.skip(f"official HumanML3D sample not found at {SAMPLE}")
         feats = torch.from_numpy(np.load(SAMPLE)).double()
     else:
         feats = torch.from_numpy(_deepmimic_features()[1]).double()
