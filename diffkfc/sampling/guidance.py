@@ -167,7 +167,7 @@ class WorldTargets:
         vm = v * m
         y = torch.nn.functional.conv1d(vm.transpose(1, 2), k.expand(d, 1, -1), padding=k.shape[-1] // 2, groups=d)
         y = y.transpose(1, 2)
-        return (SMOOTH_KEEP * vm + (1.0 - SMOOTH_KEEP) * y) * m
+        return y * m
 
     def _build(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton) -> None:
         from diffkfc.data.features import placed_positions
@@ -227,12 +227,8 @@ def _gaussian_kernel(sigma: float, device) -> torch.Tensor | None:
     t = torch.arange(-half, half + 1, dtype=torch.float64, device=device)
     k = torch.exp(-0.5 * (t / sigma) ** 2)
     return (k / k.sum())[None, None]
-# Levenberg–Marquardt damping of world_keyframe_step, relative to the curvature of the
-# keyframe error along its gradient (bounds the step's condition number by ~1/DAMPING).
-DAMPING = 0.0
-# The blur of world_keyframe_step is SMOOTH_KEEP·I + (1 − SMOOTH_KEEP)·Gaussian (0: the
-# smoothest transitions, KS 21.7 against 44 with 0.2 on an untrained tiny model).
-SMOOTH_KEEP = 0.0
+
+
 # CG stops on a row once its normal-equation residual falls below CG_TOL of the first one.
 CG_TOL = 1e-10
 
@@ -246,10 +242,10 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
     integration of :func:`diffkfc.data.features_to_positions`). Plain gradient steps on
     ``L`` converge slowly — a keyframe's joints depend on its own pose features (large
     effect) and on the root velocity of every earlier frame (small effect each) — so each
-    of the ``outer`` steps is a (damped, :data:`DAMPING`) Gauss–Newton step: ``iters``
+    of the ``outer`` steps is a Gauss–Newton step: ``iters``
     conjugate-gradient iterations (CGLS, per row, started at 0: the smallest correction in
     the normalised-feature metric, spread evenly over the frames before each keyframe) on
-    the linearised problem ``min_δ ‖r + J δ‖² + λ‖δ‖²``, with ``J δ`` by forward-mode and
+    the linearised problem ``min_δ ‖r + J δ‖²``, with ``J δ`` by forward-mode and
     ``Jᵀ r`` by reverse-mode AD; the correction is then blurred over time
     (:meth:`WorldTargets.smooth`, ``smooth`` frames), so a keyframe is reached by a smooth
     bump rather than a jump at one frame, and the next step re-linearises and corrects
@@ -279,22 +275,19 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
             with torch.no_grad():
                 delta = torch.zeros_like(x)
                 res = r.detach().clone()                      # residual of the linear model
-                sdir = -vjp_s(res)                            # −(J S)ᵀ r
+                sdir = -vjp_s(res)                            # −Jᵀ r
                 pdir = sdir.clone()
                 gamma = sdir.square().sum(dims)
                 gamma0 = gamma.clone()
-                lam = torch.full_like(gamma, DAMPING)
                 for _ in range(int(iters)):
                     q = jvp_fn(pdir)
-                    qq = q.flatten(1).square().sum(-1)
-                    pp = pdir.square().sum(dims)
-                    den = qq + lam * pp
+                    den = q.flatten(1).square().sum(-1)     # ‖J p‖²
                     # converged rows stop (CG on round-off would take O(1) steps in noise directions)
                     live = (gamma > CG_TOL * gamma0) & (den > 0)
                     alpha = torch.where(live, gamma / den.clamp_min(1e-300), torch.zeros_like(den))
                     delta = delta + alpha[:, None, None] * pdir
                     res = res + alpha[:, None, None, None] * q
-                    sdir = -vjp_s(res) - lam[:, None, None] * delta
+                    sdir = -vjp_s(res)
                     g_new = sdir.square().sum(dims)
                     beta = torch.where(live, g_new / gamma.clamp_min(1e-300), torch.zeros_like(g_new))
                     pdir = sdir + beta[:, None, None] * pdir
