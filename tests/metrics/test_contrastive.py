@@ -12,7 +12,7 @@ from diffkfc.metrics.contrastive import (ContrastiveConfig, ContrastiveEvaluator
 from diffkfc.metrics.evaluator import builtin_evaluator, evaluator_metrics, load_evaluator
 
 
-def _pairs(data, n=64, seed=3):
+def _pairs(data, n=128, seed=3):
     from diffkfc.data import MotionDataset, collate_motions
 
     ds = MotionDataset(data, "all", normalize=False, random_crop=True, seed=seed)
@@ -23,7 +23,8 @@ def _rp1(ev, mb, shuffle=False):
     t, m = ev.encode_text(mb.texts), ev.encode_motion(mb.features, mb.lengths)
     if shuffle:
         m = m[torch.randperm(m.shape[0], generator=torch.Generator().manual_seed(0))]
-    return evaluator_metrics(t, m, m, batch=32)["rp1"]
+    # a seeded batch split: R-Precision shuffles rows into batches of 32
+    return evaluator_metrics(t, m, m, batch=32, generator=0)["rp1"]
 
 
 def test_loss_prefers_matched_pairs():
@@ -56,7 +57,8 @@ def test_shipped_evaluator_scores_the_embedded_data(deepmimic_dir):
     assert builtin_evaluator("t2m", 263) is None
     mb = _pairs(deepmimic_dir)
     rp, rp_shuffled = _rp1(ev, mb), _rp1(ev, mb, shuffle=True)
-    assert rp > 0.4 and rp > rp_shuffled + 0.3, (rp, rp_shuffled)
+    # chance is 1/32; 12 crop seeds give 0.41-0.49 with the shipped weights
+    assert rp > 0.35 and rp > rp_shuffled + 0.3, (rp, rp_shuffled)
     emb = ev.encode_motion(mb.features, mb.lengths)
     torch.testing.assert_close(emb.norm(dim=-1), torch.ones(emb.shape[0]))
 
