@@ -12,13 +12,20 @@ Writer choices (:func:`positions_to_bvh`):
   root gets yaw outermost, e.g. ``Yrotation Xrotation Zrotation``); BVH allows a CHANNELS
   order per joint and Blender reads it. Pass e.g. ``order="ZYX"`` (CMU's) for tools that
   want one order everywhere.
-* Rest pose: each joint's OFFSET is the skeleton's rest direction times the motion's own
-  mean bone length, so FK of the file reproduces the positions (exactly for rigid motions;
-  within the bone-length spread otherwise).
+* Rest pose: each joint's OFFSET is a rest direction times the motion's own mean bone
+  length, so FK of the file reproduces the positions (exactly for rigid motions; within
+  the bone-length spread otherwise). A chain joint's child takes the skeleton's rest
+  direction. The children of a joint with several (pelvis: hips and spine; chest: neck
+  and collars) share ONE rotation per frame, so their directions must form the motion's
+  own rigid configuration, not the skeleton's schematic one (t2m's hips point along +-x,
+  a real pelvis's down and sideways; using it put HumanML3D's collars 0.14 m off): they
+  are the least-squares rigid template of the observed child directions over all frames
+  (alternating Kabsch fits and means, weighted by bone length), turned as a whole to lie
+  closest to the skeleton's rest directions.
 * Rotations: joints without children get identity (a leaf joint is written as a JOINT
-  with an End Site, so it keeps its name). A joint whose children span a plane (pelvis,
-  chest with neck and shoulders) gets the best-fit rotation of its rest child directions
-  onto the observed ones (Kabsch, weighted by bone length). A chain joint gets the
+  with an End Site, so it keeps its name). A joint whose children span a plane gets the
+  best-fit rotation of that template onto the observed directions (Kabsch, weighted by
+  bone length). A chain joint gets the
   smallest rotation, in its parent's frame, taking the rest bone direction to the observed
   one (zero twist relative to the parent: deterministic, no drift); where the bone turns
   more than 120 degrees from rest, where that choice becomes unstable, the previous frame's
@@ -81,6 +88,25 @@ def _bvh_names(names) -> list[str]:
     return out
 
 
+def _rigid_template(bones: np.ndarray, rest: np.ndarray, weights: np.ndarray, iters: int = 4) -> np.ndarray:
+    """Unit directions ``[C, 3]`` of one rigid set of child bones that best fits ``bones [T, C, 3]``.
+
+    Minimises ``sum_t,c w_c |R_t d_c - b_tc / |b_tc||^2`` over the rotations ``R_t`` and
+    unit ``d_c`` by alternating Kabsch fits and means, starting from frame 0 (exact after
+    one step for a rigid motion), then turns ``d`` as a whole onto ``rest`` (unit
+    ``[C, 3]``), which also stands in for zero-length bones.
+    """
+    from diffkfc.data.rotations import kabsch
+    n = np.linalg.norm(bones, axis=-1, keepdims=True)
+    u = np.where(n > _EPS, bones / np.maximum(n, _EPS), 0.0)  # a zero bone does not pull
+    d = np.where(n[0] > _EPS, u[0], rest)
+    for _ in range(iters):
+        m = np.einsum("tji,tcj->ci", kabsch(d, u, weights), u)  # sum_t R_t^T u_tc
+        k = np.linalg.norm(m, axis=-1, keepdims=True)
+        d = np.where(k > _EPS, m / np.maximum(k, _EPS), d)
+    return d @ kabsch(d, rest[None], weights)[0].T
+
+
 def _solve(pos: np.ndarray, skeleton, children):
     """Rest offsets ``[J, 3]`` (metres) and local rotations ``[T, J, 3, 3]``."""
     from diffkfc.data.rotations import kabsch, swing_rotations  # here: importing io needs only numpy
@@ -96,6 +122,11 @@ def _solve(pos: np.ndarray, skeleton, children):
             if n > _EPS:
                 direction[j] = cand / n
                 break
+    kids_of = [[c for c in children[j] if length[c] > 1e-6 and np.linalg.norm(direction[c]) > 0]
+               for j in range(nj)]
+    for j, kids in enumerate(kids_of):
+        if len(kids) > 1:
+            direction[kids] = _rigid_template(pos[:, kids] - pos[:, j : j + 1], direction[kids], length[kids])
     offsets = direction * length[:, None]
     glob = np.zeros((t, nj, 3, 3))
     local = np.broadcast_to(np.eye(3), (t, nj, 3, 3)).copy()
@@ -105,7 +136,7 @@ def _solve(pos: np.ndarray, skeleton, children):
         g_parent = glob[:, parents[j]] if j else np.broadcast_to(np.eye(3), (t, 3, 3))
         if j:
             recon[:, j] = recon[:, parents[j]] + g_parent @ offsets[j]
-        kids = [c for c in children[j] if length[c] > 1e-6 and np.linalg.norm(direction[c]) > 0]
+        kids = kids_of[j]
         if kids:
             # aim from the reconstructed joint at the observed children, so that
             # bone-length errors do not add up along a chain

@@ -40,6 +40,20 @@ def test_own_export_of_a_dataset_clip_round_trips(tmp_path):
     assert report["converted"][0]["unit_scale"] == 0.01 and report["converted"][0]["unit_source"] == "detected"
 
 
+def test_own_export_of_the_humanml3d_sample_round_trips(tmp_path, sample_dir):
+    # real t2m joints: the children of the pelvis and of spine3 must fit one rotation each
+    # (the exporter's old schematic rest put the hips 0.1 m and the collars 0.14 m off)
+    p = np.load(sample_dir / "new_joints_012314.npy").astype(np.float64)
+    (tmp_path / "src").mkdir()
+    positions_to_bvh(p, T2M, tmp_path / "src" / "m.bvh", fps=20.0)
+    out = convert(tmp_path / "src", tmp_path / "out", skeleton="t2m")
+    joints, feats = clip_arrays(out, "m")
+    err = np.linalg.norm(joints - canonicalize_positions(p, T2M)[:-1], axis=-1)
+    assert err.max() <= 1e-3, f"max error {err.max() * 1000:.1f} mm at {T2M.joints[err.max(0).argmax()]}"
+    np.testing.assert_allclose(feats, positions_to_features(p, T2M), atol=1e-4)
+    assert json.loads((out / "convert_report.json").read_text())["converted"][0]["rig"] == "smpl"
+
+
 def test_own_export_round_trip_t2m(tmp_path):
     # rigid FK of the t2m skeleton: the exporter reproduces it, so the reader must too
     rng = np.random.default_rng(1)

@@ -1,4 +1,5 @@
-"""BVH writer/reader: FK round trip, parse by the PyPI ``bvh`` package, hand-made files."""
+"""BVH writer/reader: FK round trip, parse by the PyPI ``bvh`` and ``bvhio`` packages,
+hand-made files."""
 from __future__ import annotations
 
 import numpy as np
@@ -39,6 +40,38 @@ def test_round_trip_registry_skeletons(tmp_path, name):
     pos = fk_motion(skeleton, frames=60, seed=3)
     motion = read_bvh(positions_to_bvh(pos, skeleton, tmp_path / "m.bvh", fps=20))
     assert np.abs(bvh_to_skeleton(motion, skeleton) - pos).max() < 0.01
+
+
+def _children_unlike_rest(tmp_path, frames, order="auto"):
+    # a rigid motion whose pelvis and chest children lie as in real data (hips down and
+    # sideways, collars up and sideways), written on the registry t2m skeleton, whose
+    # schematic rest has them along +-x: the children of one joint share its rotation
+    pos = fk_motion(T2M_LIKE, frames=frames, seed=4)
+    return pos, positions_to_bvh(pos, registry_skeleton("t2m"), tmp_path / "m.bvh", fps=20, order=order)
+
+
+@pytest.mark.parametrize("order", ["auto", "ZYX"])
+def test_children_of_one_joint_fit_one_rotation(tmp_path, order):
+    pos, path = _children_unlike_rest(tmp_path, 80, order)
+    motion = read_bvh(path)
+    err = np.linalg.norm(bvh_to_skeleton(motion, T2M_LIKE) - pos, axis=-1)
+    assert err.max() <= 1e-3, f"max error {err.max() * 1000:.1f} mm at {T2M_LIKE.joints[err.max(0).argmax()]}"
+    # the rest pose is the motion's own child configuration, turned onto the skeleton's rest
+    offsets = dict(zip(motion.joint_names, motion.offsets))
+    np.testing.assert_allclose(offsets["left_hip"], [0.1, -0.05, 0], atol=1e-4)
+    np.testing.assert_allclose(offsets["spine1"], [0, 0.1, 0], atol=1e-4)
+
+
+def test_bvhio_reads_the_same_joints(tmp_path):
+    bvhio = pytest.importorskip("bvhio", reason="bvhio not installed (pip install 'diffkfc[test]')")
+    pos, path = _children_unlike_rest(tmp_path, 20)
+    root = bvhio.readAsHierarchy(str(path))
+    got = np.zeros_like(pos)
+    for t in range(len(pos)):
+        root.loadPose(t)
+        world = {j.Name: tuple(j.PositionWorld) for j, _, _ in root.layout()}
+        got[t] = [world[n] for n in T2M_LIKE.joints]
+    assert np.linalg.norm(got / 100 - pos, axis=-1).max() <= 1e-3
 
 
 def test_continuous_euler_keeps_rotations():
