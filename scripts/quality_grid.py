@@ -1,7 +1,8 @@
 """The quality grid of docs/QUALITY.md: ``diffkfc eval`` at every keyframe rate and sampler.
 
     python scripts/quality_grid.py --checkpoint CK --data DIR --out grid.json \\
-        [--rates 0,0.01,0.02,0.05,0.1,0.2] [--ddpm-rates 0.05] [--repeats 5] [--crops 32] [--budget-s 480]
+        [--rates 0,0.01,0.02,0.05,0.1,0.2] [--ddpm-rates 0.05] [--repeats 5] [--crops 32] [--budget-s 480] \\
+        [--modes diffkfc,diffkfc-notg,inpaint,grad,none] [--ddpm-repeats N]
 
 For each keyframe rate, DDIM-50 runs every method (DiffKFC w/ and w/o TG, inpaint, grad,
 no keyframes; at rate 0 only "no keyframes", which is then the same network with nothing
@@ -57,6 +58,9 @@ def main(argv=None) -> int:
     p.add_argument("--ddpm-rates", default="0.05")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--crops", type=int, default=32)
+    p.add_argument("--modes", default=",".join(ALL_MODES),
+                   help="methods at rates > 0 (default: all); rate 0 always runs 'none' alone")
+    p.add_argument("--ddpm-repeats", type=int, default=None, help="repeats of the DDPM-1000 cells (default: --repeats)")
     p.add_argument("--device", default="auto")
     p.add_argument("--budget-s", type=float, default=None, help="stop starting new cells after this many seconds")
     args = p.parse_args(argv)
@@ -67,14 +71,17 @@ def main(argv=None) -> int:
         if args.budget_s is not None and time.perf_counter() - t_start > args.budget_s:
             print(f"quality_grid: budget of {args.budget_s:.0f} s spent; skipping {kind} rate {rate}", file=sys.stderr)
             continue
-        modes = ("none",) if rate == 0 else ALL_MODES
+        modes = ("none",) if rate == 0 else tuple(m for m in args.modes.split(",") if m)
+        repeats = args.repeats if kind == "ddim" or args.ddpm_repeats is None else args.ddpm_repeats
         cfg = EvalConfig(checkpoint=args.checkpoint, data=args.data, split=args.split, rate=rate, modes=modes,
-                         sampler=kind, steps=steps, repeats=args.repeats, crops=args.crops, batch_size=args.crops,
+                         sampler=kind, steps=steps,
+                         repeats=repeats, crops=args.crops, batch_size=args.crops,
                          device=args.device, seed=0)
         t0 = time.perf_counter()
         table = evaluate(cfg, sampler=sampler, log=lambda s: None)
         dt = time.perf_counter() - t0
         records.append({"sampler": kind, "steps": steps or 1000, "rate": rate, "seconds": round(dt, 1),
+                        "repeats": repeats, "modes": list(modes),
                         "summary": json.loads(table.to_json())["summary"], "markdown": table.to_markdown()})
         args.out.write_text(json.dumps({"checkpoint": args.checkpoint, "crops": args.crops, "repeats": args.repeats,
                                         "cells": records}, indent=1) + "\n")

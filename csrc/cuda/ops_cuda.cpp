@@ -8,6 +8,7 @@
 // at::cuda::getCurrentCUDAStream forwards to.
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGraphsC10Utils.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
@@ -230,10 +231,13 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dct_smoothness(a, dtype, stream), "dct_smoothness");
   // One 4-byte copy (synchronises the stream): bad keys / lengths were ignored safely by
-  // the kernel; report them.
-  const int32_t bad = error.item<int32_t>();
-  TORCH_CHECK((bad & 2) == 0, "dct_smoothness: lengths must lie in [1, N=", n, "]");
-  TORCH_CHECK((bad & 1) == 0, "dct_smoothness: key_idx must lie in [-1, lengths[b])");
+  // the kernel; report them. Not while the stream is being captured into a CUDA graph
+  // (a read would end the capture): a captured caller validates its inputs before.
+  if (c10::cuda::currentStreamCaptureStatusMayInitCtx() == c10::cuda::CaptureStatus::None) {
+    const int32_t bad = error.item<int32_t>();
+    TORCH_CHECK((bad & 2) == 0, "dct_smoothness: lengths must lie in [1, N=", n, "]");
+    TORCH_CHECK((bad & 1) == 0, "dct_smoothness: key_idx must lie in [-1, lengths[b])");
+  }
   return {loss, grad};
 }
 

@@ -6,15 +6,34 @@ run here only for the reference backend, as the compiled ops make them themselve
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import torch
 
-__all__ = ["FLOATS", "is_compiling", "check_window", "check_dma", "check_dilate", "check_dct"]
+__all__ = ["FLOATS", "is_compiling", "trusted_values", "check_window", "check_dma", "check_dilate", "check_dct"]
 
 FLOATS = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
 
 
 def is_compiling() -> bool:
     return bool(getattr(torch, "compiler", None) and torch.compiler.is_compiling())
+
+
+_TRUSTED = contextvars.ContextVar("diffkfc_trusted_values", default=False)
+
+
+@contextlib.contextmanager
+def trusted_values():
+    """Skip the checks that read tensor values back to the host (index and length ranges)
+    inside this block: for a caller that validated its inputs once before a loop whose
+    steps must not sync (a graph-captured sampling loop). Shape, dtype and device checks
+    still run."""
+    token = _TRUSTED.set(True)
+    try:
+        yield
+    finally:
+        _TRUSTED.reset(token)
 
 
 def check_window(op: str, name: str, window) -> None:
@@ -98,7 +117,7 @@ def check_dct(x, key_idx, key_val, half_window, n_basis, lengths, values: bool =
         if not isinstance(lengths, torch.Tensor) or lengths.shape != (b,):
             raise ValueError(f"dct_smoothness: lengths must be a [B] = [{b}] tensor")
         lengths = lengths.to(device=x.device, dtype=torch.long)
-    if values and not is_compiling():
+    if values and not is_compiling() and not _TRUSTED.get():
         if bool(((lengths < 1) | (lengths > n)).any()):
             raise ValueError(f"dct_smoothness: lengths must lie in [1, N={n}], got {lengths.tolist()}")
         bad = (key_idx < -1) | (key_idx >= lengths.to(key_idx.device)[:, None])

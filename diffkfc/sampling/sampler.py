@@ -22,9 +22,11 @@ vectorised draw: a row's motion does not depend on the batch it is in or on the 
 length (up to float reduction order).
 
 Precision. ``precision="bf16"`` (default on CUDA) runs the network under bf16 autocast;
-``x_t``, the noise, guidance and the scheduler stay float32. Nothing in the loop reads a
-device value back (scheduler coefficients are host floats per step; checks run once before
-the loop).
+``x_t``, the noise, guidance and the scheduler stay float32.
+
+Graphs. Nothing in the loop reads a device value back (scheduler coefficients are host
+floats per step; checks run once before the loop), so the whole loop can be recorded as
+one CUDA graph and replayed (``graph``; :mod:`diffkfc.sampling.graph`).
 With ``generator`` (one ``torch.Generator``) the whole batch is drawn at once (faster, but
 a row's noise then depends on the batch). Generators live on the sampling device.
 
@@ -36,6 +38,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -45,7 +48,7 @@ import torch
 from . import guidance as G
 from .settings import SampleResult, SampleSettings
 
-__all__ = ["Sampler", "sample", "make_scheduler", "check_inputs", "resolve_precision", "PRECISIONS",
+__all__ = ["Sampler", "sample", "make_scheduler", "check_inputs", "resolve_precision", "resolve_graph", "PRECISIONS",
            "DEFAULT_MAX_LENGTH"]
 
 PRECISIONS = ("fp32", "bf16")
@@ -98,42 +101,48 @@ def resolve_precision(precision: str | None, device) -> str:
     return precision
 
 
+def resolve_graph(graph: bool | str | None, device) -> bool | str:
+    """Whether a call records / replays its loop as a CUDA graph (``Sampler`` doc)."""
+    cuda = torch.device(device).type == "cuda"
+    if graph is None:
+        return cuda and os.environ.get("DIFFKFC_CUDA_GRAPH", "0") == "1"
+    if graph is True and not cuda:
+        raise ValueError(f"graph=True needs a CUDA device; the model is on {torch.device(device)}")
+    if graph not in (True, False, "emulate"):
+        raise ValueError(f"graph must be True, False or None, got {graph!r}")
+    return graph
+
+
 # ----------------------------------------------------------------------------- noise
 
 
 class _Noise:
     """Standard normal draws ``[B, N, D]`` (zeros on padding), per row or per batch.
 
-    Per row (``seeds``): draw ``k`` of row ``b`` is :func:`diffkfc.sampling.noise.row_normal`
-    keyed by ``(seeds[b], k)`` — one vectorised counter-based draw for the whole batch; a
-    row's frames ``[0, length)`` do not depend on the batch or on ``N``.
+    Per row (``keys``, from :func:`diffkfc.sampling.noise.seed_keys`): draw ``k`` of row
+    ``b`` is :func:`diffkfc.sampling.noise.row_normal` keyed by ``(seeds[b], k)`` — one
+    vectorised counter-based draw for the whole batch; a row's frames ``[0, length)`` do
+    not depend on the batch or on ``N``. ``pad`` ``[B, N, 1]`` (``None``: no padding).
     """
 
-    def __init__(self, *, lengths: list[int], n: int, d: int, device, dtype,
-                 seeds: Sequence[int] | None, generator: torch.Generator | None) -> None:
-        self.lengths, self.n, self.d, self.device, self.dtype = lengths, n, d, torch.device(device), dtype
-        self.batch_gen = generator
-        self.keys = None
+    def __init__(self, *, n: int, d: int, dtype, keys=None, pad: torch.Tensor | None = None,
+                 generator: torch.Generator | None = None, batch: int = 0, device=None) -> None:
+        self.n, self.d, self.dtype = n, d, dtype
+        self.keys, self.pad, self.batch_gen = keys, pad, generator
+        self.batch, self.device = batch, device
         self.count = 0
-        len_t = torch.tensor(lengths, device=self.device)
-        self.pad = (torch.arange(n, device=self.device)[None] < len_t[:, None])[..., None]
-        self.padded = any(length < n for length in lengths)
-        if generator is None:
-            from .noise import seed_keys
-
-            self.keys = seed_keys(seeds, self.device)
 
     def draw(self) -> torch.Tensor:
-        b = len(self.lengths)
         if self.keys is None:
             g = self.batch_gen
-            z = torch.randn(b, self.n, self.d, generator=g, device=g.device, dtype=self.dtype).to(self.device)
+            z = torch.randn(self.batch, self.n, self.d, generator=g, device=g.device, dtype=self.dtype)
+            z = z.to(self.device)
         else:
             from .noise import row_normal
 
             z = row_normal(self.keys, self.count, self.n, self.d, self.dtype)
             self.count += 1
-        return z * self.pad if self.padded else z
+        return z if self.pad is None else z * self.pad
 
 
 # ----------------------------------------------------------------------------- checks
@@ -246,14 +255,23 @@ class Sampler:
             scheduler maths stay float32; ``"fp32"`` runs everything in float32 (in the
             weights' dtype for a model cast to bf16); ``None`` / ``"auto"``: bf16 on CUDA,
             fp32 elsewhere. ``sample(precision=...)`` overrides it per call.
+        graph: record the whole sampling loop (every step, CFG pass and guidance) as one
+            CUDA graph per input signature and replay it (:mod:`diffkfc.sampling.graph`):
+            ``True`` (CUDA only), ``False``, or ``None``: on CUDA when the environment sets
+            ``DIFFKFC_CUDA_GRAPH=1``, else off (:func:`resolve_graph`). Calls with a
+            ``generator``, exact transition guidance or ``return_history`` run eagerly.
+            Outputs equal the eager loop's (same kernels, same order).
     """
 
     def __init__(self, model: torch.nn.Module, *, schedule=None, text_encoder=None, mean=None, std=None,
                  skeleton: str | None = None, model_id: str = "", max_length: int | None = None,
-                 precision: str | None = None) -> None:
+                 precision: str | None = None, graph: bool | str | None = None) -> None:
         if precision is not None:
             resolve_precision(precision, "cpu")  # validate now
+        if graph not in (None, True, False, "emulate"):
+            raise ValueError(f"graph must be True, False or None, got {graph!r}")
         self.precision = precision
+        self.graph = graph
         self.model = model
         self.schedule = schedule
         self.text_encoder = text_encoder
@@ -265,7 +283,8 @@ class Sampler:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device = "cpu", use_ema: bool = True,
-                        text_encoder=None, max_length: int | None = None, precision: str | None = None) -> "Sampler":
+                        text_encoder=None, max_length: int | None = None, precision: str | None = None,
+                        graph: bool | str | None = None) -> "Sampler":
         """Load ``path`` — a checkpoint directory, or a training run directory (its newest
         checkpoint, :func:`~diffkfc.model.checkpoint.resolve_checkpoint`) — and its text encoder.
 
@@ -284,7 +303,8 @@ class Sampler:
         model_id = str(cfg.get("model_id") or Path(path).resolve().name)
         return cls(ck.model, text_encoder=text_encoder, mean=cfg.get("mean"), std=cfg.get("std"),
                    skeleton=cfg.get("skeleton"), model_id=model_id,
-                   max_length=int(max_length or cfg.get("max_length") or DEFAULT_MAX_LENGTH), precision=precision)
+                   max_length=int(max_length or cfg.get("max_length") or DEFAULT_MAX_LENGTH), precision=precision,
+                   graph=graph)
 
     @property
     def feature_dim(self) -> int:
@@ -298,11 +318,13 @@ class Sampler:
                settings: SampleSettings | None = None, text_emb: torch.Tensor | None = None,
                seeds: int | Sequence[int] | None = None, generator: torch.Generator | None = None,
                scheduler=None, callback: Callable[[int, int], None] | None = None,
-               progress: bool = False, precision: str | None = None) -> SampleResult:
+               progress: bool = False, precision: str | None = None,
+               graph: bool | str | None = None) -> SampleResult:
         """Sample ``len(lengths)`` motions; see :func:`sample`. ``progress`` shows a tqdm bar
-        over the denoising steps (on a terminal only, as tqdm decides); ``precision``
-        overrides the sampler's (class doc)."""
+        over the denoising steps (on a terminal only, as tqdm decides); ``precision`` and
+        ``graph`` override the sampler's (class doc)."""
         precision = resolve_precision(precision if precision is not None else self.precision, self.device)
+        graph = resolve_graph(graph if graph is not None else self.graph, self.device)
         settings = SampleSettings() if settings is None else settings
         if not isinstance(settings, SampleSettings):
             raise TypeError(f"settings must be a SampleSettings, got {type(settings).__name__}")
@@ -326,7 +348,7 @@ class Sampler:
         with ctx:
             if not progress:
                 return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact,
-                                 callback, precision)
+                                 callback, precision, graph)
             from tqdm.auto import tqdm
 
             total = len(_timesteps(scheduler))
@@ -338,19 +360,21 @@ class Sampler:
                         callback(i, n_steps)
 
                 return self._run(text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, tick,
-                                 precision)
+                                 precision, graph)
 
     # ------------------------------------------------------------------ the loop
     def _run(self, text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback,
-             precision="fp32"):
+             precision="fp32", graph=False):
         model, device = self.model, self.device
         d = self.feature_dim
         dtype = torch.float32  # x_t, noise, guidance and scheduler maths (the network: ``precision``)
-        amp = (torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16"
+        # no autocast weight cache: it must not outlive a recorded graph's region
+        amp = (torch.autocast(device.type, dtype=torch.bfloat16, cache_enabled=False) if precision == "bf16"
                else contextlib.nullcontext())
         b = len(lengths)
         len_t = torch.tensor(lengths, device=device, dtype=torch.long)
         pad = torch.arange(n, device=device)[None] < len_t[:, None]
+        padded = any(length < n for length in lengths)  # known on the host: no mask when False
         text_emb = text_emb.to(device=device, dtype=torch.float32)
 
         from diffkfc.model.keyframes import Keyframes
@@ -367,26 +391,14 @@ class Sampler:
         passes = G.plan_passes(settings, has_kf)
         null_text = torch.zeros_like(text_emb)
         inputs = {G.PASS_CK: (text_emb, keyframes), G.PASS_C0: (text_emb, no_kf), G.PASS_00: (null_text, no_kf)}
-        padded = any(length < n for length in lengths)  # known on the host: no mask when False
         with amp:
             conds = [model.encode_condition(*inputs[p], pad) for p in passes]
             cond = conds[0] if len(conds) == 1 else type(conds[0]).cat(*conds)
             if hasattr(model, "prepare_condition"):  # cross-attention K/V once per sample
                 cond = model.prepare_condition(cond, padded=padded)
         k = len(passes)
-        pad_k = (pad.repeat(k, 1) if k > 1 else pad) if padded else None
 
-        def predict(x: torch.Tensor, t: int) -> torch.Tensor:
-            x_in = x.repeat(k, 1, 1) if k > 1 else x
-            t_in = torch.full((k * b,), t, dtype=torch.long, device=device)
-            with amp:
-                out = model.denoise(x_in, t_in, cond, pad_k)
-            out = out.to(dtype)
-            if k == 1:
-                return out
-            return G.combine(dict(zip(passes, out.chunk(k))), settings)
-
-        # guidance targets
+        # guidance targets (their value checks run here, once: the loop reads nothing back)
         tg_on = settings.transition_guidance and has_kf
         key_idx = key_val = None
         if tg_on:
@@ -402,59 +414,101 @@ class Sampler:
             world = world if world.active else None
 
         timesteps = _timesteps(scheduler)
-        acp = _alphas_cumprod(scheduler)
+        acp = _alphas_cumprod(scheduler).tolist()  # host floats: the loop reads no tensor
         active = G.guided_step_indices(len(timesteps), settings.tg_steps)
         world_active = G.guided_step_indices(len(timesteps), settings.kf_guidance_steps)
-        noise = _Noise(lengths=lengths, n=n, d=d, device=device, dtype=dtype, seeds=seeds, generator=generator)
         stochastic = settings.sampler == "ddpm" or settings.eta > 0
+        keys = None
+        if generator is None:
+            from .noise import seed_keys
 
-        x = noise.draw()  # x_T ~ N(0, I)
+            keys = seed_keys(seeds, device)
+        state = {"cond": cond, "pad": pad, "pad_k": (pad.repeat(k, 1) if k > 1 else pad) if padded else None,
+                 "noise_pad": pad[..., None] if padded else None, "len_t": len_t, "keys": keys,
+                 "fmask": fmask if inpaint or grad_on else None, "kf_values": kf_values if inpaint or grad_on else None,
+                 "key_idx": key_idx, "key_val": key_val, "world": world}
         history = [] if settings.return_history else None
-        for i, t in enumerate(timesteps):
-            t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
-            if inpaint:  # MDM-inp: impose q(x_t | x0 = kf) on the keyframe entries
-                z = noise.draw()
-                x = torch.where(fmask, scheduler.add_noise(kf_values, z, t), x)  # q_sample (host floats)
-            guide = (tg_on or grad_on) and active[i]
-            var = G.step_variance(acp, t, t_prev)
-            mean_shift = None
-            scale_x0 = settings.tg_scale if tg_on else settings.grad_scale
+        if inpaint:  # q_sample's host coefficient tables are built on first use: now, not in the loop
+            scheduler.add_noise(kf_values[:1], kf_values[:1], timesteps[0])
+
+        def loop(st: dict, n_steps: int | None = None, callback=None, history=None) -> torch.Tensor:
+            """Every denoising step; reads its inputs from ``st`` only, and nothing back to the host."""
+            noise = _Noise(n=n, d=d, dtype=dtype, keys=st["keys"], pad=st["noise_pad"], generator=generator,
+                           batch=b, device=device)
+            cond_s, pad_s, pad_k, len_s = st["cond"], st["pad"], st["pad_k"], st["len_t"]
+            fmask_s, kf_s, world_s = st["fmask"], st["kf_values"], st["world"]
+
+            def predict(x: torch.Tensor, t: int) -> torch.Tensor:
+                x_in = x.repeat(k, 1, 1) if k > 1 else x
+                t_in = torch.full((k * b,), t, dtype=torch.long, device=device)
+                with amp:
+                    out = model.denoise(x_in, t_in, cond_s, pad_k)
+                out = out.to(dtype)
+                if k == 1:
+                    return out
+                return G.combine(dict(zip(passes, out.chunk(k))), settings)
 
             def x0_grad(x0):
                 if tg_on:
-                    return G.transition_loss(x0.detach(), key_idx, key_val, len_t, settings)[1]
-                return G.reconstruction_loss(x0.detach(), fmask, kf_values)[1]
+                    return G.transition_loss(x0.detach(), st["key_idx"], st["key_val"], len_s, settings)[1]
+                return G.reconstruction_loss(x0.detach(), fmask_s, kf_s)[1]
 
-            if guide and var > 0 and exact:
-                with torch.enable_grad():
-                    x_in = x.detach().requires_grad_(True)
-                    x0 = predict(x_in, t)
-                    g_x0 = x0_grad(x0)
-                    (g_xt,) = torch.autograd.grad(x0, x_in, grad_outputs=g_x0.to(x0.dtype))
-                x0 = x0.detach()
-                mean_shift = (-scale_x0 * var) * g_xt  # Eq. 5, descending ∇_{x_t} L
+            x = noise.draw()  # x_T ~ N(0, I)
+            steps = timesteps if n_steps is None else timesteps[:n_steps]
+            for i, t in enumerate(steps):
+                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+                if inpaint:  # MDM-inp: impose q(x_t | x0 = kf) on the keyframe entries
+                    z = noise.draw()
+                    x = torch.where(fmask_s, scheduler.add_noise(kf_s, z, t), x)  # q_sample (host floats)
+                guide = (tg_on or grad_on) and active[i]
+                var = G.step_variance(acp, t, t_prev)
+                mean_shift = None
+                scale_x0 = settings.tg_scale if tg_on else settings.grad_scale
+                if guide and var > 0 and exact:
+                    with torch.enable_grad():
+                        x_in = x.detach().requires_grad_(True)
+                        x0 = predict(x_in, t)
+                        g_x0 = x0_grad(x0)
+                        (g_xt,) = torch.autograd.grad(x0, x_in, grad_outputs=g_x0.to(x0.dtype))
+                    x0 = x0.detach()
+                    mean_shift = (-scale_x0 * var) * g_xt  # Eq. 5, descending ∇_{x_t} L
+                else:
+                    x0 = predict(x, t)
+                if world_s is not None:  # world-space keyframe guidance on x̂0, then the final refinement
+                    if world_active[i]:
+                        x0 = G.world_keyframe_step(x0, world_s, scale=settings.kf_guidance,
+                                                   iters=settings.kf_guidance_iters)
+                    if t_prev < 0:
+                        x0 = G.world_keyframe_step(x0, world_s, scale=1.0, iters=settings.kf_guidance_iters,
+                                                   outer=settings.kf_refine_iters)
+                if guide and var > 0 and not exact:
+                    # Eq. 5 with ∇_{x_t} L ≈ √ᾱ_t · ∇_{x̂0} L (G.x0_to_xt_coef)
+                    mean_shift = (-scale_x0 * var * G.x0_to_xt_coef(acp, t)) * x0_grad(x0)
+                if mean_shift is not None:
+                    mean_shift = mean_shift * pad_s[..., None]
+                if history is not None:
+                    history.append(x0.detach().to("cpu", torch.float32).clone())
+                # each row's own draw (zeros at the last step, whose variance is 0)
+                step_noise = (noise.draw() if t_prev >= 0 else torch.zeros_like(x)) if stochastic else None
+                out = scheduler.step(x0, t, x, mean_shift=mean_shift, noise=step_noise)
+                x = out.prev_sample
+                x = x * pad_s[..., None]
+                if callback is not None:
+                    callback(i, len(timesteps))
+            return x
+
+        from diffkfc.ops.checks import trusted_values
+
+        with trusted_values():  # key_idx / lengths were built and checked above
+            if graph and generator is None and not exact and history is None:
+                key = (id(model), precision, settings, tuple(passes), b, n, d, padded, tg_on, grad_on, inpaint,
+                       type(scheduler).__name__, tuple(timesteps), tuple(float(acp[t]) for t in timesteps))
+                x = self._loop_graphs(graph).run(key, state, loop, warmup=lambda st: loop(st, n_steps=1))
+                if callback is not None:
+                    for i in range(len(timesteps)):
+                        callback(i, len(timesteps))
             else:
-                x0 = predict(x, t)
-            if world is not None:  # world-space keyframe guidance on x̂0, then the final refinement
-                if world_active[i]:
-                    x0 = G.world_keyframe_step(x0, world, scale=settings.kf_guidance, iters=settings.kf_guidance_iters)
-                if t_prev < 0:
-                    x0 = G.world_keyframe_step(x0, world, scale=1.0, iters=settings.kf_guidance_iters,
-                                               outer=settings.kf_refine_iters)
-            if guide and var > 0 and not exact:
-                # Eq. 5 with ∇_{x_t} L ≈ √ᾱ_t · ∇_{x̂0} L (G.x0_to_xt_coef)
-                mean_shift = (-scale_x0 * var * G.x0_to_xt_coef(acp, t)) * x0_grad(x0)
-            if mean_shift is not None:
-                mean_shift = mean_shift * pad[..., None]
-            if history is not None:
-                history.append(x0.detach().to("cpu", torch.float32).clone())
-            # each row's own draw (zeros at the last step, whose variance is 0)
-            step_noise = (noise.draw() if t_prev >= 0 else torch.zeros_like(x)) if stochastic else None
-            out = scheduler.step(x0, t, x, mean_shift=mean_shift, noise=step_noise)
-            x = out.prev_sample
-            x = x * pad[..., None]
-            if callback is not None:
-                callback(i, len(timesteps))
+                x = loop(state, callback=callback, history=history)
         if inpaint or settings.paste_keyframes:
             x = torch.where(fmask, kf_values, x)
         x = x * pad[..., None]
@@ -462,6 +516,15 @@ class Sampler:
         if self.mean is not None and self.std is not None:
             raw = (x * self.std.to(device, x.dtype) + self.mean.to(device, x.dtype)) * pad[..., None]
         return SampleResult(features=x, features_raw=raw, lengths=len_t, history=history, timesteps=timesteps)
+
+    def _loop_graphs(self, backend):
+        from .graph import LoopGraphs
+
+        backend = "cuda" if backend is True else backend
+        graphs = getattr(self, "_graphs", None)
+        if graphs is None or graphs.backend != backend:
+            graphs = self._graphs = LoopGraphs(backend)
+        return graphs
 
 
 def _text_encoder_name(cfg: dict, model) -> str:

@@ -1,0 +1,183 @@
+"""The graph-recordable sampling loop: no host reads inside it, replays that equal the eager loop.
+
+On the CPU the recording is emulated (``graph="emulate"``: the recorded loop is re-run on
+the static input buffers), which checks the part a CUDA graph cannot: that every input the
+loop reads is refreshed before a replay. The CUDA test at the end records real graphs.
+"""
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import pytest
+import torch
+
+from diffkfc.data import features_to_placement
+from diffkfc.sampling import Sampler, SampleSettings
+from diffkfc.sampling import graph as graph_mod
+from diffkfc.sampling.graph import LoopGraphs, flatten_tensors, signature
+
+from ._helpers import D, SKELETON, encoder, smooth_positions, tiny_model
+
+_SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", "nonzero")
+
+
+@contextlib.contextmanager
+def no_host_reads():
+    """Any read of a tensor's values back to Python (what would sync a CUDA stream and end a
+    graph capture) raises inside the block."""
+    saved = {name: getattr(torch.Tensor, name) for name in _SYNCS}
+
+    def forbid(name):
+        def f(self, *a, **k):
+            raise AssertionError(f"host read inside the sampling loop: Tensor.{name}")
+        return f
+
+    for name in _SYNCS:
+        setattr(torch.Tensor, name, forbid(name))
+    try:
+        yield
+    finally:
+        for name, fn in saved.items():
+            setattr(torch.Tensor, name, fn)
+
+
+def _placed_sampler():
+    from diffkfc.data.features import positions_to_features
+    from diffkfc.data.skeleton import get_skeleton
+
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=D).astype(np.float32) * 0.01
+    std = (np.abs(rng.normal(size=D)) * 0.05 + 0.05).astype(np.float32)
+    feats = torch.from_numpy(positions_to_features(smooth_positions(40, seed=2), get_skeleton(SKELETON))).float()
+    sampler = Sampler(tiny_model(0), text_encoder=encoder(), mean=mean, std=std, skeleton=SKELETON)
+    return sampler, feats, torch.from_numpy(mean), torch.from_numpy(std)
+
+
+def _keyframes(feats, mean, std, frames, b, n, shift=0.0):
+    from diffkfc.model import Keyframes
+
+    k = max(len(f) for f in frames)
+    idx = torch.full((b, k), -1, dtype=torch.long)
+    for i, f in enumerate(frames):
+        idx[i, : len(f)] = torch.tensor(f)
+    raw = feats[:n] + shift
+    values = ((raw - mean) / std).expand(b, n, D).clone()
+    place = features_to_placement(raw, SKELETON).expand(b, n, 5).clone()
+    return Keyframes.from_indices(idx, values).with_placement(place)
+
+
+SETTINGS = {
+    "paper+text, ddpm": SampleSettings(sampler="ddpm", steps=6, kf_scale=2.5, text_scale=1.5, tg_scale=100.0,
+                                       kf_guidance_iters=3, kf_refine_iters=2),
+    "paper, ddim": SampleSettings(sampler="ddim", steps=5, kf_guidance_iters=3, kf_refine_iters=2),
+    "inpaint": SampleSettings(sampler="ddpm", steps=5, mode="inpaint"),
+    "grad": SampleSettings(sampler="ddim", steps=5, eta=0.5, mode="grad", grad_scale=10.0),
+}
+
+
+@pytest.fixture
+def watched_replays(monkeypatch):
+    """Every replay of a recorded loop runs under :func:`no_host_reads`."""
+    replay = graph_mod._Recorded.replay
+
+    def watched(self):
+        with no_host_reads():
+            return replay(self)
+
+    monkeypatch.setattr(graph_mod._Recorded, "replay", watched)
+
+
+@pytest.mark.parametrize("name", list(SETTINGS))
+def test_recorded_loop_reads_nothing_back_and_equals_eager(name, watched_replays):
+    sampler, feats, mean, std = _placed_sampler()
+    st = SETTINGS[name]
+    lengths = [36, 30, 24]
+    kf = _keyframes(feats, mean, std, [[0, 12, 35], [5, 20], [10]], b=3, n=36)
+    texts = ["a person walks", "a person turns", "a person waves"]
+    eager = sampler.sample(texts, lengths, keyframes=kf, settings=st, seeds=[4, 5, 6], graph=False)
+    rec = sampler.sample(texts, lengths, keyframes=kf, settings=st, seeds=[4, 5, 6], graph="emulate")
+    torch.testing.assert_close(rec.features, eager.features, rtol=0, atol=0)
+    assert sampler._graphs.recorded == 1
+
+
+def test_a_replay_uses_the_new_call_s_inputs(watched_replays):
+    """Same signature, different texts, keyframes (values, frames, placement) and seeds:
+    the replay must give what the eager loop gives for the NEW inputs."""
+    sampler, feats, mean, std = _placed_sampler()
+    st = SETTINGS["paper+text, ddpm"]
+    lengths = [36, 30]
+    first = dict(texts=["a person walks", "a person turns"], seeds=[1, 2],
+                 keyframes=_keyframes(feats, mean, std, [[0, 12, 35], [5, 20]], b=2, n=36))
+    second = dict(texts=["a person jumps", "a person sits"], seeds=[7, 9],
+                  keyframes=_keyframes(feats, mean, std, [[3, 17, 30], [8, 29]], b=2, n=36, shift=0.05))
+    sampler.sample(first["texts"], lengths, keyframes=first["keyframes"], settings=st, seeds=first["seeds"],
+                   graph="emulate")
+    rec = sampler.sample(second["texts"], lengths, keyframes=second["keyframes"], settings=st,
+                         seeds=second["seeds"], graph="emulate")
+    assert sampler._graphs.recorded == 1 and sampler._graphs.replayed == 2
+    eager = sampler.sample(second["texts"], lengths, keyframes=second["keyframes"], settings=st,
+                           seeds=second["seeds"], graph=False)
+    torch.testing.assert_close(rec.features, eager.features, rtol=0, atol=0)
+    # other lengths (padding pattern), batch or settings: a new recording
+    sampler.sample(second["texts"], [36, 36], keyframes=second["keyframes"], settings=st, seeds=[1, 2],
+                   graph="emulate")
+    sampler.sample(second["texts"], lengths, keyframes=second["keyframes"], settings=st.replace(tg_scale=50.0),
+                   seeds=[1, 2], graph="emulate")
+    assert sampler._graphs.recorded == 3
+
+
+def test_eager_fallbacks_and_errors():
+    sampler, feats, mean, std = _placed_sampler()
+    with pytest.raises(ValueError, match="graph=True needs a CUDA device"):
+        sampler.sample(["a person walks"], [20], graph=True)
+    with pytest.raises(ValueError, match="graph must be"):
+        Sampler(tiny_model(0), graph="yes")
+    # a generator, exact TG and history run eagerly: nothing recorded
+    st = SampleSettings(sampler="ddim", steps=3)
+    sampler.sample(["a person walks"], [20], settings=st, generator=torch.Generator().manual_seed(0), graph="emulate")
+    sampler.sample(["a person walks"], [20], settings=st.replace(return_history=True), seeds=1, graph="emulate")
+    assert getattr(sampler, "_graphs", None) is None or sampler._graphs.recorded == 0
+
+
+def test_loop_graphs_bookkeeping():
+    calls = []
+
+    def loop(st):
+        calls.append(1)
+        return st["a"] * 2 + st["b"][0]
+
+    g = LoopGraphs("emulate", capacity=2)
+    s1 = {"a": torch.ones(2), "b": (torch.zeros(2), None), "w": 3}
+    torch.testing.assert_close(g.run("k", s1, loop), torch.full((2,), 2.0))
+    out = g.run("k", {"a": torch.full((2,), 3.0), "b": (torch.ones(2), None), "w": 3}, loop)
+    torch.testing.assert_close(out, torch.full((2,), 7.0))
+    assert g.recorded == 1
+    g.run("k", {"a": torch.ones(3), "b": (torch.zeros(3), None), "w": 3}, loop)  # new shape
+    g.run("k", {"a": torch.ones(2), "b": (torch.zeros(2), None), "w": 4}, loop)  # new scalar leaf
+    assert g.recorded == 3 and len(g) == 2
+    assert len(flatten_tensors(s1)) == 2 and signature(s1) != signature({**s1, "w": 5})
+    with pytest.raises(TypeError, match="cannot record an input of type"):
+        signature({"x": object.__new__(type("Slotted", (), {"__slots__": ()}))})
+    with pytest.raises(ValueError, match="backend must be"):
+        LoopGraphs("cpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cuda_graph_equals_eager(precision):
+    sampler, feats, mean, std = _placed_sampler()
+    sampler.model.cuda()
+    sampler.mean, sampler.std = sampler.mean, sampler.std
+    st = SETTINGS["paper+text, ddpm"]
+    lengths = [36, 30, 24]
+    kf = _keyframes(feats, mean, std, [[0, 12, 35], [5, 20], [10]], b=3, n=36)
+    texts = ["a person walks", "a person turns", "a person waves"]
+    eager = sampler.sample(texts, lengths, keyframes=kf, settings=st, seeds=[4, 5, 6], graph=False,
+                           precision=precision)
+    for _ in range(2):  # record, then replay
+        rec = sampler.sample(texts, lengths, keyframes=kf, settings=st, seeds=[4, 5, 6], graph=True,
+                             precision=precision)
+        tol = 1e-4 if precision == "fp32" else 2e-2
+        torch.testing.assert_close(rec.features, eager.features, rtol=tol, atol=tol)
+    assert sampler._graphs.recorded == 1 and sampler._graphs.replayed == 2
