@@ -33,6 +33,7 @@ Rules:
 from __future__ import annotations
 
 import dataclasses
+import collections
 import hashlib
 import json
 import math
@@ -41,6 +42,7 @@ import re
 import sys
 import time
 import traceback
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -323,10 +325,13 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
              formats: Sequence[str] = ("npz",), batch_size: int = 64, max_pad: float = 1.25,
              rank: int | None = None, world: int | None = None, data_root=None, progress: bool = True,
              merge_timeout: float = 600.0, on_output: Callable[[Job], None] | None = None,
-             render_kw: dict | None = None, overwrite: bool = False) -> dict[str, int]:
+             render_kw: dict | None = None, overwrite: bool = False, writers: int = 1) -> dict[str, int]:
     """Run this rank's share of ``jobs`` (a jobs file, or parsed entries) into ``out_dir``.
 
     Returns counts by status. ``overwrite=True`` re-samples jobs whose outputs exist.
+    ``writers=1`` writes each batch's files in a background thread while the next batch
+    samples (at most ``2 × batch_size`` finished motions wait to be written); ``0`` writes
+    them in the calling thread. The outputs are the same.
 
     ``sampler`` is a :class:`~diffkfc.sampling.Sampler` (with text encoder, statistics and
     skeleton). ``on_output(job)`` is called after each job's files are written (a hook for
@@ -388,21 +393,15 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
         batches = _batches([j for j, *_ in ready], batch_size, max_pad)
         bar = tqdm(total=len(ready), disable=None if progress else True, desc=f"sample[rank {rank}/{world}]",
                    unit="motion", file=sys.stderr, smoothing=0.1)
-        for batch in batches:
-            st = by_id[batch[0].id][0]
-            try:
-                results = _sample_batch(sampler, batch, st, by_id, progress=progress and not bar.disable)
-            except (KeyboardInterrupt, SystemExit):
-                raise
-            except Exception as e:  # noqa: BLE001 — recorded, the rest proceed
-                msg = f"{type(e).__name__}: {e}"
-                for job in batch:
-                    record(job.line, job.id, "error", msg)
-                bar.update(len(batch))
-                continue
-            for job, res in zip(batch, results):
+        pending: collections.deque = collections.deque()  # (job, st, future) in submission order
+
+        def finish(limit: int) -> None:
+            """Record written jobs: every finished one at the front, and wait while more than
+            ``limit`` are in flight (bounds the finished samples held in memory)."""
+            while pending and (len(pending) > limit or pending[0][2].done()):
+                job, _, fut = pending.popleft()
                 try:
-                    files = _write_outputs(sampler, job, st, res, out_dir, formats, render_kw or {})
+                    files = fut.result()
                 except (KeyboardInterrupt, SystemExit):
                     raise
                 except Exception as e:  # noqa: BLE001
@@ -412,6 +411,43 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                     if on_output is not None:
                         on_output(job)
                 bar.update(1)
+
+        # one writer thread: npz / BVH / gif writing overlaps the sampling of the next batch
+        # (one thread, so matplotlib never renders from two threads at once)
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffkfc-writer") if writers else None
+        try:
+            for batch in batches:
+                st = by_id[batch[0].id][0]
+                try:
+                    results = _sample_batch(sampler, batch, st, by_id, progress=progress and not bar.disable)
+                except (KeyboardInterrupt, SystemExit):
+                    raise
+                except Exception as e:  # noqa: BLE001 — recorded, the rest proceed
+                    msg = f"{type(e).__name__}: {e}"
+                    for job in batch:
+                        record(job.line, job.id, "error", msg)
+                    bar.update(len(batch))
+                    continue
+                for job, res in zip(batch, results):
+                    args = (sampler, job, st, res, out_dir, formats, render_kw or {})
+                    if pool is None:
+                        fut: Future = Future()
+                        try:
+                            fut.set_result(_write_outputs(*args))
+                        except (KeyboardInterrupt, SystemExit):
+                            raise
+                        except Exception as e:  # noqa: BLE001
+                            fut.set_exception(e)
+                    else:
+                        fut = pool.submit(_write_outputs, *args)
+                    pending.append((job, st, fut))
+                    if pool is None:
+                        finish(0)
+                finish(2 * batch_size)
+            finish(0)
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True)
         bar.close()
     finally:
         manifest.close()

@@ -65,7 +65,7 @@ def test_kill_and_resume(tmp_path, sampler):
 
     with pytest.raises(KeyboardInterrupt):
         J.run_jobs(sampler, jobs, out, settings=FAST, formats=["npz", "bvh"], batch_size=2, rank=0, world=1,
-                   progress=False, on_output=bomb)
+                   progress=False, on_output=bomb, writers=0)  # written in this thread: exactly 3
     assert len(_outputs(out)) == 3
     mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("*.npz")}
     counts = J.run_jobs(sampler, jobs, out, settings=FAST, formats=["npz", "bvh"], batch_size=2, rank=0, world=1,
@@ -102,6 +102,38 @@ def test_output_independent_of_batch(tmp_path, sampler, world):
     for i in range(4):
         fa, fb = load_motion_npz(a / f"job{i}.npz").features, load_motion_npz(b / f"job{i}.npz").features
         np.testing.assert_allclose(fa, fb, rtol=1e-4, atol=1e-5)
+
+
+def test_writer_thread_gives_the_same_outputs(tmp_path, sampler):
+    """Files written in the background thread equal those written in line, and every job is
+    recorded once."""
+    jobs = _jobs_file(tmp_path, 5)
+    a, b = tmp_path / "a", tmp_path / "b"
+    seen = []
+    ca = J.run_jobs(sampler, jobs, a, settings=FAST, formats=["npz", "bvh"], batch_size=2, rank=0, world=1,
+                    progress=False, writers=0)
+    cb = J.run_jobs(sampler, jobs, b, settings=FAST, formats=["npz", "bvh"], batch_size=2, rank=0, world=1,
+                    progress=False, writers=1, on_output=lambda j: seen.append(j.id))
+    assert ca == cb == {"ok": 5, "skipped": 0, "error": 0} and sorted(seen) == [f"job{i}" for i in range(5)]
+    for i in range(5):
+        np.testing.assert_array_equal(load_motion_npz(a / f"job{i}.npz").features,
+                                      load_motion_npz(b / f"job{i}.npz").features)
+        assert (a / f"job{i}.bvh").read_text() == (b / f"job{i}.bvh").read_text()
+    man = [json.loads(line) for line in (b / J.MANIFEST).read_text().splitlines()]
+    assert sorted(m["id"] for m in man) == [f"job{i}" for i in range(5)]
+
+
+def test_writer_errors_are_recorded(tmp_path, sampler, monkeypatch):
+    jobs = _jobs_file(tmp_path, 3)
+
+    def broken(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(J, "_write_outputs", broken)
+    counts = J.run_jobs(sampler, jobs, tmp_path / "o", settings=FAST, batch_size=2, rank=0, world=1, progress=False)
+    assert counts == {"ok": 0, "skipped": 0, "error": 3}
+    man = [json.loads(line) for line in (tmp_path / "o" / J.MANIFEST).read_text().splitlines()]
+    assert all("writing outputs: OSError: disk full" in m["message"] for m in man)
 
 
 @pytest.mark.parametrize("bad", ["", "..", ".", "a/b", "/abs", "x\x00y", "../up", ".hidden", "sp ace"])
