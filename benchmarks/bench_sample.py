@@ -11,7 +11,10 @@ Two paths per case, in the same process:
 * ``reference``: ``ops.backend("reference")`` (pure PyTorch, as ``DIFFKFC_BACKEND=reference``),
   ``precision="fp32"``, eager;
 * ``fast``: automatic backends, ``precision="bf16"`` (autocast; x_t and the scheduler in
-  fp32) on CUDA, fp32 on CPU.
+  fp32) on CUDA, fp32 on CPU;
+* ``graph``: ``fast`` with the whole loop recorded as one CUDA graph (``graph=True``; CUDA
+  only): its warm-up is one full call (records the graph and replays it, timed as
+  ``record_seconds``), then the timed call replays it with the same shapes.
 
 Guidance configs: ``plain`` (1 pass), ``paper`` (keyframe CFG 2.5 + transition guidance
 r = 100, x0 mode: 2 passes), ``paper+text`` (text CFG 1.5 too: 3 passes). Each timed call
@@ -191,7 +194,7 @@ def main(argv=None) -> int:
     p.add_argument("--length", type=int, default=196)
     p.add_argument("--samplers", default="ddim50", help="comma list of ddim50, ddpm1000")
     p.add_argument("--configs", default="paper,paper+text", help=f"comma list of {', '.join(CONFIGS)}")
-    p.add_argument("--paths", default="fast,reference", help="comma list of fast, reference")
+    p.add_argument("--paths", default="fast,reference", help="comma list of fast, graph, reference")
     p.add_argument("--reference-batches", default=None,
                    help="batch sizes that also run the reference path (default: all)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -231,17 +234,25 @@ def main(argv=None) -> int:
                         if a.budget_s and time.perf_counter() - t_start > a.budget_s:
                             skipped.append(case)
                             continue
+                        if path == "graph" and device.type != "cuda":
+                            skipped.append(f"{case} (CUDA graphs need a CUDA device)")
+                            continue
                         prec = path_precision(path, device)
                         m = model if path == "reference" else fast_model
-                        sampler = Sampler(m, precision=prec)
+                        sampler = Sampler(m, precision=prec, graph=path == "graph")
                         st = SampleSettings(**SAMPLERS[sname], **CONFIGS[cname])
                         emb, kf = make_inputs(cfg, bs, n, device)
                         seeds = list(range(bs))
+                        record_s = None
                         with path_context(path):
-                            out = sampler.sample(None, [n] * bs, keyframes=kf, settings=st.replace(steps=3),
+                            t0 = time.perf_counter()
+                            out = sampler.sample(None, [n] * bs, keyframes=kf,
+                                                 settings=st if path == "graph" else st.replace(steps=3),
                                                  text_emb=emb, seeds=seeds)
                             assert torch.isfinite(out.features).all(), f"{case}: non-finite sample"
                             _sync(device)
+                            if path == "graph":
+                                record_s = time.perf_counter() - t0
                             t0 = time.perf_counter()
                             sampler.sample(None, [n] * bs, keyframes=kf, settings=st, text_emb=emb, seeds=seeds)
                             _sync(device)
@@ -257,7 +268,9 @@ def main(argv=None) -> int:
                                    ms_per_motion=1e3 * dt / bs, motions_per_s=bs / dt,
                                    denoiser_gflop_per_motion_step=flops[key] / 1e9,
                                    loop_tflops=achieved, loop_fraction_of_matmul=achieved / rate["tflops"],
-                                   warmup="one 3-step call of the same shapes, then 1 timed call",
+                                   warmup=("one full call (records the graph), then 1 timed replay"
+                                           if path == "graph" else "one 3-step call of the same shapes, then 1 timed call"),
+                                   record_seconds=record_s,
                                    seeds="per row (row b: seed b)", weights="random")
                         rows.append(row)
                         print(f"{preset:>6} B={bs:<4} {sname:>8} {cname:>10} {path:>9} {prec:>4} "
@@ -300,23 +313,23 @@ def main(argv=None) -> int:
 
     # summary: fast / reference ratios at equal cases
     print("\nsummary (same run; ratio = reference time / fast time):")
-    print(f"{'preset':>6} {'batch':>5} {'sampler':>8} {'config':>10} {'fast ms/motion':>15} "
+    print(f"{'preset':>6} {'batch':>5} {'sampler':>8} {'config path':>16} {'fast ms/motion':>15} "
           f"{'ref ms/motion':>14} {'ratio':>6} {'fast loop % matmul':>18}")
     ratios = []
     for r in rows:
-        if r["path"] != "fast":
+        if r["path"] not in ("fast", "graph"):
             continue
         ref = next((q for q in rows if q["path"] == "reference" and all(
             q[k] == r[k] for k in ("preset", "batch", "sampler", "config"))), None)
         ratio = ref["seconds"] / r["seconds"] if ref else None
         if ratio:
             ratios.append(dict(preset=r["preset"], batch=r["batch"], sampler=r["sampler"], config=r["config"],
-                               ratio=ratio))
-        print(f"{r['preset']:>6} {r['batch']:>5} {r['sampler']:>8} {r['config']:>10} {r['ms_per_motion']:15.2f} "
+                               path=r["path"], ratio=ratio))
+        print(f"{r['preset']:>6} {r['batch']:>5} {r['sampler']:>8} {r['config'] + ' ' + r['path']:>16} {r['ms_per_motion']:15.2f} "
               f"{(ref['ms_per_motion'] if ref else float('nan')):14.2f} {(ratio or float('nan')):6.2f} "
               f"{100 * r['loop_fraction_of_matmul']:17.1f}%")
     if skipped:
-        print(f"skipped (past --budget-s {a.budget_s:.0f} s): {'; '.join(skipped)}")
+        print(f"skipped (past --budget-s {a.budget_s:.0f} s, or as said): {'; '.join(skipped)}")
     result = dict(device=name, torch=torch.__version__, date=time.strftime("%Y-%m-%d"), matmul=rate, rows=rows,
                   ratios=ratios, denoiser=denoiser_rows, jobs=jobs_rows, skipped=skipped,
                   seconds=time.perf_counter() - t_start, argv=sys.argv[1:] if argv is None else list(argv))

@@ -33,7 +33,7 @@ if [ -n "$AB" ]; then
     --rates 0.05 --ddpm-rates "" --repeats 5 --crops 32 >>"$S" 2>&1; note "ablation: exit $?"
 fi
 timeout -s INT "${TEST_S:-120}" "$PY" -m pytest -q -p no:cacheprovider -n 6 tests/ops -k "not cpu" tests/model/test_gpu.py \
-  tests/sampling/test_world_guidance.py >"$OUT/tests.log" 2>&1; note "tests: $(tail -1 "$OUT/tests.log")"
+  tests/sampling/test_world_guidance.py tests/sampling/test_graph.py >"$OUT/tests.log" 2>&1; note "tests: $(tail -1 "$OUT/tests.log")"
 if [ "${WHEEL:-1}" = 1 ]; then
   timeout -s INT "${WHEEL_S:-170}" bash scripts/gpu_wheel_check.sh -n 6 >"$OUT/wheel.log" 2>&1; note "wheel: exit $?"
   tail -5 "$OUT/wheel.log" | tee -a "$S"

@@ -9,7 +9,8 @@
 # In order (most important first; each step has its own time limit, so a slow step
 # cannot starve the rest):
 #   1. bench_sample paper: DDIM-50, configs paper (kf CFG 2.5 + TG, 2 passes) and
-#      paper+text (3 passes), B = 512 and 1, fast (bf16 autocast) and reference (fp32)
+#      paper+text (3 passes), B = 512 and 1, fast (bf16 autocast), graph (fast + the loop
+#      as one CUDA graph) and reference (fp32)
 #      + the denoiser alone at B = 512                                          (~90 s)
 #   2. bench_train paper, batch 64, lengths 40..196, bf16 vs reference fp32   (~25 s)
 #   3. bench_sample small: same cases + run_jobs on 256 text-only jobs        (~30 s)
@@ -51,12 +52,12 @@ step() {  # step NAME LIMIT_S CMD...
   "$PY" -c "import torch, diffkfc.ops as o; print('torch', torch.__version__, o.extension_status(), o.available_backends('cuda'))" 2>&1 || true
 } | tee -a "$LOG"
 
-step sample_paper 150 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG,1 --length $LEN --samplers ddim50 \
-  --configs paper,paper+text --paths fast,reference --budget-s 120 --json "$WORK/sample_paper.json"
+step sample_paper 180 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG,1 --length $LEN --samplers ddim50 \
+  --configs paper,paper+text --paths fast,graph,reference --budget-s 150 --json "$WORK/sample_paper.json"
 step train_paper 60 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast,reference \
   --json "$WORK/train_paper.json"
 step sample_small 60 "$PY" benchmarks/bench_sample.py --presets $SMALL --batch $BIG,1 --length $LEN --samplers ddim50 \
-  --configs paper,paper+text --paths fast,reference --jobs 256 --budget-s 45 --json "$WORK/sample_small.json"
+  --configs paper,paper+text --paths fast,graph,reference --jobs 256 --budget-s 45 --json "$WORK/sample_small.json"
 step train_small 40 "$PY" benchmarks/bench_train.py --preset $SMALL --batch-size $TRAIN_B --steps 20 --paths fast,reference \
   --json "$WORK/train_small.json"
 step sample_paper_ddpm 60 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG --length $LEN --samplers ddpm1000 \
@@ -78,7 +79,7 @@ for name in ("sample_paper", "sample_small", "sample_paper_ddpm"):
         print(f"  {r['preset']:>5} B={r['batch']:<4} {r['sampler']:>8} {r['config']:>10} {r['path']:>9} {r['precision']:>4}"
               f" {r['ms_per_motion']:9.2f} ms/motion  loop {100 * r['loop_fraction_of_matmul']:5.1f} % of matmul")
     for r in d.get("ratios", []):
-        print(f"  ratio reference/fast {r['preset']} B={r['batch']} {r['sampler']} {r['config']}: {r['ratio']:.2f}x")
+        print(f"  ratio reference/{r.get('path', 'fast')} {r['preset']} B={r['batch']} {r['sampler']} {r['config']}: {r['ratio']:.2f}x")
     for r in d.get("denoiser", []):
         print(f"  denoiser alone {r['preset']} {r['config']} rows={r['rows']}: {r['ms']:.2f} ms, "
               f"{100 * r['fraction_of_matmul']:.1f} % of matmul")
