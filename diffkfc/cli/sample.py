@@ -70,6 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
                    help="network precision: bf16 autocast (x_t and the scheduler stay fp32) or fp32 "
                         "(default auto: bf16 on CUDA, fp32 on CPU)")
+    o.add_argument("--cuda-graph", choices=("auto", "on", "off"), default="auto",
+                   help="record the whole sampling loop as one CUDA graph per batch shape and replay it "
+                        "(on: CUDA only; auto: on when DIFFKFC_CUDA_GRAPH=1)")
     o.add_argument("--out", metavar="DIR", default="samples", help="output directory (default ./samples)")
     o.add_argument("--formats", default="npz,bvh,gif",
                    help="comma list of npz,bvh,gif,mp4,html (npz always written; html: DIR/index.html, the browser viewer "
@@ -99,7 +102,7 @@ def _device(name: str) -> str:
 
 
 def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: int | None = None,
-                 precision: str | None = None):
+                 precision: str | None = None, graph: bool | None = None):
     """The :class:`~diffkfc.sampling.Sampler` of ``checkpoint`` (a checkpoint or run directory;
     default: the shipped model)."""
     from diffkfc.model.checkpoint import resolve_checkpoint
@@ -112,12 +115,22 @@ def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: in
     except FileNotFoundError as exc:
         hint = "" if checkpoint else " (the shipped model is not installed; train one with `diffkfc train` and pass --checkpoint)"
         raise FileNotFoundError(f"{exc}{hint}") from None
-    return Sampler.from_checkpoint(ckpt, device=_device(device), max_length=max_length, precision=precision)
+    sampler = Sampler.from_checkpoint(ckpt, device=_device(device), max_length=max_length, precision=precision,
+                                      graph=graph)
+    if graph:
+        from diffkfc.sampling.sampler import resolve_graph
+
+        try:
+            resolve_graph(True, sampler.device)
+        except ValueError as exc:
+            raise ValueError(f"--cuda-graph on: {exc}") from None
+    return sampler
 
 
 def _load_sampler(args):
+    graph = {"on": True, "off": False}.get(getattr(args, "cuda_graph", "auto"))
     return load_sampler(args.checkpoint, device=args.device, max_length=args.max_length,
-                        precision=getattr(args, "precision", None))
+                        precision=getattr(args, "precision", None), graph=graph)
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -34,6 +34,13 @@ def test_sample_takes_a_run_directory(run_dir, tmp_path, capsys):
     assert load_motion_npz(tmp_path / "out" / "sample.npz").length == 20
 
 
+def test_cuda_graph_flag(run_dir, tmp_path, capsys):
+    args = ["sample", "--checkpoint", str(run_dir), "--text", "a person walks", "--length", "20", *FAST]
+    assert main([*args, "--cuda-graph", "on", "--out", str(tmp_path / "on")]) == 2  # FAST is --device cpu
+    assert "--cuda-graph on" in capsys.readouterr().err and not (tmp_path / "on").exists()
+    assert main([*args, "--cuda-graph", "off", "--seed", "1", "--out", str(tmp_path / "off")]) == 0
+
+
 def test_missing_checkpoint_lists_what_was_looked_for(tmp_path, capsys):
     assert main(["sample", "--checkpoint", str(tmp_path), "--text", "a", "--out", str(tmp_path / "o"), *FAST]) == 2
     err = capsys.readouterr().err
