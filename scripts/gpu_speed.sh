@@ -16,6 +16,7 @@
 #   3. bench_sample small: same cases + run_jobs on 256 text-only jobs        (~30 s)
 #   4. bench_train small                                                      (~15 s)
 #   5. bench_sample paper DDPM-1000, B = 512, paper config, fast only (cut at 60 s)
+#   6. bench_train paper with torch.compile (fast path only)                  (~90 s)
 # Results in $OUT: gpu_speed.log (everything printed) and gpu_speed.tar.gz (one JSON per
 # step + per-step logs): two files.
 set -u -o pipefail
@@ -62,6 +63,8 @@ step train_small 40 "$PY" benchmarks/bench_train.py --preset $SMALL --batch-size
   --json "$WORK/train_small.json"
 step sample_paper_ddpm 60 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG --length $LEN --samplers ddpm1000 \
   --configs paper --paths fast --json "$WORK/sample_paper_ddpm.json"
+step train_paper_compiled 120 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast \
+  --compile --json "$WORK/train_paper_compiled.json"
 
 tar -czf "$FINAL/gpu_speed.tar.gz" -C "$WORK" . 2>/dev/null || true
 echo
@@ -87,7 +90,7 @@ for name in ("sample_paper", "sample_small", "sample_paper_ddpm"):
         print(f"  run_jobs {r['preset']} {r['jobs']} jobs: {r['motions_per_s']:.1f} motions/s")
     if d.get("skipped"):
         print(f"  skipped: {d['skipped']}")
-for name in ("train_paper", "train_small"):
+for name in ("train_paper", "train_small", "train_paper_compiled"):
     f = work / f"{name}.json"
     if not f.is_file():
         print(f"{name}: no result"); continue

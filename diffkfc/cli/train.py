@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--device", default=None, help="cpu | cuda (default: cuda:LOCAL_RANK when available)")
     g.add_argument("--precision", default=d.precision, choices=PRECISIONS,
                    help="auto = bf16 autocast on CUDA, fp32 on CPU (default: auto)")
+    g.add_argument("--compile", nargs="?", const="inductor", default="", metavar="BACKEND",
+                   help="torch.compile the network for training (default backend: inductor)")
     g.add_argument("--num-workers", type=int, default=d.num_workers, help="data-loader workers (default: 0)")
     o = parser.add_argument_group("optimisation")
     o.add_argument("--batch-size", type=int, default=d.batch_size,
@@ -83,7 +85,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
         keyframe_rate=args.keyframe_rate, keyframe_drop=args.keyframe_drop, text_drop=args.text_drop,
         save_every=args.save_every, log_every=args.log_every, keep_last=args.keep_last,
-        placement_drop=args.placement_drop, augment=args.augment,
+        placement_drop=args.placement_drop, augment=args.augment, compile=args.compile,
         loss_weights={} if args.kf_world_weight is None else {"kf_world": args.kf_world_weight},
     )
 

@@ -58,6 +58,10 @@ class TrainConfig:
             of the embedded data (mirrored copies with mirrored captions).
         placement_drop: probability that a training keyframe is given without its
             placement (pose only), for models with placed keyframes.
+        compile: ``torch.compile`` the network for the training forward/backward
+            (``""`` = eager; else the backend, e.g. ``"inductor"``; dynamic shapes, as
+            the padded length changes per batch). Checkpoints hold the bare network's
+            weights either way.
     """
 
     data: str | None = None
@@ -89,6 +93,7 @@ class TrainConfig:
     dataset_kwargs: Mapping[str, Any] = field(default_factory=dict)
     augment: str | None = None
     placement_drop: float = 0.2
+    compile: str = ""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_steps", "save_every", "log_every"):
@@ -113,6 +118,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"TrainConfig.{name} must lie in [0, 1], got {v}")
+        if not isinstance(self.compile, str):
+            raise ValueError(f"TrainConfig.compile must be a torch.compile backend name or '', got {self.compile!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.text_encoder is not None and self.text_encoder not in TEXT_ENCODERS:

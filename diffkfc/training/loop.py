@@ -299,6 +299,8 @@ class Trainer:
             self.model = torch.nn.parallel.DistributedDataParallel(
                 net, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False
             )
+        if cfg.compile:  # after DDP, as torch recommends; the weights stay net's
+            self.model = torch.compile(self.model, backend=cfg.compile, dynamic=True)
         schedule = NoiseSchedule().to(device)
         mean = torch.as_tensor(dataset.mean, dtype=torch.float32, device=device)
         std = torch.as_tensor(dataset.std, dtype=torch.float32, device=device)

@@ -69,6 +69,20 @@ def test_data_loader_workers_do_not_change_results(tiny_data, tmp_path):
     assert weights_digest(load_checkpoint(a, use_ema=False).model) == weights_digest(load_checkpoint(b, use_ema=False).model)
 
 
+def test_compiled_training_matches_eager(tiny_data, tmp_path):
+    """``compile`` goes through torch.compile (``aot_eager``: the traced forward and backward
+    graphs run eagerly, no C++ build) and trains the same weights; checkpoints hold the bare
+    network's keys."""
+    a = train(tiny_config(tiny_data, tmp_path / "eager", max_steps=3, log_every=1))
+    b = train(tiny_config(tiny_data, tmp_path / "compiled", max_steps=3, log_every=1, compile="aot_eager"))
+    ma, mb = load_checkpoint(a, use_ema=False).model, load_checkpoint(b, use_ema=False).model
+    assert ma.state_dict().keys() == mb.state_dict().keys()
+    for (k, va), vb in zip(ma.state_dict().items(), mb.state_dict().values()):
+        torch.testing.assert_close(va, vb, rtol=1e-4, atol=1e-5, msg=k)
+    with pytest.raises(ValueError, match="compile"):
+        TrainConfig(compile=True)
+
+
 def test_torchrun_two_ranks_agree(tiny_data, tmp_path):
     data = shutil.copytree(tiny_data, tmp_path / "data")  # no text cache yet: rank 0 builds it
     for f in data.glob("text_cache*"):
