@@ -162,6 +162,22 @@ class Keyframes:
         placed = None if self.placed is None else self.placed.to(device)
         return Keyframes._derived(self.mask.to(device), self.values.to(device=device, dtype=dtype), pl, placed)
 
+    def pad_frames(self, frames: int) -> "Keyframes":
+        """These keyframes over ``frames >= N`` frames (the new frames hold no keyframe)."""
+        n = self.values.shape[1]
+        if frames < n:
+            raise ValueError(f"Keyframes.pad_frames: frames must be >= N = {n}, got {frames}")
+        if frames == n:
+            return self
+        extra = frames - n
+
+        def grow(t: torch.Tensor | None) -> torch.Tensor | None:
+            if t is None:
+                return None
+            return torch.cat([t, t.new_zeros((t.shape[0], extra, *t.shape[2:]))], dim=1)
+
+        return Keyframes._derived(grow(self.mask), grow(self.values), grow(self.placement), grow(self.placed))
+
     @staticmethod
     def cat(*items: "Keyframes") -> "Keyframes":
         """Concatenate along the batch (per-frame masks are widened if the forms differ)."""

@@ -41,7 +41,7 @@ from .settings import SampleSettings
 
 __all__ = ["PASS_CK", "PASS_C0", "PASS_00", "plan_passes", "combine", "keyframe_targets",
            "transition_loss", "reconstruction_loss", "x0_mean_coef", "step_variance", "WorldTargets",
-           "world_keyframe_step", "x0_to_xt_coef"]
+           "world_keyframe_step", "x0_to_xt_coef", "bucket_size"]
 
 PASS_CK, PASS_C0, PASS_00 = "C,kf", "C,0", "0,0"
 
@@ -74,11 +74,22 @@ def combine(preds: dict[str, torch.Tensor], settings: SampleSettings) -> torch.T
     return base if kf_term is None else base + kf_term
 
 
-def keyframe_targets(feature_mask: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Whole keyframe frames as ``(key_idx [B, K] (-1 none), key_val [B, K, D])`` for Eq. 4."""
+def bucket_size(k: int) -> int:
+    """``k`` rounded up to a power of two (0 stays 0): target counts that share a recorded loop."""
+    return 0 if k <= 0 else 1 << (int(k) - 1).bit_length()
+
+
+def keyframe_targets(feature_mask: torch.Tensor, values: torch.Tensor,
+                     bucket: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whole keyframe frames as ``(key_idx [B, K] (-1 none), key_val [B, K, D])`` for Eq. 4.
+
+    ``bucket``: ``K`` rounded up to :func:`bucket_size` (the extra slots are ``-1``: the
+    loss is the same), so batches with similar keyframe counts share one recorded loop."""
     full = feature_mask.all(-1)
     b, n = full.shape
     k = int(full.sum(-1).max()) if full.numel() else 0
+    if bucket:
+        k = min(bucket_size(k), n)
     pos = torch.arange(n, device=full.device).expand(b, n)
     idx = torch.where(full, pos, torch.full_like(pos, n)).sort(-1).values[:, :k]
     ok = idx < n
@@ -147,10 +158,10 @@ class WorldTargets:
     """
 
     def __init__(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton, *,
-                 pad: torch.Tensor | None = None, smooth: float = 0.0) -> None:
+                 pad: torch.Tensor | None = None, smooth: float = 0.0, bucket: bool = False) -> None:
         # built outside inference mode (its tensors enter the autograd of every guided step)
         with torch.inference_mode(False):
-            self._build(keyframes, mean.clone(), std.clone(), skeleton)
+            self._build(keyframes, mean.clone(), std.clone(), skeleton, bucket)
             b, n = keyframes.values.shape[:2]
             dev = keyframes.values.device
             self.pad = (torch.ones(b, n, dtype=torch.bool, device=dev) if pad is None else pad.to(dev).clone())
@@ -169,12 +180,14 @@ class WorldTargets:
         y = y.transpose(1, 2)
         return y * m
 
-    def _build(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton) -> None:
+    def _build(self, keyframes, mean: torch.Tensor, std: torch.Tensor, skeleton, bucket: bool = False) -> None:
         from diffkfc.data.features import placed_positions
 
         placed = (keyframes.placed_mask() & keyframes.frame_mask()).clone()
         b, n = placed.shape
         k = int(placed.sum(-1).max()) if placed.numel() else 0  # once, before the loop
+        if bucket:  # extra slots are not ok: zero residual, the same solve
+            k = min(bucket_size(k), n)
         pos = torch.arange(n, device=placed.device).expand(b, n)
         idx = torch.where(placed, pos, torch.full_like(pos, n)).sort(-1).values[:, :k]
         self.ok = idx < n

@@ -487,13 +487,32 @@ def _sample_batch(sampler, batch: list[Job], st: SampleSettings, by_id, progress
     if any(r is not None for r in refs):
         kf = keyframes_from_references(refs, frames, lengths, feature_dim=sampler.feature_dim, device=sampler.device)
     res = sampler.sample([j.text for j in batch], lengths, keyframes=kf, settings=st, seeds=[j.seed for j in batch],
-                         progress=progress)
+                         progress=progress, pad_to=_graph_padding(sampler, max(lengths)))
     feats = res.features_raw if res.features_raw is not None else res.features
     out = []
     for i, job in enumerate(batch):
         out.append({"features": feats[i, : job.length].detach().float().cpu(),
                     "keyframe_idx": list(frames[i] or ())})
     return out
+
+
+GRAPH_FRAME_BUCKET = 32  # with recorded loops, batches are padded to a multiple of this many frames
+
+
+def _graph_padding(sampler, n: int) -> int | None:
+    """Frames to pad a batch to when the sampler records its loops (so that batches of
+    similar lengths replay one graph), else ``None``."""
+    from .sampler import resolve_graph
+
+    try:
+        on = resolve_graph(getattr(sampler, "graph", None), sampler.device)
+    except (ValueError, AttributeError):
+        return None
+    if not on:
+        return None
+    padded = -(-n // GRAPH_FRAME_BUCKET) * GRAPH_FRAME_BUCKET
+    limit = getattr(sampler, "max_length", None)
+    return padded if limit is None else max(n, min(padded, limit))
 
 
 def _write_outputs(sampler, job: Job, st: SampleSettings, res: dict, out_dir: Path, formats, render_kw) -> list[Path]:

@@ -319,10 +319,12 @@ class Sampler:
                seeds: int | Sequence[int] | None = None, generator: torch.Generator | None = None,
                scheduler=None, callback: Callable[[int, int], None] | None = None,
                progress: bool = False, precision: str | None = None,
-               graph: bool | str | None = None) -> SampleResult:
+               graph: bool | str | None = None, pad_to: int | None = None) -> SampleResult:
         """Sample ``len(lengths)`` motions; see :func:`sample`. ``progress`` shows a tqdm bar
         over the denoising steps (on a terminal only, as tqdm decides); ``precision`` and
-        ``graph`` override the sampler's (class doc)."""
+        ``graph`` override the sampler's (class doc). ``pad_to``: pad the batch to at least
+        this many frames (a row's motion does not depend on the padding; batches padded
+        alike share a recorded loop)."""
         precision = resolve_precision(precision if precision is not None else self.precision, self.device)
         graph = resolve_graph(graph if graph is not None else self.graph, self.device)
         settings = SampleSettings() if settings is None else settings
@@ -331,6 +333,13 @@ class Sampler:
         texts, lengths, n, seeds = check_inputs(
             texts, lengths, keyframes, feature_dim=self.feature_dim, text_emb=text_emb,
             text_dim=int(self.model.config.text_dim), seeds=seeds, max_length=self.max_length)
+        if pad_to is not None:
+            if isinstance(pad_to, bool) or not isinstance(pad_to, int) or pad_to < 1:
+                raise ValueError(f"pad_to must be an int >= 1, got {pad_to!r}")
+            if pad_to > n:
+                n = pad_to
+                if keyframes is not None:
+                    keyframes = keyframes.pad_frames(n)
         if text_emb is None and self.text_encoder is None:
             raise ValueError("text_encoder is required when text_emb is not given")
         if generator is not None and seeds is not None:
@@ -402,7 +411,7 @@ class Sampler:
         tg_on = settings.transition_guidance and has_kf
         key_idx = key_val = None
         if tg_on:
-            key_idx, key_val = G.keyframe_targets(fmask, kf_values)
+            key_idx, key_val = G.keyframe_targets(fmask, kf_values, bucket=bool(graph))
             tg_on = key_idx.shape[1] > 0
         grad_on = settings.mode == "grad" and has_kf and settings.grad_scale > 0
         inpaint = settings.mode == "inpaint" and has_kf
@@ -410,7 +419,7 @@ class Sampler:
         if (settings.world_guidance and has_kf and keyframes.has_placement and self.skeleton
                 and self.mean is not None and self.std is not None):
             world = G.WorldTargets(keyframes, self.mean, self.std, self.skeleton, pad=pad,
-                                   smooth=settings.kf_guidance_smooth)
+                                   smooth=settings.kf_guidance_smooth, bucket=bool(graph))
             world = world if world.active else None
 
         timesteps = _timesteps(scheduler)

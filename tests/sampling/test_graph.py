@@ -127,6 +127,50 @@ def test_a_replay_uses_the_new_call_s_inputs(watched_replays):
     assert sampler._graphs.recorded == 3
 
 
+def test_jobs_share_recordings_across_lengths(tmp_path, watched_replays):
+    """With recorded loops, jobs batches are padded to a multiple of 32 frames and keyframe
+    counts rounded up to a power of two, so batches of similar lengths replay one graph; the
+    motions equal the eager ones (up to float reduction order over the padding)."""
+    import json
+
+    from diffkfc.io import load_motion_npz
+    from diffkfc.sampling import jobs as J
+
+    from ._helpers import reference_npz
+
+    sampler, *_ = _placed_sampler()
+    reference_npz(tmp_path / "ref.npz")
+    lines = []
+    for i, (length, frames) in enumerate([(20, "0,10"), (22, "0,5,19"), (25, "3,12,20"), (27, "0,26")]):
+        lines.append(json.dumps({"id": f"j{i}", "text": f"a person walks {i}", "length": length, "seed": i,
+                                 "keyframes": f"ref.npz:{frames}"}))
+    (tmp_path / "jobs.jsonl").write_text("\n".join(lines) + "\n")
+    st = SampleSettings(sampler="ddim", steps=4, kf_guidance_iters=2, kf_refine_iters=1)
+    sampler.graph = "emulate"
+    J.run_jobs(sampler, tmp_path / "jobs.jsonl", tmp_path / "g", settings=st, batch_size=2, max_pad=2.0,
+               rank=0, world=1, progress=False)
+    assert sampler._graphs.recorded == 1 and sampler._graphs.replayed == 2  # [20, 22] and [25, 27] -> 32 frames
+    sampler.graph = False
+    J.run_jobs(sampler, tmp_path / "jobs.jsonl", tmp_path / "e", settings=st, batch_size=2, max_pad=2.0,
+               rank=0, world=1, progress=False)
+    for i in range(4):
+        a, b = load_motion_npz(tmp_path / "g" / f"j{i}.npz"), load_motion_npz(tmp_path / "e" / f"j{i}.npz")
+        assert a.features.shape == b.features.shape
+        np.testing.assert_allclose(a.features, b.features, rtol=1e-4, atol=1e-4)
+
+
+def test_pad_to_and_bucketed_targets_leave_rows_unchanged():
+    sampler, feats, mean, std = _placed_sampler()
+    st = SETTINGS["paper, ddim"]
+    kf = _keyframes(feats, mean, std, [[0, 12, 29], [5, 20]], b=2, n=30)
+    base = sampler.sample(["a", "b"], [30, 24], keyframes=kf, settings=st, seeds=[1, 2])
+    padded = sampler.sample(["a", "b"], [30, 24], keyframes=kf, settings=st, seeds=[1, 2], pad_to=40)
+    assert padded.features.shape[1] == 40 and bool((padded.features[:, 30:] == 0).all())
+    torch.testing.assert_close(padded.features[:, :30], base.features, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="pad_to"):
+        sampler.sample(["a"], [10], pad_to=0)
+
+
 def test_eager_fallbacks_and_errors():
     sampler, feats, mean, std = _placed_sampler()
     with pytest.raises(ValueError, match="graph=True needs a CUDA device"):
