@@ -92,6 +92,21 @@ def targets(cells) -> str:
     return "\n".join(out)
 
 
+def merge_cells(grids: list[list[dict]]) -> list[dict]:
+    """One cell per (sampler, rate): the methods of every grid, later grids winning."""
+    merged: dict[tuple, dict] = {}
+    for cells in grids:
+        for c in cells:
+            key = (c["sampler"], round(c["rate"], 9))
+            if key not in merged:
+                merged[key] = {**c, "summary": dict(c["summary"])}
+            else:
+                m = merged[key]
+                m["summary"].update(c["summary"])
+                m["markdown"] = m["markdown"] + "\n\n" + c["markdown"]
+    return list(merged.values())
+
+
 def plot(cells, path: Path) -> None:
     import matplotlib
 
@@ -122,11 +137,11 @@ def plot(cells, path: Path) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("grid", type=Path)
+    p.add_argument("grid", type=Path, nargs="+", help="grid JSON files; a later file's methods replace an "
+                                                        "earlier file's in the same (sampler, rate) cell")
     p.add_argument("--plot", type=Path, default=None)
     args = p.parse_args(argv)
-    data = json.loads(args.grid.read_text())
-    cells = data["cells"]
+    cells = merge_cells([json.loads(g.read_text())["cells"] for g in args.grid])
     out = ["## Targets (5 % keyframes, DDIM-50)", "", targets(cells), "",
            "## Against the keyframe rate (DDIM-50)", "", rate_table(cells, "ddim"), ""]
     if any(c["sampler"] == "ddpm" for c in cells):
