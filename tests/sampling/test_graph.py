@@ -212,7 +212,6 @@ def test_loop_graphs_bookkeeping():
 def test_cuda_graph_equals_eager(precision):
     sampler, feats, mean, std = _placed_sampler()
     sampler.model.cuda()
-    sampler.mean, sampler.std = sampler.mean, sampler.std
     st = SETTINGS["paper+text, ddpm"]
     lengths = [36, 30, 24]
     kf = _keyframes(feats, mean, std, [[0, 12, 35], [5, 20], [10]], b=3, n=36)
