@@ -19,13 +19,18 @@ def recovered(root, name):
     return f, features_to_positions(torch.from_numpy(f).double(), SK).numpy()
 
 
+def _extra_names(root):
+    return set(json.loads((root / "meta.json").read_text()).get("extra", {}).get("clips", {}))
+
+
 def test_directory_layout_and_size(deepmimic_dir):
     meta = json.loads((deepmimic_dir / "meta.json").read_text())
     assert meta["skeleton"] == "deepmimic" and meta["fps"] == 20
     total = sum(p.stat().st_size for p in deepmimic_dir.rglob("*") if p.is_file())
-    assert total < 8 * 2 ** 20
+    # 40 DeepMimic clips ~5 MB; the 48 extra windows (when their sources are found) ~8 MB more
+    assert total < (16 if _extra_names(deepmimic_dir) else 8) * 2 ** 20
     names = [l for l in (deepmimic_dir / "all.txt").read_text().split()]
-    assert len(names) == 2 * 20
+    assert len([n for n in names if n not in _extra_names(deepmimic_dir)]) == 2 * 20
     for n in names:
         lines = (deepmimic_dir / "texts" / f"{n}.txt").read_text().strip().split("\n")
         assert len(lines) >= 3 and all(l.count("#") == 3 for l in lines)
@@ -53,7 +58,8 @@ def test_split_by_source_clip(deepmimic_dir):
 def test_loader_reads_converted(deepmimic_dir):
     ds = MotionDataset(deepmimic_dir, "train", seed=0)
     assert ds.skeleton.name == "deepmimic" and ds.feature_dim == SK.feature_size
-    assert len(ds) == 32 and len(ds.all_captions()) >= 3 * 16
+    n_extra = len(_extra_names(deepmimic_dir))  # every extra clip is in train
+    assert len(ds) == 32 + n_extra and len(ds.all_captions()) >= 3 * 16
     it = ds[0]
     assert it["features"].shape == (it["length"], SK.feature_size) and it["length"] % 4 == 0
     assert len(MotionDataset(deepmimic_dir, "test")) == 8

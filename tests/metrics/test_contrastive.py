@@ -12,11 +12,17 @@ from diffkfc.metrics.contrastive import (ContrastiveConfig, ContrastiveEvaluator
 from diffkfc.metrics.evaluator import builtin_evaluator, evaluator_metrics, load_evaluator
 
 
-def _pairs(data, n=128, seed=3):
+def _pairs(data, n=128, seed=3, deepmimic_only=False):
+    """``n`` random crops of the 'all' split; ``deepmimic_only``: of the DeepMimic clips alone
+    (without the extra clips the embedded data has had since the shipped evaluator was trained)."""
     from diffkfc.data import MotionDataset, collate_motions
 
     ds = MotionDataset(data, "all", normalize=False, random_crop=True, seed=seed)
-    return collate_motions([ds[i % len(ds)] for i in range(n)])
+    idx = list(range(len(ds)))
+    if deepmimic_only:
+        extra = set(json.loads((data / "meta.json").read_text()).get("extra", {}).get("clips", {}))
+        idx = [i for i in idx if ds.names[i] not in extra]
+    return collate_motions([ds[idx[i % len(idx)]] for i in range(n)])
 
 
 def _rp1(ev, mb, shuffle=False):
@@ -55,7 +61,8 @@ def test_shipped_evaluator_scores_the_embedded_data(deepmimic_dir):
     ev = builtin_evaluator("deepmimic", 215)
     assert isinstance(ev, ContrastiveEvaluator)
     assert builtin_evaluator("t2m", 263) is None
-    mb = _pairs(deepmimic_dir)
+    # the clips it was trained on (the DeepMimic ones; the extra clips joined the data later)
+    mb = _pairs(deepmimic_dir, deepmimic_only=True)
     rp, rp_shuffled = _rp1(ev, mb), _rp1(ev, mb, shuffle=True)
     # chance is 1/32; 12 crop seeds give 0.41-0.49 with the shipped weights
     assert rp > 0.35 and rp > rp_shuffled + 0.3, (rp, rp_shuffled)
