@@ -6,8 +6,9 @@
 #     bash scripts/gpu_train_shipped.sh [SECONDS]      # first call: new runs in runs/ship_w{1,0}
 #     RESUME=1 bash scripts/gpu_train_shipped.sh [S]   # later calls on the same warm machine: --resume
 #
-# Needs .carry/deepmimic (diffkfc convert deepmimic --out .carry/deepmimic, with its MiniLM
-# caption cache: the GPU image has no MiniLM). Runs live in runs/ (git-ignored, so they stay
+# Needs .carry/deepmimic (diffkfc convert deepmimic --out .carry/deepmimic --embed minilm, with
+# its MiniLM caption cache: the GPU image has no MiniLM; add --no-extra to reproduce the
+# shipped run, which predates the extra clips, and leave it off to train on them too). Runs live in runs/ (git-ignored, so they stay
 # on the warm machine between calls); $OUT gets the EMA weights of each run as fp16
 # inference checkpoints (w1/, w0/), the logs and a summary.
 set -u -o pipefail
