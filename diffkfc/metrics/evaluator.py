@@ -84,7 +84,8 @@ def builtin_evaluator(skeleton: str, feature_dim: int, *, device: str = "cpu") -
 
 
 BUILTIN_NOTE = ("FID / R-Precision / MM-Dist / Diversity: diffkfc's contrastive evaluator trained on the embedded "
-                "DeepMimic clips (all splits); use these to compare methods on this data, not against numbers "
+                "DeepMimic clips' train split (so held-out scores are near chance; see its README); use these to compare "
+                "methods on this data, not against numbers "
                 "from the official T2M evaluator.")
 
 
