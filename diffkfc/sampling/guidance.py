@@ -200,6 +200,11 @@ class WorldTargets:
         place = keyframes.placement_or_zeros().float().clone()
         self.joints = placed_positions(gather(raw), gather(place), skeleton)
         self.count = self.ok.sum(-1)
+        # the residual's per-joint weight (root √(J − 1)), built here: the loop may be a
+        # recorded CUDA graph, where writing a host scalar into a device tensor is a copy
+        j = self.joints.shape[2]
+        self.joint_w = torch.ones(j, dtype=torch.float32, device=placed.device)
+        self.joint_w[0] = math.sqrt(max(j - 1, 1))
 
     @property
     def active(self) -> bool:
@@ -220,9 +225,7 @@ class WorldTargets:
         so with equal weights a wrong root position (pelvis off the body) would cost only
         ``1/J`` of the error; weighted, the root counts as much as the rest together."""
         r = self._offsets(x0)
-        w = torch.ones(r.shape[2], device=r.device, dtype=r.dtype)
-        w[0] = math.sqrt(max(r.shape[2] - 1, 1))
-        return r * w[:, None]
+        return r * self.joint_w.to(r.dtype)[:, None]
 
     def error(self, x0: torch.Tensor) -> torch.Tensor:
         """``[B]`` mean joint distance (m) at the placed keyframes (0 for rows without any)."""

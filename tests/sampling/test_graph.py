@@ -22,24 +22,52 @@ from ._helpers import D, SKELETON, encoder, smooth_positions, tiny_model
 _SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", "nonzero")
 
 
+# host data turned into tensors: on a GPU each is a host-to-device copy, which a CUDA graph
+# capture refuses (pageable memory)
+_FROM_HOST = ("tensor", "as_tensor", "from_numpy")
+
+
 @contextlib.contextmanager
 def no_host_reads():
     """Any read of a tensor's values back to Python (what would sync a CUDA stream and end a
-    graph capture) raises inside the block."""
-    saved = {name: getattr(torch.Tensor, name) for name in _SYNCS}
+    graph capture), and any host value written into a tensor (a host-to-device copy, which a
+    capture refuses), raises inside the block."""
+    saved = {name: getattr(torch.Tensor, name) for name in (*_SYNCS, "__setitem__")}
+    saved_fns = {name: getattr(torch, name) for name in _FROM_HOST}
 
     def forbid(name):
         def f(self, *a, **k):
             raise AssertionError(f"host read inside the sampling loop: Tensor.{name}")
         return f
 
+    def forbid_fn(name):
+        fn = saved_fns[name]
+
+        def f(data, *a, **k):
+            if name == "as_tensor" and isinstance(data, torch.Tensor):
+                return fn(data, *a, **k)  # no copy from the host
+            raise AssertionError(f"host data copied into a tensor inside the sampling loop: torch.{name}")
+        return f
+
+    setitem = saved["__setitem__"]
+
+    def checked_setitem(self, index, value):
+        if not isinstance(value, torch.Tensor):
+            raise AssertionError(f"host value {value!r} written into a tensor inside the sampling loop")
+        return setitem(self, index, value)
+
     for name in _SYNCS:
         setattr(torch.Tensor, name, forbid(name))
+    torch.Tensor.__setitem__ = checked_setitem
+    for name in _FROM_HOST:
+        setattr(torch, name, forbid_fn(name))
     try:
         yield
     finally:
         for name, fn in saved.items():
             setattr(torch.Tensor, name, fn)
+        for name, fn in saved_fns.items():
+            setattr(torch, name, fn)
 
 
 def _placed_sampler():
