@@ -14,7 +14,13 @@ Two paths per case, in the same process:
   fp32) on CUDA, fp32 on CPU;
 * ``graph``: ``fast`` with the whole loop recorded as one CUDA graph (``graph=True``; CUDA
   only): its warm-up is one full call (records the graph and replays it, timed as
-  ``record_seconds``), then the timed call replays it with the same shapes.
+  ``record_seconds``), then the timed call replays it with the same shapes;
+* ``compiled``: ``graph`` with the denoiser through ``torch.compile`` (inductor; the
+  warm-up call compiles too).
+
+``--precisions`` gives the fast / graph / compiled paths' precision on CUDA, one set of
+rows each: ``bf16`` (autocast; x_t and the scheduler in fp32) and ``bf16-true`` (a bf16
+copy of the weights, bf16 activations; x_t and the scheduler in fp32).
 
 Guidance configs: ``plain`` (1 pass), ``paper`` (keyframe CFG 2.5 + transition guidance
 r = 100, x0 mode: 2 passes), ``paper+text`` (text CFG 1.5 too: 3 passes). Each timed call
@@ -116,23 +122,44 @@ def path_context(path: str):
         yield
 
 
-def path_precision(path: str, device) -> str:
-    return "fp32" if path == "reference" or device.type != "cuda" else "bf16"
+def path_precision(path: str, device, wanted: str = "bf16") -> str:
+    return "fp32" if path == "reference" or device.type != "cuda" else wanted
 
 
 @contextlib.contextmanager
-def denoiser_call(model, cfg, rows: int, n: int, device, precision: str, seed: int):
-    """Inside inference mode (and bf16 autocast for ``precision="bf16"``): a function making
-    one denoiser call on ``rows`` random rows of ``n`` frames at t = 500, with the condition
-    prepared once (cross-attention K/V cached) and no padding."""
+def denoiser_call(model, cfg, rows: int, n: int, device, precision: str, seed: int, compile: bool = False):
+    """Inside inference mode (and bf16 autocast for ``precision="bf16"``; a bf16 copy of the
+    model for ``"bf16-true"``): a function making one denoiser call on ``rows`` random rows
+    of ``n`` frames at t = 500, with the condition prepared once (cross-attention K/V
+    cached) and no padding; ``compile``: the denoiser through ``torch.compile``."""
     emb, kf = make_inputs(cfg, rows, n, device, seed=seed)
     pad = torch.ones(rows, n, dtype=torch.bool, device=device)
+    if precision == "bf16-true":
+        import copy
+
+        model = copy.deepcopy(model).to(torch.bfloat16)
     amp = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+    denoise = torch.compile(model.denoise) if compile else model.denoise
     with torch.inference_mode(), amp:
         cond = model.prepare_condition(model.encode_condition(emb, kf, pad), padded=False)
         x = torch.randn(rows, n, cfg.feature_dim, device=device)
         t = torch.full((rows,), 500, dtype=torch.long, device=device)
-        yield lambda: model.denoise(x, t, cond, None)
+        yield lambda: denoise(x, t, cond, None)
+
+
+def profile_denoiser(model, cfg, rows: int, n: int, device, precision: str, compile: bool = False) -> None:
+    """Print the kernels of one denoiser call (after 3 warm-up calls), by CUDA time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with denoiser_call(model, cfg, rows, n, device, precision, seed=3, compile=compile) as call:
+        for _ in range(3):
+            call()
+        _sync(device)
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+            call()
+            _sync(device)
+    print(f"profile: one denoiser call, rows={rows}, n={n}, {precision}{', compiled' if compile else ''}:")
+    print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=22, max_name_column_width=60))
 
 
 def denoiser_flops(model, cfg, passes: int, n: int, device, precision: str) -> float:
@@ -147,9 +174,10 @@ def denoiser_flops(model, cfg, passes: int, n: int, device, precision: str) -> f
     return float(counter.get_total_flops())
 
 
-def time_denoiser(model, cfg, rows: int, n: int, device, precision: str, reps: int = 10) -> float:
+def time_denoiser(model, cfg, rows: int, n: int, device, precision: str, reps: int = 10,
+                  compile: bool = False) -> float:
     """Median seconds of one denoiser call over ``rows`` rows (prepared condition, no padding)."""
-    with denoiser_call(model, cfg, rows, n, device, precision, seed=2) as call:
+    with denoiser_call(model, cfg, rows, n, device, precision, seed=2, compile=compile) as call:
         for _ in range(3):
             call()
         _sync(device)
@@ -194,7 +222,12 @@ def main(argv=None) -> int:
     p.add_argument("--length", type=int, default=196)
     p.add_argument("--samplers", default="ddim50", help="comma list of ddim50, ddpm1000")
     p.add_argument("--configs", default="paper,paper+text", help=f"comma list of {', '.join(CONFIGS)}")
-    p.add_argument("--paths", default="fast,reference", help="comma list of fast, graph, reference")
+    p.add_argument("--paths", default="fast,reference", help="comma list of fast, graph, compiled, reference")
+    p.add_argument("--precisions", default="bf16",
+                   help="comma list of the fast / graph / compiled paths' precisions on CUDA: bf16 (autocast), "
+                        "bf16-true (bf16 weights and activations); each gives its own rows (default: bf16)")
+    p.add_argument("--profile", action="store_true",
+                   help="print the kernels of one denoiser call at the largest batch, per precision")
     p.add_argument("--reference-batches", default=None,
                    help="batch sizes that also run the reference path (default: all)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -227,19 +260,23 @@ def main(argv=None) -> int:
         for sname in a.samplers.split(","):
             for cname in a.configs.split(","):
                 for bs in batches:
-                    for path in a.paths.split(","):
+                    for path, want in [(p_, q_) for p_ in a.paths.split(",")
+                                       for q_ in (["fp32"] if p_ == "reference" else a.precisions.split(","))]:
                         if path == "reference" and bs not in ref_batches:
                             continue
-                        case = f"{preset} B={bs} {sname} {cname} {path}"
+                        if device.type != "cuda" and want != a.precisions.split(",")[0]:
+                            continue  # every precision is fp32 off CUDA
+                        case = f"{preset} B={bs} {sname} {cname} {path} {want}"
                         if a.budget_s and time.perf_counter() - t_start > a.budget_s:
                             skipped.append(case)
                             continue
-                        if path == "graph" and device.type != "cuda":
+                        if path in ("graph", "compiled") and device.type != "cuda":
                             skipped.append(f"{case} (CUDA graphs need a CUDA device)")
                             continue
-                        prec = path_precision(path, device)
+                        prec = path_precision(path, device, want)
                         m = model if path == "reference" else fast_model
-                        sampler = Sampler(m, precision=prec, graph=path == "graph")
+                        recorded = path in ("graph", "compiled")
+                        sampler = Sampler(m, precision=prec, graph=recorded, compile=path == "compiled")
                         st = SampleSettings(**SAMPLERS[sname], **CONFIGS[cname])
                         emb, kf = make_inputs(cfg, bs, n, device)
                         seeds = list(range(bs))
@@ -247,19 +284,20 @@ def main(argv=None) -> int:
                         with path_context(path):
                             t0 = time.perf_counter()
                             out = sampler.sample(None, [n] * bs, keyframes=kf,
-                                                 settings=st if path == "graph" else st.replace(steps=3),
+                                                 settings=st if recorded else st.replace(steps=3),
                                                  text_emb=emb, seeds=seeds)
                             assert torch.isfinite(out.features).all(), f"{case}: non-finite sample"
                             _sync(device)
-                            if path == "graph":
+                            if recorded:
                                 record_s = time.perf_counter() - t0
                             t0 = time.perf_counter()
                             sampler.sample(None, [n] * bs, keyframes=kf, settings=st, text_emb=emb, seeds=seeds)
                             _sync(device)
                             dt = time.perf_counter() - t0
                         key = (cname, prec)
-                        if key not in flops:
-                            flops[key] = denoiser_flops(model, cfg, PASSES[cname], n, device, prec)
+                        if key not in flops:  # the same network FLOPs whatever the bf16 flavour
+                            flops[key] = denoiser_flops(model, cfg, PASSES[cname], n, device,
+                                                        "bf16" if prec != "fp32" else prec)
                         steps = STEPS[sname]
                         achieved = flops[key] * bs * steps / dt / 1e12
                         row = dict(preset=preset, parameters=params, batch=bs, length=n, sampler=sname,
@@ -268,18 +306,18 @@ def main(argv=None) -> int:
                                    ms_per_motion=1e3 * dt / bs, motions_per_s=bs / dt,
                                    denoiser_gflop_per_motion_step=flops[key] / 1e9,
                                    loop_tflops=achieved, loop_fraction_of_matmul=achieved / rate["tflops"],
-                                   warmup=("one full call (records the graph), then 1 timed replay"
-                                           if path == "graph" else "one 3-step call of the same shapes, then 1 timed call"),
+                                   warmup=("one full call (compiles, records the graph), then 1 timed replay"
+                                           if recorded else "one 3-step call of the same shapes, then 1 timed call"),
                                    record_seconds=record_s,
                                    seeds="per row (row b: seed b)", weights="random")
                         rows.append(row)
-                        print(f"{preset:>6} B={bs:<4} {sname:>8} {cname:>10} {path:>9} {prec:>4} "
+                        print(f"{preset:>6} B={bs:<4} {sname:>8} {cname:>10} {path:>9} {prec:>9} "
                               f"{dt:8.3f} s {row['ms_per_motion']:9.2f} ms/motion {row['motions_per_s']:9.1f} motions/s "
                               f"loop {achieved:6.1f} TF/s ({100 * row['loop_fraction_of_matmul']:4.1f} %)", flush=True)
         if a.jobs and not (a.budget_s and time.perf_counter() - t_start > a.budget_s):
             from diffkfc.model import HashEncoder
 
-            prec = path_precision("fast", device)
+            prec = path_precision("fast", device, a.precisions.split(",")[0])
             sampler = Sampler(fast_model, text_encoder=HashEncoder(dim=cfg.text_dim), skeleton="t2m",
                               mean=torch.zeros(263), std=torch.ones(263), precision=prec)
             sname = a.samplers.split(",")[0]
@@ -293,39 +331,47 @@ def main(argv=None) -> int:
                       f"{r['motions_per_s']:9.1f} motions/s", flush=True)
             except Exception as exc:  # report, do not lose the table
                 print(f"{preset:>6} jobs: failed: {type(exc).__name__}: {exc}", flush=True)
+        variants = [(q_, False) for q_ in a.precisions.split(",")]
+        if "compiled" in a.paths.split(","):
+            variants += [(q_, True) for q_ in a.precisions.split(",")]
         for cname in a.configs.split(","):
-            if device.type != "cuda" or not batches or (a.budget_s and time.perf_counter() - t_start > a.budget_s):
-                break
-            prec = path_precision("fast", device)
-            bs = max(batches)
-            rows_n = PASSES[cname] * bs
-            dt = time_denoiser(fast_model, cfg, rows_n, n, device, prec)
-            f = denoiser_flops(model, cfg, PASSES[cname], n, device, prec) * bs
-            denoiser_rows.append(dict(preset=preset, config=cname, rows=rows_n, length=n, precision=prec,
-                                      ms=1e3 * dt, tflops=f / dt / 1e12, fraction_of_matmul=f / dt / 1e12 / rate["tflops"],
-                                      warmup="3 calls, median of 10"))
-            r = denoiser_rows[-1]
-            print(f"{preset:>6} denoiser alone {cname:>10} rows={rows_n} {prec}: {r['ms']:.2f} ms/call "
-                  f"{r['tflops']:.1f} TF/s ({100 * r['fraction_of_matmul']:.1f} % of measured matmul)", flush=True)
+            for want, comp in variants:
+                if device.type != "cuda" or not batches or (a.budget_s and time.perf_counter() - t_start > a.budget_s):
+                    break
+                prec = path_precision("fast", device, want)
+                bs = max(batches)
+                rows_n = PASSES[cname] * bs
+                if a.profile and cname == a.configs.split(",")[0]:
+                    profile_denoiser(fast_model, cfg, rows_n, n, device, prec, compile=comp)
+                dt = time_denoiser(fast_model, cfg, rows_n, n, device, prec, compile=comp)
+                f = denoiser_flops(model, cfg, PASSES[cname], n, device, "bf16" if prec != "fp32" else prec) * bs
+                denoiser_rows.append(dict(preset=preset, config=cname, rows=rows_n, length=n, precision=prec,
+                                          compiled=comp, ms=1e3 * dt, tflops=f / dt / 1e12,
+                                          fraction_of_matmul=f / dt / 1e12 / rate["tflops"],
+                                          warmup="3 calls, median of 10"))
+                r = denoiser_rows[-1]
+                print(f"{preset:>6} denoiser alone {cname:>10} rows={rows_n} {prec}{' compiled' if comp else ''}: "
+                      f"{r['ms']:.2f} ms/call {r['tflops']:.1f} TF/s ({100 * r['fraction_of_matmul']:.1f} % of "
+                      f"measured matmul)", flush=True)
         del model, fast_model
         if device.type == "cuda":
             torch.cuda.empty_cache()
 
     # summary: fast / reference ratios at equal cases
     print("\nsummary (same run; ratio = reference time / fast time):")
-    print(f"{'preset':>6} {'batch':>5} {'sampler':>8} {'config path':>16} {'fast ms/motion':>15} "
+    print(f"{'preset':>6} {'batch':>5} {'sampler':>8} {'config path precision':>26} {'fast ms/motion':>15} "
           f"{'ref ms/motion':>14} {'ratio':>6} {'fast loop % matmul':>18}")
     ratios = []
     for r in rows:
-        if r["path"] not in ("fast", "graph"):
+        if r["path"] not in ("fast", "graph", "compiled"):
             continue
         ref = next((q for q in rows if q["path"] == "reference" and all(
             q[k] == r[k] for k in ("preset", "batch", "sampler", "config"))), None)
         ratio = ref["seconds"] / r["seconds"] if ref else None
         if ratio:
             ratios.append(dict(preset=r["preset"], batch=r["batch"], sampler=r["sampler"], config=r["config"],
-                               path=r["path"], ratio=ratio))
-        print(f"{r['preset']:>6} {r['batch']:>5} {r['sampler']:>8} {r['config'] + ' ' + r['path']:>16} {r['ms_per_motion']:15.2f} "
+                               path=r["path"], precision=r["precision"], ratio=ratio))
+        print(f"{r['preset']:>6} {r['batch']:>5} {r['sampler']:>8} {r['config'] + ' ' + r['path'] + ' ' + r['precision']:>26} {r['ms_per_motion']:15.2f} "
               f"{(ref['ms_per_motion'] if ref else float('nan')):14.2f} {(ratio or float('nan')):6.2f} "
               f"{100 * r['loop_fraction_of_matmul']:17.1f}%")
     if skipped:

@@ -81,7 +81,10 @@ def dataset_batches(root: str, batch: int, text_dim: int, seed: int = 0):
 
 def run(args, path: str = "fast") -> dict:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    ctx = ops.backend("reference") if path == "reference" else contextlib.nullcontext()
+    if path == "reference":
+        ctx = ops.backend("reference")
+    else:
+        ctx = ops.backend(args.backend) if args.backend else contextlib.nullcontext()
     with ctx:
         return _run(args, path, device)
 
@@ -108,7 +111,8 @@ def _run(args, path: str, device: torch.device) -> dict:
         model=model, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
         amp_dtype=amp, grad_clip=1.0,
         loss_kwargs=dict(skeleton=skeleton, mean=torch.as_tensor(mean, device=device),
-                         std=torch.as_tensor(std, device=device), weights=LossWeights()),
+                         std=torch.as_tensor(std, device=device),
+                         weights=LossWeights.simple_only() if args.loss == "simple" else LossWeights()),
     )
     if args.data:
         stream = dataset_batches(args.data, args.batch_size, cfg.text_dim)
@@ -116,6 +120,8 @@ def _run(args, path: str, device: torch.device) -> dict:
         stream = synthetic_batches(args.batch_size, cfg.feature_dim, cfg.text_dim, min_len=args.min_frames,
                                    max_len=args.max_frames)
     prepared = [next(stream) for _ in range(min(args.steps, 16))]  # data time is not measured
+    if device.type == "cuda":  # as diffkfc train's DataLoader(pin_memory=True): asynchronous copies
+        prepared = [(b.pin_memory(), emb.pin_memory()) for b, emb in prepared]
 
     def one(i: int) -> dict:
         b, emb = prepared[i % len(prepared)]
@@ -176,7 +182,8 @@ def _run(args, path: str, device: torch.device) -> dict:
         "data": args.data or f"synthetic {skeleton.name} {args.min_frames}..{args.max_frames} frames",
         "precision": "bf16" if amp is not None else "fp32",
         "path": path,
-        "backend": "reference" if path == "reference" else "auto",
+        "backend": "reference" if path == "reference" else (args.backend or "auto"),
+        "loss": args.loss,
         "compiled": bool(path == "fast" and args.compile),
         "weights": "random",
         "model_tflop_per_step": step_flops / args.steps / 1e12,
@@ -238,6 +245,9 @@ def main(argv=None) -> int:
                    help="the fast path's precision (the reference path is always fp32)")
     p.add_argument("--paths", default="fast,reference", help="comma list of fast, reference (same run)")
     p.add_argument("--compile", action="store_true", help="torch.compile the model on the fast path")
+    p.add_argument("--backend", default=None, help="the fast path's operator backend (default: automatic)")
+    p.add_argument("--loss", default="full", choices=["full", "simple"],
+                   help="full (Eq. 3 + the kinematic terms, as diffkfc train) or simple (Eq. 3 only)")
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after timing, profile N more steps and print the top ops/kernels")

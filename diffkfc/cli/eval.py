@@ -36,8 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1, ...")
-    parser.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
-                        help="network precision while sampling: bf16 autocast or fp32 (default auto: bf16 on CUDA)")
+    parser.add_argument("--precision", choices=("auto", "bf16-true", "bf16", "fp32"), default="auto",
+                        help="network precision while sampling: bf16-true (bf16 weights), bf16 autocast or fp32 "
+                             "(default auto: bf16-true on CUDA)")
     parser.add_argument("--ema", dest="use_ema", action=argparse.BooleanOptionalAction, default=True,
                         help="use the EMA weights when the checkpoint has them (default: yes)")
     parser.add_argument("--evaluator", default="auto", metavar="DIR",

@@ -67,12 +67,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--max-length", type=int, default=None, metavar="FRAMES",
                    help="accept motions up to this many frames (default: the longest the model was trained on)")
     o.add_argument("--device", default="auto", help="cpu, cuda, cuda:1, ... (auto: cuda:$LOCAL_RANK if available)")
-    o.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
-                   help="network precision: bf16 autocast (x_t and the scheduler stay fp32) or fp32 "
-                        "(default auto: bf16 on CUDA, fp32 on CPU)")
+    o.add_argument("--precision", choices=("auto", "bf16-true", "bf16", "fp32"), default="auto",
+                   help="network precision: bf16-true (a bf16 copy of the weights, bf16 activations), bf16 "
+                        "(autocast), fp32; x_t and the scheduler stay fp32 (default auto: bf16-true on CUDA, "
+                        "fp32 on CPU)")
     o.add_argument("--cuda-graph", choices=("auto", "on", "off"), default="auto",
                    help="record the whole sampling loop as one CUDA graph per batch shape and replay it "
-                        "(on: CUDA only; auto: on when DIFFKFC_CUDA_GRAPH=1)")
+                        "(auto: on CUDA, a batch shape seen a second time, as --jobs batches are; on: from the "
+                        "first call; CUDA only)")
+    o.add_argument("--compile", action="store_true",
+                   help="run the denoiser through torch.compile (fused kernels: ~15 %% faster at batch 512 "
+                        "on an H100; each new batch shape compiles first, tens of seconds)")
     o.add_argument("--out", metavar="DIR", default="samples", help="output directory (default ./samples)")
     o.add_argument("--formats", default="npz,bvh,gif",
                    help="comma list of npz,bvh,gif,mp4,html (npz always written; html: DIR/index.html, the browser viewer "
@@ -102,7 +107,7 @@ def _device(name: str) -> str:
 
 
 def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: int | None = None,
-                 precision: str | None = None, graph: bool | None = None):
+                 precision: str | None = None, graph: bool | None = None, compile: bool = False):
     """The :class:`~diffkfc.sampling.Sampler` of ``checkpoint`` (a checkpoint or run directory;
     default: the shipped model)."""
     from diffkfc.model.checkpoint import resolve_checkpoint
@@ -116,7 +121,7 @@ def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: in
         hint = "" if checkpoint else " (the shipped model is not installed; train one with `diffkfc train` and pass --checkpoint)"
         raise FileNotFoundError(f"{exc}{hint}") from None
     sampler = Sampler.from_checkpoint(ckpt, device=_device(device), max_length=max_length, precision=precision,
-                                      graph=graph)
+                                      graph=graph, compile=bool(compile))
     if graph:
         from diffkfc.sampling.sampler import resolve_graph
 
@@ -130,7 +135,8 @@ def load_sampler(checkpoint: str | None, *, device: str = "auto", max_length: in
 def _load_sampler(args):
     graph = {"on": True, "off": False}.get(getattr(args, "cuda_graph", "auto"))
     return load_sampler(args.checkpoint, device=args.device, max_length=args.max_length,
-                        precision=getattr(args, "precision", None), graph=graph)
+                        precision=getattr(args, "precision", None), graph=graph,
+                        compile=getattr(args, "compile", False))
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -136,6 +136,13 @@ class MotionBatch:
     texts: list[str] = field(default_factory=list)
     names: list[str] = field(default_factory=list)
 
+    def pin_memory(self) -> "MotionBatch":
+        """The batch in page-locked host memory (``DataLoader(pin_memory=True)`` calls
+        this): a later ``to(cuda, non_blocking=True)`` is then a true asynchronous copy,
+        where one from pageable memory waits for the GPU to drain."""
+        return MotionBatch(self.features.pin_memory(), self.lengths.pin_memory(), self.mask.pin_memory(),
+                           list(self.texts), list(self.names))
+
     def to(self, device, non_blocking: bool = False) -> "MotionBatch":
         return MotionBatch(
             self.features.to(device, non_blocking=non_blocking),

@@ -21,8 +21,14 @@ keyed by the row's seed, counter = draw number and element), in a fixed order (i
 vectorised draw: a row's motion does not depend on the batch it is in or on the padded
 length (up to float reduction order).
 
-Precision. ``precision="bf16"`` (default on CUDA) runs the network under bf16 autocast;
-``x_t``, the noise, guidance and the scheduler stay float32.
+Precision. ``precision="bf16"`` runs the network under bf16 autocast;
+``precision="bf16-true"`` (default on CUDA) runs it on a bf16 copy of the weights with bf16 activations
+throughout (LayerNorm and the residual stream too: half the memory traffic of autocast,
+whose LayerNorms and residual sums stay float32); in both ``x_t``, the noise, guidance and
+the scheduler stay float32.
+
+Compilation. ``compile`` (``Sampler(compile=...)``) runs the denoiser through
+``torch.compile`` (fused LayerNorm / residual / GELU kernels); it composes with graphs.
 
 Graphs. Nothing in the loop reads a device value back (scheduler coefficients are host
 floats per step; checks run once before the loop), so the whole loop can be recorded as
@@ -40,6 +46,7 @@ import contextlib
 import math
 import os
 import sys
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -51,7 +58,7 @@ from .settings import SampleResult, SampleSettings
 __all__ = ["Sampler", "sample", "make_scheduler", "check_inputs", "resolve_precision", "resolve_graph", "PRECISIONS",
            "DEFAULT_MAX_LENGTH"]
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "bf16-true")
 
 # HumanML3D's longest motion (196 frames at 20 fps): the limit of checkpoints that do not
 # record the longest motion they were trained on.
@@ -93,23 +100,30 @@ def _timesteps(scheduler) -> list[int]:
 
 
 def resolve_precision(precision: str | None, device) -> str:
-    """``"fp32"`` or ``"bf16"``; ``None`` / ``"auto"``: bf16 on CUDA, fp32 elsewhere."""
+    """``"fp32"``, ``"bf16"`` or ``"bf16-true"``; ``None`` / ``"auto"``: bf16-true on CUDA
+    (measured 1.3x faster than autocast at batch 512 on an H100), fp32 elsewhere."""
     if precision is None or precision == "auto":
-        return "bf16" if torch.device(device).type == "cuda" else "fp32"
+        return "bf16-true" if torch.device(device).type == "cuda" else "fp32"
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS} or 'auto', got {precision!r}")
     return precision
 
 
 def resolve_graph(graph: bool | str | None, device) -> bool | str:
-    """Whether a call records / replays its loop as a CUDA graph (``Sampler`` doc)."""
+    """Whether a call records / replays its loop as a CUDA graph (``Sampler`` doc):
+    ``True``, ``False``, ``"emulate"``, or ``"auto"`` (record a signature the second time
+    it is sampled). ``None``: ``"auto"`` on CUDA, ``False`` elsewhere; the environment's
+    ``DIFFKFC_CUDA_GRAPH=0`` / ``1`` turns it off / always on."""
     cuda = torch.device(device).type == "cuda"
-    if graph is None:
-        return cuda and os.environ.get("DIFFKFC_CUDA_GRAPH", "0") == "1"
+    if graph is None or graph == "auto":
+        env = os.environ.get("DIFFKFC_CUDA_GRAPH", "")
+        if not cuda or env == "0":
+            return False
+        return True if env == "1" else "auto"
     if graph is True and not cuda:
         raise ValueError(f"graph=True needs a CUDA device; the model is on {torch.device(device)}")
     if graph not in (True, False, "emulate"):
-        raise ValueError(f"graph must be True, False or None, got {graph!r}")
+        raise ValueError(f"graph must be True, False, 'auto' or None, got {graph!r}")
     return graph
 
 
@@ -253,23 +267,37 @@ class Sampler:
         precision: ``"bf16"`` runs the network (encoder and decoder) under
             ``torch.autocast(bfloat16)``, while ``x_t``, the noise, the guidance and the
             scheduler maths stay float32; ``"fp32"`` runs everything in float32 (in the
-            weights' dtype for a model cast to bf16); ``None`` / ``"auto"``: bf16 on CUDA,
-            fp32 elsewhere. ``sample(precision=...)`` overrides it per call.
+            weights' dtype for a model cast to bf16); ``None`` / ``"auto"``: bf16-true on
+            CUDA, fp32 elsewhere. ``"bf16-true"``: the network on a bf16 copy of the weights
+            (made once, remade when the weights change), bf16 activations throughout;
+            ``x_t`` and the scheduler maths float32. ``sample(precision=...)`` overrides it
+            per call.
+        compile: run the denoiser through ``torch.compile``: ``True`` (inductor) or a
+            backend name (e.g. ``"aot_eager"``); ``False`` / ``None``: eager. The first call
+            of each new shape compiles (tens of seconds for ``paper``).
         graph: record the whole sampling loop (every step, CFG pass and guidance) as one
             CUDA graph per input signature and replay it (:mod:`diffkfc.sampling.graph`):
-            ``True`` (CUDA only), ``False``, or ``None``: on CUDA when the environment sets
-            ``DIFFKFC_CUDA_GRAPH=1``, else off (:func:`resolve_graph`). Calls with a
-            ``generator``, exact transition guidance or ``return_history`` run eagerly.
-            Outputs equal the eager loop's (same kernels, same order).
+            ``True`` (CUDA only), ``False``, or ``None`` / ``"auto"`` (the default): on
+            CUDA, a signature (batch, length, settings) is recorded the second time it is
+            sampled and replayed from then on — a one-off call runs eagerly (recording
+            costs about one more eager run), repeated calls and ``--jobs`` batches (padded
+            to :data:`~diffkfc.sampling.jobs.GRAPH_FRAME_BUCKET` frames) replay at the GPU's
+            rate (measured 5x faster at batch 1); off on the CPU (:func:`resolve_graph`).
+            Calls with a ``generator``, exact transition guidance or ``return_history`` run
+            eagerly. Outputs equal the eager loop's (same kernels, same order).
     """
 
     def __init__(self, model: torch.nn.Module, *, schedule=None, text_encoder=None, mean=None, std=None,
                  skeleton: str | None = None, model_id: str = "", max_length: int | None = None,
-                 precision: str | None = None, graph: bool | str | None = None) -> None:
+                 precision: str | None = None, graph: bool | str | None = None,
+                 compile: bool | str | None = None) -> None:
+        if compile not in (None, True, False) and not isinstance(compile, str):
+            raise ValueError(f"compile must be True, False, None or a torch.compile backend name, got {compile!r}")
+        self.compile = compile or None
         if precision is not None:
             resolve_precision(precision, "cpu")  # validate now
-        if graph not in (None, True, False, "emulate"):
-            raise ValueError(f"graph must be True, False or None, got {graph!r}")
+        if graph not in (None, True, False, "emulate", "auto"):
+            raise ValueError(f"graph must be True, False, 'auto' or None, got {graph!r}")
         self.precision = precision
         self.graph = graph
         self.model = model
@@ -284,7 +312,7 @@ class Sampler:
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device = "cpu", use_ema: bool = True,
                         text_encoder=None, max_length: int | None = None, precision: str | None = None,
-                        graph: bool | str | None = None) -> "Sampler":
+                        graph: bool | str | None = None, compile: bool | str | None = None) -> "Sampler":
         """Load ``path`` — a checkpoint directory, or a training run directory (its newest
         checkpoint, :func:`~diffkfc.model.checkpoint.resolve_checkpoint`) — and its text encoder.
 
@@ -304,7 +332,7 @@ class Sampler:
         return cls(ck.model, text_encoder=text_encoder, mean=cfg.get("mean"), std=cfg.get("std"),
                    skeleton=cfg.get("skeleton"), model_id=model_id,
                    max_length=int(max_length or cfg.get("max_length") or DEFAULT_MAX_LENGTH), precision=precision,
-                   graph=graph)
+                   graph=graph, compile=compile)
 
     @property
     def feature_dim(self) -> int:
@@ -374,7 +402,9 @@ class Sampler:
     # ------------------------------------------------------------------ the loop
     def _run(self, text_emb, lengths, n, keyframes, settings, seeds, generator, scheduler, exact, callback,
              precision="fp32", graph=False):
-        model, device = self.model, self.device
+        device = self.device
+        model = self._network(precision)
+        denoise = self._denoiser(model)
         d = self.feature_dim
         dtype = torch.float32  # x_t, noise, guidance and scheduler maths (the network: ``precision``)
         # no autocast weight cache: it must not outlive a recorded graph's region
@@ -451,7 +481,7 @@ class Sampler:
                 x_in = x.repeat(k, 1, 1) if k > 1 else x
                 t_in = torch.full((k * b,), t, dtype=torch.long, device=device)
                 with amp:
-                    out = model.denoise(x_in, t_in, cond_s, pad_k)
+                    out = denoise(x_in, t_in, cond_s, pad_k)
                 out = out.to(dtype)
                 if k == 1:
                     return out
@@ -510,12 +540,24 @@ class Sampler:
 
         with trusted_values():  # key_idx / lengths were built and checked above
             if graph and generator is None and not exact and history is None:
-                key = (id(model), precision, settings, tuple(passes), b, n, d, padded, tg_on, grad_on, inpaint,
+                key = (id(model), getattr(self, "_bf16_generation", 0), self.compile, precision, settings, tuple(passes), b, n, d, padded, tg_on, grad_on, inpaint,
                        type(scheduler).__name__, tuple(timesteps), tuple(float(acp[t]) for t in timesteps))
-                x = self._loop_graphs(graph).run(key, state, loop, warmup=lambda st: loop(st, n_steps=1))
-                if callback is not None:
-                    for i in range(len(timesteps)):
-                        callback(i, len(timesteps))
+                record = True
+                if graph == "auto":  # record a signature the second time it comes
+                    seen = self.__dict__.setdefault("_graph_seen", OrderedDict())
+                    record = key in seen
+                    seen[key] = True
+                    seen.move_to_end(key)
+                    while len(seen) > 256:
+                        seen.popitem(last=False)
+                if record:
+                    x = self._loop_graphs("cuda" if graph == "auto" else graph).run(
+                        key, state, loop, warmup=lambda st: loop(st, n_steps=1))
+                    if callback is not None:
+                        for i in range(len(timesteps)):
+                            callback(i, len(timesteps))
+                else:
+                    x = loop(state, callback=callback)
             else:
                 x = loop(state, callback=callback, history=history)
         if inpaint or settings.paste_keyframes:
@@ -525,6 +567,35 @@ class Sampler:
         if self.mean is not None and self.std is not None:
             raw = (x * self.std.to(device, x.dtype) + self.mean.to(device, x.dtype)) * pad[..., None]
         return SampleResult(features=x, features_raw=raw, lengths=len_t, history=history, timesteps=timesteps)
+
+    def _network(self, precision: str) -> torch.nn.Module:
+        """The module that runs: the model, or for ``"bf16-true"`` its bf16 copy (remade
+        whenever a parameter or buffer of the model changed since the copy was made)."""
+        if precision != "bf16-true":
+            return self.model
+        tensors = [*self.model.parameters(), *self.model.buffers()]
+        stamp = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors)
+        cached = getattr(self, "_bf16", None)
+        if cached is None or cached[0] != stamp:
+            import copy
+
+            net = copy.deepcopy(self.model).to(torch.bfloat16).eval().requires_grad_(False)
+            self._bf16_generation = getattr(self, "_bf16_generation", 0) + 1
+            self._bf16 = cached = (stamp, net)
+        return cached[1]
+
+    def _denoiser(self, model: torch.nn.Module) -> Callable:
+        """``model.denoise``, through ``torch.compile`` when the sampler compiles (one
+        compiled function per module, kept)."""
+        if not self.compile:
+            return model.denoise
+        compiled = getattr(self, "_compiled", None)
+        if compiled is None:
+            compiled = self._compiled = {}
+        if id(model) not in compiled:
+            backend = "inductor" if self.compile is True else self.compile
+            compiled[id(model)] = (model, torch.compile(model.denoise, backend=backend))
+        return compiled[id(model)][1]
 
     def _loop_graphs(self, backend):
         from .graph import LoopGraphs
@@ -567,7 +638,7 @@ def sample(model: torch.nn.Module, texts: Sequence[str] | None, lengths, *, keyf
             scheduler with its timesteps set.
         mean, std: ``[D]`` statistics; when given, ``features_raw`` is de-normalised.
         precision: ``"bf16"`` (the network under bf16 autocast; ``x_t`` and the scheduler
-            in float32), ``"fp32"``, or ``None``: bf16 on CUDA, fp32 elsewhere.
+            in float32), ``"bf16-true"`` (bf16 weights), ``"fp32"``, or ``None``: bf16-true on CUDA, fp32 elsewhere.
 
     Returns:
         :class:`SampleResult`. Raises ``ValueError``/``TypeError`` naming the bad argument

@@ -138,7 +138,7 @@ def read_terms(sums: dict[str, Any], count: int) -> dict[str, float]:
 
 def _batch_to(batch: Any, device: torch.device) -> Any:
     if hasattr(batch, "to"):
-        return batch.to(device)
+        return batch.to(device, non_blocking=True)
     import dataclasses
 
     return dataclasses.replace(
@@ -380,7 +380,10 @@ class Trainer:
                 seed_globals(seed)
                 generator = step_generator(seed, device)
                 batch = _batch_to(batch, device)
-                text_emb = self.cache.encode(list(batch.texts)).to(device, non_blocking=True)
+                text_emb = self.cache.encode(list(batch.texts))
+                if device.type == "cuda":  # pinned: an asynchronous copy (from pageable memory it would sync)
+                    text_emb = text_emb.pin_memory()
+                text_emb = text_emb.to(device, non_blocking=True)
                 terms = self.step_fn(batch, text_emb, generator)  # device tensors: no host read per step
                 self.step = done = step + 1
                 for k, v in terms.items():

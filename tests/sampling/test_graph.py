@@ -236,7 +236,7 @@ def test_loop_graphs_bookkeeping():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "bf16-true"])
 def test_cuda_graph_equals_eager(precision):
     sampler, feats, mean, std = _placed_sampler()
     sampler.model.cuda()
@@ -252,3 +252,51 @@ def test_cuda_graph_equals_eager(precision):
         tol = 1e-4 if precision == "fp32" else 2e-2
         torch.testing.assert_close(rec.features, eager.features, rtol=tol, atol=tol)
     assert sampler._graphs.recorded == 1 and sampler._graphs.replayed == 2
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_fast_path_matches_the_reference_path_cuda():
+    """The path users get on a GPU (automatic backends, the loop as a CUDA graph) against
+    the pure-PyTorch path (reference backend, fp32, eager) on the same seeds: within 1e-4 in
+    fp32, within bf16 tolerance in both bf16 flavours."""
+    from diffkfc import ops
+
+    sampler, feats, mean, std = _placed_sampler()
+    sampler.model.cuda()
+    lengths = [36, 30, 24]
+    kf = _keyframes(feats, mean, std, [[0, 12, 35], [5, 20], [10]], b=3, n=36)
+    texts = ["a person walks", "a person turns", "a person waves"]
+    for name in ("paper+text, ddpm", "paper, ddim"):
+        st = SETTINGS[name]
+        with ops.backend("reference"):
+            ref = sampler.sample(texts, lengths, keyframes=kf, settings=st, seeds=[4, 5, 6], graph=False,
+                                 precision="fp32").features
+        fast = sampler.sample(texts, lengths, keyframes=kf, settings=st, seeds=[4, 5, 6], graph=True,
+                              precision="fp32").features
+        err = float((fast - ref).abs().max())
+        print(f"{name}: fast fp32 vs reference max abs {err:.2e} (|ref| max {float(ref.abs().max()):.2f})")
+        assert err <= 1e-4 * max(1.0, float(ref.abs().max())), err
+        for precision in ("bf16", "bf16-true"):
+            out = sampler.sample(texts, lengths, keyframes=kf, settings=st, seeds=[4, 5, 6], graph=True,
+                                 precision=precision).features
+            rel = float((out - ref).norm() / ref.norm())
+            print(f"{name}: {precision} vs reference relative error {rel:.2e}")
+            assert rel < 0.05, (name, precision, rel)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_auto_graph_records_a_signature_the_second_time():
+    from diffkfc.sampling.sampler import resolve_graph
+
+    assert resolve_graph(None, "cpu") is False and resolve_graph("auto", "cpu") is False
+    sampler, feats, mean, std = _placed_sampler()
+    sampler.model.cuda()
+    assert resolve_graph(None, sampler.device) == "auto"
+    st = SETTINGS["paper, ddim"]
+    args = (["a person walks", "a person waves"], [36, 30])
+    first = sampler.sample(*args, settings=st, seeds=[1, 2]).features
+    assert getattr(sampler, "_graphs", None) is None  # a one-off call runs eagerly
+    for i in range(2):
+        out = sampler.sample(*args, settings=st, seeds=[1, 2]).features
+        torch.testing.assert_close(out, first, rtol=2e-2, atol=2e-2)
+        assert sampler._graphs.recorded == 1 and sampler._graphs.replayed == i + 1

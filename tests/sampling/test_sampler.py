@@ -278,8 +278,43 @@ def test_bf16_precision_close_to_fp32():
     assert amp.features.dtype == torch.float32
     rel = float((amp.features - ref.features).norm() / ref.features.norm())
     assert rel < 0.05, rel
+    true = sample(tiny_model(0), TEXTS, LENGTHS, keyframes=kf, settings=st, text_encoder=encoder(), seed=[0, 1],
+                  precision="bf16-true")
+    assert true.features.dtype == torch.float32
+    rel = float((true.features - ref.features).norm() / ref.features.norm())
+    assert rel < 0.05, rel
     cast = sample(tiny_model(0).to(torch.bfloat16), TEXTS, LENGTHS, keyframes=kf, settings=st, text_encoder=encoder(),
                   seed=[0, 1], precision="fp32")
     assert cast.features.dtype == torch.float32 and torch.isfinite(cast.features).all()
     with pytest.raises(ValueError, match="precision"):
         sample(tiny_model(0), TEXTS, LENGTHS, settings=st, text_encoder=encoder(), seed=0, precision="fp16")
+
+
+def test_bf16_true_copy_follows_the_weights_and_compile_matches():
+    """precision="bf16-true" runs a bf16 copy of the weights: the user's model stays fp32, and
+    a change of its weights (an optimiser step, load_state_dict) is seen by the next call;
+    compile= runs the denoiser through torch.compile with the same result."""
+    from diffkfc.sampling import Sampler
+
+    model = tiny_model(0)
+    sampler = Sampler(model, text_encoder=encoder(), precision="bf16-true")
+    st = SampleSettings(sampler="ddim", steps=3)
+    first = sampler.sample(TEXTS, LENGTHS, settings=st, seeds=[0, 1]).features
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    again = sampler.sample(TEXTS, LENGTHS, settings=st, seeds=[0, 1]).features
+    torch.testing.assert_close(again, first, rtol=0, atol=0)
+    copy_before = sampler._network("bf16-true")
+    with torch.no_grad():
+        model.head.bias.add_(1.0)
+    moved = sampler.sample(TEXTS, LENGTHS, settings=st, seeds=[0, 1]).features
+    assert sampler._network("bf16-true") is not copy_before
+    assert not torch.allclose(moved, first)
+    fresh = Sampler(model, text_encoder=encoder(), precision="bf16-true").sample(TEXTS, LENGTHS, settings=st,
+                                                                              seeds=[0, 1]).features
+    torch.testing.assert_close(moved, fresh, rtol=0, atol=0)
+    compiled = Sampler(model, text_encoder=encoder(), precision="fp32", compile="aot_eager")
+    eager = Sampler(model, text_encoder=encoder(), precision="fp32")
+    torch.testing.assert_close(compiled.sample(TEXTS, LENGTHS, settings=st, seeds=[0, 1]).features,
+                               eager.sample(TEXTS, LENGTHS, settings=st, seeds=[0, 1]).features, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="compile"):
+        Sampler(model, compile=3)
