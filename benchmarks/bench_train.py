@@ -49,14 +49,19 @@ def device_name(device: torch.device) -> str:
     return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
 
 
-def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: int, max_len: int, seed: int = 0):
-    """An endless stream of ``(MotionBatch, text_emb)`` with random lengths (CPU tensors)."""
+def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: int, max_len: int, seed: int = 0,
+                      bucket: int = 0):
+    """An endless stream of ``(MotionBatch, text_emb)`` with random lengths (CPU tensors),
+    padded to the longest (``bucket``: to a multiple of it, at most ``max_len``, as
+    ``diffkfc train --length-bucket``)."""
     g = torch.Generator().manual_seed(seed)
     enc = HashEncoder(dim=text_dim)
     captions = [f"a person does motion number {i}" for i in range(256)]
     while True:
         lengths = torch.randint(min_len, max_len + 1, (batch,), generator=g)
         n = int(lengths.max())
+        if bucket:
+            n = max(n, min(-(-n // bucket) * bucket, max_len))
         mask = torch.arange(n)[None] < lengths[:, None]
         feats = torch.randn(batch, n, feature_dim, generator=g) * mask[..., None]
         texts = [captions[int(i)] for i in torch.randint(len(captions), (batch,), generator=g)]
@@ -106,10 +111,11 @@ def _run(args, path: str, device: torch.device) -> dict:
     amp = amp_dtype_for("fp32" if path == "reference" else args.precision, device)
     model = net
     if path == "fast" and args.compile:
-        model = torch.compile(net)
+        model = torch.compile(net, **({"mode": args.compile_mode} if args.compile_mode else {}))
     step = TrainStep(
         model=model, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
         amp_dtype=amp, grad_clip=1.0,
+        cuda_graphs=path == "fast" and args.compile and args.compile_mode in ("reduce-overhead", "max-autotune"),
         loss_kwargs=dict(skeleton=skeleton, mean=torch.as_tensor(mean, device=device),
                          std=torch.as_tensor(std, device=device),
                          weights=LossWeights.simple_only() if args.loss == "simple" else LossWeights()),
@@ -118,7 +124,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         stream = dataset_batches(args.data, args.batch_size, cfg.text_dim)
     else:
         stream = synthetic_batches(args.batch_size, cfg.feature_dim, cfg.text_dim, min_len=args.min_frames,
-                                   max_len=args.max_frames)
+                                   max_len=args.max_frames, bucket=args.length_bucket)
     prepared = [next(stream) for _ in range(min(args.steps, 16))]  # data time is not measured
     if device.type == "cuda":  # as diffkfc train's DataLoader(pin_memory=True): asynchronous copies
         prepared = [(b.pin_memory(), emb.pin_memory()) for b, emb in prepared]
@@ -185,6 +191,8 @@ def _run(args, path: str, device: torch.device) -> dict:
         "backend": "reference" if path == "reference" else (args.backend or "auto"),
         "loss": args.loss,
         "compiled": bool(path == "fast" and args.compile),
+        "compile_mode": args.compile_mode if path == "fast" and args.compile else "",
+        "length_bucket": args.length_bucket,
         "weights": "random",
         "model_tflop_per_step": step_flops / args.steps / 1e12,
         "model_tflops": step_flops / elapsed / 1e12,
@@ -246,6 +254,9 @@ def main(argv=None) -> int:
     p.add_argument("--paths", default="fast,reference", help="comma list of fast, reference (same run)")
     p.add_argument("--compile", action="store_true", help="torch.compile the model on the fast path")
     p.add_argument("--backend", default=None, help="the fast path's operator backend (default: automatic)")
+    p.add_argument("--compile-mode", default="", help="torch.compile mode with --compile (e.g. reduce-overhead)")
+    p.add_argument("--length-bucket", type=int, default=0, metavar="FRAMES",
+                   help="pad batches to a multiple of this many frames (as diffkfc train --length-bucket)")
     p.add_argument("--loss", default="full", choices=["full", "simple"],
                    help="full (Eq. 3 + the kinematic terms, as diffkfc train) or simple (Eq. 3 only)")
     p.add_argument("--json", default=None, help="write the result here")

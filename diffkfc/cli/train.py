@@ -20,7 +20,7 @@ import logging
 from pathlib import Path
 
 from diffkfc.training import TrainConfig, train
-from diffkfc.training.config import PRECISIONS, TEXT_ENCODERS
+from diffkfc.training.config import COMPILE_MODES, PRECISIONS, TEXT_ENCODERS
 
 __all__ = ["TrainConfig", "train", "add_arguments", "run_from_args", "config_from_args"]
 
@@ -50,6 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="auto = bf16 autocast on CUDA, fp32 on CPU (default: auto)")
     g.add_argument("--compile", nargs="?", const="inductor", default="", metavar="BACKEND",
                    help="torch.compile the network for training (default backend: inductor)")
+    g.add_argument("--compile-mode", default=d.compile_mode, choices=[m for m in COMPILE_MODES if m],
+                   help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape; use with "
+                        "--length-bucket)")
+    g.add_argument("--length-bucket", type=int, default=d.length_bucket, metavar="FRAMES",
+                   help="pad each batch to a multiple of this many frames (few shapes for --compile; 0 = the "
+                        "batch's longest motion, the default)")
     g.add_argument("--num-workers", type=int, default=d.num_workers, help="data-loader workers (default: 0)")
     o = parser.add_argument_group("optimisation")
     o.add_argument("--batch-size", type=int, default=d.batch_size,
@@ -86,6 +92,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         keyframe_rate=args.keyframe_rate, keyframe_drop=args.keyframe_drop, text_drop=args.text_drop,
         save_every=args.save_every, log_every=args.log_every, keep_last=args.keep_last,
         placement_drop=args.placement_drop, augment=args.augment, compile=args.compile,
+        compile_mode=args.compile_mode, length_bucket=args.length_bucket,
         loss_weights={} if args.kf_world_weight is None else {"kf_world": args.kf_world_weight},
     )
 

@@ -155,13 +155,19 @@ class MotionBatch:
         return int(self.lengths.shape[0])
 
 
-def collate_motions(items: list[dict], n_frames: "int | None" = None) -> MotionBatch:
+def collate_motions(items: list[dict], n_frames: "int | None" = None, *, pad_multiple: int = 0,
+                    max_frames: "int | None" = None) -> MotionBatch:
     """Stack ``MotionDataset`` items into a zero-padded :class:`MotionBatch`
-    (``N = n_frames`` or the longest item)."""
+    (``N = n_frames`` or the longest item; ``pad_multiple``: that rounded up to a multiple
+    of it, but not past ``max_frames`` nor below the longest item)."""
     if not items:
         raise ValueError("collate_motions needs at least one item")
     lengths = torch.tensor([int(it["length"]) for it in items], dtype=torch.int64)
     n = int(n_frames) if n_frames is not None else int(lengths.max())
+    if pad_multiple and n_frames is None:
+        n = -(-n // int(pad_multiple)) * int(pad_multiple)
+        if max_frames is not None:
+            n = max(int(lengths.max()), min(n, int(max_frames)))
     if int(lengths.max()) > n:
         raise ValueError(f"n_frames={n} is shorter than the longest item ({int(lengths.max())})")
     f = items[0]["features"].shape[-1]

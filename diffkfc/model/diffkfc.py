@@ -29,7 +29,7 @@ from torch import nn
 
 from .config import ModelConfig
 from .keyframes import Keyframes
-from .layers import Decoder, KeyframeEncoder, TimestepEmbedding, sinusoidal_embedding
+from .layers import Decoder, KeyframeEncoder, TimestepEmbedding, aligned_linear, sinusoidal_embedding
 
 __all__ = ["DiffKFC", "Condition", "PLACEMENT_TOKENS"]
 
@@ -178,7 +178,7 @@ class DiffKFC(nn.Module):
                       placed[..., None].to(values.dtype)]
         tokens = torch.cat(parts, dim=-1)
         text = self.text_embed(text_emb.to(device=device, dtype=self.text_embed.weight.dtype))  # y_c  [B, d]
-        z0 = self.keyframe_embed(tokens) + text[:, None, :] + self._positions(n, device)
+        z0 = aligned_linear(tokens, self.keyframe_embed) + text[:, None, :] + self._positions(n, device)
         z0 = self.input_dropout(z0)
         valid = keyframes.frame_mask().to(device) & pad
         memory = self.encoder(z0, valid, pad)
@@ -208,13 +208,13 @@ class DiffKFC(nn.Module):
         device = self.motion_embed.weight.device
         pad = None if pad_mask is None else _check_pad(pad_mask, b, n, device)
         y_t = self.time_embed(t.to(device))  # [B, d]
-        frames = self.motion_embed(x_t.to(device=device, dtype=self.motion_embed.weight.dtype))
+        frames = aligned_linear(x_t.to(device=device, dtype=self.motion_embed.weight.dtype), self.motion_embed)
         frames = frames + self._positions(n, device)
         tokens = torch.cat([y_t[:, None].to(frames.dtype), cond.text[:, None].to(frames.dtype), frames], dim=1)
         tokens = self.input_dropout(tokens)
         key_mask = None if pad is None else torch.cat([torch.ones(b, 2, dtype=torch.bool, device=device), pad], dim=1)
         h = self.decoder(tokens, key_mask, cond.memory, cond.memory_mask, cond.kv)
-        out = self.head(h[:, 2:])
+        out = aligned_linear(h[:, 2:], self.head)
         return out if pad is None else out.masked_fill(~pad[..., None], 0.0)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, text_emb: torch.Tensor, keyframes: Keyframes,

@@ -16,7 +16,7 @@ from torch import nn
 from .. import ops
 from .config import GLOBAL_WINDOW
 
-__all__ = ["sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
+__all__ = ["aligned_linear", "padded_linear", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -28,6 +28,35 @@ def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 
     out[..., 0 : 2 * half : 2] = torch.sin(angles)
     out[..., 1 : 2 * half : 2] = torch.cos(angles)
     return out
+
+
+def aligned_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
+    """``layer(x)``, on CUDA with an odd input or output size zero-padded to a multiple of 8.
+
+    cuBLAS takes its Hopper GEMM kernels only for 16-byte aligned rows; at a feature size of
+    263 (HumanML3D) it falls back to an sm75 kernel, measured 0.73 ms for each of the
+    denoiser's two such products at 1024 rows × 196 frames in bf16 on an H100 (the aligned
+    products of the same size take ~0.1 ms). The padding adds zeros only: the same sums.
+    """
+    out_f, in_f = layer.weight.shape
+    if not x.is_cuda or not (in_f % 8 or out_f % 8):
+        return layer(x)
+    return padded_linear(x, layer)
+
+
+def padded_linear(x: torch.Tensor, layer: nn.Linear, multiple: int = 8) -> torch.Tensor:
+    """``layer(x)`` computed with both sizes zero-padded to a multiple of ``multiple``
+    (:func:`aligned_linear` on any device)."""
+    w, b = layer.weight, layer.bias
+    out_f, in_f = w.shape
+    pin, pout = (-in_f) % multiple, (-out_f) % multiple
+    if pin:
+        x, w = F.pad(x, (0, pin)), F.pad(w, (0, pin))
+    if pout:
+        w = F.pad(w, (0, 0, 0, pout))
+        b = None if b is None else F.pad(b, (0, pout))
+    y = F.linear(x, w, b)
+    return y[..., :out_f] if pout else y
 
 
 def _activation(name: str) -> nn.Module:

@@ -8,6 +8,7 @@ from typing import Any, Mapping
 __all__ = ["TrainConfig", "PRECISIONS", "TEXT_ENCODERS"]
 
 PRECISIONS = ("auto", "bf16", "fp32")
+COMPILE_MODES = ("", "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 TEXT_ENCODERS = ("minilm", "clip", "hash")
 
 
@@ -62,6 +63,13 @@ class TrainConfig:
             (``""`` = eager; else the backend, e.g. ``"inductor"``; dynamic shapes, as
             the padded length changes per batch). Checkpoints hold the bare network's
             weights either way.
+        compile_mode: ``torch.compile``'s ``mode`` with ``compile`` (``""`` = its default;
+            ``"reduce-overhead"`` records CUDA graphs per shape: use with
+            ``length_bucket``).
+        length_bucket: pad every batch to a multiple of this many frames (at most the
+            data's ``max_length``), so that batches share a few shapes (compiled kernels
+            and CUDA graphs are per shape); ``0`` = pad to the longest motion of the batch.
+            Padding frames are masked out of the model and the loss.
     """
 
     data: str | None = None
@@ -94,6 +102,8 @@ class TrainConfig:
     augment: str | None = None
     placement_drop: float = 0.2
     compile: str = ""
+    compile_mode: str = ""
+    length_bucket: int = 0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_steps", "save_every", "log_every"):
@@ -102,7 +112,7 @@ class TrainConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
-        for name in ("keep_last", "num_workers", "seed"):
+        for name in ("keep_last", "num_workers", "seed", "length_bucket"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")
@@ -120,6 +130,10 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must lie in [0, 1], got {v}")
         if not isinstance(self.compile, str):
             raise ValueError(f"TrainConfig.compile must be a torch.compile backend name or '', got {self.compile!r}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"TrainConfig.compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
+        if self.compile_mode and not self.compile:
+            raise ValueError("TrainConfig.compile_mode needs compile (a torch.compile backend, e.g. 'inductor')")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.text_encoder is not None and self.text_encoder not in TEXT_ENCODERS:

@@ -16,6 +16,7 @@ Run directory::
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -99,11 +100,14 @@ class TrainStep:
     device: torch.device
     amp_dtype: torch.dtype | None = None
     grad_clip: float = 1.0
+    cuda_graphs: bool = False  # the model is compiled with CUDA graphs (mode reduce-overhead / max-autotune)
 
     def __call__(self, batch: Any, text_emb: torch.Tensor,
                  generator: torch.Generator | None) -> dict[str, "torch.Tensor | float"]:
         from .losses import training_loss
 
+        if self.cuda_graphs:  # a new iteration: the graphs may reuse the last step's outputs
+            torch.compiler.cudagraph_mark_step_begin()
         self.model.train()
         ctx = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None
                else contextlib.nullcontext())
@@ -300,13 +304,15 @@ class Trainer:
                 net, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False
             )
         if cfg.compile:  # after DDP, as torch recommends; the weights stay net's
-            self.model = torch.compile(self.model, backend=cfg.compile, dynamic=True)
+            kw = {"mode": cfg.compile_mode} if cfg.compile_mode else {}
+            self.model = torch.compile(self.model, backend=cfg.compile, dynamic=True, **kw)
         schedule = NoiseSchedule().to(device)
         mean = torch.as_tensor(dataset.mean, dtype=torch.float32, device=device)
         std = torch.as_tensor(dataset.std, dtype=torch.float32, device=device)
         self.step_fn = TrainStep(
             model=self.model, net=net, optimizer=optimizer, ema=ema, schedule=schedule, device=device,
             amp_dtype=amp_dtype_for(cfg.precision, device), grad_clip=cfg.grad_clip,
+            cuda_graphs=bool(cfg.compile) and cfg.compile_mode in ("reduce-overhead", "max-autotune"),
             loss_kwargs=dict(skeleton=dataset.skeleton, mean=mean, std=std, weights=LossWeights(**cfg.loss_weights),
                              keyframe_rate=cfg.keyframe_rate, keyframe_drop=cfg.keyframe_drop,
                              placement_drop=cfg.placement_drop,
@@ -314,7 +320,9 @@ class Trainer:
         )
         self.batches = ShardedBatches(len(dataset), batch_size=cfg.batch_size, world_size=ctx.world_size,
                                       rank=ctx.rank, seed=cfg.seed)
-        self._collate = collate_motions
+        self._collate = (functools.partial(collate_motions, pad_multiple=cfg.length_bucket,
+                                           max_frames=getattr(dataset, "max_length", None))
+                         if cfg.length_bucket else collate_motions)
         self.extra_config = {
             "preset": cfg.preset,
             "mean": [float(v) for v in np.asarray(dataset.mean, dtype=np.float32).reshape(-1)],

@@ -80,6 +80,20 @@ def test_collate(tmp_path):
     assert torch.equal(moved.features, batch.features)
     loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=collate_motions)
     assert sum(len(b) for b in loader) == 3
+    # length buckets: a multiple of pad_multiple, never past max_frames nor below the longest
+    items = [ds[i] for i in range(len(ds))]  # (each access may crop anew)
+    batch = collate_motions(items)
+    longest = int(batch.lengths.max())
+    bucketed = collate_motions(items, pad_multiple=32)
+    assert bucketed.features.shape[1] == -(-longest // 32) * 32
+    assert torch.equal(bucketed.features[:, :longest], batch.features) and (bucketed.features[:, longest:] == 0).all()
+    assert torch.equal(bucketed.mask.sum(1), batch.lengths)
+    capped = collate_motions(items, pad_multiple=1000, max_frames=longest + 1)
+    assert capped.features.shape[1] == longest + 1
+    assert collate_motions(items, pad_multiple=1000, max_frames=longest - 1).features.shape[1] == longest
+    pinned = batch.pin_memory() if torch.cuda.is_available() else None  # pinning needs a CUDA runtime
+    if pinned is not None:
+        assert pinned.features.is_pinned() and torch.equal(pinned.features, batch.features)
 
 
 def test_dataset_with_real_stats(tmp_path, sample_dir):

@@ -254,3 +254,24 @@ def test_prepared_condition_equals_uncached():
         masked = model.denoise(x, t, cond, full)
         unmasked = model.denoise(x, t, model.prepare_condition(cond, padded=False), None)
         torch.testing.assert_close(unmasked, masked, rtol=1e-5, atol=1e-6)
+
+
+def test_padded_linear_is_the_same_product():
+    """aligned_linear's padding (odd sizes to a multiple of 8, for cuBLAS's fast kernels on
+    CUDA) only adds zeros: same output and same gradients as the plain layer."""
+    from diffkfc.model.layers import aligned_linear, padded_linear
+
+    torch.manual_seed(0)
+    for in_f, out_f in [(263, 512), (512, 263), (532, 64), (64, 64)]:
+        layer = torch.nn.Linear(in_f, out_f).double()
+        x = torch.randn(3, 7, in_f, dtype=torch.float64, requires_grad=True)
+        y = padded_linear(x, layer)
+        ref = layer(x)
+        assert y.shape == ref.shape
+        torch.testing.assert_close(y, ref)
+        g = torch.randn_like(ref)
+        got = torch.autograd.grad(y, [x, layer.weight, layer.bias], g)
+        want = torch.autograd.grad(ref, [x, layer.weight, layer.bias], g)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b)
+        torch.testing.assert_close(aligned_linear(x, layer), ref)  # on the CPU: the layer itself

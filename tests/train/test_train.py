@@ -81,6 +81,22 @@ def test_compiled_training_matches_eager(tiny_data, tmp_path):
         torch.testing.assert_close(va, vb, rtol=1e-4, atol=1e-5, msg=k)
     with pytest.raises(ValueError, match="compile"):
         TrainConfig(compile=True)
+    with pytest.raises(ValueError, match="compile_mode"):
+        TrainConfig(compile="inductor", compile_mode="fast")
+    with pytest.raises(ValueError, match="compile_mode needs compile"):
+        TrainConfig(compile_mode="reduce-overhead")
+
+
+def test_length_buckets_train(tiny_data, tmp_path):
+    """length_bucket pads batches to a multiple of its frames (masked out): the run trains and
+    resumes exactly like any other (the padding is part of the deterministic batch)."""
+    with pytest.raises(ValueError, match="length_bucket"):
+        TrainConfig(length_bucket=-1)
+    a = train(tiny_config(tiny_data, tmp_path / "a", max_steps=4, save_every=2, log_every=1, length_bucket=16))
+    first = train(tiny_config(tiny_data, tmp_path / "b", max_steps=2, save_every=2, log_every=1, length_bucket=16))
+    b = train(tiny_config(tiny_data, tmp_path / "b", max_steps=4, save_every=2, log_every=1, length_bucket=16,
+                          resume=str(first)))
+    assert weights_digest(load_checkpoint(a, use_ema=False).model) == weights_digest(load_checkpoint(b, use_ema=False).model)
 
 
 def test_torchrun_two_ranks_agree(tiny_data, tmp_path):
