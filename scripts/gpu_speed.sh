@@ -3,20 +3,23 @@
 # same run (issue 16). Expects the CUDA extension built in place (scripts/gpu_check.sh
 # first, same warm machine); runs without it too (then "fast" = triton/SDPA only).
 #
-#     bash scripts/gpu_speed.sh            # ~4 minutes on an H100/H200
+#     bash scripts/gpu_speed.sh            # ~6 minutes on an H100/H200
 #
 # Every run uses random (untrained) weights, N = 196, per-row seeds (the user's path).
 # In order (most important first; each step has its own time limit, so a slow step
 # cannot starve the rest):
 #   1. bench_sample paper: DDIM-50, configs paper (kf CFG 2.5 + TG, 2 passes) and
-#      paper+text (3 passes), B = 512 and 1, fast (bf16 autocast), graph (fast + the loop
-#      as one CUDA graph) and reference (fp32)
-#      + the denoiser alone at B = 512                                          (~90 s)
-#   2. bench_train paper, batch 64, lengths 40..196, bf16 vs reference fp32   (~25 s)
-#   3. bench_sample small: same cases + run_jobs on 256 text-only jobs        (~30 s)
-#   4. bench_train small                                                      (~15 s)
-#   5. bench_sample paper DDPM-1000, B = 512, paper config, fast only (cut at 60 s)
-#   6. bench_train paper with torch.compile (fast path only)                  (~90 s)
+#      paper+text (3 passes), B = 512 and 1: fast (bf16-true, the CUDA default), graph
+#      (fast + the loop as one CUDA graph) and reference (pure PyTorch, fp32, eager); the
+#      denoiser alone at B = 512 with its kernel table                          (~80 s)
+#   2. the compiled path (torch.compile of the denoiser + graph), B = 512      (~70 s)
+#   3. bench_train paper, batch 64, lengths 40..196: fast (bf16 autocast, eager) and
+#      reference (fp32)                                                        (~45 s)
+#   4. bench_train paper compiled, batches padded to 32-frame buckets          (~60 s)
+#   5. the same with mode reduce-overhead (CUDA graphs per shape)              (~70 s)
+#   6. bench_sample paper DDPM-1000, B = 512, paper config, fast               (~50 s)
+#   GPU_SPEED_WITH_SMALL=1 adds bench_sample small with run_jobs on 256 text-only jobs and
+#   bench_train small.
 # Results in $OUT: gpu_speed.log (everything printed) and gpu_speed.tar.gz (one JSON per
 # step + per-step logs): two files.
 set -u -o pipefail
@@ -53,18 +56,27 @@ step() {  # step NAME LIMIT_S CMD...
   "$PY" -c "import torch, diffkfc.ops as o; print('torch', torch.__version__, o.extension_status(), o.available_backends('cuda'))" 2>&1 || true
 } | tee -a "$LOG"
 
-step sample_paper 180 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG,1 --length $LEN --samplers ddim50 \
-  --configs paper,paper+text --paths fast,graph,reference --budget-s 150 --json "$WORK/sample_paper.json"
+step sample_paper 120 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG,1 --reference-batches $BIG \
+  --length $LEN --samplers ddim50 --configs paper,paper+text --paths fast,graph,reference --precisions bf16-true \
+  --profile --budget-s 100 --json "$WORK/sample_paper.json"
+step sample_paper_compiled 100 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG --length $LEN \
+  --samplers ddim50 --configs paper,paper+text --paths compiled --precisions bf16-true --budget-s 80 \
+  --json "$WORK/sample_paper_compiled.json"
 step train_paper 60 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast,reference \
   --json "$WORK/train_paper.json"
-step sample_small 60 "$PY" benchmarks/bench_sample.py --presets $SMALL --batch $BIG,1 --length $LEN --samplers ddim50 \
-  --configs paper,paper+text --paths fast,graph,reference --jobs 256 --budget-s 45 --json "$WORK/sample_small.json"
-step train_small 40 "$PY" benchmarks/bench_train.py --preset $SMALL --batch-size $TRAIN_B --steps 20 --paths fast,reference \
-  --json "$WORK/train_small.json"
+step train_paper_compiled 80 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast \
+  --compile --length-bucket 32 --json "$WORK/train_paper_compiled.json"
+step train_paper_graphs 90 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast \
+  --compile --compile-mode reduce-overhead --length-bucket 32 --json "$WORK/train_paper_graphs.json"
 step sample_paper_ddpm 60 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG --length $LEN --samplers ddpm1000 \
-  --configs paper --paths fast --json "$WORK/sample_paper_ddpm.json"
-step train_paper_compiled 120 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast \
-  --compile --json "$WORK/train_paper_compiled.json"
+  --configs paper --paths fast --precisions bf16-true --json "$WORK/sample_paper_ddpm.json"
+if [ "${GPU_SPEED_WITH_SMALL:-0}" = 1 ]; then
+  step sample_small 60 "$PY" benchmarks/bench_sample.py --presets $SMALL --batch $BIG,1 --length $LEN --samplers ddim50 \
+    --configs paper,paper+text --paths fast,graph,reference --precisions bf16-true --jobs 256 --budget-s 45 \
+    --json "$WORK/sample_small.json"
+  step train_small 40 "$PY" benchmarks/bench_train.py --preset $SMALL --batch-size $TRAIN_B --steps 20 --paths fast,reference \
+    --json "$WORK/train_small.json"
+fi
 
 tar -czf "$FINAL/gpu_speed.tar.gz" -C "$WORK" . 2>/dev/null || true
 echo
@@ -72,31 +84,31 @@ echo "=== summary (total $(( $(date +%s) - T0 )) s) ==="
 "$PY" - "$WORK" <<'EOF' 2>&1 | tee -a "$LOG"
 import json, sys, pathlib
 work = pathlib.Path(sys.argv[1])
-for name in ("sample_paper", "sample_small", "sample_paper_ddpm"):
+for name in ("sample_paper", "sample_paper_compiled", "sample_small", "sample_paper_ddpm"):
     f = work / f"{name}.json"
     if not f.is_file():
         print(f"{name}: no result"); continue
     d = json.loads(f.read_text())
     print(f"{name}: {d['device']}, matmul {d['matmul']['tflops']:.0f} TFLOP/s ({d['matmul']['dtype']})")
     for r in d["rows"]:
-        print(f"  {r['preset']:>5} B={r['batch']:<4} {r['sampler']:>8} {r['config']:>10} {r['path']:>9} {r['precision']:>4}"
+        print(f"  {r['preset']:>5} B={r['batch']:<4} {r['sampler']:>8} {r['config']:>10} {r['path']:>9} {r['precision']:>9}"
               f" {r['ms_per_motion']:9.2f} ms/motion  loop {100 * r['loop_fraction_of_matmul']:5.1f} % of matmul")
     for r in d.get("ratios", []):
         print(f"  ratio reference/{r.get('path', 'fast')} {r['preset']} B={r['batch']} {r['sampler']} {r['config']}: {r['ratio']:.2f}x")
     for r in d.get("denoiser", []):
-        print(f"  denoiser alone {r['preset']} {r['config']} rows={r['rows']}: {r['ms']:.2f} ms, "
+        print(f"  denoiser alone {r['preset']} {r['config']} rows={r['rows']} {r['precision']}: {r['ms']:.2f} ms, "
               f"{100 * r['fraction_of_matmul']:.1f} % of matmul")
     for r in d.get("jobs", []):
         print(f"  run_jobs {r['preset']} {r['jobs']} jobs: {r['motions_per_s']:.1f} motions/s")
     if d.get("skipped"):
         print(f"  skipped: {d['skipped']}")
-for name in ("train_paper", "train_small", "train_paper_compiled"):
+for name in ("train_paper", "train_paper_compiled", "train_paper_graphs", "train_small"):
     f = work / f"{name}.json"
     if not f.is_file():
         print(f"{name}: no result"); continue
     d = json.loads(f.read_text())
     for r in d["results"]:
-        print(f"{name}: {r['path']:>9} {r['precision']} {r['ms_per_step']:.1f} ms/step {r['samples_per_s']:.0f} samples/s "
+        print(f"{name}: {r['path']:>9} {r['precision']} {r.get('compile_mode') or ''} {r['ms_per_step']:.1f} ms/step {r['samples_per_s']:.0f} samples/s "
               f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul, peak {r['peak_memory_mib']:.0f} MiB")
     if d.get("ratio_reference_over_fast"):
         print(f"{name}: reference/fast = {d['ratio_reference_over_fast']:.2f}x")

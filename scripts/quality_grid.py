@@ -45,7 +45,7 @@ def _sampler(args):
         loaded = TextCache.load(cache)
         encoder = loaded if loaded.name == name else None
     device = args.device if args.device != "auto" else ("cuda" if __import__("torch").cuda.is_available() else "cpu")
-    return Sampler.from_checkpoint(ckpt, device=device, text_encoder=encoder)
+    return Sampler.from_checkpoint(ckpt, device=device, text_encoder=encoder, precision=args.precision)
 
 
 def main(argv=None) -> int:
@@ -62,6 +62,8 @@ def main(argv=None) -> int:
                    help="methods at rates > 0 (default: all); rate 0 always runs 'none' alone")
     p.add_argument("--ddpm-repeats", type=int, default=None, help="repeats of the DDPM-1000 cells (default: --repeats)")
     p.add_argument("--device", default="auto")
+    p.add_argument("--precision", default="auto", choices=["auto", "bf16-true", "bf16", "fp32"],
+                   help="the sampler's network precision (default auto: bf16-true on CUDA, fp32 on the CPU)")
     p.add_argument("--budget-s", type=float, default=None, help="stop starting new cells after this many seconds")
     args = p.parse_args(argv)
     cells = [("ddim", 50, r) for r in _floats(args.rates)] + [("ddpm", None, r) for r in _floats(args.ddpm_rates)]
@@ -81,6 +83,7 @@ def main(argv=None) -> int:
         table = evaluate(cfg, sampler=sampler, log=lambda s: None)
         dt = time.perf_counter() - t0
         records.append({"sampler": kind, "steps": steps or 1000, "rate": rate, "seconds": round(dt, 1),
+                        "precision": sampler.precision or "auto",
                         "repeats": repeats, "modes": list(modes),
                         "summary": json.loads(table.to_json())["summary"], "markdown": table.to_markdown()})
         args.out.write_text(json.dumps({"checkpoint": args.checkpoint, "crops": args.crops, "repeats": args.repeats,

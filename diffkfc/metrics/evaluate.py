@@ -92,8 +92,8 @@ class EvalConfig:
             raise ValueError(f"--num-samples must be >= 1, got {self.num_samples}")
         if not 0.0 <= self.rate <= 1.0:
             raise ValueError(f"--rate must be in [0, 1], got {self.rate}")
-        if self.precision not in ("auto", "bf16", "fp32"):
-            raise ValueError(f"--precision must be auto, bf16 or fp32, got {self.precision!r}")
+        if self.precision not in ("auto", "bf16-true", "bf16", "fp32"):
+            raise ValueError(f"--precision must be auto, bf16-true, bf16 or fp32, got {self.precision!r}")
         if self.crops is not None and self.crops < 1:
             raise ValueError(f"--crops must be >= 1, got {self.crops}")
         if self.unit_scale is not None and not self.unit_scale > 0:
