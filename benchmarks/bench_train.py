@@ -222,6 +222,13 @@ def profile_steps(one, start: int, n: int, device: torch.device) -> None:
     key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     print(f"profile of {n} steps, sorted by {key}:")
     print(prof.key_averages().table(sort_by=key, row_limit=25, max_name_column_width=70))
+    if device.type == "cuda":  # where the host's time goes (a launch-bound step)
+        print(f"profile of {n} steps, sorted by cpu_time_total:")
+        print(prof.key_averages().table(sort_by="cpu_time_total", row_limit=30, max_name_column_width=70))
+        ops = sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
+        launches = sum(e.count for e in prof.key_averages() if e.key in ("cudaLaunchKernel", "cudaLaunchKernelExC",
+                                                                           "cuLaunchKernel", "cuLaunchKernelEx"))
+        print(f"per step: {ops / n:.0f} aten ops (nested included), {launches / n:.0f} kernel launches")
 
 
 def print_table(row: dict) -> None:
