@@ -141,25 +141,27 @@ def _run(args, path: str, device: torch.device) -> dict:
     if not (np.isfinite(float(terms["loss"])) and moved):
         raise RuntimeError(f"bench_train: the first step is broken (terms {terms}, weights moved: {moved})")
     del before
-    # Warm up on every prepared batch at least once: each padded length may need its own
-    # JIT specialisation (Triton kernels), which must not land in the timed steps.
+    # FLOPs of every prepared batch, counted on the bare (eager) network: a compiled model
+    # must never run under FlopCounterMode's dispatch mode (dynamo then recompiles on each
+    # call until its recompile limit and falls back to eager for good: an earlier version of
+    # this benchmark timed the eager network as "compiled" that way).
+    import dataclasses
+
     from torch.utils.flop_counter import FlopCounterMode
 
-    warmup = max(args.warmup, len(prepared))
-    flops = [0.0] * len(prepared)
-    for i in range(1, warmup):
-        if i < len(prepared) or (i == warmup - 1 and len(prepared) == 1):
-            counter = FlopCounterMode(display=False)
-            with counter:
-                one(i)
-            flops[i % len(prepared)] = float(counter.get_total_flops())
-        else:
-            one(i)
-    if len(prepared) > 1 and not flops[0]:
+    count_step = dataclasses.replace(step, model=net, cuda_graphs=False)
+    flops = []
+    for i, (b, emb) in enumerate(prepared):
         counter = FlopCounterMode(display=False)
         with counter:
-            one(warmup)  # batch 0's count (an extra untimed step)
-        flops[0] = float(counter.get_total_flops())
+            count_step(b.to(device, non_blocking=True), emb.to(device, non_blocking=True),
+                       step_generator(step_seed(0, 10**6 + i, 0, 1), device))
+        flops.append(float(counter.get_total_flops()))
+    # Warm up on every prepared batch at least once: each padded length may need its own
+    # JIT specialisation (Triton kernels, compiled graphs), which must not land in the timed steps.
+    warmup = max(args.warmup, len(prepared))
+    for i in range(1, warmup):
+        one(i)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         torch.cuda.reset_peak_memory_stats(device)

@@ -142,4 +142,17 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
         backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
         limit = policy.cuda_max_density(backward)
         dense = limit < 1.0 and int(valid.count_nonzero()) > limit * valid.numel()  # no host read at 1
-    return choose_backend("dilated_mask_attention", q.device, window, dense, dtype=q.dtype, head_dim=int(q.shape[-1]))
+    # Only "wider than the cuda limit" matters to the choice, and choose_backend, a constant-
+    # result function under torch.compile, takes constants only: the global window N - 1 is
+    # symbolic under dynamic shapes, and as an argument it broke the graph at every DMA block.
+    # The head size likewise (symbolic when an input's last dim is): under compile it is
+    # passed as the bucket the backends' limits tell apart (both take 1..256).
+    head_dim = q.shape[-1]
+    if is_compiling():
+        cap = policy.cuda_max_window()
+        window = cap + 1 if window > cap else 0
+        head_dim = _HEAD_DIM_LIMIT if head_dim <= _HEAD_DIM_LIMIT else _HEAD_DIM_LIMIT + 1
+    return choose_backend("dilated_mask_attention", q.device, window, dense, dtype=q.dtype, head_dim=int(head_dim))
+
+
+_HEAD_DIM_LIMIT = 256  # the largest head size of the cuda and triton DMA kernels (backends/cuda.py, triton/dma.py)

@@ -60,9 +60,10 @@ class TrainConfig:
         placement_drop: probability that a training keyframe is given without its
             placement (pose only), for models with placed keyframes.
         compile: ``torch.compile`` the network for the training forward/backward
-            (``""`` = eager; else the backend, e.g. ``"inductor"``; dynamic shapes, as
-            the padded length changes per batch). Checkpoints hold the bare network's
-            weights either way.
+            (``""`` = eager; else the backend, e.g. ``"inductor"``). Use it with
+            ``length_bucket``: the global DMA window specialises the graph on the padded
+            length, and past dynamo's recompile limit (8 lengths) the network runs
+            eagerly. Checkpoints hold the bare network's weights either way.
         compile_mode: ``torch.compile``'s ``mode`` with ``compile`` (``""`` = its default;
             ``"reduce-overhead"`` records CUDA graphs per shape: use with
             ``length_bucket``).

@@ -305,7 +305,10 @@ class Trainer:
             )
         if cfg.compile:  # after DDP, as torch recommends; the weights stay net's
             kw = {"mode": cfg.compile_mode} if cfg.compile_mode else {}
-            self.model = torch.compile(self.model, backend=cfg.compile, dynamic=True, **kw)
+            # with length buckets a few static shapes; without, dynamic shapes (the global DMA
+            # window still specialises on N: past dynamo's recompile limit it runs eagerly)
+            self.model = torch.compile(self.model, backend=cfg.compile, dynamic=None if cfg.length_bucket else True,
+                                       **kw)
         schedule = NoiseSchedule().to(device)
         mean = torch.as_tensor(dataset.mean, dtype=torch.float32, device=device)
         std = torch.as_tensor(dataset.std, dtype=torch.float32, device=device)

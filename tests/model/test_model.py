@@ -275,3 +275,24 @@ def test_padded_linear_is_the_same_product():
         for a, b in zip(got, want):
             torch.testing.assert_close(a, b)
         torch.testing.assert_close(aligned_linear(x, layer), ref)  # on the CPU: the layer itself
+
+
+def test_network_compiles_as_one_graph_with_dynamic_lengths():
+    """torch.compile(dynamic=True, fullgraph=True) traces the whole network, the DMA blocks'
+    backend choice included (a symbolic global window or head size as an argument of the
+    constant-result chooser broke the graph at every block, so --compile ran eagerly)."""
+    from diffkfc.model import Keyframes
+
+    torch.manual_seed(0)
+    net = DiffKFC(model_config("tiny", feature_dim=263)).train()
+    compiled = torch.compile(net, backend="aot_eager", dynamic=True, fullgraph=True)
+    for n in (24, 37):
+        mask = torch.zeros(2, n, dtype=torch.bool)
+        mask[:, ::5] = True
+        kf = Keyframes(mask, torch.randn(2, n, 263))
+        pad = torch.ones(2, n, dtype=torch.bool)
+        pad[1, n - 4:] = False
+        x, t, emb = torch.randn(2, n, 263), torch.randint(0, 1000, (2,)), torch.randn(2, net.config.text_dim)
+        out = compiled(x, t, emb, kf, pad)
+        out.square().mean().backward()
+        torch.testing.assert_close(out, net(x, t, emb, kf, pad), rtol=1e-4, atol=1e-5)
