@@ -41,6 +41,14 @@ def test_cuda_graph_flag(run_dir, tmp_path, capsys):
     assert main([*args, "--cuda-graph", "off", "--seed", "1", "--out", str(tmp_path / "off")]) == 0
 
 
+def test_precision_and_compile_flags_reach_the_sampler(run_dir):
+    from diffkfc.cli.sample import load_sampler
+
+    sampler = load_sampler(str(run_dir), device="cpu", precision="bf16-true", compile=True)
+    assert sampler.precision == "bf16-true" and sampler.compile is True
+    assert load_sampler(str(run_dir), device="cpu").compile is None
+
+
 def test_missing_checkpoint_lists_what_was_looked_for(tmp_path, capsys):
     assert main(["sample", "--checkpoint", str(tmp_path), "--text", "a", "--out", str(tmp_path / "o"), *FAST]) == 2
     err = capsys.readouterr().err
