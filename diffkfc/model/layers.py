@@ -8,15 +8,17 @@ one projection, so under autocast they always share a dtype.
 from __future__ import annotations
 
 import math
+import os
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .. import ops
+from ..ops.choice import forced_backend as _forced_backend
 from .config import GLOBAL_WINDOW
 
-__all__ = ["aligned_linear", "padded_linear", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
+__all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -28,6 +30,34 @@ def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 
     out[..., 0 : 2 * half : 2] = torch.sin(angles)
     out[..., 1 : 2 * half : 2] = torch.cos(angles)
     return out
+
+
+def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
+    """Whether the decoder fuses its residual adds with the LayerNorms after them
+    (:mod:`diffkfc.triton.norm`). Opt-in with ``DIFFKFC_FUSED_NORM=1`` until measured on a
+    GPU; then only where nothing needs it unfused: no autograd (sampling), dropout off, not
+    under ``torch.compile`` (Inductor fuses these itself), not under the pure-PyTorch
+    ``reference`` backend, on CUDA (on the CPU under ``TRITON_INTERPRET=1``, for tests), with
+    Triton importable."""
+    if os.environ.get("DIFFKFC_FUSED_NORM", "0") != "1" or training or torch.is_grad_enabled():
+        return False
+    if torch.compiler.is_compiling() or _forced_backend() == "reference":
+        return False
+    if not (x.is_cuda or (x.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") == "1")):
+        return False
+    if x.dtype not in (torch.float32, torch.float16, torch.bfloat16):
+        return False
+    global _FUSED_NORM_OK
+    if _FUSED_NORM_OK is None:
+        try:
+            import diffkfc.triton.norm  # noqa: F401
+            _FUSED_NORM_OK = True
+        except Exception:  # triton missing or broken: the eager path
+            _FUSED_NORM_OK = False
+    return _FUSED_NORM_OK
+
+
+_FUSED_NORM_OK: bool | None = None
 
 
 def aligned_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
@@ -255,6 +285,26 @@ class Decoder(nn.Module):
         """``key_mask`` ``[B, S]`` / ``memory_mask`` ``[B, M]`` bool (True = attend), ``None`` =
         no padding (SDPA without a mask: the Flash path); ``kv``: :meth:`project_memory`."""
         self_mask, cross_mask = sdpa_key_mask(key_mask), sdpa_key_mask(memory_mask)
+        if self.layers and all(layer.norm_first for layer in self.layers) and fused_norm_enabled(x, self.training):
+            return self._forward_fused(x, self_mask, memory, cross_mask, kv)
         for i, layer in enumerate(self.layers):
             x = layer(x, self_mask, memory, cross_mask, None if kv is None else kv[i])
         return self.norm(x)
+
+    def _forward_fused(self, x, self_mask, memory, cross_mask, kv) -> torch.Tensor:
+        """The pre-norm stack with every residual add fused with the LayerNorm after it
+        (the next sub-layer's, the next layer's first, or the final one): 25 kernels for 8
+        layers where eager runs 25 LayerNorms and 24 adds. Same sums, same rounding of the
+        residual stream; inference only (:func:`fused_norm_enabled`)."""
+        from diffkfc.triton.norm import add_layer_norm
+
+        def step(res, out, norm):
+            return add_layer_norm(res, out.to(res.dtype), norm)  # autocast: bf16 outputs, fp32 stream
+
+        x, h = add_layer_norm(x, None, self.layers[0].norm1)
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            x, h = step(x, layer.self_attn(h, self_mask), layer.norm2)
+            x, h = step(x, layer.cross_attn(h, cross_mask, memory, None if kv is None else kv[i]), layer.norm3)
+            x, h = step(x, layer.ffn(h), self.layers[i + 1].norm1 if i < last else self.norm)
+        return h

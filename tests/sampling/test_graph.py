@@ -255,11 +255,15 @@ def test_cuda_graph_equals_eager(precision):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-def test_fast_path_matches_the_reference_path_cuda():
+@pytest.mark.parametrize("fused_norm", ["0", "1"])
+def test_fast_path_matches_the_reference_path_cuda(fused_norm, monkeypatch):
     """The path users get on a GPU (automatic backends, the loop as a CUDA graph) against
     the pure-PyTorch path (reference backend, fp32, eager) on the same seeds: within 1e-4 in
-    fp32, within bf16 tolerance in both bf16 flavours."""
+    fp32, within bf16 tolerance in both bf16 flavours; also with the fused add + LayerNorm
+    kernels (DIFFKFC_FUSED_NORM=1)."""
     from diffkfc import ops
+
+    monkeypatch.setenv("DIFFKFC_FUSED_NORM", fused_norm)
 
     sampler, feats, mean, std = _placed_sampler()
     sampler.model.cuda()
