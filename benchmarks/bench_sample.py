@@ -371,7 +371,8 @@ def main(argv=None) -> int:
         if ratio:
             ratios.append(dict(preset=r["preset"], batch=r["batch"], sampler=r["sampler"], config=r["config"],
                                path=r["path"], precision=r["precision"], ratio=ratio))
-        print(f"{r['preset']:>6} {r['batch']:>5} {r['sampler']:>8} {r['config'] + ' ' + r['path'] + ' ' + r['precision']:>26} {r['ms_per_motion']:15.2f} "
+        case = f"{r['config']} {r['path']} {r['precision']}"
+        print(f"{r['preset']:>6} {r['batch']:>5} {r['sampler']:>8} {case:>26} {r['ms_per_motion']:15.2f} "
               f"{(ref['ms_per_motion'] if ref else float('nan')):14.2f} {(ratio or float('nan')):6.2f} "
               f"{100 * r['loop_fraction_of_matmul']:17.1f}%")
     if skipped:

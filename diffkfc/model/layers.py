@@ -18,7 +18,8 @@ from .. import ops
 from ..ops.choice import forced_backend as _forced_backend
 from .config import GLOBAL_WINDOW
 
-__all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
+__all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sinusoidal_embedding", "TimestepEmbedding",
+           "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:

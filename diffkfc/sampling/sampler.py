@@ -540,8 +540,9 @@ class Sampler:
 
         with trusted_values():  # key_idx / lengths were built and checked above
             if graph and generator is None and not exact and history is None:
-                key = (id(model), getattr(self, "_bf16_generation", 0), self.compile, precision, settings, tuple(passes), b, n, d, padded, tg_on, grad_on, inpaint,
-                       type(scheduler).__name__, tuple(timesteps), tuple(float(acp[t]) for t in timesteps))
+                key = (id(model), getattr(self, "_bf16_generation", 0), self.compile, precision, settings,
+                       tuple(passes), b, n, d, padded, tg_on, grad_on, inpaint, type(scheduler).__name__,
+                       tuple(timesteps), tuple(float(acp[t]) for t in timesteps))
                 record = True
                 if graph == "auto":  # record a signature the second time it comes
                     seen = self.__dict__.setdefault("_graph_seen", OrderedDict())
@@ -580,6 +581,8 @@ class Sampler:
             import copy
 
             net = copy.deepcopy(self.model).to(torch.bfloat16).eval().requires_grad_(False)
+            if cached is not None:  # the old copy's compiled denoiser goes with it
+                getattr(self, "_compiled", {}).pop(id(cached[1]), None)
             self._bf16_generation = getattr(self, "_bf16_generation", 0) + 1
             self._bf16 = cached = (stamp, net)
         return cached[1]
@@ -638,7 +641,8 @@ def sample(model: torch.nn.Module, texts: Sequence[str] | None, lengths, *, keyf
             scheduler with its timesteps set.
         mean, std: ``[D]`` statistics; when given, ``features_raw`` is de-normalised.
         precision: ``"bf16"`` (the network under bf16 autocast; ``x_t`` and the scheduler
-            in float32), ``"bf16-true"`` (bf16 weights), ``"fp32"``, or ``None``: bf16-true on CUDA, fp32 elsewhere.
+            in float32), ``"bf16-true"`` (bf16 weights), ``"fp32"``, or ``None``: bf16-true on
+            CUDA, fp32 elsewhere.
 
     Returns:
         :class:`SampleResult`. Raises ``ValueError``/``TypeError`` naming the bad argument

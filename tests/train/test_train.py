@@ -96,7 +96,8 @@ def test_length_buckets_train(tiny_data, tmp_path):
     first = train(tiny_config(tiny_data, tmp_path / "b", max_steps=2, save_every=2, log_every=1, length_bucket=16))
     b = train(tiny_config(tiny_data, tmp_path / "b", max_steps=4, save_every=2, log_every=1, length_bucket=16,
                           resume=str(first)))
-    assert weights_digest(load_checkpoint(a, use_ema=False).model) == weights_digest(load_checkpoint(b, use_ema=False).model)
+    digest = lambda run: weights_digest(load_checkpoint(run, use_ema=False).model)  # noqa: E731
+    assert digest(a) == digest(b)
 
 
 def test_torchrun_two_ranks_agree(tiny_data, tmp_path):
