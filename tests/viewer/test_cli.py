@@ -73,8 +73,11 @@ def test_server_binds_loopback_and_serves_the_folder(tmp_path):
 def test_serve_from_the_command_line(tmp_path):
     out = sample_folder(tmp_path / "run")
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # a test run started in the background of a non-interactive shell ignores SIGINT, and a
+    # child would inherit that (then Python installs no Ctrl-C handler): reset it in the child
     proc = subprocess.Popen([sys.executable, "-m", "diffkfc", "view", str(out), "--serve", "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert proc.stdout.readline().strip() == str(out / "index.html")
         line = proc.stdout.readline()
