@@ -575,7 +575,9 @@ class Sampler:
         if precision != "bf16-true":
             return self.model
         tensors = [*self.model.parameters(), *self.model.buffers()]
-        stamp = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors)
+        # (inference tensors, e.g. a model built under inference_mode, have no version
+        # counter: they cannot be changed in place outside inference mode either)
+        stamp = tuple((t.data_ptr(), -1 if t.is_inference() else t._version, t.dtype) for t in tensors)
         cached = getattr(self, "_bf16", None)
         if cached is None or cached[0] != stamp:
             import copy

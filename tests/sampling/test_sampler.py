@@ -318,3 +318,8 @@ def test_bf16_true_copy_follows_the_weights_and_compile_matches():
                                eager.sample(TEXTS, LENGTHS, settings=st, seeds=[0, 1]).features, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="compile"):
         Sampler(model, compile=3)
+    with torch.inference_mode():  # a model made of inference tensors (no version counters)
+        frozen = tiny_model(0)
+    out = Sampler(frozen, text_encoder=encoder(), precision="bf16-true").sample(TEXTS, LENGTHS, settings=st,
+                                                                               seeds=[0, 1]).features
+    torch.testing.assert_close(out, first, rtol=0, atol=0)
