@@ -546,18 +546,29 @@ class Sampler:
                 record = True
                 if graph == "auto":  # record a signature the second time it comes
                     seen = self.__dict__.setdefault("_graph_seen", OrderedDict())
-                    record = key in seen
-                    seen[key] = True
+                    record = seen.get(key) is True  # False: its recording failed once
+                    seen.setdefault(key, True)
                     seen.move_to_end(key)
                     while len(seen) > 256:
                         seen.popitem(last=False)
+                x = None
                 if record:
-                    x = self._loop_graphs("cuda" if graph == "auto" else graph).run(
-                        key, state, loop, warmup=lambda st: loop(st, n_steps=1))
-                    if callback is not None:
+                    try:
+                        x = self._loop_graphs("cuda" if graph == "auto" else graph).run(
+                            key, state, loop, warmup=lambda st: loop(st, n_steps=1))
+                    except (RuntimeError, torch.cuda.OutOfMemoryError) as exc:
+                        if graph != "auto":  # asked for explicitly: say so
+                            raise
+                        self._graph_seen[key] = False  # the automatic choice falls back, once per signature
+                        _warn_once(f"diffkfc: recording the sampling loop as a CUDA graph failed "
+                                   f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); this batch shape "
+                                   "samples eagerly (DIFFKFC_CUDA_GRAPH=0 turns recording off)")
+                        if torch.cuda.is_available():
+                            torch.cuda.synchronize()
+                    if x is not None and callback is not None:
                         for i in range(len(timesteps)):
                             callback(i, len(timesteps))
-                else:
+                if x is None:
                     x = loop(state, callback=callback)
             else:
                 x = loop(state, callback=callback, history=history)
@@ -610,6 +621,15 @@ class Sampler:
         if graphs is None or graphs.backend != backend:
             graphs = self._graphs = LoopGraphs(backend)
         return graphs
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        print(message, file=sys.stderr)
 
 
 def _text_encoder_name(cfg: dict, model) -> str:

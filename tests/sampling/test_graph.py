@@ -304,3 +304,31 @@ def test_auto_graph_records_a_signature_the_second_time():
         out = sampler.sample(*args, settings=st, seeds=[1, 2]).features
         torch.testing.assert_close(out, first, rtol=2e-2, atol=2e-2)
         assert sampler._graphs.recorded == 1 and sampler._graphs.replayed == i + 1
+
+
+def test_automatic_graphs_fall_back_to_eager_when_recording_fails(monkeypatch, capsys):
+    """graph="auto" (the CUDA default): a signature whose recording fails (out of memory,
+    an op that cannot be captured) samples eagerly, says so once, and is not retried;
+    graph=True raises instead."""
+    from diffkfc.sampling import sampler as sampler_mod
+
+    sampler, feats, mean, std = _placed_sampler()
+    st = SETTINGS["paper, ddim"]
+    args = (["a person walks", "a person waves"], [36, 30])
+    eager = sampler.sample(*args, settings=st, seeds=[1, 2], graph=False).features
+    tries = []
+
+    class Failing:
+        def run(self, *a, **k):
+            tries.append(1)
+            raise RuntimeError("CUDA error: out of memory during capture")
+
+    monkeypatch.setattr(sampler_mod, "resolve_graph", lambda graph, device: "auto" if graph is None else graph)
+    monkeypatch.setattr(Sampler, "_loop_graphs", lambda self, backend: Failing())
+    for _ in range(3):  # seen, then recording fails, then eager without a retry
+        out = sampler.sample(*args, settings=st, seeds=[1, 2]).features
+        torch.testing.assert_close(out, eager, rtol=0, atol=0)
+    assert len(tries) == 1
+    assert capsys.readouterr().err.count("samples eagerly") == 1
+    with pytest.raises(RuntimeError, match="out of memory"):
+        sampler.sample(*args, settings=st, seeds=[1, 2], graph=True)
