@@ -327,7 +327,10 @@ class Sampler:
         if text_encoder is None:
             from diffkfc.model.text import make_text_encoder
 
-            text_encoder = make_text_encoder(_text_encoder_name(cfg, ck.model))
+            name = _text_encoder_name(cfg, ck.model)
+            # the language model on the sampling GPU (jobs encode every new caption of a batch)
+            on_gpu = name in ("minilm", "clip") and torch.device(device).type == "cuda"
+            text_encoder = make_text_encoder(name, **({"device": str(device)} if on_gpu else {}))
         model_id = str(cfg.get("model_id") or Path(path).resolve().name)
         return cls(ck.model, text_encoder=text_encoder, mean=cfg.get("mean"), std=cfg.get("std"),
                    skeleton=cfg.get("skeleton"), model_id=model_id,
