@@ -137,11 +137,16 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     skip it.
     """
     dense = True
-    if (window > policy.cuda_max_window() and not is_compiling() and forced_backend() is None
-            and can_run("cuda", q.device, "dilated_mask_attention", dtype=q.dtype, head_dim=q.shape[-1])[0]):
+    compiling = is_compiling()
+    if window > policy.cuda_max_window() and (compiling or (
+            forced_backend() is None
+            and can_run("cuda", q.device, "dilated_mask_attention", dtype=q.dtype, head_dim=q.shape[-1])[0])):
         backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
         limit = policy.cuda_max_density(backward)
-        dense = limit < 1.0 and int(valid.count_nonzero()) > limit * valid.numel()  # no host read at 1
+        if limit >= 1.0:  # no host read at 1 (the default with a backward pass): eager and compiled alike
+            dense = False
+        elif not compiling:  # (under compile a forward-only wide window stays dense: no host read)
+            dense = int(valid.count_nonzero()) > limit * valid.numel()
     # Only "wider than the cuda limit" matters to the choice, and choose_backend, a constant-
     # result function under torch.compile, takes constants only: the global window N - 1 is
     # symbolic under dynamic shapes, and as an argument it broke the graph at every DMA block.

@@ -197,6 +197,11 @@ def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monk
     assert ops.dma_backend(qg, q, q, valid_with(200), 99) == "cuda"  # backward to come: always
     with torch.no_grad():
         assert ops.dma_backend(qg, q, q, valid_with(100), 99) == "triton"
+    with monkeypatch.context() as m:  # under torch.compile: the same choice wherever no host read is needed
+        m.setattr(ops.choice, "is_compiling", lambda: True)
+        assert ops.dma_backend(qg, q, q, valid_with(200), 99) == "cuda"  # backward to come
+        assert ops.dma_backend(q, q, q, valid_with(10), 99) == "triton"  # forward only: dense, no count
+        assert ops.dma_backend(q, q, q, valid_with(10), 8) == "cuda"
     monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "0.9")
     assert ops.dma_backend(q, q, q, valid_with(170), 99) == "cuda"
     assert ops.dma_backend(q, q, q, valid_with(190), 99) == "triton"
