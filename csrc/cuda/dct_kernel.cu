@@ -1,14 +1,24 @@
 // DCT smoothness loss and gradient (SPEC 2.3, paper Eq. 4).
 //
-// One block per batch row b (grid-stride), one thread per feature column d. For every
-// keyframe (b, k) at frame i the window of L = min(lengths[b], 2 * half_window + 1)
+// For every keyframe (b, k) at frame i the window of L = min(lengths[b], 2 * half_window + 1)
 // frames around i, shifted inward, gives G (L x D) with row i replaced by key_val[b, k];
 // the residual R = D Dᵀ G - G (D: the first m = min(n_basis, L) orthonormal DCT-II bases)
-// is built per column in `resid` (coefficients in registers, m in chunks of 8), then
+// gives
 //   loss[b] = sum_k ||R||² / (L K_b),  grad rows (non-own) += -2 R / (L K_b)
-// (∂||PG - G||²/∂G = 2 (I - P) G = -2 R since P is a projector). Every update of a column
-// comes from its one thread, in keyframe order, so the result is deterministic and needs
-// no atomics. Last, the column is written out with zeros on keyframe rows and padding.
+// (∂||PG - G||²/∂G = 2 (I - P) G = -2 R since P is a projector). Keyframe rows and padding
+// get zero gradient.
+//
+// Two kernels compute this:
+// * `dct_tile_kernel` (the usual shapes: the residuals of all K keyframes of a 32-column
+//   tile fit in 48 KiB of shared memory, e.g. K = 10, L = 11: 14 KiB). One block per
+//   (b, 32-column tile): warps build the residuals of different keyframes (lane = column),
+//   then each warp writes whole gradient rows, summing the keyframes that cover a row in
+//   keyframe order. x is read once where a window covers it, grad written once: the op is
+//   bound by that traffic. Each block writes its share of the loss to `partial`;
+//   `dct_loss_kernel` sums a row's tiles in order.
+// * `dct_kernel` (any size): one block per batch row b, one thread per feature column, the
+//   residual per column in the `resid` workspace, the gradient accumulated in `gbuf`.
+// Both are deterministic (fixed summation orders, no floating-point atomics).
 //
 // Keys outside [-1, lengths[b]) are ignored and flagged in *error (bit 1); lengths outside
 // [1, N] are clamped and flagged (bit 2). The basis (float64 math) sits in shared memory
@@ -24,6 +34,18 @@ namespace {
 constexpr int kDctThreads = 256;
 constexpr int kChunk = 8;
 constexpr size_t kBasisSmemBytes = 40 * 1024;
+constexpr int kTileCols = 32;                          // columns per tile: one per lane
+constexpr int kTileGroups = kDctThreads / kTileCols;  // warps per block
+constexpr size_t kTileSmemBytes = 48 * 1024;           // no opt-in needed
+
+__host__ __device__ constexpr size_t align16(size_t x) { return (x + 15) / 16 * 16; }
+
+// Shared memory of dct_tile_kernel: residuals [K, lmax, 32], basis [lmax, mmax], key
+// starts and frames [K] int32 each, the keyframe-row mask [N] bytes.
+__host__ __device__ constexpr size_t tile_smem_bytes(int64_t n, int64_t lmax, int64_t mmax, int64_t k, size_t acc) {
+  return align16(static_cast<size_t>(k) * lmax * kTileCols * acc) + align16(static_cast<size_t>(lmax) * mmax * acc) +
+         align16(2 * sizeof(int32_t) * static_cast<size_t>(k)) + align16(static_cast<size_t>(n));
+}
 
 template <typename T>
 struct DctParams {
@@ -46,6 +68,8 @@ struct DctParams {
   int lmax;
   int mmax;
   acc_t<T>* basis_ws;  // [B, lmax, mmax] when the basis does not fit shared memory, else null
+  acc_t<T>* partial;   // [B, tiles] loss shares of dct_tile_kernel
+  int tiles;
 };
 
 // D[r, c] of the length-L orthonormal DCT-II, in float64.
@@ -165,6 +189,146 @@ __global__ void __launch_bounds__(kDctThreads, 1) dct_kernel(const DctParams<T> 
   }
 }
 
+// One block per (b, tile of 32 columns); see the top of the file.
+template <typename T>
+__global__ void __launch_bounds__(kDctThreads) dct_tile_kernel(const DctParams<T> p) {
+  using A = acc_t<T>;
+  extern __shared__ __align__(16) unsigned char smem[];
+  const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
+  A* sres = reinterpret_cast<A*>(smem);  // [K, lmax, kTileCols]
+  A* sbasis = reinterpret_cast<A*>(smem + align16(static_cast<size_t>(K) * lmax * kTileCols * sizeof(A)));
+  int32_t* sstart = reinterpret_cast<int32_t*>(reinterpret_cast<unsigned char*>(sbasis) +
+                                               align16(static_cast<size_t>(lmax) * p.mmax * sizeof(A)));
+  int32_t* skey = sstart + K;
+  uint8_t* km = reinterpret_cast<uint8_t*>(sstart) + align16(2 * sizeof(int32_t) * static_cast<size_t>(K));
+  __shared__ A red[kDctThreads / 32];
+  __shared__ int s_count;
+
+  const int tid = threadIdx.x;
+  const int lane = tid % kTileCols;
+  const int grp = tid / kTileCols;
+  const int64_t total = p.batch * p.tiles;
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t b = blk / p.tiles;
+    const int tile = static_cast<int>(blk - b * p.tiles);
+    int64_t len64 = p.lengths[b];
+    if (len64 < 1 || len64 > n) {
+      if (tid == 0 && tile == 0) atomicOr(p.error, 2);
+      len64 = len64 < 0 ? 0 : (len64 > n ? n : len64);
+    }
+    const int len = static_cast<int>(len64);
+    const int64_t lw = 2 * static_cast<int64_t>(hw) + 1;
+    const int L = static_cast<int>(lw < len ? lw : len);
+    const int m = p.nb < L ? p.nb : L;
+    const int64_t* keys = p.key_idx + b * K;
+
+    __syncthreads();  // the previous block's shared memory is consumed
+    for (int i = tid; i < n; i += blockDim.x) km[i] = 0;
+    if (tid == 0) s_count = 0;
+    __syncthreads();
+    int mine = 0;
+    for (int kk = tid; kk < K; kk += blockDim.x) {
+      const int64_t key = keys[kk];
+      if (key >= 0 && key < len) {
+        const int ki = static_cast<int>(key);
+        int start = ki - hw > 0 ? ki - hw : 0;
+        if (start > len - L) start = len - L;
+        km[ki] = 1;
+        sstart[kk] = start;
+        skey[kk] = ki;
+        ++mine;
+      } else {
+        skey[kk] = -1;
+        if (key != -1 && tile == 0) atomicOr(p.error, 1);
+      }
+    }
+    if (mine) atomicAdd(&s_count, mine);
+    for (int idx = tid; idx < L * m; idx += blockDim.x) sbasis[idx] = static_cast<A>(dct_basis(idx / m, idx % m, L));
+    __syncthreads();  // keymask, keys, s_count and the basis are ready
+    const int kb = s_count;
+    const A coef = kb > 0 ? A(1) / (static_cast<A>(L) * static_cast<A>(kb)) : A(0);
+    const int c = tile * kTileCols + lane;
+    const bool col_ok = c < D;
+
+    // Residuals: warp grp takes keyframes grp, grp + 8, ...; lane = column.
+    A sq = A(0);
+    for (int kk = grp; kk < K; kk += kTileGroups) {
+      const int ki = skey[kk];
+      if (ki < 0 || !col_ok) continue;
+      const int start = sstart[kk];
+      const int own = ki - start;
+      const T* xcol = p.x + (b * n + start) * D + c;
+      const A kv = to_acc(p.key_val[(b * K + kk) * D + c]);
+      A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;  // row r at rr[r * kTileCols]
+      auto G = [&](int r) -> A { return r == own ? kv : to_acc(xcol[static_cast<int64_t>(r) * D]); };
+      for (int r = 0; r < L; ++r) rr[r * kTileCols] = -G(r);
+      for (int c0 = 0; c0 < m; c0 += kChunk) {
+        A cf[kChunk];
+#pragma unroll
+        for (int e = 0; e < kChunk; ++e) cf[e] = A(0);
+        for (int r = 0; r < L; ++r) {
+          const A g = G(r);
+#pragma unroll
+          for (int e = 0; e < kChunk; ++e) {
+            if (c0 + e < m) cf[e] += sbasis[r * m + c0 + e] * g;
+          }
+        }
+        for (int r = 0; r < L; ++r) {
+          A s = A(0);
+#pragma unroll
+          for (int e = 0; e < kChunk; ++e) {
+            if (c0 + e < m) s += sbasis[r * m + c0 + e] * cf[e];
+          }
+          rr[r * kTileCols] += s;
+        }
+      }
+      for (int r = 0; r < L; ++r) {
+        const A res = rr[r * kTileCols];
+        sq += res * res;
+      }
+    }
+    __syncthreads();  // every residual of the tile is in shared memory
+
+    // Gradient rows: warp grp writes rows grp, grp + 8, ... (keyframe rows, padding: 0).
+    if (col_ok) {
+      for (int i = grp; i < n; i += kTileGroups) {
+        A v = A(0);
+        if (i < len && km[i] == 0) {
+          for (int kk = 0; kk < K; ++kk) {
+            const int ki = skey[kk];
+            if (ki < 0) continue;
+            const int r = i - sstart[kk];
+            if (r >= 0 && r < L) v += A(-2) * coef * sres[(static_cast<int64_t>(kk) * lmax + r) * kTileCols + lane];
+          }
+        }
+        p.grad[(b * n + i) * D + c] = from_acc<T>(v);
+      }
+    }
+
+    // This tile's share of loss[b].
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) sq += __shfl_xor_sync(0xffffffffu, sq, o);
+    if ((tid & 31) == 0) red[tid >> 5] = sq;
+    __syncthreads();
+    if (tid == 0) {
+      A tot = A(0);
+      for (int w = 0; w < static_cast<int>(blockDim.x >> 5); ++w) tot += red[w];
+      p.partial[blk] = coef * tot;
+    }
+  }
+}
+
+// loss[b] = the sum of its tiles' shares, in tile order.
+template <typename A>
+__global__ void dct_loss_kernel(const A* partial, A* loss, int64_t batch, int tiles) {
+  for (int64_t b = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; b < batch;
+       b += static_cast<int64_t>(gridDim.x) * blockDim.x) {
+    A tot = A(0);
+    for (int t = 0; t < tiles; ++t) tot += partial[b * tiles + t];
+    loss[b] = tot;
+  }
+}
+
 template <typename T>
 cudaError_t launch_dct(const DctArgs& a, cudaStream_t stream) {
   using A = acc_t<T>;
@@ -187,6 +351,22 @@ cudaError_t launch_dct(const DctArgs& a, cudaStream_t stream) {
   p.nb = static_cast<int>(a.n_basis < a.n ? a.n_basis : a.n);
   p.lmax = static_cast<int>(dct_resid_rows(a.n, a.half_window));
   p.mmax = p.nb < p.lmax ? p.nb : p.lmax;
+  p.partial = static_cast<A*>(a.partial);
+  p.tiles = static_cast<int>((a.dim + kTileCols - 1) / kTileCols);
+  if (a.partial != nullptr) {
+    if (!dct_tiled(a.n, a.keys, a.half_window, a.n_basis, sizeof(A) == 8 ? DType::kFloat64 : DType::kFloat32)) {
+      return cudaErrorInvalidValue;
+    }
+    if (p.tiles > 0) {
+      const size_t smem = tile_smem_bytes(p.n, p.lmax, p.mmax, p.k, sizeof(A));
+      dct_tile_kernel<T><<<grid_for(p.batch * p.tiles), kDctThreads, smem, stream>>>(p);
+      cudaError_t err = cudaGetLastError();
+      if (err != cudaSuccess) return err;
+    }
+    const int64_t blocks = (a.batch + kDctThreads - 1) / kDctThreads;
+    dct_loss_kernel<A><<<grid_for(blocks), kDctThreads, 0, stream>>>(p.partial, p.loss, p.batch, p.tiles);
+    return cudaGetLastError();
+  }
   const int64_t need = dct_basis_entries(a.n, a.half_window, a.n_basis);
   const bool fits = need * static_cast<int64_t>(sizeof(A)) <= static_cast<int64_t>(kBasisSmemBytes);
   if (!fits && a.basis_ws == nullptr) return cudaErrorInvalidValue;
@@ -208,6 +388,21 @@ int64_t dct_resid_rows(int64_t n, int64_t half_window) {
 int64_t dct_basis_entries(int64_t n, int64_t half_window, int64_t n_basis) {
   const int64_t lmax = dct_resid_rows(n, half_window);
   return lmax * (n_basis < lmax ? n_basis : lmax);
+}
+
+bool dct_tiled(int64_t n, int64_t keys, int64_t half_window, int64_t n_basis, DType dtype) {
+  if (n < 0 || keys < 0 || half_window < 0 || n_basis < 1 || n > (int64_t{1} << 20) || keys > (int64_t{1} << 20)) {
+    return false;
+  }
+  const int64_t lmax = dct_resid_rows(n, half_window);
+  const int64_t mmax = n_basis < lmax ? n_basis : lmax;
+  const size_t acc = dtype == DType::kFloat64 ? 8 : 4;
+  return detail::tile_smem_bytes(n, lmax, mmax, keys, acc) <= detail::kTileSmemBytes;
+}
+
+int64_t dct_partial_entries(int64_t batch, int64_t dim) {
+  const int64_t tiles = (dim + detail::kTileCols - 1) / detail::kTileCols;
+  return batch * (tiles > 0 ? tiles : 1);
 }
 
 int64_t dct_basis_workspace(int64_t batch, int64_t n, int64_t half_window, int64_t n_basis, DType dtype) {

@@ -81,7 +81,11 @@ cudaError_t dilate_mask(const uint8_t* valid, const uint8_t* pad, uint8_t* out, 
 // DCT smoothness loss and gradient (SPEC 2.3). x, key_val, grad in `dtype`; loss [B] in
 // the accumulation type (float64 for kFloat64, float32 otherwise).
 //
+// Two kernels (dct_kernel.cu): the tiled one where dct_tiled(...) is true (pass
+// `partial`, dct_partial_entries(...) entries of the accumulation type; gbuf, resid,
+// keymask, basis unused and may be null), else the column one (partial null).
 // Workspace, all owned by the caller:
+//   partial [B, ceil(D / 32)] loss shares (tiled kernel)
 //   gbuf    [B, N, D] accumulation type; may alias `grad` when dtype is kFloat32/kFloat64
 //   resid   [B, Lmax, D] accumulation type, Lmax = min(N, 2 * min(half_window, N) + 1)
 //   keymask [B, N] bytes
@@ -101,6 +105,7 @@ struct DctArgs {
   void* resid;
   uint8_t* keymask;
   void* basis_ws;
+  void* partial;
   int32_t* error;
   int64_t batch;
   int64_t n;
@@ -112,6 +117,8 @@ struct DctArgs {
 
 int64_t dct_resid_rows(int64_t n, int64_t half_window);
 int64_t dct_basis_entries(int64_t n, int64_t half_window, int64_t n_basis);
+bool dct_tiled(int64_t n, int64_t keys, int64_t half_window, int64_t n_basis, DType dtype);
+int64_t dct_partial_entries(int64_t batch, int64_t dim);
 int64_t dct_basis_workspace(int64_t batch, int64_t n, int64_t half_window, int64_t n_basis, DType dtype);
 cudaError_t dct_smoothness(const DctArgs& args, DType dtype, cudaStream_t stream);
 

@@ -202,12 +202,20 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
   at::Tensor loss = at::empty({b}, acc_opts);
   at::Tensor grad = at::empty({b, n, d}, x.options());
   if (b == 0) return {loss, grad};
-  // The kernel accumulates in its accumulation type; for float32 / float64 straight into grad.
-  at::Tensor gbuf = x.scalar_type() == acc ? grad : at::empty({b, n, d}, acc_opts);
-  at::Tensor resid = at::empty({b, kc::dct_resid_rows(n, half_window), d}, acc_opts);
-  at::Tensor keymask = at::empty({b, n}, x.options().dtype(at::kByte));
-  const int64_t basis_entries = kc::dct_basis_workspace(b, n, half_window, n_basis, dtype);
-  at::Tensor basis = basis_entries > 0 ? at::empty({basis_entries}, acc_opts) : at::Tensor();
+  // The tiled kernel needs only the loss shares; the column kernel (large K * L) its
+  // workspaces, accumulating in its accumulation type (for float32 / float64 straight into grad).
+  const bool tiled = kc::dct_tiled(n, k, half_window, n_basis, dtype);
+  at::Tensor partial, gbuf, resid, keymask, basis;
+  int64_t basis_entries = 0;
+  if (tiled) {
+    partial = at::empty({kc::dct_partial_entries(b, d)}, acc_opts);
+  } else {
+    gbuf = x.scalar_type() == acc ? grad : at::empty({b, n, d}, acc_opts);
+    resid = at::empty({b, kc::dct_resid_rows(n, half_window), d}, acc_opts);
+    keymask = at::empty({b, n}, x.options().dtype(at::kByte));
+    basis_entries = kc::dct_basis_workspace(b, n, half_window, n_basis, dtype);
+    if (basis_entries > 0) basis = at::empty({basis_entries}, acc_opts);
+  }
   at::Tensor error = at::zeros({1}, x.options().dtype(at::kInt));
 
   kc::DctArgs a;
@@ -217,9 +225,10 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
   a.lengths = lc.data_ptr<int64_t>();
   a.loss = loss.data_ptr();
   a.grad = grad.data_ptr();
-  a.gbuf = gbuf.data_ptr();
-  a.resid = resid.data_ptr();
-  a.keymask = keymask.data_ptr<uint8_t>();
+  a.partial = tiled ? partial.data_ptr() : nullptr;
+  a.gbuf = tiled ? nullptr : gbuf.data_ptr();
+  a.resid = tiled ? nullptr : resid.data_ptr();
+  a.keymask = tiled ? nullptr : keymask.data_ptr<uint8_t>();
   a.basis_ws = basis_entries > 0 ? basis.data_ptr() : nullptr;
   a.error = error.data_ptr<int32_t>();
   a.batch = b;

@@ -154,6 +154,30 @@ def test_edges_and_overlaps(backend, device):
     torch.testing.assert_close(grad.cpu(), spec_grad)
 
 
+@pytest.mark.parametrize("keys, half_window, n_basis", [(10, 5, 4), (40, 7, 4), (6, 20, 12)],
+                         ids=["paper", "many-keys", "wide-window"])
+def test_wide_features_and_many_keyframes(backend, device, keys, half_window, n_basis):
+    """More than one 32-feature tile (D = 70), keyframes sharing frames and windows, and
+    shapes on both sides of the CUDA kernel's shared-memory limit (the tiled kernel for
+    K = 10, L = 11; the column kernel for K = 40, L = 15; 12 bases take two chunks of 8)."""
+    gen = torch.Generator().manual_seed(7)
+    b, n, d = 3, 64, 70
+    lengths = torch.tensor([64, 50, 33])
+    key_idx = torch.stack([torch.randint(0, int(length), (keys,), generator=gen) for length in lengths])
+    key_idx[2, ::3] = -1
+    x = torch.randn(b, n, d, generator=gen, dtype=torch.float64)
+    key_val = torch.randn(b, keys, d, generator=gen, dtype=torch.float64)
+    for dtype, tol in ((torch.float32, dict(atol=1e-5, rtol=1e-4)), (torch.float64, dict(atol=1e-10, rtol=1e-9))):
+        if dtype == torch.float64 and backend not in ("cpp", "cuda"):
+            continue
+        args = (x.to(device, dtype), key_idx.to(device), key_val.to(device, dtype), half_window, n_basis,
+                lengths.to(device))
+        loss, _ = check(backend, args, **tol)
+        assert float(loss.min()) > 0.01
+        again = run(backend, *args)  # deterministic: no floating-point atomics
+        assert torch.equal(again[0], loss)
+
+
 def test_huge_half_window(backend, device):
     """half_window >= N: every window is the whole sequence (no O(half_window) work)."""
     x, key_idx, key_val, _, n_basis, lengths = edge_case(device)
