@@ -80,7 +80,10 @@ def suites(device: torch.device) -> dict[str, list[AttnCase]]:
         AttnCase(1, 8, 1024, 8, 1.0),
         AttnCase(1, 8, 1024, 8, 0.05),
     ]
-    return {"gpu": gpu, "cpu": cpu}
+    # issue 16's kernel targets: B 128, bf16, 5 % valid at windows 2 and 8; the global window
+    # over all-valid tokens (against unmasked Flash SDPA, timed in the same rows)
+    target = [AttnCase(128, 8, 196, 2, 0.05), AttnCase(128, 8, 196, 8, 0.05), AttnCase(128, 8, 196, -1, 1.0)]
+    return {"gpu": gpu, "cpu": cpu, "target": target}
 
 
 def timeit(fn, device: torch.device, min_run_time: float) -> float:
@@ -145,6 +148,8 @@ def attention_rows(cases, dtypes, device, min_run_time, with_flex, on_rows=None)
             q, k, v, valid = make_inputs(case, dtype, device)
             ref64 = reference.dilated_mask_attention(q.double(), k.double(), v.double(), valid, window)
             impls = {"sdpa (reference)": lambda q, k, v: reference.dilated_mask_attention(q, k, v, valid, window)}
+            if window >= case.n - 1 and bool(valid.all()):  # the same function: plain (Flash) SDPA, no mask
+                impls["sdpa flash (no mask)"] = lambda q, k, v: torch.nn.functional.scaled_dot_product_attention(q, k, v)
             for b in backends:
                 def run(q, k, v, b=b):
                     with ops.backend(b):
@@ -253,7 +258,8 @@ def print_table(rows: list[Row], dev_name: str) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--suite", choices=["cpu", "gpu"], default=None, help="shape set (default: by device)")
+    p.add_argument("--suite", choices=["cpu", "gpu", "target"], default=None,
+                   help="shape set (default: by device; target: issue 16's B 128 cases)")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--min-run-time", type=float, default=None, help="seconds of timing per measurement")
     p.add_argument("--no-flex", action="store_true", help="skip flex_attention")
@@ -274,7 +280,7 @@ def main(argv=None) -> int:
 
     rows = []
     if not args.no_dct:
-        rows += dct_rows((64, 512), device, mrt)
+        rows += dct_rows((1, 64, 512), device, mrt)
         dump(rows)
     done = list(rows)
     rows = done + attention_rows(suites(device)[suite], dtypes, device, mrt, not args.no_flex,

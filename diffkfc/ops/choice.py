@@ -114,8 +114,9 @@ def choose_backend(op: str, device: torch.device, window: int | None = None, den
     for name in implemented:
         if name == "triton" and inputs.device.type == "cpu" and not policy.TRITON_ON_CPU:
             continue  # the Triton interpreter is for tests: used on CPU only when forced
-        if name == "cuda" and too_wide:
-            log.debug("%s: window %d > DIFFKFC_CUDA_MAX_WINDOW: skipping backend cuda", op, window)
+        if too_wide and (name == "cuda" or (name == "triton" and policy.wide_backend() == "reference")):
+            log.debug("%s: window %d > DIFFKFC_CUDA_MAX_WINDOW over dense tokens: skipping backend %s", op,
+                      window, name)
             continue
         ok, why = get(name).can_run(op, inputs)
         if ok:
@@ -145,6 +146,8 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
         limit = policy.cuda_max_density(backward)
         if limit >= 1.0:  # no host read at 1 (the default with a backward pass): eager and compiled alike
             dense = False
+        elif limit <= 0.0:  # nor at 0: always the wide-window backend
+            dense = True
         elif not compiling:  # (under compile a forward-only wide window stays dense: no host read)
             dense = int(valid.count_nonzero()) > limit * valid.numel()
     # Only "wider than the cuda limit" matters to the choice, and choose_backend, a constant-

@@ -34,6 +34,10 @@ variable that overrides it and the measurement it comes from (``benchmarks/RESUL
     steps, a repeat is still to run), and the op benchmark puts the two on par at
     training's ~55 % valid tokens.
 
+:func:`wide_backend` — ``DIFFKFC_WIDE_BACKEND``, ``triton`` (default) or ``reference``: which
+  backend takes a wide window over dense tokens once ``cuda`` is passed over (``triton``'s
+  tensor-core kernel, or dense SDPA).
+
 Thresholds inside the kernels stay with them: the CPU kernel's switch to blocked GEMMs
 (``csrc/cpu/dma.cpp``, measured crossover 12–17 keys on a Xeon) and the Triton tile sizes
 (``diffkfc/triton/dma.py``).
@@ -42,7 +46,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["PREFERENCE", "TRITON_ON_CPU", "cuda_max_window", "cuda_max_density"]
+__all__ = ["PREFERENCE", "TRITON_ON_CPU", "cuda_max_window", "cuda_max_density", "wide_backend"]
 
 PREFERENCE = ("cuda", "triton", "cpp", "reference")
 TRITON_ON_CPU = False
@@ -50,6 +54,8 @@ TRITON_ON_CPU = False
 CUDA_MAX_WINDOW = 32
 CUDA_MAX_DENSITY_FORWARD = 0.25
 CUDA_MAX_DENSITY_BACKWARD = 1.0
+WIDE_BACKEND = "triton"
+WIDE_BACKENDS = ("triton", "reference")
 
 
 def _env(name: str, default, kind):
@@ -73,3 +79,12 @@ def cuda_max_density(backward: bool) -> float:
     (``DIFFKFC_CUDA_MAX_DENSITY``; default 1.0 with a backward pass to come, 0.25 forward only)."""
     return _env("DIFFKFC_CUDA_MAX_DENSITY", CUDA_MAX_DENSITY_BACKWARD if backward else CUDA_MAX_DENSITY_FORWARD,
                 float)
+
+
+def wide_backend() -> str:
+    """The backend for a wide window over dense tokens (``DIFFKFC_WIDE_BACKEND``: ``triton``,
+    the default, or ``reference``, dense SDPA)."""
+    name = os.environ.get("DIFFKFC_WIDE_BACKEND") or WIDE_BACKEND
+    if name not in WIDE_BACKENDS:
+        raise ValueError(f"DIFFKFC_WIDE_BACKEND must be one of {WIDE_BACKENDS}, got {name!r}")
+    return name

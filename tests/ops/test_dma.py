@@ -164,6 +164,13 @@ def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
     with pytest.raises(ValueError, match="DIFFKFC_CUDA_MAX_WINDOW"):
         choose(op, gpu, 195)
     monkeypatch.delenv("DIFFKFC_CUDA_MAX_WINDOW")
+    monkeypatch.setenv("DIFFKFC_WIDE_BACKEND", "reference")  # dense SDPA for wide windows instead
+    assert choose(op, gpu, 195) == "reference" and choose(op, gpu, 8) == "cuda"
+    assert choose(op, gpu, 195, dense=False) == "cuda"
+    monkeypatch.setenv("DIFFKFC_WIDE_BACKEND", "flash")
+    with pytest.raises(ValueError, match="DIFFKFC_WIDE_BACKEND"):
+        choose(op, gpu, 195)
+    monkeypatch.delenv("DIFFKFC_WIDE_BACKEND")
     present.discard("triton")
     assert choose(op, gpu, 195) == "reference"
     with ops.backend("cuda"):
@@ -206,6 +213,10 @@ def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monk
     assert ops.dma_backend(q, q, q, valid_with(170), 99) == "cuda"
     assert ops.dma_backend(q, q, q, valid_with(190), 99) == "triton"
     assert ops.dma_backend(qg, q, q, valid_with(190), 99) == "triton"
+    monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "0")  # never: no host read either
+    with monkeypatch.context() as m:
+        m.setattr(torch.Tensor, "count_nonzero", lambda *a, **k: pytest.fail("read the valid count"))
+        assert ops.dma_backend(qg, q, q, valid_with(1), 99) == "triton"
     monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "half")
     with pytest.raises(ValueError, match="DIFFKFC_CUDA_MAX_DENSITY"):
         ops.dma_backend(q, q, q, valid_with(10), 99)

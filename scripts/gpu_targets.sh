@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# Issue 16's targets on one GPU, in two parts that each fit one 600 s device call
+# (run part b right after part a, on the same warm machine, to reuse the build):
+#
+#     bash scripts/gpu_targets.sh a   # build, GPU tests of what changed, kernel targets,
+#                                     # sampling with and without the fused add + LayerNorm
+#     bash scripts/gpu_targets.sh b   # the training step: eager, compiled, CUDA graphs, and
+#                                     # the global DMA block on each backend
+#
+# Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
+# path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
+# printed) and targets_<part>.tar.gz (one JSON and one log per step).
+set -u -o pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+PART=${1:-a}
+FINAL=${OUT:-$ROOT/gpu_out}
+WORK=/tmp/gpu_targets_$PART
+PY=${PYTHON:-python}
+mkdir -p "$WORK" "$FINAL"
+export PYTHONPATH=$ROOT${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1
+export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0a} MAX_JOBS=${MAX_JOBS:-16} DIFFKFC_FORCE_CUDA=1
+LOG="$FINAL/targets_$PART.log"
+: >"$LOG"
+FAILED=0
+
+step() {  # step NAME LIMIT_S CMD...
+  local name=$1 limit=$2
+  shift 2
+  local t=$(date +%s)
+  echo "=== $name (limit ${limit}s): $*" | tee -a "$LOG"
+  timeout --signal=INT --kill-after=15 "$limit" "$@" >"$WORK/$name.log" 2>&1
+  local rc=$?
+  cat "$WORK/$name.log" >>"$LOG"
+  echo "=== $name: rc=$rc, $(( $(date +%s) - t )) s" | tee -a "$LOG"
+  [ $rc -eq 0 ] || FAILED=1
+}
+
+nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv 2>&1 | tee -a "$LOG"
+step build 300 "$PY" setup.py build_ext --inplace
+"$PY" -c "import torch, diffkfc.ops as o; print('torch', torch.__version__, o.extension_status(), o.available_backends('cuda'))" 2>&1 | tee -a "$LOG"
+
+S="benchmarks/bench_sample.py --presets paper --length 196 --samplers ddim50 --precisions bf16-true"
+T="benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20"
+case "$PART" in
+  a)
+    step tests 200 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
+      tests/sampling/test_graph.py tests/model/test_gpu.py tests/model/test_fused_norm.py
+    step ops 120 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.1 \
+      --json "$WORK/ops.json"
+    step profile_w2 40 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 --dtype bfloat16 --window 2 --rows 12
+    step profile_global 40 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 --dtype bfloat16 --window 195 \
+      --density 1.0 --rows 12
+    step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text \
+      --paths fast,graph,reference --budget-s 120 --json "$WORK/sample.json"
+    step sample_fused 100 env DIFFKFC_FUSED_NORM=1 "$PY" $S --batch 512,1 --configs paper,paper+text \
+      --paths fast,graph --profile --budget-s 80 --json "$WORK/sample_fused.json"
+    ;;
+  b)
+    step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
+    step train_wide_sdpa 50 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
+      --json "$WORK/train_wide_sdpa.json"
+    step train_compiled 130 "$PY" $T --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled.json"
+    step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
+      --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
+    step train_graphs 140 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
+      --json "$WORK/train_graphs.json"
+    ;;
+  *)
+    echo "usage: $0 a|b" >&2
+    exit 2
+    ;;
+esac
+
+tar -czf "$FINAL/targets_$PART.tar.gz" -C "$WORK" . 2>/dev/null || true
+echo "=== summary" | tee -a "$LOG"
+"$PY" - "$WORK" <<'EOF' 2>&1 | tee -a "$LOG"
+import json, pathlib, sys
+work = pathlib.Path(sys.argv[1])
+for f in sorted(work.glob("*.json")):
+    d = json.loads(f.read_text())
+    if "results" in d:  # bench_train
+        for r in d["results"]:
+            print(f"{f.stem}: {r['path']:>9} {r['precision']} compiled={r['compiled']} {r.get('compile_mode') or ''} "
+                  f"{r['ms_per_step']:.1f} ms/step {r['samples_per_s']:.0f} samples/s "
+                  f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul")
+        if d.get("ratio_reference_over_fast"):
+            print(f"{f.stem}: reference/fast = {d['ratio_reference_over_fast']:.2f}x")
+    elif "matmul" in d:  # bench_sample
+        print(f"{f.stem}: {d['device']}, matmul {d['matmul']['tflops']:.0f} TFLOP/s")
+        for r in d["rows"]:
+            print(f"  B={r['batch']:<4} {r['config']:>10} {r['path']:>9} {r['precision']:>9} {r['ms_per_motion']:9.2f} "
+                  f"ms/motion  loop {100 * r['loop_fraction_of_matmul']:5.1f} %")
+        for r in d.get("ratios", []):
+            print(f"  reference/{r.get('path', 'fast')} B={r['batch']} {r['config']}: {r['ratio']:.2f}x")
+        for r in d.get("denoiser", []):
+            print(f"  denoiser {r['config']} rows={r['rows']} {r['precision']}: {r['ms']:.2f} ms, "
+                  f"{100 * r['fraction_of_matmul']:.1f} % of matmul")
+    elif "rows" in d:  # bench_ops
+        for r in d["rows"]:
+            print(f"{r['op'][:4]} {r['case']:<28} {r['dtype']:<9} {r['impl']:<22} fwd {r['fwd_ms']} "
+                  f"fwd+bwd {r['fwdbwd_ms']} {r['note']}")
+EOF
+exit $FAILED
