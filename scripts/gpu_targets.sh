@@ -1,11 +1,16 @@
 #!/usr/bin/env bash
-# Issue 16's targets on one GPU, in two parts that each fit one 600 s device call
-# (run part b right after part a, on the same warm machine, to reuse the build):
+# Issue 16's targets on one GPU, in parts that each fit one 600 s device call; several parts
+# may run in one call, one after the other (the build is incremental):
 #
-#     bash scripts/gpu_targets.sh a   # build, GPU tests of what changed, kernel targets,
-#                                     # sampling with and without the fused add + LayerNorm
-#     bash scripts/gpu_targets.sh b   # the training step: eager, compiled, CUDA graphs, and
-#                                     # the global DMA block on each backend
+#     bash scripts/gpu_targets.sh kernels    # build; GPU tests of the kernels, the fused
+#                                            # LayerNorm, the graph sampler; kernel targets
+#                                            # (bench_ops --suite target) and a kernel profile
+#     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
+#                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
+#     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference, and the
+#                                            # global DMA block on dense SDPA
+#     bash scripts/gpu_targets.sh compiled   # training step compiled (length buckets of 32),
+#                                            # with the global block on SDPA, and reduce-overhead
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
 # path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
@@ -13,7 +18,7 @@
 set -u -o pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
-PART=${1:-a}
+PART=${1:-kernels}
 FINAL=${OUT:-$ROOT/gpu_out}
 WORK=/tmp/gpu_targets_$PART
 PY=${PYTHON:-python}
@@ -43,31 +48,33 @@ step build 300 "$PY" setup.py build_ext --inplace
 S="benchmarks/bench_sample.py --presets paper --length 196 --samplers ddim50 --precisions bf16-true"
 T="benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20"
 case "$PART" in
-  a)
-    step tests 200 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
+  kernels)
+    step tests 220 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       tests/sampling/test_graph.py tests/model/test_gpu.py tests/model/test_fused_norm.py
     step ops 120 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.1 \
       --json "$WORK/ops.json"
     step profile_w2 40 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 --dtype bfloat16 --window 2 --rows 12
-    step profile_global 40 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 --dtype bfloat16 --window 195 \
-      --density 1.0 --rows 12
-    step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text \
-      --paths fast,graph,reference --budget-s 120 --json "$WORK/sample.json"
-    step sample_fused 100 env DIFFKFC_FUSED_NORM=1 "$PY" $S --batch 512,1 --configs paper,paper+text \
-      --paths fast,graph --profile --budget-s 80 --json "$WORK/sample_fused.json"
     ;;
-  b)
+  sample)
+    step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text \
+      --paths fast,graph,reference --profile --budget-s 120 --json "$WORK/sample.json"
+    step sample_unfused 80 env DIFFKFC_FUSED_NORM=0 "$PY" $S --batch 512,1 --configs paper,paper+text \
+      --paths fast,graph --budget-s 60 --json "$WORK/sample_unfused.json"
+    ;;
+  train)
     step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
     step train_wide_sdpa 50 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
       --json "$WORK/train_wide_sdpa.json"
-    step train_compiled 130 "$PY" $T --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled.json"
-    step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
+    ;;
+  compiled)
+    step train_compiled 150 "$PY" $T --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled.json"
+    step train_compiled_wide_sdpa 150 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
-    step train_graphs 140 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
+    step train_graphs 160 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 a|b" >&2
+    echo "usage: $0 kernels|sample|train|compiled" >&2
     exit 2
     ;;
 esac

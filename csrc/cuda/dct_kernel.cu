@@ -9,12 +9,12 @@
 // get zero gradient.
 //
 // Two kernels compute this:
-// * `dct_tile_kernel` (the usual shapes: the residuals of all K keyframes of a 32-column
-//   tile fit in 48 KiB of shared memory, e.g. K = 10, L = 11: 14 KiB). One block per
-//   (b, 32-column tile): warps build the residuals of different keyframes (lane = column),
-//   then each warp writes whole gradient rows, summing the keyframes that cover a row in
-//   keyframe order. x is read once where a window covers it, grad written once: the op is
-//   bound by that traffic. Each block writes its share of the loss to `partial`;
+// * `dct_tile_kernel` (the usual shapes: m <= 16, and the residuals of all K keyframes and
+//   the gradient rows of a 32-column tile fit in 48 KiB of shared memory, e.g. K = 10,
+//   L = 11, N = 196: 39 KiB). One block per (b, 32-column tile): warps build the residuals
+//   of different keyframes (lane = column), then each warp adds every window's residual,
+//   in keyframe order, to the gradient rows it owns (rows = warp mod 8) and writes them.
+//   x is read once where a window covers it, grad written once. Each block writes its share of the loss to `partial`;
 //   `dct_loss_kernel` sums a row's tiles in order.
 // * `dct_kernel` (any size): one block per batch row b, one thread per feature column, the
 //   residual per column in the `resid` workspace, the gradient accumulated in `gbuf`.
@@ -40,10 +40,16 @@ constexpr size_t kTileSmemBytes = 48 * 1024;           // no opt-in needed
 
 __host__ __device__ constexpr size_t align16(size_t x) { return (x + 15) / 16 * 16; }
 
-// Shared memory of dct_tile_kernel: residuals [K, lmax, 32], basis [lmax, mmax], key
-// starts and frames [K] int32 each, the keyframe-row mask [N] bytes.
+constexpr int kTileMaxBasis = 16;                      // n_basis the tiled kernel takes
+
+// Shared memory of dct_tile_kernel: residuals [K, lmax, 32] and gradient rows [N, 32] of the
+// accumulation type, basis [lmax, mmax], key starts and frames [K] int32 each, the
+// keyframe-row mask [N] bytes.
+__host__ __device__ constexpr size_t tile_res_bytes(int64_t n, int64_t lmax, int64_t k, size_t acc) {
+  return align16((static_cast<size_t>(k) * lmax + static_cast<size_t>(n)) * kTileCols * acc);
+}
 __host__ __device__ constexpr size_t tile_smem_bytes(int64_t n, int64_t lmax, int64_t mmax, int64_t k, size_t acc) {
-  return align16(static_cast<size_t>(k) * lmax * kTileCols * acc) + align16(static_cast<size_t>(lmax) * mmax * acc) +
+  return tile_res_bytes(n, lmax, k, acc) + align16(static_cast<size_t>(lmax) * mmax * acc) +
          align16(2 * sizeof(int32_t) * static_cast<size_t>(k)) + align16(static_cast<size_t>(n));
 }
 
@@ -196,7 +202,8 @@ __global__ void __launch_bounds__(kDctThreads) dct_tile_kernel(const DctParams<T
   extern __shared__ __align__(16) unsigned char smem[];
   const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
   A* sres = reinterpret_cast<A*>(smem);  // [K, lmax, kTileCols]
-  A* sbasis = reinterpret_cast<A*>(smem + align16(static_cast<size_t>(K) * lmax * kTileCols * sizeof(A)));
+  A* sacc = sres + static_cast<size_t>(K) * lmax * kTileCols;  // [n, kTileCols]
+  A* sbasis = reinterpret_cast<A*>(smem + tile_res_bytes(n, lmax, K, sizeof(A)));
   int32_t* sstart = reinterpret_cast<int32_t*>(reinterpret_cast<unsigned char*>(sbasis) +
                                                align16(static_cast<size_t>(lmax) * p.mmax * sizeof(A)));
   int32_t* skey = sstart + K;
@@ -221,9 +228,13 @@ __global__ void __launch_bounds__(kDctThreads) dct_tile_kernel(const DctParams<T
     const int L = static_cast<int>(lw < len ? lw : len);
     const int m = p.nb < L ? p.nb : L;
     const int64_t* keys = p.key_idx + b * K;
+    const int c = tile * kTileCols + lane;
+    const bool col_ok = c < D;
 
     __syncthreads();  // the previous block's shared memory is consumed
     for (int i = tid; i < n; i += blockDim.x) km[i] = 0;
+    // warp grp owns gradient rows grp, grp + 8, ... from here to the write-out: no sync needed
+    for (int i = grp; i < n; i += kTileGroups) sacc[i * kTileCols + lane] = A(0);
     if (tid == 0) s_count = 0;
     __syncthreads();
     int mine = 0;
@@ -247,10 +258,10 @@ __global__ void __launch_bounds__(kDctThreads) dct_tile_kernel(const DctParams<T
     __syncthreads();  // keymask, keys, s_count and the basis are ready
     const int kb = s_count;
     const A coef = kb > 0 ? A(1) / (static_cast<A>(L) * static_cast<A>(kb)) : A(0);
-    const int c = tile * kTileCols + lane;
-    const bool col_ok = c < D;
 
-    // Residuals: warp grp takes keyframes grp, grp + 8, ...; lane = column.
+    // Residuals: warp grp takes keyframes grp, grp + 8, ...; lane = column. One read of
+    // each window entry: G into shared memory and the m <= 16 coefficients in registers,
+    // then R = D (Dᵀ G) - G in place.
     A sq = A(0);
     for (int kk = grp; kk < K; kk += kTileGroups) {
       const int ki = skey[kk];
@@ -260,47 +271,44 @@ __global__ void __launch_bounds__(kDctThreads) dct_tile_kernel(const DctParams<T
       const T* xcol = p.x + (b * n + start) * D + c;
       const A kv = to_acc(p.key_val[(b * K + kk) * D + c]);
       A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;  // row r at rr[r * kTileCols]
-      auto G = [&](int r) -> A { return r == own ? kv : to_acc(xcol[static_cast<int64_t>(r) * D]); };
-      for (int r = 0; r < L; ++r) rr[r * kTileCols] = -G(r);
-      for (int c0 = 0; c0 < m; c0 += kChunk) {
-        A cf[kChunk];
+      A cf[kTileMaxBasis];
 #pragma unroll
-        for (int e = 0; e < kChunk; ++e) cf[e] = A(0);
-        for (int r = 0; r < L; ++r) {
-          const A g = G(r);
+      for (int e = 0; e < kTileMaxBasis; ++e) cf[e] = A(0);
+#pragma unroll 4
+      for (int r = 0; r < L; ++r) {
+        const A g = r == own ? kv : to_acc(xcol[static_cast<int64_t>(r) * D]);
+        rr[r * kTileCols] = g;
 #pragma unroll
-          for (int e = 0; e < kChunk; ++e) {
-            if (c0 + e < m) cf[e] += sbasis[r * m + c0 + e] * g;
-          }
-        }
-        for (int r = 0; r < L; ++r) {
-          A s = A(0);
-#pragma unroll
-          for (int e = 0; e < kChunk; ++e) {
-            if (c0 + e < m) s += sbasis[r * m + c0 + e] * cf[e];
-          }
-          rr[r * kTileCols] += s;
+        for (int e = 0; e < kTileMaxBasis; ++e) {
+          if (e < m) cf[e] += sbasis[r * m + e] * g;
         }
       }
       for (int r = 0; r < L; ++r) {
-        const A res = rr[r * kTileCols];
+        A s = A(0);
+#pragma unroll
+        for (int e = 0; e < kTileMaxBasis; ++e) {
+          if (e < m) s += sbasis[r * m + e] * cf[e];
+        }
+        const A res = s - rr[r * kTileCols];
+        rr[r * kTileCols] = res;
         sq += res * res;
       }
     }
     __syncthreads();  // every residual of the tile is in shared memory
 
-    // Gradient rows: warp grp writes rows grp, grp + 8, ... (keyframe rows, padding: 0).
     if (col_ok) {
-      for (int i = grp; i < n; i += kTileGroups) {
-        A v = A(0);
-        if (i < len && km[i] == 0) {
-          for (int kk = 0; kk < K; ++kk) {
-            const int ki = skey[kk];
-            if (ki < 0) continue;
-            const int r = i - sstart[kk];
-            if (r >= 0 && r < L) v += A(-2) * coef * sres[(static_cast<int64_t>(kk) * lmax + r) * kTileCols + lane];
-          }
+      // grad rows: each warp adds, to the rows it owns, every window's residual in keyframe order
+      for (int kk = 0; kk < K; ++kk) {
+        const int ki = skey[kk];
+        if (ki < 0) continue;
+        const int start = sstart[kk];
+        const A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;
+        for (int r = ((grp - start) % kTileGroups + kTileGroups) % kTileGroups; r < L; r += kTileGroups) {
+          sacc[(start + r) * kTileCols + lane] += A(-2) * coef * rr[r * kTileCols];
         }
+      }
+      for (int i = grp; i < n; i += kTileGroups) {  // keyframe rows and padding: 0
+        const A v = (i < len && km[i] == 0) ? sacc[i * kTileCols + lane] : A(0);
         p.grad[(b * n + i) * D + c] = from_acc<T>(v);
       }
     }
@@ -397,7 +405,7 @@ bool dct_tiled(int64_t n, int64_t keys, int64_t half_window, int64_t n_basis, DT
   const int64_t lmax = dct_resid_rows(n, half_window);
   const int64_t mmax = n_basis < lmax ? n_basis : lmax;
   const size_t acc = dtype == DType::kFloat64 ? 8 : 4;
-  return detail::tile_smem_bytes(n, lmax, mmax, keys, acc) <= detail::kTileSmemBytes;
+  return mmax <= detail::kTileMaxBasis && detail::tile_smem_bytes(n, lmax, mmax, keys, acc) <= detail::kTileSmemBytes;
 }
 
 int64_t dct_partial_entries(int64_t batch, int64_t dim) {

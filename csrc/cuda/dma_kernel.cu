@@ -183,6 +183,8 @@ __global__ void __launch_bounds__(kThreads, 1) dma_fwd_kernel(const FwdParams<T>
     if (active) {
       c_lo = cnt[band_lo(i, w)];
       c_hi = cnt[band_hi(i, w, n)];
+    }
+    if (c_hi > c_lo) {  // a query without keys reads nothing (at 5 % valid, w = 2: ~77 % of them)
       S::load(p.q + head + static_cast<int64_t>(i) * dh, t, dh, qr);
     } else {
       S::zero(qr);
@@ -283,23 +285,21 @@ __global__ void __launch_bounds__(kThreads, 1) dma_bwd_dq_kernel(const BwdParams
     S::zero(dq);
     int c_lo = 0, c_hi = 0;
     A delta = A(0), lse2 = neg_inf<A>();
-    if (active) {
+    if (active) lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+    if (lse2 > neg_inf<A>()) {  // else: no key (or past the end): zero gradient, delta 0, nothing read
       const int64_t row = head + static_cast<int64_t>(i) * dh;
       S::load(p.q + row, t, dh, qr);
       S::load(p.dout + row, t, dh, dor);
       A orow[EPT];
       S::load(p.out + row, t, dh, orow);
       delta = group_sum<G>(S::dot(dor, orow), gmask);
-      if (t == 0) p.delta[bh * n + i] = delta;
-      lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
-      if (lse2 > neg_inf<A>()) {  // else: no key, zero gradient
-        c_lo = cnt[band_lo(i, w)];
-        c_hi = cnt[band_hi(i, w, n)];
-      }
+      c_lo = cnt[band_lo(i, w)];
+      c_hi = cnt[band_hi(i, w, n)];
     } else {
       S::zero(qr);
       S::zero(dor);
     }
+    if (active && t == 0) p.delta[bh * n + i] = delta;
 
     const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
     const int blo = cnt[band_lo(q0, w)];

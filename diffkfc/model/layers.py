@@ -35,16 +35,21 @@ def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 
 
 def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
     """Whether the decoder fuses its residual adds with the LayerNorms after them
-    (:mod:`diffkfc.triton.norm`). Opt-in with ``DIFFKFC_FUSED_NORM=1`` until measured on a
-    GPU; then only where nothing needs it unfused: no autograd (sampling), dropout off, not
-    under ``torch.compile`` (Inductor fuses these itself), not under the pure-PyTorch
-    ``reference`` backend, on CUDA (on the CPU under ``TRITON_INTERPRET=1``, for tests), with
-    Triton importable."""
-    if os.environ.get("DIFFKFC_FUSED_NORM", "0") != "1" or training or torch.is_grad_enabled():
+    (:mod:`diffkfc.triton.norm`): by default on CUDA (measured on an H200, ``paper``,
+    batch 512: 3.92 → 3.30 ms per motion, ``benchmarks/RESULTS.md``), where nothing needs it
+    unfused: no autograd (sampling), dropout off, not under ``torch.compile`` (Inductor fuses
+    these itself), not under the pure-PyTorch ``reference`` backend, with Triton importable.
+    ``DIFFKFC_FUSED_NORM=0`` turns it off; ``=1`` also turns it on for CPU tensors under
+    ``TRITON_INTERPRET=1`` (tests)."""
+    setting = os.environ.get("DIFFKFC_FUSED_NORM", "")
+    if setting not in ("", "0", "1"):
+        raise ValueError(f"DIFFKFC_FUSED_NORM must be 0 or 1, got {setting!r}")
+    if setting == "0" or training or torch.is_grad_enabled():
         return False
     if torch.compiler.is_compiling() or _forced_backend() == "reference":
         return False
-    if not (x.is_cuda or (x.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") == "1")):
+    interpreted = setting == "1" and x.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") == "1"
+    if not (x.is_cuda or interpreted):
         return False
     if x.dtype not in (torch.float32, torch.float16, torch.bfloat16):
         return False

@@ -72,8 +72,8 @@ def test_add_layer_norm_strides_no_affine_and_errors():
 
 def test_decoder_fused_path_matches_eager(monkeypatch):
     """DIFFKFC_FUSED_NORM=1: the pre-norm decoder with every add fused into the next
-    LayerNorm gives the eager result; off by default, with autograd, in training mode and
-    under the reference backend."""
+    LayerNorm gives the eager result; off by default on the CPU, with DIFFKFC_FUSED_NORM=0,
+    with autograd, in training mode and under the reference backend."""
     torch.manual_seed(0)
     net = DiffKFC(model_config("tiny", feature_dim=263)).to(DEVICE).eval()
     dec = net.decoder
@@ -85,8 +85,16 @@ def test_decoder_fused_path_matches_eager(monkeypatch):
     fused = L.Decoder._forward_fused
     monkeypatch.setattr(L.Decoder, "_forward_fused", lambda self, *a: calls.append(1) or fused(self, *a))
     with torch.inference_mode():
+        monkeypatch.setenv("DIFFKFC_FUSED_NORM", "0")
         eager = dec(x, key_mask, memory, None)
-        assert not calls  # opt-in
+        assert not calls
+        monkeypatch.delenv("DIFFKFC_FUSED_NORM")
+        dec(x, key_mask, memory, None)
+        assert bool(calls) == (DEVICE == "cuda")  # the default: on for CUDA tensors, asked for on the CPU
+        calls.clear()
+        monkeypatch.setenv("DIFFKFC_FUSED_NORM", "yes")
+        with pytest.raises(ValueError, match="DIFFKFC_FUSED_NORM"):
+            dec(x, key_mask, memory, None)
         monkeypatch.setenv("DIFFKFC_FUSED_NORM", "1")
         out = dec(x, key_mask, memory, None)
         assert calls

@@ -181,6 +181,9 @@ def test_jobs_share_recordings_across_lengths(tmp_path, watched_replays):
     sampler.graph = False
     J.run_jobs(sampler, tmp_path / "jobs.jsonl", tmp_path / "e", settings=st, batch_size=2, max_pad=2.0,
                rank=0, world=1, progress=False)
+    for out in ("g", "e"):
+        failed = [(r["id"], r["message"]) for r in J.read_manifest(tmp_path / out) if r["status"] != "ok"]
+        assert not failed, (out, failed)
     for i in range(4):
         a, b = load_motion_npz(tmp_path / "g" / f"j{i}.npz"), load_motion_npz(tmp_path / "e" / f"j{i}.npz")
         assert a.features.shape == b.features.shape
