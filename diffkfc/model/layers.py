@@ -36,11 +36,14 @@ def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 
 def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
     """Whether the decoder fuses its residual adds with the LayerNorms after them
     (:mod:`diffkfc.triton.norm`): by default on CUDA (measured on an H200, ``paper``,
-    batch 512: 3.92 → 3.30 ms per motion, ``benchmarks/RESULTS.md``), where nothing needs it
+    batch 512: 3.92 → 3.30 ms per motion, ``benchmarks/RESULTS.md``) for inputs of at least
+    :data:`FUSED_NORM_MIN_ROWS` rows or while a CUDA graph is being recorded (a Triton
+    launch from Python costs more than the eager pair saves on a few rows: batch 1 eager
+    took 230 ms unfused, 436 ms fused; recorded, 51.9 and 51.1), where nothing needs it
     unfused: no autograd (sampling), dropout off, not under ``torch.compile`` (Inductor fuses
     these itself), not under the pure-PyTorch ``reference`` backend, with Triton importable.
-    ``DIFFKFC_FUSED_NORM=0`` turns it off; ``=1`` also turns it on for CPU tensors under
-    ``TRITON_INTERPRET=1`` (tests)."""
+    ``DIFFKFC_FUSED_NORM=0`` turns it off; ``=1`` turns it on whatever the rows, also for
+    CPU tensors under ``TRITON_INTERPRET=1`` (tests)."""
     setting = os.environ.get("DIFFKFC_FUSED_NORM", "")
     if setting not in ("", "0", "1"):
         raise ValueError(f"DIFFKFC_FUSED_NORM must be 0 or 1, got {setting!r}")
@@ -50,6 +53,8 @@ def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
         return False
     interpreted = setting == "1" and x.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") == "1"
     if not (x.is_cuda or interpreted):
+        return False
+    if setting == "" and x.numel() < FUSED_NORM_MIN_ROWS * x.shape[-1] and not torch.cuda.is_current_stream_capturing():
         return False
     if x.dtype not in (torch.float32, torch.float16, torch.bfloat16):
         return False
@@ -64,6 +69,7 @@ def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
 
 
 _FUSED_NORM_OK: bool | None = None
+FUSED_NORM_MIN_ROWS = 8192  # ~20 motions of 196 frames with two guidance passes
 
 
 def aligned_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:

@@ -90,7 +90,10 @@ def test_decoder_fused_path_matches_eager(monkeypatch):
         assert not calls
         monkeypatch.delenv("DIFFKFC_FUSED_NORM")
         dec(x, key_mask, memory, None)
-        assert bool(calls) == (DEVICE == "cuda")  # the default: on for CUDA tensors, asked for on the CPU
+        assert not calls  # 34 rows, below FUSED_NORM_MIN_ROWS (on CUDA; on the CPU: only when asked for)
+        monkeypatch.setattr(L, "FUSED_NORM_MIN_ROWS", 1)
+        dec(x, key_mask, memory, None)
+        assert bool(calls) == (DEVICE == "cuda")  # the default: on for CUDA tensors
         calls.clear()
         monkeypatch.setenv("DIFFKFC_FUSED_NORM", "yes")
         with pytest.raises(ValueError, match="DIFFKFC_FUSED_NORM"):
