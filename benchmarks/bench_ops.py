@@ -4,6 +4,8 @@ For the dilated mask attention: every available diffkfc backend, the dense maske
 ``scaled_dot_product_attention`` (the ``reference`` backend), and on GPU
 ``torch.nn.attention.flex_attention`` with a block mask (compiled; block-mask creation
 is timed separately and left out of the per-call time). Forward and forward+backward,
+wall time per call (the Python op layer included) and, on CUDA, GPU time alone (20 calls
+recorded as one CUDA graph, replayed, timed with CUDA events: "GPU fwd", "GPU f+b"),
 fp32 and bf16. For the DCT smoothness prior: every backend's loss+gradient.
 
 Correctness is checked first (each backend vs. the float64 reference); a backend that
@@ -94,6 +96,39 @@ def timeit(fn, device: torch.device, min_run_time: float) -> float:
         torch.cuda.synchronize()
     t = tb.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
     return t.blocked_autorange(min_run_time=min_run_time).median * 1e3
+
+
+def graph_ms(fn, device: torch.device, reps: int = 20) -> float | None:
+    """GPU milliseconds per call of ``fn`` with the host out of the way: ``reps`` calls
+    recorded as one CUDA graph, replayed and timed with CUDA events (None off CUDA, or if
+    the calls cannot be recorded)."""
+    if device.type != "cuda":
+        return None
+    try:
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                fn()
+        torch.cuda.current_stream(device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            for _ in range(reps):
+                fn()
+        graph.replay()
+        torch.cuda.synchronize(device)
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        best = float("inf")
+        for _ in range(5):
+            start.record()
+            graph.replay()
+            end.record()
+            end.synchronize()
+            best = min(best, start.elapsed_time(end) / reps)
+        return best
+    except Exception:  # noqa: BLE001 — an op that cannot be recorded has no GPU-only time
+        torch.cuda.synchronize(device)
+        return None
 
 
 def make_inputs(case: AttnCase, dtype, device, seed=0):
@@ -189,6 +224,9 @@ def attention_rows(cases, dtypes, device, min_run_time, with_flex, on_rows=None)
                         torch.autograd.grad(out, (qg, kg, vg), grad)
 
                     row.fwdbwd_ms = timeit(fb, device, min_run_time)
+                    # GPU time alone (the host's op layer and launches recorded away)
+                    row.extra["fwd_gpu_ms"] = graph_ms(lambda: fn(q, k, v), device)
+                    row.extra["fwdbwd_gpu_ms"] = graph_ms(fb, device)
                 except Exception as exc:
                     row.note = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
                 rows.append(row)
@@ -230,6 +268,7 @@ def dct_rows(batches, device, min_run_time) -> list[Row]:
                     row.note = f"WRONG (rel err {err:.2e}); not timed"
                 else:
                     row.fwd_ms = timeit(fn, device, min_run_time)
+                    row.extra["fwd_gpu_ms"] = graph_ms(fn, device)
             except Exception as exc:
                 row.note = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
             rows.append(row)
@@ -242,7 +281,8 @@ def print_table(rows: list[Row], dev_name: str) -> None:
     for r in rows:
         if r.impl.endswith("(reference)"):
             base[(r.op, r.case, r.dtype)] = r
-    hdr = f"{'op':<8} {'case':<44} {'dtype':<9} {'impl':<18} {'fwd ms':>9} {'x ref':>7} {'fwd+bwd ms':>11} {'x ref':>7}  note"
+    hdr = (f"{'op':<8} {'case':<44} {'dtype':<9} {'impl':<18} {'fwd ms':>9} {'x ref':>7} {'fwd+bwd ms':>11} {'x ref':>7} "
+           f"{'GPU fwd':>8} {'GPU f+b':>8}  note")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
@@ -251,8 +291,9 @@ def print_table(rows: list[Row], dev_name: str) -> None:
         f = f"{r.fwd_ms:9.3f}" if r.fwd_ms else "        -"
         fb = f"{r.fwdbwd_ms:11.3f}" if r.fwdbwd_ms else "          -"
         op = "dma" if r.op.startswith("dilated") else "dct"
+        gpu = lambda key: f"{r.extra[key]:8.3f}" if r.extra.get(key) else "       -"  # noqa: E731
         print(f"{op:<8} {r.case:<44} {r.dtype:<9} {r.impl:<18} {f} {sp(b and b.fwd_ms, r.fwd_ms)} {fb} "
-              f"{sp(b and b.fwdbwd_ms, r.fwdbwd_ms)}  {r.note}")
+              f"{sp(b and b.fwdbwd_ms, r.fwdbwd_ms)} {gpu('fwd_gpu_ms')} {gpu('fwdbwd_gpu_ms')}  {r.note}")
 
 
 def main(argv=None) -> int:

@@ -105,7 +105,8 @@ for f in sorted(work.glob("*.json")):
                   f"{100 * r['fraction_of_matmul']:.1f} % of matmul")
     elif "rows" in d:  # bench_ops
         for r in d["rows"]:
+            x = r.get("extra") or {}
             print(f"{r['op'][:4]} {r['case']:<28} {r['dtype']:<9} {r['impl']:<22} fwd {r['fwd_ms']} "
-                  f"fwd+bwd {r['fwdbwd_ms']} {r['note']}")
+                  f"fwd+bwd {r['fwdbwd_ms']} GPU fwd {x.get('fwd_gpu_ms')} GPU f+b {x.get('fwdbwd_gpu_ms')} {r['note']}")
 EOF
 exit $FAILED
