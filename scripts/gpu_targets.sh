@@ -11,6 +11,8 @@
 #                                            # global DMA block on dense SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step compiled (length buckets of 32),
 #                                            # with the global block on SDPA, and reduce-overhead
+#     bash scripts/gpu_targets.sh check      # the kernel tests and timings, training eager and
+#                                            # compiled, in one short call (~6 min)
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
 # path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
@@ -55,6 +57,14 @@ case "$PART" in
       --json "$WORK/ops.json"
     step profile_w2 40 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 --dtype bfloat16 --window 2 --rows 12
     ;;
+  check)  # one short call: the changed kernels' GPU tests, their timings, eager and compiled training
+    step tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
+      tests/model/test_fused_norm.py tests/model/test_gpu.py tests/sampling/test_graph.py -k "not triton"
+    step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
+      --json "$WORK/ops.json"
+    step train 70 "$PY" $T --paths fast,reference --json "$WORK/train.json"
+    step train_compiled 140 "$PY" $T --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled.json"
+    ;;
   sample)
     step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text \
       --paths fast,graph,reference --profile --budget-s 120 --json "$WORK/sample.json"
@@ -74,7 +84,7 @@ case "$PART" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 kernels|sample|train|compiled" >&2
+    echo "usage: $0 kernels|sample|train|compiled|check" >&2
     exit 2
     ;;
 esac
