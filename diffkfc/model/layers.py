@@ -37,9 +37,10 @@ def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
     """Whether the decoder fuses its residual adds with the LayerNorms after them
     (:mod:`diffkfc.triton.norm`): by default on CUDA (measured on an H200, ``paper``,
     batch 512: 3.92 → 3.30 ms per motion, ``benchmarks/RESULTS.md``) for inputs of at least
-    :data:`FUSED_NORM_MIN_ROWS` rows or while a CUDA graph is being recorded (a Triton
-    launch from Python costs more than the eager pair saves on a few rows: batch 1 eager
-    took 230 ms unfused, 436 ms fused; recorded, 51.9 and 51.1), where nothing needs it
+    :data:`FUSED_NORM_MIN_ROWS` rows (a Triton launch from Python costs more than the eager
+    pair saves on a few rows: batch 1 eager took 230 ms unfused, 436 ms fused; recorded as a
+    CUDA graph, 51.9 and 51.1 — decided by the rows alone, so that a recorded loop gives
+    what the eager one gives, bit for bit), where nothing needs it
     unfused: no autograd (sampling), dropout off, not under ``torch.compile`` (Inductor fuses
     these itself), not under the pure-PyTorch ``reference`` backend, with Triton importable.
     ``DIFFKFC_FUSED_NORM=0`` turns it off; ``=1`` turns it on whatever the rows, also for
@@ -54,7 +55,7 @@ def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
     interpreted = setting == "1" and x.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") == "1"
     if not (x.is_cuda or interpreted):
         return False
-    if setting == "" and x.numel() < FUSED_NORM_MIN_ROWS * x.shape[-1] and not torch.cuda.is_current_stream_capturing():
+    if setting == "" and x.numel() < FUSED_NORM_MIN_ROWS * x.shape[-1]:
         return False
     if x.dtype not in (torch.float32, torch.float16, torch.bfloat16):
         return False

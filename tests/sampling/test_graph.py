@@ -7,6 +7,7 @@ loop reads is refreshed before a replay. The CUDA test at the end records real g
 from __future__ import annotations
 
 import contextlib
+import threading
 
 import numpy as np
 import pytest
@@ -31,12 +32,16 @@ _FROM_HOST = ("tensor", "as_tensor", "from_numpy")
 def no_host_reads():
     """Any read of a tensor's values back to Python (what would sync a CUDA stream and end a
     graph capture), and any host value written into a tensor (a host-to-device copy, which a
-    capture refuses), raises inside the block."""
+    capture refuses), raises inside the block — in the thread that runs the loop (the jobs'
+    writer thread converts the previous batch's motions meanwhile, as it should)."""
     saved = {name: getattr(torch.Tensor, name) for name in (*_SYNCS, "__setitem__")}
     saved_fns = {name: getattr(torch, name) for name in _FROM_HOST}
+    owner = threading.get_ident()
 
     def forbid(name):
         def f(self, *a, **k):
+            if threading.get_ident() != owner:
+                return saved[name](self, *a, **k)
             raise AssertionError(f"host read inside the sampling loop: Tensor.{name}")
         return f
 
@@ -44,15 +49,15 @@ def no_host_reads():
         fn = saved_fns[name]
 
         def f(data, *a, **k):
-            if name == "as_tensor" and isinstance(data, torch.Tensor):
-                return fn(data, *a, **k)  # no copy from the host
+            if threading.get_ident() != owner or (name == "as_tensor" and isinstance(data, torch.Tensor)):
+                return fn(data, *a, **k)  # another thread, or no copy from the host
             raise AssertionError(f"host data copied into a tensor inside the sampling loop: torch.{name}")
         return f
 
     setitem = saved["__setitem__"]
 
     def checked_setitem(self, index, value):
-        if not isinstance(value, torch.Tensor):
+        if threading.get_ident() == owner and not isinstance(value, torch.Tensor):
             raise AssertionError(f"host value {value!r} written into a tensor inside the sampling loop")
         return setitem(self, index, value)
 
