@@ -32,7 +32,11 @@ variable that overrides it and the measurement it comes from (``benchmarks/RESUL
     111.5 ms with ``cuda`` for the global block against 258.2 ms with ``triton`` on an H200
     (RESULTS.md, "GPU — NVIDIA H200 … (later run)"; likely Triton JIT compiles in the timed
     steps, a repeat is still to run), and the op benchmark puts the two on par at
-    training's ~55 % valid tokens.
+    training's ~55 % valid tokens. Against it (RESULTS.md, "Issue 16, second day", H200,
+    B128 H8 N196 bf16, all tokens valid, GPU time): forward + backward ``cuda`` 3.52 ms,
+    ``triton`` 0.33 ms, dense masked SDPA 0.55 ms (wall 3.53 / 1.09 / 0.78 ms); the
+    model-level comparison (``DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference``,
+    ``scripts/gpu_targets.sh train``) is still to run before this default changes.
 
 :func:`wide_backend` — ``DIFFKFC_WIDE_BACKEND``, ``triton`` (default) or ``reference``: which
   backend takes a wide window over dense tokens once ``cuda`` is passed over (``triton``'s
