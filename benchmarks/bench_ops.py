@@ -98,6 +98,42 @@ def timeit(fn, device: torch.device, min_run_time: float) -> float:
     return t.blocked_autorange(min_run_time=min_run_time).median * 1e3
 
 
+def copy_bandwidth(device: torch.device) -> dict:
+    """Measured memory bandwidth (GB/s): a 1 GiB device-to-device copy on CUDA (best of
+    10, CUDA events; bytes read + written), a 256 MiB copy on CPU."""
+    n = (1 << 30 if device.type == "cuda" else 1 << 28) // 4
+    src = torch.empty(n, device=device, dtype=torch.float32).fill_(1.0)
+    dst = torch.empty_like(src)
+    best = float("inf")
+    for _ in range(10 if device.type == "cuda" else 3):
+        if device.type == "cuda":
+            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            s.record()
+            dst.copy_(src)
+            e.record()
+            e.synchronize()
+            t = s.elapsed_time(e) / 1e3
+        else:
+            t0 = time.perf_counter()
+            dst.copy_(src)
+            t = time.perf_counter() - t0
+        best = min(best, t)
+    return {"gbps": 2 * src.numel() * 4 / best / 1e9, "bytes": 2 * src.numel() * 4}
+
+
+def floor_bytes(op: str, shape: tuple, elem: int, backward: bool = False) -> int:
+    """The bytes an op must move at least (RESULTS.md, "Memory and compute floors"):
+    attention ``shape = (B, H, N, Dh)``: q, k, v read, out and lse written; with the backward
+    also q, k, v, out, dO, lse read and dq, dk, dv written. DCT ``shape = (B, N, D)``: x
+    read, grad written (fp32)."""
+    if op == "dct_smoothness":
+        b, n, d = shape
+        return 2 * b * n * d * elem
+    b, h, n, dh = shape
+    t, lse = b * h * n * dh * elem, b * h * n * 4
+    return 4 * t + lse + ((8 * t + lse) if backward else 0)
+
+
 def graph_ms(fn, device: torch.device, reps: int = 20) -> float | None:
     """GPU milliseconds per call of ``fn`` with the host out of the way: ``reps`` calls
     recorded as one CUDA graph, replayed and timed with CUDA events (None off CUDA, or if
@@ -227,6 +263,9 @@ def attention_rows(cases, dtypes, device, min_run_time, with_flex, on_rows=None)
                     # GPU time alone (the host's op layer and launches recorded away)
                     row.extra["fwd_gpu_ms"] = graph_ms(lambda: fn(q, k, v), device)
                     row.extra["fwdbwd_gpu_ms"] = graph_ms(fb, device)
+                    shape, elem = (case.batch, case.heads, case.n, case.dh), q.element_size()
+                    row.extra["floor_bytes"] = floor_bytes(row.op, shape, elem)
+                    row.extra["floor_bytes_fwdbwd"] = floor_bytes(row.op, shape, elem, backward=True)
                 except Exception as exc:
                     row.note = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
                 rows.append(row)
@@ -269,20 +308,27 @@ def dct_rows(batches, device, min_run_time) -> list[Row]:
                 else:
                     row.fwd_ms = timeit(fn, device, min_run_time)
                     row.extra["fwd_gpu_ms"] = graph_ms(fn, device)
+                    row.extra["floor_bytes"] = floor_bytes(row.op, (b, n, d), 4)
             except Exception as exc:
                 row.note = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
             rows.append(row)
     return rows
 
 
-def print_table(rows: list[Row], dev_name: str) -> None:
+def print_table(rows: list[Row], dev_name: str, rates: dict | None = None) -> None:
     print(f"\ndevice: {dev_name}; torch {torch.__version__}; backends {ops.available_backends()}")
+    gbps = None
+    if rates:
+        gbps = rates["copy"]["gbps"]
+        print(f"measured in this run: matmul {rates['matmul']['tflops']:.1f} TFLOP/s ({rates['matmul']['dtype']} "
+              f"{rates['matmul']['n']}²), copy bandwidth {gbps:.0f} GB/s; '% floor' = the op's minimum bytes at "
+              "that bandwidth over its GPU time (forward, forward+backward)")
     base: dict[tuple, Row] = {}
     for r in rows:
         if r.impl.endswith("(reference)"):
             base[(r.op, r.case, r.dtype)] = r
     hdr = (f"{'op':<8} {'case':<44} {'dtype':<9} {'impl':<18} {'fwd ms':>9} {'x ref':>7} {'fwd+bwd ms':>11} {'x ref':>7} "
-           f"{'GPU fwd':>8} {'GPU f+b':>8}  note")
+           f"{'GPU fwd':>8} {'GPU f+b':>8} {'% floor':>11}  note")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
@@ -292,8 +338,15 @@ def print_table(rows: list[Row], dev_name: str) -> None:
         fb = f"{r.fwdbwd_ms:11.3f}" if r.fwdbwd_ms else "          -"
         op = "dma" if r.op.startswith("dilated") else "dct"
         gpu = lambda key: f"{r.extra[key]:8.3f}" if r.extra.get(key) else "       -"  # noqa: E731
+
+        def pct(bytes_key, ms_key):
+            if not (gbps and r.extra.get(bytes_key) and r.extra.get(ms_key)):
+                return "-"
+            return f"{100 * r.extra[bytes_key] / (gbps * 1e9) / (r.extra[ms_key] / 1e3):.0f}"
+
+        floor = f"{pct('floor_bytes', 'fwd_gpu_ms')}/{pct('floor_bytes_fwdbwd', 'fwdbwd_gpu_ms')}"
         print(f"{op:<8} {r.case:<44} {r.dtype:<9} {r.impl:<18} {f} {sp(b and b.fwd_ms, r.fwd_ms)} {fb} "
-              f"{sp(b and b.fwdbwd_ms, r.fwdbwd_ms)} {gpu('fwd_gpu_ms')} {gpu('fwdbwd_gpu_ms')}  {r.note}")
+              f"{sp(b and b.fwdbwd_ms, r.fwdbwd_ms)} {gpu('fwd_gpu_ms')} {gpu('fwdbwd_gpu_ms')} {floor:>11}  {r.note}")
 
 
 def main(argv=None) -> int:
@@ -312,12 +365,18 @@ def main(argv=None) -> int:
     dtypes = [getattr(torch, s) for s in args.dtypes.split(",") if s]
     mrt = args.min_run_time if args.min_run_time is not None else (0.2 if device.type == "cuda" else 0.5)
     dev_name = device_name(device)
+    from bench_sample import matmul_rate
+
+    rates = {"matmul": matmul_rate(device), "copy": copy_bandwidth(device)}
+    print(f"device: {dev_name}; measured matmul {rates['matmul']['tflops']:.1f} TFLOP/s, copy "
+          f"{rates['copy']['gbps']:.0f} GB/s", flush=True)
 
     def dump(rows: list[Row]) -> None:
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump({"device": dev_name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
-                           "backends": ops.available_backends(), "rows": [asdict(r) for r in rows]}, fh, indent=1)
+                           "backends": ops.available_backends(), "rates": rates,
+                           "rows": [asdict(r) for r in rows]}, fh, indent=1)
 
     rows = []
     if not args.no_dct:
@@ -327,7 +386,7 @@ def main(argv=None) -> int:
     rows = done + attention_rows(suites(device)[suite], dtypes, device, mrt, not args.no_flex,
                                  on_rows=lambda r: dump(done + r))
     dump(rows)
-    print_table(rows, dev_name)
+    print_table(rows, dev_name, rates)
     return 0 if not any(r.note.startswith("WRONG") for r in rows) else 1
 
 
