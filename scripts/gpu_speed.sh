@@ -13,8 +13,8 @@
 #      (fast + the loop as one CUDA graph) and reference (pure PyTorch, fp32, eager); the
 #      denoiser alone at B = 512 with its kernel table                          (~80 s)
 #   2. the compiled path (torch.compile of the denoiser + graph), B = 512      (~70 s)
-#      and the fast path with the fused add + LayerNorm kernels (DIFFKFC_FUSED_NORM=1,
-#      opt-in until this measures it)                                         (~30 s)
+#      and the fast path with the adds and LayerNorms unfused (DIFFKFC_FUSED_NORM=0;
+#      fused is the CUDA default from 8,192 rows)                             (~30 s)
 #   3. bench_train paper, batch 64, lengths 40..196: fast (bf16 autocast, eager) and
 #      reference (fp32)                                                        (~45 s)
 #   4. bench_train paper compiled, batches padded to 32-frame buckets          (~60 s)
@@ -64,9 +64,9 @@ step sample_paper 120 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch 
 step sample_paper_compiled 100 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG --length $LEN \
   --samplers ddim50 --configs paper,paper+text --paths compiled --precisions bf16-true --budget-s 80 \
   --json "$WORK/sample_paper_compiled.json"
-step sample_paper_fused_norm 60 env DIFFKFC_FUSED_NORM=1 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG \
+step sample_paper_unfused_norm 60 env DIFFKFC_FUSED_NORM=0 "$PY" benchmarks/bench_sample.py --presets $PAPER --batch $BIG \
   --length $LEN --samplers ddim50 --configs paper --paths fast --precisions bf16-true --profile --budget-s 40 \
-  --json "$WORK/sample_paper_fused_norm.json"
+  --json "$WORK/sample_paper_unfused_norm.json"
 step train_paper 60 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast,reference \
   --json "$WORK/train_paper.json"
 step train_paper_compiled 80 "$PY" benchmarks/bench_train.py --preset $PAPER --batch-size $TRAIN_B --steps 20 --paths fast \
@@ -89,7 +89,7 @@ echo "=== summary (total $(( $(date +%s) - T0 )) s) ==="
 "$PY" - "$WORK" <<'EOF' 2>&1 | tee -a "$LOG"
 import json, sys, pathlib
 work = pathlib.Path(sys.argv[1])
-for name in ("sample_paper", "sample_paper_compiled", "sample_paper_fused_norm", "sample_small", "sample_paper_ddpm"):
+for name in ("sample_paper", "sample_paper_compiled", "sample_paper_unfused_norm", "sample_small", "sample_paper_ddpm"):
     f = work / f"{name}.json"
     if not f.is_file():
         print(f"{name}: no result"); continue
