@@ -36,7 +36,7 @@ import torch
 from diffkfc import ops
 from diffkfc.data import MotionBatch, get_skeleton
 from diffkfc.diffusion import NoiseSchedule
-from diffkfc.training.losses import LossWeights
+from diffkfc.training.losses import LossWeights, compile_loss
 from diffkfc.model import DiffKFC, HashEncoder, model_config
 from diffkfc.training.data import ShardedBatches, StepBatches, step_generator, step_seed
 from diffkfc.training.ema import EMA
@@ -109,13 +109,18 @@ def _run(args, path: str, device: torch.device) -> dict:
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-4, fused=device.type == "cuda")
     ema = EMA(net, decay=0.9999)
     amp = amp_dtype_for("fp32" if path == "reference" else args.precision, device)
-    model = net
+    model, loss_fn = net, None
     if path == "fast" and args.compile:
-        model = torch.compile(net, **({"mode": args.compile_mode} if args.compile_mode else {}))
+        dynamic = None if args.length_bucket else True  # as diffkfc train --compile
+        if args.compile_scope == "model":  # the network only (diffkfc train under DDP)
+            model = torch.compile(net, dynamic=dynamic, **({"mode": args.compile_mode} if args.compile_mode else {}))
+        else:  # the whole loss (diffkfc train --compile on one process)
+            loss_fn = compile_loss("inductor", args.compile_mode, dynamic)
     step = TrainStep(
         model=model, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
         amp_dtype=amp, grad_clip=1.0,
         cuda_graphs=path == "fast" and args.compile and args.compile_mode in ("reduce-overhead", "max-autotune"),
+        loss_fn=loss_fn,
         loss_kwargs=dict(skeleton=skeleton, mean=torch.as_tensor(mean, device=device),
                          std=torch.as_tensor(std, device=device),
                          weights=LossWeights.simple_only() if args.loss == "simple" else LossWeights()),
@@ -149,7 +154,7 @@ def _run(args, path: str, device: torch.device) -> dict:
 
     from torch.utils.flop_counter import FlopCounterMode
 
-    count_step = dataclasses.replace(step, model=net, cuda_graphs=False)
+    count_step = dataclasses.replace(step, model=net, cuda_graphs=False, loss_fn=None)
     flops = []
     for i, (b, emb) in enumerate(prepared):
         counter = FlopCounterMode(display=False)
@@ -194,6 +199,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "loss": args.loss,
         "compiled": bool(path == "fast" and args.compile),
         "compile_mode": args.compile_mode if path == "fast" and args.compile else "",
+        "compile_scope": args.compile_scope if path == "fast" and args.compile else "",
         "length_bucket": args.length_bucket,
         "weights": "random",
         "model_tflop_per_step": step_flops / args.steps / 1e12,
@@ -263,6 +269,9 @@ def main(argv=None) -> int:
     p.add_argument("--paths", default="fast,reference", help="comma list of fast, reference (same run)")
     p.add_argument("--compile", action="store_true", help="torch.compile the model on the fast path")
     p.add_argument("--backend", default=None, help="the fast path's operator backend (default: automatic)")
+    p.add_argument("--compile-scope", default="loss", choices=["loss", "model"],
+                   help="with --compile: the whole loss (network + forward process + kinematic losses, as "
+                        "diffkfc train --compile) or the network only (as under DDP)")
     p.add_argument("--compile-mode", default="", help="torch.compile mode with --compile (e.g. reduce-overhead)")
     p.add_argument("--length-bucket", type=int, default=0, metavar="FRAMES",
                    help="pad batches to a multiple of this many frames (as diffkfc train --length-bucket)")

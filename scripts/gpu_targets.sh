@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Issue 16's targets on one GPU, in parts that each fit one 600 s device call; several parts
-# may run in one call, one after the other (the build is incremental):
+# may run in one call, one after the other (`gpu_targets.sh train compiled`; one build):
 #
 #     bash scripts/gpu_targets.sh kernels    # build; GPU tests of the kernels, the fused
 #                                            # LayerNorm, the graph sampler; kernel targets
@@ -8,9 +8,10 @@
 #     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
 #                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference, and the
-#                                            # global DMA block on dense SDPA
-#     bash scripts/gpu_targets.sh compiled   # training step compiled (length buckets of 32),
-#                                            # with the global block on SDPA, and reduce-overhead
+#                                            # global DMA block on triton and on dense SDPA
+#     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
+#                                            # buckets of 32): default, global block on SDPA,
+#                                            # reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernel tests and timings, training eager and
 #                                            # compiled, in one short call (~6 min)
 #
@@ -20,7 +21,8 @@
 set -u -o pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
-PART=${1:-kernels}
+PARTS=${*:-kernels}
+PART=${PARTS// /+}
 FINAL=${OUT:-$ROOT/gpu_out}
 WORK=/tmp/gpu_targets_$PART
 PY=${PYTHON:-python}
@@ -49,7 +51,8 @@ step build 300 "$PY" setup.py build_ext --inplace
 
 S="benchmarks/bench_sample.py --presets paper --length 196 --samplers ddim50 --precisions bf16-true"
 T="benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20"
-case "$PART" in
+for P in $PARTS; do
+case "$P" in
   kernels)
     step tests 220 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       tests/sampling/test_graph.py tests/model/test_gpu.py tests/model/test_fused_norm.py
@@ -71,16 +74,18 @@ case "$PART" in
     step sample_unfused 80 env DIFFKFC_FUSED_NORM=0 "$PY" $S --batch 512,1 --configs paper,paper+text \
       --paths fast,graph --budget-s 60 --json "$WORK/sample_unfused.json"
     ;;
-  train)
+  train)  # eager: fast and reference; the global DMA block on triton and on dense SDPA
     step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
-    step train_wide_sdpa 50 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
+    step train_wide_triton 40 env DIFFKFC_CUDA_MAX_DENSITY=0 "$PY" $T --paths fast --json "$WORK/train_wide_triton.json"
+    step train_wide_sdpa 40 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
       --json "$WORK/train_wide_sdpa.json"
     ;;
-  compiled)
-    step train_compiled 150 "$PY" $T --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled.json"
-    step train_compiled_wide_sdpa 150 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
+  compiled)  # the whole loss compiled (length buckets of 32): default, global block on SDPA, CUDA graphs
+    step train_compiled 170 "$PY" $T --paths fast --compile --length-bucket 32 --profile 3 \
+      --json "$WORK/train_compiled.json"
+    step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
-    step train_graphs 160 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
+    step train_graphs 130 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
   *)
@@ -88,6 +93,7 @@ case "$PART" in
     exit 2
     ;;
 esac
+done
 
 tar -czf "$FINAL/targets_$PART.tar.gz" -C "$WORK" . 2>/dev/null || true
 echo "=== summary" | tee -a "$LOG"

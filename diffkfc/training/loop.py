@@ -49,6 +49,7 @@ from .config import TrainConfig
 from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_generator, step_seed
 from .ddp import DistContext, init_distributed, resolve_device
 from .ema import EMA
+from .losses import compile_loss
 from .state import capture_rng, restore_rng, weights_digest
 from .text import ensure_text_cache
 
@@ -100,7 +101,8 @@ class TrainStep:
     device: torch.device
     amp_dtype: torch.dtype | None = None
     grad_clip: float = 1.0
-    cuda_graphs: bool = False  # the model is compiled with CUDA graphs (mode reduce-overhead / max-autotune)
+    cuda_graphs: bool = False  # compiled with CUDA graphs (mode reduce-overhead / max-autotune)
+    loss_fn: Any = None  # losses.loss_from_draws, or compile_loss()'s compiled version (None: eager)
 
     def __call__(self, batch: Any, text_emb: torch.Tensor,
                  generator: torch.Generator | None) -> dict[str, "torch.Tensor | float"]:
@@ -109,11 +111,8 @@ class TrainStep:
         if self.cuda_graphs:  # a new iteration: the graphs may reuse the last step's outputs
             torch.compiler.cudagraph_mark_step_begin()
         self.model.train()
-        ctx = (torch.autocast(self.device.type, dtype=self.amp_dtype) if self.amp_dtype is not None
-               else contextlib.nullcontext())
-        with ctx:
-            loss, terms = training_loss(self.model, batch, text_emb, self.schedule, generator=generator,
-                                        **self.loss_kwargs)
+        loss, terms = training_loss(self.model, batch, text_emb, self.schedule, generator=generator,
+                                    amp_dtype=self.amp_dtype, loss_fn=self.loss_fn, **self.loss_kwargs)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for p in self.net.parameters() if p.grad is not None]
@@ -303,12 +302,16 @@ class Trainer:
             self.model = torch.nn.parallel.DistributedDataParallel(
                 net, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False
             )
-        if cfg.compile:  # after DDP, as torch recommends; the weights stay net's
+        loss_fn = None
+        if cfg.compile:
             kw = {"mode": cfg.compile_mode} if cfg.compile_mode else {}
             # with length buckets a few static shapes; without, dynamic shapes (the global DMA
             # window still specialises on N: past dynamo's recompile limit it runs eagerly)
-            self.model = torch.compile(self.model, backend=cfg.compile, dynamic=None if cfg.length_bucket else True,
-                                       **kw)
+            dynamic = None if cfg.length_bucket else True
+            if ctx.distributed:  # the DDP module compiled, after DDP as torch recommends
+                self.model = torch.compile(self.model, backend=cfg.compile, dynamic=dynamic, **kw)
+            else:  # the whole loss: network, forward process and kinematic losses in one graph
+                loss_fn = compile_loss(cfg.compile, cfg.compile_mode, dynamic)
         schedule = NoiseSchedule().to(device)
         mean = torch.as_tensor(dataset.mean, dtype=torch.float32, device=device)
         std = torch.as_tensor(dataset.std, dtype=torch.float32, device=device)
@@ -316,6 +319,7 @@ class Trainer:
             model=self.model, net=net, optimizer=optimizer, ema=ema, schedule=schedule, device=device,
             amp_dtype=amp_dtype_for(cfg.precision, device), grad_clip=cfg.grad_clip,
             cuda_graphs=bool(cfg.compile) and cfg.compile_mode in ("reduce-overhead", "max-autotune"),
+            loss_fn=loss_fn,
             loss_kwargs=dict(skeleton=dataset.skeleton, mean=mean, std=std, weights=LossWeights(**cfg.loss_weights),
                              keyframe_rate=cfg.keyframe_rate, keyframe_drop=cfg.keyframe_drop,
                              placement_drop=cfg.placement_drop,

@@ -43,6 +43,7 @@ setting; the paper adopts the kinematic losses without giving weights).
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -50,7 +51,9 @@ import torch
 from ..model.keyframes import Keyframes
 from ..diffusion.schedule import NoiseSchedule
 
-__all__ = ["LossWeights", "training_loss", "masked_mse", "kinematic_losses"]
+__all__ = ["LossWeights", "TrainingDraws", "training_loss", "draw_training_inputs", "loss_from_draws", "compile_loss",
+           "masked_mse",
+           "kinematic_losses"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -148,16 +151,55 @@ def _draw(kind: str, shape, generator: torch.Generator | None, device: torch.dev
     return out.to(device)
 
 
-def training_loss(
-    model,
+@dataclass(frozen=True)
+class TrainingDraws:
+    """Every random draw of one training step (:func:`draw_training_inputs`), so that the
+    rest of the loss (:func:`loss_from_draws`) is a pure tensor function that
+    ``torch.compile`` can take whole (a ``torch.Generator`` cannot be traced).
+
+    Attributes:
+        keyframes: the keyframes before dropout (sampled, or the caller's).
+        keep_placement: bool ``[B, N]``, keyframes that keep their placement (``None``
+            when the model takes no placement or the keyframes already carry one).
+        drop_kf, drop_txt: bool ``[B]``, condition dropout.
+        t: int64 ``[B]`` diffusion steps.
+        noise: ``[B, N, F]`` ε.
+    """
+
+    keyframes: Keyframes
+    keep_placement: torch.Tensor | None
+    drop_kf: torch.Tensor
+    drop_txt: torch.Tensor
+    t: torch.Tensor
+    noise: torch.Tensor
+
+
+def _placement_on(model, skeleton, mean, std) -> bool:
+    # placed keyframes need the skeleton and statistics; without them keyframes stay pose-only
+    for attr in ("_orig_mod", "module", "_orig_mod"):  # torch.compile / DDP wrappers, either order
+        model = getattr(model, attr, model)
+    config = getattr(model, "config", None)
+    return bool(getattr(config, "placement", False)) and skeleton is not None and mean is not None and std is not None
+
+
+def _check_loss_args(batch, text_emb, weights, skeleton, mean, std, rates) -> None:
+    b = batch.features.shape[0]
+    if not isinstance(weights, LossWeights):
+        raise TypeError(f"training_loss: weights must be a LossWeights, got {type(weights).__name__}")
+    if weights.kinematic and (skeleton is None or mean is None or std is None):
+        raise ValueError("training_loss: kinematic losses need skeleton, mean and std (or LossWeights.simple_only())")
+    for name, p in rates.items():
+        if not 0.0 <= float(p) <= 1.0:
+            raise ValueError(f"training_loss: {name} must lie in [0, 1], got {p}")
+    if text_emb.shape[0] != b:
+        raise ValueError(f"training_loss: text_emb must have B = {b} rows, got {tuple(text_emb.shape)}")
+
+
+def draw_training_inputs(
     batch,
-    text_emb: torch.Tensor,
     schedule: NoiseSchedule,
     *,
-    skeleton=None,
-    mean=None,
-    std=None,
-    weights: LossWeights = LossWeights(),
+    placement: bool = False,
     keyframe_rate: float = 0.05,
     keyframe_drop: float = 0.1,
     text_drop: float = 0.1,
@@ -165,71 +207,65 @@ def training_loss(
     keyframes: Keyframes | None = None,
     t: torch.Tensor | None = None,
     placement_drop: float = 0.2,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """Loss of one batch (module docstring). Returns ``(loss, terms)``.
-
-    Args:
-        model: a :class:`~diffkfc.model.DiffKFC` (or anything with its ``forward``).
-        batch: a ``MotionBatch`` (``features`` ``[B, N, F]`` normalised, ``lengths``,
-            ``mask`` ``[B, N]`` True = real).
-        text_emb: ``[B, E]`` caption embeddings.
-        schedule: the forward process.
-        skeleton, mean, std: skeleton and de-normalisation statistics ``[F]``; needed
-            only when a kinematic weight is > 0.
-        weights: :class:`LossWeights`.
-        keyframe_rate: fraction of real frames chosen as keyframes (at least 1).
-        keyframe_drop, text_drop: per-sample dropout probabilities (independent).
-        generator: source of every random draw (keyframes, dropout, t, noise).
-        keyframes: use these keyframes (before dropout) instead of sampling them —
-            e.g. per-feature masks for body-part training.
-        t: use these steps instead of drawing them.
-        placement_drop: for a model with ``config.placement``, the probability that a
-            sampled keyframe is given without its placement (pose only).
-
-    ``terms`` holds detached 0-d tensors on the loss's device (read them back only when
-    logging: no host sync per step): ``loss``, ``simple`` and the enabled kinematic terms.
-    """
+) -> TrainingDraws:
+    """Steps 1–3 of the module docstring: the random draws of one step, in a fixed order
+    (keyframes, placement kept, keyframe / text dropout, ``t``, ε), all on the device and
+    without a host sync. ``placement``: whether the model takes placed keyframes."""
     x0 = batch.features
-    pad = batch.mask.to(x0.device)
-    b, n, f = x0.shape
+    b, n, _ = x0.shape
     device = x0.device
-    if not isinstance(weights, LossWeights):
-        raise TypeError(f"training_loss: weights must be a LossWeights, got {type(weights).__name__}")
-    if weights.kinematic and (skeleton is None or mean is None or std is None):
-        raise ValueError("training_loss: kinematic losses need skeleton, mean and std (or LossWeights.simple_only())")
-    for name, p in (("keyframe_drop", keyframe_drop), ("text_drop", text_drop), ("keyframe_rate", keyframe_rate)):
-        if not 0.0 <= float(p) <= 1.0:
-            raise ValueError(f"training_loss: {name} must lie in [0, 1], got {p}")
-    if text_emb.shape[0] != b:
-        raise ValueError(f"training_loss: text_emb must have B = {b} rows, got {tuple(text_emb.shape)}")
-
-    # 1. keyframes (paper: 5 % of the frames at random, at least one)
-    # placed keyframes need the skeleton and statistics; without them keyframes stay pose-only
-    placement_on = (bool(getattr(getattr(getattr(model, "module", model), "config", None), "placement", False))
-                    and skeleton is not None and mean is not None and std is not None)
-    if keyframes is None:
+    if keyframes is None:  # paper: 5 % of the frames at random, at least one
         from ..data.keyframe_masks import sample_keyframes_device
 
         lengths = batch.lengths.to(generator.device if generator is not None else device)
         key_mask = sample_keyframes_device(lengths, keyframe_rate, generator=generator, n_frames=n)
         keyframes = Keyframes._derived(key_mask.to(device), x0)
-    if placement_on and not keyframes.has_placement:
-        raw = x0.float() * _stat(std, device) + _stat(mean, device)
-        placement = _data_fn("features_to_placement")(raw, skeleton).to(x0.dtype)
+    keep = None
+    if placement and not keyframes.has_placement:
         keep = _draw("rand", (b, n), generator, device) >= placement_drop
-        keyframes = Keyframes._derived(keyframes.mask, keyframes.values, placement, keyframes.frame_mask() & keep)
-    # 2. condition dropout, independent: keyframes (CFG on keyframes, paper) and text
     drop_kf = _draw("rand", (b,), generator, device) < keyframe_drop
     drop_txt = _draw("rand", (b,), generator, device) < text_drop
-    keyframes = keyframes.drop(drop_kf)
-    text_emb = text_emb.to(device).masked_fill(drop_txt[:, None], 0.0)
-    # 3. forward process
     if t is None:
         t = _draw("randint", (b,), generator, device, high=schedule.num_steps)
     noise = _draw("randn", x0.shape, generator, device).to(x0.dtype)
-    x_t = schedule.add_noise(x0, noise, t)
-    # 4. denoiser
-    pred = model(x_t, t, text_emb, keyframes, pad)
+    return TrainingDraws(keyframes, keep, drop_kf, drop_txt, t, noise)
+
+
+def loss_from_draws(
+    model,
+    x0: torch.Tensor,
+    pad: torch.Tensor,
+    text_emb: torch.Tensor,
+    draws: TrainingDraws,
+    schedule: NoiseSchedule,
+    *,
+    skeleton=None,
+    mean=None,
+    std=None,
+    weights: LossWeights = LossWeights(),
+    amp_dtype: torch.dtype | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Step 4 and the terms, given the draws: no randomness, no host sync, no argument
+    checks (:func:`training_loss` makes them), so ``torch.compile`` takes it as one graph —
+    the network, the forward process and the kinematic losses together
+    (:class:`~diffkfc.training.loop.TrainStep` with ``compile``). ``amp_dtype``: the
+    network runs under ``torch.autocast`` of that dtype (``None``: as called)."""
+    device = x0.device
+    b, n, _ = x0.shape
+    keyframes = draws.keyframes
+    if draws.keep_placement is not None:
+        raw = x0.float() * _stat(std, device) + _stat(mean, device)
+        placement = _data_fn("features_to_placement")(raw, skeleton).to(x0.dtype)
+        keyframes = Keyframes._derived(keyframes.mask, keyframes.values, placement,
+                                       keyframes.frame_mask() & draws.keep_placement)
+    # 2. condition dropout, independent: keyframes (CFG on keyframes, paper) and text
+    keyframes = keyframes.drop(draws.drop_kf)
+    text_emb = text_emb.to(device).masked_fill(draws.drop_txt[:, None], 0.0)
+    # 3. forward process, 4. denoiser
+    x_t = schedule.add_noise(x0, draws.noise, draws.t)
+    amp = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext())
+    with amp:
+        pred = model(x_t, draws.t, text_emb, keyframes, pad)
 
     fmask = keyframes.feature_mask()
     target_w = (~fmask) & pad[..., None]  # (1 - M), padding excluded
@@ -250,3 +286,69 @@ def training_loss(
     out = {"loss": loss.detach()}
     out.update({k: v.detach() for k, v in terms.items()})
     return loss, out
+
+
+def compile_loss(backend: str = "inductor", mode: str = "", dynamic: bool | None = None):
+    """:func:`loss_from_draws` under ``torch.compile``: the network's forward and backward,
+    the forward process and the kinematic losses as one graph per shape (Inductor fuses the
+    element-wise work of all of them; ``mode="reduce-overhead"`` replays each as a CUDA
+    graph). Pass it as ``loss_fn`` to :func:`training_loss`."""
+    kw = {"mode": mode} if mode else {}
+    return torch.compile(loss_from_draws, backend=backend, dynamic=dynamic, **kw)
+
+
+def training_loss(
+    model,
+    batch,
+    text_emb: torch.Tensor,
+    schedule: NoiseSchedule,
+    *,
+    skeleton=None,
+    mean=None,
+    std=None,
+    weights: LossWeights = LossWeights(),
+    keyframe_rate: float = 0.05,
+    keyframe_drop: float = 0.1,
+    text_drop: float = 0.1,
+    generator: torch.Generator | None = None,
+    keyframes: Keyframes | None = None,
+    t: torch.Tensor | None = None,
+    placement_drop: float = 0.2,
+    amp_dtype: torch.dtype | None = None,
+    loss_fn=None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Loss of one batch (module docstring). Returns ``(loss, terms)``.
+
+    Args:
+        model: a :class:`~diffkfc.model.DiffKFC` (or anything with its ``forward``).
+        batch: a ``MotionBatch`` (``features`` ``[B, N, F]`` normalised, ``lengths``,
+            ``mask`` ``[B, N]`` True = real).
+        text_emb: ``[B, E]`` caption embeddings.
+        schedule: the forward process.
+        skeleton, mean, std: skeleton and de-normalisation statistics ``[F]``; needed
+            only when a kinematic weight is > 0.
+        weights: :class:`LossWeights`.
+        keyframe_rate: fraction of real frames chosen as keyframes (at least 1).
+        keyframe_drop, text_drop: per-sample dropout probabilities (independent).
+        generator: source of every random draw (keyframes, dropout, t, noise).
+        keyframes: use these keyframes (before dropout) instead of sampling them —
+            e.g. per-feature masks for body-part training.
+        t: use these steps instead of drawing them.
+        placement_drop: for a model with ``config.placement``, the probability that a
+            sampled keyframe is given without its placement (pose only).
+        amp_dtype: run the network under ``torch.autocast`` of this dtype.
+        loss_fn: :func:`loss_from_draws` or a compiled version of it (default: eager).
+
+    The draws come from :func:`draw_training_inputs`, the rest from ``loss_fn``.
+    ``terms`` holds detached 0-d tensors on the loss's device (read them back only when
+    logging: no host sync per step): ``loss``, ``simple`` and the enabled kinematic terms.
+    """
+    _check_loss_args(batch, text_emb, weights, skeleton, mean, std,
+                     {"keyframe_drop": keyframe_drop, "text_drop": text_drop, "keyframe_rate": keyframe_rate})
+    x0 = batch.features
+    pad = batch.mask.to(x0.device)
+    draws = draw_training_inputs(batch, schedule, placement=_placement_on(model, skeleton, mean, std),
+                                 keyframe_rate=keyframe_rate, keyframe_drop=keyframe_drop, text_drop=text_drop,
+                                 generator=generator, keyframes=keyframes, t=t, placement_drop=placement_drop)
+    return (loss_fn or loss_from_draws)(model, x0, pad, text_emb, draws, schedule, skeleton=skeleton, mean=mean,
+                                        std=std, weights=weights, amp_dtype=amp_dtype)
