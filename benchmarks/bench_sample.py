@@ -159,7 +159,7 @@ def profile_denoiser(model, cfg, rows: int, n: int, device, precision: str, comp
             call()
             _sync(device)
     print(f"profile: one denoiser call, rows={rows}, n={n}, {precision}{', compiled' if compile else ''}:")
-    print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=22, max_name_column_width=60))
+    print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=32, max_name_column_width=60))
 
 
 def denoiser_flops(model, cfg, passes: int, n: int, device, precision: str) -> float:
@@ -228,6 +228,8 @@ def main(argv=None) -> int:
                         "bf16-true (bf16 weights and activations); each gives its own rows (default: bf16)")
     p.add_argument("--profile", action="store_true",
                    help="print the kernels of one denoiser call at the largest batch, per precision")
+    p.add_argument("--profile-batch", type=int, default=0, metavar="B",
+                   help="with --profile: the batch of the profiled (and timed) denoiser call (default: the largest)")
     p.add_argument("--reference-batches", default=None,
                    help="batch sizes that also run the reference path (default: all)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -339,7 +341,7 @@ def main(argv=None) -> int:
                 if device.type != "cuda" or not batches or (a.budget_s and time.perf_counter() - t_start > a.budget_s):
                     break
                 prec = path_precision("fast", device, want)
-                bs = max(batches)
+                bs = a.profile_batch or max(batches)
                 rows_n = PASSES[cname] * bs
                 if a.profile and cname == a.configs.split(",")[0]:
                     profile_denoiser(fast_model, cfg, rows_n, n, device, prec, compile=comp)

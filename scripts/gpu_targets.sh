@@ -7,6 +7,7 @@
 #                                            # (bench_ops --suite target) and a kernel profile
 #     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
 #                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
+#     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops, a kernel profile
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference, and the
 #                                            # global DMA block on triton and on dense SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
@@ -74,6 +75,10 @@ case "$P" in
     step sample_unfused 80 env DIFFKFC_FUSED_NORM=0 "$PY" $S --batch 512,1 --configs paper,paper+text \
       --paths fast,graph --budget-s 60 --json "$WORK/sample_unfused.json"
     ;;
+  sample1)  # batch 1: recorded and compiled loops, and the kernels of one 2-row denoiser call
+    step sample1 200 "$PY" $S --batch 1 --configs paper,paper+text --paths graph,compiled --profile \
+      --profile-batch 1 --budget-s 150 --json "$WORK/sample1.json"
+    ;;
   train)  # eager: fast and reference; the global DMA block on triton and on dense SDPA
     step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
     step train_wide_triton 40 env DIFFKFC_CUDA_MAX_DENSITY=0 "$PY" $T --paths fast --json "$WORK/train_wide_triton.json"
@@ -89,7 +94,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 kernels|sample|train|compiled|check" >&2
+    echo "usage: $0 PART... (kernels sample sample1 train compiled check)" >&2
     exit 2
     ;;
 esac

@@ -135,9 +135,20 @@ class DiffKFC(nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
     def _positions(self, n: int, device) -> torch.Tensor:
-        """``[N, d]`` sinusoidal positions in the weights' dtype (a bf16 model stays bf16)."""
-        return sinusoidal_embedding(torch.arange(n, device=device), self.config.d_model).to(
-            self.motion_embed.weight.dtype)
+        """``[N, d]`` sinusoidal positions in the weights' dtype (a bf16 model stays bf16),
+        kept per (N, device, dtype): a sampling step would otherwise rebuild them in ~10
+        kernels at every call (at batch 1 the step is made of such small kernels)."""
+        dtype = self.motion_embed.weight.dtype
+        if torch.compiler.is_compiling():
+            return sinusoidal_embedding(torch.arange(n, device=device), self.config.d_model).to(dtype)
+        key = (n, torch.device(device), dtype)
+        cache = self.__dict__.setdefault("_position_cache", {})
+        out = cache.get(key)
+        if out is None:
+            if len(cache) >= 16:
+                cache.clear()
+            out = cache[key] = sinusoidal_embedding(torch.arange(n, device=device), self.config.d_model).to(dtype)
+        return out
 
     def prepare_condition(self, cond: Condition, *, padded: bool = True) -> Condition:
         """``cond`` with every decoder layer's cross-attention K/V of the memory, computed

@@ -23,14 +23,31 @@ __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sinusoidal_
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
-    """Transformer sinusoidal encoding (Vaswani et al.): ``[..., dim]`` float32, sin on even, cos on odd channels."""
+    """Transformer sinusoidal encoding (Vaswani et al.): ``[..., dim]`` float32, sin on even, cos on odd channels
+    (an odd ``dim`` leaves the last channel 0)."""
     half = dim // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=positions.device, dtype=torch.float32) / half)
-    angles = positions.to(torch.float32)[..., None] * freqs
-    out = torch.zeros(*positions.shape, dim, device=positions.device, dtype=torch.float32)
-    out[..., 0 : 2 * half : 2] = torch.sin(angles)
-    out[..., 1 : 2 * half : 2] = torch.cos(angles)
+    angles = positions.to(torch.float32)[..., None] * _frequencies(half, max_period, positions.device)
+    out = torch.stack([torch.sin(angles), torch.cos(angles)], dim=-1).flatten(-2)  # sin, cos interleaved
+    return F.pad(out, (0, 1)) if dim % 2 else out
+
+
+def _frequencies(half: int, max_period: float, device: torch.device) -> torch.Tensor:
+    """``exp(-ln(max_period) · i / half)`` for ``i < half``, float32, kept per device (a
+    sampling step would otherwise rebuild it in three kernels at every call)."""
+    if torch.compiler.is_compiling():
+        return _frequencies_of(half, max_period, device)
+    key = (half, float(max_period), device)
+    out = _FREQUENCIES.get(key)
+    if out is None:
+        out = _FREQUENCIES[key] = _frequencies_of(half, max_period, device)
     return out
+
+
+def _frequencies_of(half: int, max_period: float, device: torch.device) -> torch.Tensor:
+    return torch.exp(-math.log(max_period) * torch.arange(half, device=device, dtype=torch.float32) / half)
+
+
+_FREQUENCIES: dict = {}
 
 
 def fused_norm_enabled(x: torch.Tensor, training: bool = False) -> bool:
@@ -89,17 +106,32 @@ def aligned_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
 
 def padded_linear(x: torch.Tensor, layer: nn.Linear, multiple: int = 8) -> torch.Tensor:
     """``layer(x)`` computed with both sizes zero-padded to a multiple of ``multiple``
-    (:func:`aligned_linear` on any device)."""
+    (:func:`aligned_linear` on any device). Without autograd the padded weight and bias are
+    kept on the layer until the weights change (sampling pads them once, not per step)."""
     w, b = layer.weight, layer.bias
     out_f, in_f = w.shape
     pin, pout = (-in_f) % multiple, (-out_f) % multiple
     if pin:
-        x, w = F.pad(x, (0, pin)), F.pad(w, (0, pin))
-    if pout:
-        w = F.pad(w, (0, 0, 0, pout))
-        b = None if b is None else F.pad(b, (0, pout))
+        x = F.pad(x, (0, pin))
+    if pin or pout:
+        w, b = _padded_weights(layer, pin, pout)
     y = F.linear(x, w, b)
     return y[..., :out_f] if pout else y
+
+
+def _padded_weights(layer: nn.Linear, pin: int, pout: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+    w, b = layer.weight, layer.bias
+    cache = not (torch.is_grad_enabled() and (w.requires_grad or (b is not None and b.requires_grad))) \
+        and not torch.compiler.is_compiling()
+    key = (w.data_ptr(), w._version, w.dtype, w.device, None if b is None else (b.data_ptr(), b._version), pin, pout)
+    kept = layer.__dict__.get("_diffkfc_padded") if cache else None
+    if kept is not None and kept[0] == key:
+        return kept[1], kept[2]
+    wp = F.pad(w, (0, pin, 0, pout))
+    bp = None if b is None else F.pad(b, (0, pout))
+    if cache:
+        layer.__dict__["_diffkfc_padded"] = (key, wp.detach(), None if bp is None else bp.detach())
+    return wp, bp
 
 
 def _activation(name: str) -> nn.Module:
