@@ -11,10 +11,9 @@
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference, and the
 #                                            # global DMA block on triton and on dense SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
-#                                            # buckets of 32): default, global block on SDPA,
-#                                            # reduce-overhead (CUDA graphs)
-#     bash scripts/gpu_targets.sh check      # the kernel tests and timings, training eager and
-#                                            # compiled, in one short call (~6 min)
+#                                            # buckets of 32): default, global block on SDPA
+#     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
+#     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
 # path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
@@ -61,13 +60,11 @@ case "$P" in
       --json "$WORK/ops.json"
     step profile_w2 40 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 --dtype bfloat16 --window 2 --rows 12
     ;;
-  check)  # one short call: the changed kernels' GPU tests, their timings, eager and compiled training
+  check)  # one short call: the kernels' GPU tests (cuda, the graph sampler) and their timings
     step tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       tests/model/test_fused_norm.py tests/model/test_gpu.py tests/sampling/test_graph.py -k "not triton"
     step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
       --json "$WORK/ops.json"
-    step train 70 "$PY" $T --paths fast,reference --json "$WORK/train.json"
-    step train_compiled 140 "$PY" $T --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled.json"
     ;;
   sample)
     step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text \
@@ -85,16 +82,18 @@ case "$P" in
     step train_wide_sdpa 40 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
       --json "$WORK/train_wide_sdpa.json"
     ;;
-  compiled)  # the whole loss compiled (length buckets of 32): default, global block on SDPA, CUDA graphs
+  compiled)  # the whole loss compiled (length buckets of 32): default, and the global block on SDPA
     step train_compiled 170 "$PY" $T --paths fast --compile --length-bucket 32 --profile 3 \
       --json "$WORK/train_compiled.json"
     step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
-    step train_graphs 130 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
+    ;;
+  graphs)  # the whole loss compiled with CUDA graphs (reduce-overhead)
+    step train_graphs 150 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels sample sample1 train compiled check)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 train compiled graphs)" >&2
     exit 2
     ;;
 esac

@@ -26,6 +26,8 @@
 #include "common.cuh"
 #include "kernels.h"
 
+#include <type_traits>
+
 namespace diffkfc {
 namespace cuda {
 namespace detail {
@@ -41,6 +43,18 @@ constexpr size_t kTileSmemBytes = 48 * 1024;           // no opt-in needed
 __host__ __device__ constexpr size_t align16(size_t x) { return (x + 15) / 16 * 16; }
 
 constexpr int kTileMaxBasis = 16;                      // n_basis the tiled kernel takes
+
+// Resident tile blocks per SM the register budget is set for: unbounded, the compiler took
+// 74 registers (3 blocks of 256 threads per SM, where shared memory allows 5 at K = 10,
+// N = 196); on sm_90 4 blocks fit 64 registers without spills (on sm_80 the same bound
+// spilled 12 bytes, and so did 3: no bound there). float64 keeps no bound.
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ < 900
+constexpr int kTileBlocksPerSm = 1;
+#else
+constexpr int kTileBlocksPerSm = 4;
+#endif
+template <typename T>
+constexpr int tile_blocks_per_sm() { return std::is_same<T, double>::value ? 1 : kTileBlocksPerSm; }
 
 // Shared memory of dct_tile_kernel: residuals [K, lmax, 32] and gradient rows [N, 32] of the
 // accumulation type, basis [lmax, mmax], key starts and frames [K] int32 each, the
@@ -197,7 +211,7 @@ __global__ void __launch_bounds__(kDctThreads, 1) dct_kernel(const DctParams<T> 
 
 // One block per (b, tile of 32 columns); see the top of the file.
 template <typename T>
-__global__ void __launch_bounds__(kDctThreads) dct_tile_kernel(const DctParams<T> p) {
+__global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile_kernel(const DctParams<T> p) {
   using A = acc_t<T>;
   extern __shared__ __align__(16) unsigned char smem[];
   const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;

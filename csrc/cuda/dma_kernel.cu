@@ -28,6 +28,17 @@ namespace detail {
 namespace {
 
 constexpr int kThreads = 256;
+// Resident blocks per SM the register budget is set for. At the model's sparse inputs (5 %
+// valid, w = 2) each block is a short chain of dependent loads, so the kernels are bound by
+// how many blocks an SM keeps in flight: without a bound the compiler took 72 registers
+// (forward, 3 blocks of 256 threads per SM) and 94 (backward, 2 blocks). 4 and 3 fit 64
+// and 80 registers with no spills (ptxas, sm_80 and sm_90a; tests/ops/test_cuda_build.py
+// checks the spills); 4 for the backward spilled 28-108 bytes. float64 (twice the registers
+// per value) keeps no bound.
+template <typename T>
+constexpr int fwd_blocks_per_sm() { return std::is_same<T, double>::value ? 1 : 4; }
+template <typename T>
+constexpr int bwd_blocks_per_sm() { return std::is_same<T, double>::value ? 1 : 3; }
 constexpr int kScanThreads = 256;
 
 // Elements of one row held by thread t of a G-thread group: element e of chunk c is at
@@ -150,7 +161,7 @@ struct FwdParams {
 };
 
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-__global__ void __launch_bounds__(kThreads, 1) dma_fwd_kernel(const FwdParams<T> p) {
+__global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kernel(const FwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;
@@ -254,7 +265,7 @@ struct BwdParams {
 
 // dq and delta. Same layout as the forward: query groups, key tiles in shared memory.
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-__global__ void __launch_bounds__(kThreads, 1) dma_bwd_dq_kernel(const BwdParams<T> p) {
+__global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;
@@ -336,7 +347,7 @@ __host__ __device__ constexpr size_t round16(size_t x) { return (x + 15) / 16 * 
 
 // dk and dv, key-centric: key groups; query tiles (q, dO, lse, delta) in shared memory.
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-__global__ void __launch_bounds__(kThreads, 1) dma_bwd_dkdv_kernel(const BwdParams<T> p) {
+__global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;
