@@ -123,9 +123,10 @@ class TrainStep:
         self.optimizer.step()
         if self.ema is not None:
             self.ema.update(self.net)
-        out: dict[str, Any] = {"loss": loss.detach().float()}
-        out.update({k: (v.detach().float() if isinstance(v, torch.Tensor) else v)
-                    for k, v in terms.items() if k != "loss"})
+        # (a CUDA graph's outputs are overwritten by its next replay: the caller gets copies)
+        keep = (lambda v: v.detach().float().clone()) if self.cuda_graphs else (lambda v: v.detach().float())
+        out: dict[str, Any] = {"loss": keep(loss)}
+        out.update({k: (keep(v) if isinstance(v, torch.Tensor) else v) for k, v in terms.items() if k != "loss"})
         out["grad_norm"] = grad_norm.detach().float()
         return out
 
