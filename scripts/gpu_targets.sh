@@ -8,8 +8,8 @@
 #     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
 #                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
 #     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops, a kernel profile
-#     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference, and the
-#                                            # global DMA block on triton and on dense SDPA
+#     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
+#     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
 #                                            # buckets of 32): default, global block on SDPA
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
@@ -76,8 +76,10 @@ case "$P" in
     step sample1 200 "$PY" $S --batch 1 --configs paper,paper+text --paths graph,compiled --profile \
       --profile-batch 1 --budget-s 150 --json "$WORK/sample1.json"
     ;;
-  train)  # eager: fast and reference; the global DMA block on triton and on dense SDPA
+  train)  # eager: fast and reference
     step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
+    ;;
+  train_wide)  # eager, the global DMA block on triton and on dense SDPA
     step train_wide_triton 40 env DIFFKFC_CUDA_MAX_DENSITY=0 "$PY" $T --paths fast --json "$WORK/train_wide_triton.json"
     step train_wide_sdpa 40 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
       --json "$WORK/train_wide_sdpa.json"
@@ -93,7 +95,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 train compiled graphs)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled graphs)" >&2
     exit 2
     ;;
 esac
