@@ -11,7 +11,7 @@
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
 #     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
-#                                            # buckets of 32): default, global block on SDPA
+#                                            # buckets of 32); compiled_wide: global block on SDPA
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #
@@ -84,9 +84,11 @@ case "$P" in
     step train_wide_sdpa 40 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
       --json "$WORK/train_wide_sdpa.json"
     ;;
-  compiled)  # the whole loss compiled (length buckets of 32): default, and the global block on SDPA
+  compiled)  # the whole loss compiled (length buckets of 32)
     step train_compiled 170 "$PY" $T --paths fast --compile --length-bucket 32 --profile 3 \
       --json "$WORK/train_compiled.json"
+    ;;
+  compiled_wide)  # the whole loss compiled, the global DMA block on dense SDPA
     step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
     ;;
@@ -95,7 +97,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled graphs)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide graphs)" >&2
     exit 2
     ;;
 esac
