@@ -92,12 +92,20 @@ case "$P" in
     step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
     ;;
+  minimal)  # the least a short call must bring: the whole loss compiled (one padded length), eager
+    # fast and reference training, the cuda kernels' op tests
+    step train_compiled 170 "$PY" $T --paths fast --compile --length-bucket 196 --profile 3 \
+      --json "$WORK/train_compiled.json"
+    step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
+    step tests 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
+      -k "cuda and not triton"
+    ;;
   graphs)  # the whole loss compiled with CUDA graphs (reduce-overhead)
     step train_graphs 150 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide graphs)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide graphs minimal)" >&2
     exit 2
     ;;
 esac
