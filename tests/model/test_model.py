@@ -296,3 +296,35 @@ def test_network_compiles_as_one_graph_with_dynamic_lengths():
         out = compiled(x, t, emb, kf, pad)
         out.square().mean().backward()
         torch.testing.assert_close(out, net(x, t, emb, kf, pad), rtol=1e-4, atol=1e-5)
+
+
+def test_padded_weights_and_positions_are_kept_until_they_change():
+    """Without autograd the padded weights of aligned_linear are built once and rebuilt when
+    the weights change; the model's position table is kept per length, device and dtype."""
+    from diffkfc.model.layers import padded_linear
+
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(263, 263)
+    x = torch.randn(2, 5, 263)
+    with torch.no_grad():
+        a = padded_linear(x, layer)
+        kept = layer.__dict__["_diffkfc_padded"][1]
+        padded_linear(x, layer)
+        assert layer.__dict__["_diffkfc_padded"][1] is kept  # reused
+        layer.weight.mul_(2.0)  # an in-place update (optimizer, EMA copy) bumps the version
+        b = padded_linear(x, layer)
+        assert layer.__dict__["_diffkfc_padded"][1] is not kept
+    torch.testing.assert_close(b, layer(x))
+    torch.testing.assert_close(a, (b - layer.bias) / 2.0 + layer.bias, rtol=1e-5, atol=1e-5)
+    y = padded_linear(x, layer)  # with autograd: built anew, gradients reach the weights
+    y.sum().backward()
+    assert layer.weight.grad is not None and layer.weight.grad.abs().sum() > 0
+
+    from diffkfc.model.layers import sinusoidal_embedding
+
+    model = DiffKFC(model_config("tiny", feature_dim=12, text_dim=64))
+    p = model._positions(9, "cpu")
+    assert model._positions(9, "cpu") is p
+    torch.testing.assert_close(p, sinusoidal_embedding(torch.arange(9), model.config.d_model))
+    model.to(torch.float64)
+    assert model._positions(9, "cpu").dtype == torch.float64

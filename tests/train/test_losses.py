@@ -192,3 +192,33 @@ def test_tiny_overfits_one_batch():
     first, last = sum(hist[:20]) / 20, sum(hist[-20:]) / 20
     print(f"overfit: {first:.4f} -> {last:.4f} ({first / last:.0f}x) in {time.perf_counter() - start:.1f}s")
     assert first / last >= 10
+
+
+def test_draws_then_loss_is_training_loss():
+    """training_loss = draw_training_inputs (every random draw, eager) + loss_from_draws (the
+    pure tensor part that --compile traces): same draws from the same generator, same loss."""
+    from diffkfc.training.losses import draw_training_inputs, loss_from_draws
+
+    batch = _batch()
+    model = DiffKFC(model_config("tiny", feature_dim=12, text_dim=8))
+    text = torch.randn(4, 8)
+    kw = dict(keyframe_drop=0.5, text_drop=0.5)
+    want, want_terms = training_loss(model, batch, text, SCHEDULE, weights=LossWeights.simple_only(),
+                                     generator=torch.Generator().manual_seed(3), **kw)
+    draws = draw_training_inputs(batch, SCHEDULE, generator=torch.Generator().manual_seed(3), **kw)
+    assert draws.keep_placement is None and draws.t.shape == (4,) and draws.noise.shape == batch.features.shape
+    assert bool((draws.keyframes.frame_mask() & ~batch.mask).any()) is False  # keyframes on real frames only
+    got, got_terms = loss_from_draws(model, batch.features, batch.mask, text, draws, SCHEDULE,
+                                     weights=LossWeights.simple_only())
+    assert float(got) == float(want)
+    assert set(got_terms) == set(want_terms)
+    # a caller's loss_fn is what runs
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(args[4])
+        return loss_from_draws(*args, **kwargs)
+
+    again, _ = training_loss(model, batch, text, SCHEDULE, weights=LossWeights.simple_only(),
+                             generator=torch.Generator().manual_seed(3), loss_fn=spy, **kw)
+    assert len(seen) == 1 and torch.equal(seen[0].t, draws.t) and float(again) == float(want)
