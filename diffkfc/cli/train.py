@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--precision", default=d.precision, choices=PRECISIONS,
                    help="auto = bf16 autocast on CUDA, fp32 on CPU (default: auto)")
     g.add_argument("--compile", nargs="?", const="inductor", default="", metavar="BACKEND",
-                   help="torch.compile the network for training (default backend: inductor); use with "
+                   help="torch.compile the training loss: network, forward process and kinematic losses "
+                        "(default backend: inductor); use with "
                         "--length-bucket 32 (each padded length compiles its own graph, at most 8)")
     g.add_argument("--compile-mode", default=d.compile_mode, choices=[m for m in COMPILE_MODES if m],
                    help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape; use with "

@@ -59,8 +59,9 @@ class TrainConfig:
             of the embedded data (mirrored copies with mirrored captions).
         placement_drop: probability that a training keyframe is given without its
             placement (pose only), for models with placed keyframes.
-        compile: ``torch.compile`` the network for the training forward/backward
-            (``""`` = eager; else the backend, e.g. ``"inductor"``). Use it with
+        compile: ``torch.compile`` the training loss — network, forward process and
+            kinematic losses, forward and backward (``losses.compile_loss``; under DDP
+            the DDP module) — (``""`` = eager; else the backend, e.g. ``"inductor"``). Use it with
             ``length_bucket``: the global DMA window specialises the graph on the padded
             length, and past dynamo's recompile limit (8 lengths) the network runs
             eagerly. Checkpoints hold the bare network's weights either way.
