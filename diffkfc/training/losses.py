@@ -251,7 +251,6 @@ def loss_from_draws(
     (:class:`~diffkfc.training.loop.TrainStep` with ``compile``). ``amp_dtype``: the
     network runs under ``torch.autocast`` of that dtype (``None``: as called)."""
     device = x0.device
-    b, n, _ = x0.shape
     keyframes = draws.keyframes
     if draws.keep_placement is not None:
         raw = x0.float() * _stat(std, device) + _stat(mean, device)
