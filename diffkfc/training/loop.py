@@ -15,7 +15,6 @@ Run directory::
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import logging

@@ -52,8 +52,7 @@ from ..model.keyframes import Keyframes
 from ..diffusion.schedule import NoiseSchedule
 
 __all__ = ["LossWeights", "TrainingDraws", "training_loss", "draw_training_inputs", "loss_from_draws", "compile_loss",
-           "masked_mse",
-           "kinematic_losses"]
+           "masked_mse", "kinematic_losses"]
 
 
 @dataclass(frozen=True, kw_only=True)
