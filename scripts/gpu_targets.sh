@@ -14,6 +14,7 @@
 #                                            # buckets of 32); compiled_wide: global block on SDPA
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
+#     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
 # path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
@@ -100,12 +101,15 @@ case "$P" in
     step tests 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       -k "cuda and not triton"
     ;;
+  tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
+    step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
+    ;;
   graphs)  # the whole loss compiled with CUDA graphs (reduce-overhead)
     step train_graphs 150 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide graphs minimal)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide graphs tune minimal)" >&2
     exit 2
     ;;
 esac
@@ -135,6 +139,10 @@ for f in sorted(work.glob("*.json")):
         for r in d.get("denoiser", []):
             print(f"  denoiser {r['config']} rows={r['rows']} {r['precision']}: {r['ms']:.2f} ms, "
                   f"{100 * r['fraction_of_matmul']:.1f} % of matmul")
+    elif "best" in d:  # tune_triton
+        for r in d["best"]:
+            print(f"tune {r['case']:<38} {r['kernel']:<5} best {tuple(r['tile'])} {r['gpu_ms']:.4f} ms "
+                  f"(default {r['default_ms']})")
     elif "rows" in d:  # bench_ops
         for r in d["rows"]:
             x = r.get("extra") or {}

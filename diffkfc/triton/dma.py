@@ -34,7 +34,7 @@ import triton
 
 from . import _kernels as _k
 
-__all__ = ["dilated_mask_attention", "supports", "MAX_HEAD_DIM", "DTYPES"]
+__all__ = ["dilated_mask_attention", "supports", "tile_override", "MAX_HEAD_DIM", "DTYPES"]
 
 MAX_HEAD_DIM = 256
 _LOG2E = 1.0 / math.log(2.0)
@@ -60,6 +60,35 @@ class _Blocks(NamedTuple):
     num_stages: int
 
 
+_KINDS = ("fwd", "dq", "dkdv")
+_OVERRIDE: dict[str, _Blocks] = {}
+
+
+@contextlib.contextmanager
+def tile_override(**blocks):
+    """Use these tiles instead of :func:`_blocks`' for the kernels named (``fwd``, ``dq``,
+    ``dkdv``; each a ``(block_m, block_n, num_warps, num_stages)`` tuple) inside the block:
+    how ``benchmarks/tune_triton.py`` measures candidate tiles. Not thread-safe; the kernels
+    compile once per tile (Triton's cache), so only eager calls see a change."""
+    bad = sorted(set(blocks) - set(_KINDS))
+    if bad:
+        raise ValueError(f"tile_override: kinds must be among {_KINDS}, got {bad}")
+    new = {}
+    for kind, value in blocks.items():
+        cfg = _Blocks(*(int(x) for x in value))
+        if (min(cfg.block_m, cfg.block_n) < 16 or any(x & (x - 1) for x in (cfg.block_m, cfg.block_n, cfg.num_warps))
+                or cfg.num_stages < 1):
+            raise ValueError(f"tile_override: {kind} needs power-of-two tiles >= 16 and warps, stages >= 1, got {cfg}")
+        new[kind] = cfg
+    old = dict(_OVERRIDE)
+    _OVERRIDE.update(new)
+    try:
+        yield
+    finally:
+        _OVERRIDE.clear()
+        _OVERRIDE.update(old)
+
+
 def _interpreting(t: torch.Tensor) -> bool:
     return t.device.type == "cpu" or os.environ.get("TRITON_INTERPRET", "0") == "1"
 
@@ -72,8 +101,10 @@ def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
     ``dkdv``, ``block_n`` keys own the accumulators and ``block_m`` queries stream. A narrow
     band (``2·window + 1 <= 32``) gets short streaming tiles: fewer products outside the
     band. The interpreter (CPU) gets 16×16 tiles, as it runs a program per tile in NumPy;
-    float64 (meant for gradcheck) too.
+    float64 (meant for gradcheck) too. :func:`tile_override` replaces the result.
     """
+    if kind in _OVERRIDE:
+        return _OVERRIDE[kind]
     if _interpreting(q) or q.dtype == torch.float64:
         return _Blocks(16, 16, 4, 1)
     small = 2 * window + 1 <= 32

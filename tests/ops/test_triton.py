@@ -89,6 +89,26 @@ def test_block_boundaries_match_reference(b, h, n, dh, window):
     _check(q, k, v, valid, window)
 
 
+@pytest.mark.parametrize("tiles", [dict(fwd=(32, 16, 4, 1), dq=(16, 32, 4, 1), dkdv=(32, 16, 2, 2)),
+                                   dict(fwd=(16, 64, 1, 1))])
+def test_tile_override_is_used_and_matches_reference(tiles):
+    """The tiles benchmarks/tune_triton.py tries: other block shapes than the default give
+    the same result (and are really used: _blocks returns them inside the block only)."""
+    q, k, v, valid = _inputs(2, 1, 45, 16, seed=3)
+    with dma.tile_override(**tiles):
+        for kind, tile in tiles.items():
+            assert tuple(dma._blocks(kind, q, 16, 3)) == tile
+        _check(q, k, v, valid, 3)
+        _check(q, k, v, valid, 44)
+    assert tuple(dma._blocks("fwd", q, 16, 3)) == (16, 16, 4, 1)  # restored
+    with pytest.raises(ValueError, match="kinds must be among"):
+        with dma.tile_override(bwd=(16, 16, 4, 1)):
+            pass
+    with pytest.raises(ValueError, match="power-of-two"):
+        with dma.tile_override(fwd=(24, 16, 4, 1)):
+            pass
+
+
 @pytest.mark.parametrize("window", [1, 15, 16, 17, 31, 32])
 def test_band_edge_keys_are_visited(window):
     """Only the two keys at distance exactly ``window`` are valid for most queries: they sit
