@@ -380,7 +380,7 @@ class Sampler:
         if settings.mode != "diffkfc" and keyframes is None:
             raise ValueError(f"mode={settings.mode!r} needs keyframes")
         if scheduler is None:
-            scheduler = make_scheduler(settings, self.schedule)
+            scheduler = self._scheduler(settings)
         if text_emb is None:
             text_emb = self.text_encoder.encode(list(texts))
         exact = (settings.tg_mode == "exact" and (settings.transition_guidance or settings.mode == "grad"))
@@ -433,9 +433,13 @@ class Sampler:
         passes = G.plan_passes(settings, has_kf)
         null_text = torch.zeros_like(text_emb)
         inputs = {G.PASS_CK: (text_emb, keyframes), G.PASS_C0: (text_emb, no_kf), G.PASS_00: (null_text, no_kf)}
-        with amp:
-            conds = [model.encode_condition(*inputs[p], pad) for p in passes]
-            cond = conds[0] if len(conds) == 1 else type(conds[0]).cat(*conds)
+        with amp:  # all passes in one encoder call (its launches, not its rows, cost at small batches)
+            if len(passes) == 1:
+                cond = model.encode_condition(*inputs[passes[0]], pad)
+            else:
+                cond = model.encode_condition(torch.cat([inputs[p][0] for p in passes]),
+                                              Keyframes.cat(*[inputs[p][1] for p in passes]),
+                                              pad.repeat(len(passes), 1))
             if hasattr(model, "prepare_condition"):  # cross-attention K/V once per sample
                 cond = model.prepare_condition(cond, padded=padded)
         k = len(passes)
@@ -582,6 +586,19 @@ class Sampler:
         if self.mean is not None and self.std is not None:
             raw = (x * self.std.to(device, x.dtype) + self.mean.to(device, x.dtype)) * pad[..., None]
         return SampleResult(features=x, features_raw=raw, lengths=len_t, history=history, timesteps=timesteps)
+
+    def _scheduler(self, settings: SampleSettings):
+        """The scheduler of ``settings``, made once per (sampler, eta, steps) and kept: building
+        the 1,000-step tables took ~1 ms of host time per call (its step is stateless)."""
+        key = (settings.sampler, float(settings.eta), settings.num_steps_or_default, id(self.schedule))
+        cache = self.__dict__.setdefault("_schedulers", OrderedDict())
+        sched = cache.get(key)
+        if sched is None:
+            sched = cache[key] = make_scheduler(settings, self.schedule)
+            while len(cache) > 16:
+                cache.popitem(last=False)
+        cache.move_to_end(key)
+        return sched
 
     def _network(self, precision: str) -> torch.nn.Module:
         """The module that runs: the model, or for ``"bf16-true"`` its bf16 copy (remade

@@ -87,7 +87,8 @@ def test_one_forward_per_step(kw):
     passes = G.plan_passes(st, True)
     assert len(counted.denoise_calls) == 10
     assert set(counted.denoise_calls) == {2 * len(passes)}
-    assert counted.encode_calls == [2] * len(passes)  # the keyframe encoder once per pass, not per step
+    # the keyframe encoder once per sample, all passes' rows in one call, not per step
+    assert counted.encode_calls == [2 * len(passes)]
 
 
 def test_guidance_formula():
@@ -323,3 +324,20 @@ def test_bf16_true_copy_follows_the_weights_and_compile_matches():
     out = Sampler(frozen, text_encoder=encoder(), precision="bf16-true").sample(TEXTS, LENGTHS, settings=st,
                                                                                seeds=[0, 1]).features
     torch.testing.assert_close(out, first, rtol=0, atol=0)
+
+
+def test_scheduler_is_made_once_per_settings():
+    """The scheduler tables are built once per (sampler, eta, steps), not at every call, and
+    a kept scheduler gives the same samples as a fresh one."""
+    s = Sampler(tiny_model(0), text_encoder=encoder())
+    st = _settings(kf_scale=2.5)
+    first = s._scheduler(st)
+    assert s._scheduler(st.replace(kf_scale=1.0)) is first  # guidance does not change the scheduler
+    assert s._scheduler(st.replace(steps=7)) is not first
+    assert s._scheduler(st.replace(eta=0.5)) is not first
+    kf = keyframes(2, N, FRAMES)
+    a = s.sample(TEXTS, LENGTHS, keyframes=kf, settings=st, seeds=[0, 1]).features
+    b = s.sample(TEXTS, LENGTHS, keyframes=kf, settings=st, seeds=[0, 1]).features
+    c = Sampler(tiny_model(0), text_encoder=encoder()).sample(TEXTS, LENGTHS, keyframes=kf, settings=st,
+                                                               seeds=[0, 1]).features
+    assert torch.equal(a, b) and torch.equal(a, c)
