@@ -18,7 +18,10 @@ def forward(op: str, *args):
     :func:`diffkfc.ops.backends.reference.forward`)."""
     if op == "dilated_mask_attention":
         q, k, v, valid, window, scale = args
-        out, _ = torch.ops.diffkfc.dma_forward(q, k, v, valid, int(window), float(scale))
+        # contiguous here, not in the kernel's glue: autograd then saves these copies, and the
+        # backward does not copy q, k, v (views of one qkv projection) a second time
+        out, _ = torch.ops.diffkfc.dma_forward(q.contiguous(), k.contiguous(), v.contiguous(), valid, int(window),
+                                               float(scale))
         return out
     if op == "dilate_mask":
         valid, window, pad = args
