@@ -11,7 +11,8 @@
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
 #     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
-#                                            # buckets of 32); compiled_wide: global block on SDPA
+#                                            # buckets of 32); compiled_wide: global block on SDPA;
+#                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
@@ -93,6 +94,10 @@ case "$P" in
     step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
     ;;
+  compiled_triton)  # the whole loss compiled, every DMA block on the Triton kernels (traced by Inductor)
+    step train_compiled_triton 150 env DIFFKFC_BACKEND=triton "$PY" $T --paths fast --compile --length-bucket 32 \
+      --json "$WORK/train_compiled_triton.json"
+    ;;
   minimal)  # the least a short call must bring: the whole loss compiled (one padded length), eager
     # fast and reference training, the cuda kernels' op tests
     step train_compiled 170 "$PY" $T --paths fast --compile --length-bucket 196 --profile 3 \
@@ -109,7 +114,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide graphs tune minimal)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
     exit 2
     ;;
 esac
