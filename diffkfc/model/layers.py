@@ -181,9 +181,9 @@ class DMABlock(nn.Module):
         b, n, d = z.shape
         h = self.num_heads
         q, k, v = self.qkv(z).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # each [B, H, N, Dh]
-        att = ops.dilated_mask_attention(q, k, v, valid, self.resolved_window(n))
-        att = att.transpose(1, 2).reshape(b, n, d)
-        z_cat = torch.cat([att, z.to(att.dtype)], dim=-1)
+        att = ops.dilated_mask_attention(q, k, v, valid, self.resolved_window(n))  # [B, H, N, Dh]
+        # [att | z] in one copy: both as [B, N, H, Dh] heads, concatenated over the heads
+        z_cat = torch.cat([att.transpose(1, 2), z.to(att.dtype).reshape(b, n, h, d // h)], dim=2).view(b, n, 2 * d)
         return self.mlp(self.fc(z_cat))
 
 
