@@ -8,6 +8,7 @@
 #     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
 #                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
 #     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops, a kernel profile
+#                                            # (sample1_autotune: compiled with GEMM autotuning)
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
 #     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
@@ -78,6 +79,10 @@ case "$P" in
     step sample1 200 "$PY" $S --batch 1 --configs paper,paper+text --paths graph,compiled --profile \
       --profile-batch 1 --budget-s 150 --json "$WORK/sample1.json"
     ;;
+  sample1_autotune)  # batch 1, compiled with Inductor's GEMM autotuning (DIFFKFC_COMPILE_MODE)
+    step sample1_autotune 240 env DIFFKFC_COMPILE_MODE=max-autotune-no-cudagraphs "$PY" $S --batch 1 --configs paper \
+      --paths compiled --budget-s 200 --json "$WORK/sample1_autotune.json"
+    ;;
   train)  # eager: fast and reference
     step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
     ;;
@@ -114,7 +119,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 sample1_autotune train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -59,6 +59,7 @@ __all__ = ["Sampler", "sample", "make_scheduler", "check_inputs", "resolve_preci
            "DEFAULT_MAX_LENGTH"]
 
 PRECISIONS = ("fp32", "bf16", "bf16-true")
+COMPILE_MODES = (None, "default", "max-autotune-no-cudagraphs")  # DIFFKFC_COMPILE_MODE (no CUDA-graph modes)
 
 # HumanML3D's longest motion (196 frames at 20 fps): the limit of checkpoints that do not
 # record the longest motion they were trained on.
@@ -274,7 +275,9 @@ class Sampler:
             per call.
         compile: run the denoiser through ``torch.compile``: ``True`` (inductor) or a
             backend name (e.g. ``"aot_eager"``); ``False`` / ``None``: eager. The first call
-            of each new shape compiles (tens of seconds for ``paper``).
+            of each new shape compiles (tens of seconds for ``paper``). Inductor's mode is
+            ``DIFFKFC_COMPILE_MODE`` (``default`` or ``max-autotune-no-cudagraphs``, which
+            also times Triton GEMM tiles against cuBLAS for the small batches; minutes).
         graph: record the whole sampling loop (every step, CFG pass and guidance) as one
             CUDA graph per input signature and replay it (:mod:`diffkfc.sampling.graph`):
             ``True`` (CUDA only), ``False``, or ``None`` / ``"auto"`` (the default): on
@@ -630,7 +633,14 @@ class Sampler:
             compiled = self._compiled = {}
         if id(model) not in compiled:
             backend = "inductor" if self.compile is True else self.compile
-            compiled[id(model)] = (model, torch.compile(model.denoise, backend=backend))
+            kwargs = {}
+            if backend == "inductor":
+                mode = os.environ.get("DIFFKFC_COMPILE_MODE") or None
+                if mode not in COMPILE_MODES:
+                    raise ValueError(f"DIFFKFC_COMPILE_MODE must be one of {COMPILE_MODES[1:]}, got {mode!r} "
+                                     "(modes with CUDA graphs would nest in the recorded loop)")
+                kwargs["mode"] = mode
+            compiled[id(model)] = (model, torch.compile(model.denoise, backend=backend, **kwargs))
         return compiled[id(model)][1]
 
     def _loop_graphs(self, backend):

@@ -341,3 +341,20 @@ def test_scheduler_is_made_once_per_settings():
     c = Sampler(tiny_model(0), text_encoder=encoder()).sample(TEXTS, LENGTHS, keyframes=kf, settings=st,
                                                                seeds=[0, 1]).features
     assert torch.equal(a, b) and torch.equal(a, c)
+
+
+def test_compile_mode_from_the_environment(monkeypatch):
+    """DIFFKFC_COMPILE_MODE picks Inductor's mode; a mode with CUDA graphs (which would nest
+    in the recorded loop) or a misspelt one is refused, naming the variable."""
+    model = tiny_model(0)
+    monkeypatch.setenv("DIFFKFC_COMPILE_MODE", "reduce-overhead")
+    with pytest.raises(ValueError, match="DIFFKFC_COMPILE_MODE"):
+        Sampler(model, text_encoder=encoder(), compile=True)._denoiser(model)
+    seen = {}
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: seen.update(kw) or fn)
+    monkeypatch.setenv("DIFFKFC_COMPILE_MODE", "max-autotune-no-cudagraphs")
+    Sampler(model, text_encoder=encoder(), compile=True)._denoiser(model)
+    assert seen == {"backend": "inductor", "mode": "max-autotune-no-cudagraphs"}
+    seen.clear()
+    Sampler(model, text_encoder=encoder(), compile="aot_eager")._denoiser(model)  # a mode is Inductor's only
+    assert seen == {"backend": "aot_eager"}
