@@ -68,8 +68,8 @@ _OVERRIDE: dict[str, _Blocks] = {}
 def tile_override(**blocks):
     """Use these tiles instead of :func:`_blocks`' for the kernels named (``fwd``, ``dq``,
     ``dkdv``; each a ``(block_m, block_n, num_warps, num_stages)`` tuple) inside the block:
-    how ``benchmarks/tune_triton.py`` measures candidate tiles. Not thread-safe; the kernels
-    compile once per tile (Triton's cache), so only eager calls see a change."""
+    how ``benchmarks/tune_triton.py`` measures candidate tiles. Not thread-safe; a function
+    already traced by ``torch.compile`` keeps the tiles it was traced with."""
     bad = sorted(set(blocks) - set(_KINDS))
     if bad:
         raise ValueError(f"tile_override: kinds must be among {_KINDS}, got {bad}")
