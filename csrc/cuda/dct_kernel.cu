@@ -43,6 +43,7 @@ constexpr size_t kTileSmemBytes = 48 * 1024;           // no opt-in needed
 __host__ __device__ constexpr size_t align16(size_t x) { return (x + 15) / 16 * 16; }
 
 constexpr int kTileMaxBasis = 16;                      // n_basis the tiled kernel takes
+constexpr int kTileLoadRows = 12;                      // window rows one warp loads at once (L = 11 at hw 5)
 
 // Resident tile blocks per SM the register budget is set for: unbounded, the compiler took
 // 74 registers (3 blocks of 256 threads per SM, where shared memory allows 5 at K = 10,
@@ -232,6 +233,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile
   for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
     const int64_t b = blk / p.tiles;
     const int tile = static_cast<int>(blk - b * p.tiles);
+    const int64_t key0 = tid < K ? p.key_idx[b * K + tid] : -1;  // issued with the length's load
     int64_t len64 = p.lengths[b];
     if (len64 < 1 || len64 > n) {
       if (tid == 0 && tile == 0) atomicOr(p.error, 2);
@@ -253,7 +255,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile
     __syncthreads();
     int mine = 0;
     for (int kk = tid; kk < K; kk += blockDim.x) {
-      const int64_t key = keys[kk];
+      const int64_t key = kk == tid ? key0 : keys[kk];
       if (key >= 0 && key < len) {
         const int ki = static_cast<int>(key);
         int start = ki - hw > 0 ? ki - hw : 0;
@@ -288,13 +290,24 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile
       A cf[kTileMaxBasis];
 #pragma unroll
       for (int e = 0; e < kTileMaxBasis; ++e) cf[e] = A(0);
-#pragma unroll 4
-      for (int r = 0; r < L; ++r) {
-        const A g = r == own ? kv : to_acc(xcol[static_cast<int64_t>(r) * D]);
-        rr[r * kTileCols] = g;
+      // kTileLoadRows rows are loaded before any is used: one load latency per chunk, not per row
+      for (int r0 = 0; r0 < L; r0 += kTileLoadRows) {
+        A g[kTileLoadRows];
 #pragma unroll
-        for (int e = 0; e < kTileMaxBasis; ++e) {
-          if (e < m) cf[e] += sbasis[r * m + e] * g;
+        for (int j = 0; j < kTileLoadRows; ++j) {
+          const int r = r0 + j;
+          g[j] = (r < L && r != own) ? to_acc(xcol[static_cast<int64_t>(r) * D]) : kv;
+        }
+#pragma unroll
+        for (int j = 0; j < kTileLoadRows; ++j) {
+          const int r = r0 + j;
+          if (r < L) {
+            rr[r * kTileCols] = g[j];
+#pragma unroll
+            for (int e = 0; e < kTileMaxBasis; ++e) {
+              if (e < m) cf[e] += sbasis[r * m + e] * g[j];
+            }
+          }
         }
       }
       for (int r = 0; r < L; ++r) {
