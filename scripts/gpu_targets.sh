@@ -12,7 +12,8 @@
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
 #     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / SDPA
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
-#                                            # buckets of 32); compiled_wide: global block on SDPA;
+#                                            # buckets of 32); compiled_wide: global block on
+#                                            # triton, then on SDPA;
 #                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
@@ -95,7 +96,9 @@ case "$P" in
     step train_compiled 170 "$PY" $T --paths fast --compile --length-bucket 32 --profile 3 \
       --json "$WORK/train_compiled.json"
     ;;
-  compiled_wide)  # the whole loss compiled, the global DMA block on dense SDPA
+  compiled_wide)  # the whole loss compiled, the global DMA block on triton, then on dense SDPA
+    step train_compiled_wide_triton 130 env DIFFKFC_CUDA_MAX_DENSITY=0 "$PY" $T \
+      --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_triton.json"
     step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
     ;;
