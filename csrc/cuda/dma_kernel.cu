@@ -188,6 +188,10 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kern
     const int i = q0 + g;
     const bool active = i < n;
 
+    // the four counts are independent loads, issued together (the blocks are latency-bound)
+    const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
+    const int blo = cnt[band_lo(q0, w)];
+    const int bhi = cnt[band_hi(qlast, w, n)];
     A qr[EPT], acc[EPT];
     S::zero(acc);
     int c_lo = 0, c_hi = 0;
@@ -202,9 +206,6 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kern
     }
     A m = neg_inf<A>(), l = A(0);
 
-    const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
-    const int blo = cnt[band_lo(q0, w)];
-    const int bhi = cnt[band_hi(qlast, w, n)];
     for (int ct = blo; ct < bhi; ct += p.bk) {
       const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
       __syncthreads();  // the previous tile is consumed
@@ -292,11 +293,19 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
     const int i = q0 + g;
     const bool active = i < n;
 
+    // the counts and the lse are independent loads, issued together (the blocks are latency-bound)
+    const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
+    const int blo = cnt[band_lo(q0, w)];
+    const int bhi = cnt[band_hi(qlast, w, n)];
     A qr[EPT], dor[EPT], dq[EPT];
     S::zero(dq);
     int c_lo = 0, c_hi = 0;
     A delta = A(0), lse2 = neg_inf<A>();
-    if (active) lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+    if (active) {
+      lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+      c_lo = cnt[band_lo(i, w)];
+      c_hi = cnt[band_hi(i, w, n)];
+    }
     if (lse2 > neg_inf<A>()) {  // else: no key (or past the end): zero gradient, delta 0, nothing read
       const int64_t row = head + static_cast<int64_t>(i) * dh;
       S::load(p.q + row, t, dh, qr);
@@ -304,17 +313,13 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
       A orow[EPT];
       S::load(p.out + row, t, dh, orow);
       delta = group_sum<G>(S::dot(dor, orow), gmask);
-      c_lo = cnt[band_lo(i, w)];
-      c_hi = cnt[band_hi(i, w, n)];
     } else {
       S::zero(qr);
       S::zero(dor);
+      c_hi = c_lo;  // as before: a query whose lse is -inf visits no key
     }
     if (active && t == 0) p.delta[bh * n + i] = delta;
 
-    const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
-    const int blo = cnt[band_lo(q0, w)];
-    const int bhi = cnt[band_hi(qlast, w, n)];
     for (int ct = blo; ct < bhi; ct += p.bk) {
       const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
       __syncthreads();
