@@ -196,14 +196,26 @@ class DiffKFC(nn.Module):
         return Condition(memory=memory, memory_mask=pad, text=text)
 
     # ------------------------------------------------------------------ decoder
+    def embed_timesteps(self, t: torch.Tensor) -> torch.Tensor:
+        """The time token ``y_t`` ``[S, d]`` of integer steps ``t`` ``[S]`` (what :meth:`denoise`
+        computes from its ``t``). A sampler embeds its whole step sequence once per call and
+        passes rows of it as ``denoise(..., t_emb=)``: at batch 1 the ~9 small kernels of the
+        embedding were ~3 % of a recorded step."""
+        t = torch.as_tensor(t, device=self.motion_embed.weight.device)
+        if t.dim() != 1 or t.dtype.is_floating_point:
+            raise ValueError(f"t must be an integer [S] tensor, got {t.dtype} {tuple(t.shape)}")
+        return self.time_embed(t)
+
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition,
-                pad_mask: torch.Tensor | None = None) -> torch.Tensor:
+                pad_mask: torch.Tensor | None = None, *, t_emb: torch.Tensor | None = None) -> torch.Tensor:
         """Decoder: predicted x0 ``[B, N, D]`` from ``x_t`` ``[B, N, D]``, steps ``t`` ``[B]`` and ``cond``.
 
         Padding frames (``pad_mask`` False) never influence real frames and come out 0.
         ``pad_mask=None``: every frame is real, and self-attention runs without a mask (SDPA's
         Flash / efficient kernels); cross-attention uses ``cond.memory_mask`` (``None`` after
-        ``prepare_condition(padded=False)``) and ``cond.kv`` when present.
+        ``prepare_condition(padded=False)``) and ``cond.kv`` when present. ``t_emb``: the time
+        tokens ``[B, d]`` of ``t`` from :meth:`embed_timesteps`, computed ahead (then ``t`` is
+        only checked).
         """
         c = self.config
         if not isinstance(x_t, torch.Tensor) or x_t.dim() != 3 or x_t.shape[-1] != c.feature_dim:
@@ -218,7 +230,13 @@ class DiffKFC(nn.Module):
             raise ValueError(f"t must be an integer [B] = [{b}] tensor, got {t.dtype} {tuple(t.shape)}")
         device = self.motion_embed.weight.device
         pad = None if pad_mask is None else _check_pad(pad_mask, b, n, device)
-        y_t = self.time_embed(t.to(device))  # [B, d]
+        if t_emb is None:
+            y_t = self.time_embed(t.to(device))  # [B, d]
+        elif isinstance(t_emb, torch.Tensor) and t_emb.shape == (b, c.d_model):
+            y_t = t_emb
+        else:
+            raise ValueError(f"t_emb must be [B, d] = [{b}, {c.d_model}] (embed_timesteps), "
+                             f"got {tuple(getattr(t_emb, 'shape', ()))}")
         frames = aligned_linear(x_t.to(device=device, dtype=self.motion_embed.weight.dtype), self.motion_embed)
         frames = frames + self._positions(n, device)
         tokens = torch.cat([y_t[:, None].to(frames.dtype), cond.text[:, None].to(frames.dtype), frames], dim=1)

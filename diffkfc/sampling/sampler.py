@@ -464,6 +464,11 @@ class Sampler:
 
         timesteps = _timesteps(scheduler)
         acp = _alphas_cumprod(scheduler).tolist()  # host floats: the loop reads no tensor
+        t_steps = t_emb = None
+        if hasattr(model, "embed_timesteps"):  # every step's time token in one call, before the loop
+            t_steps = torch.tensor(timesteps, device=device, dtype=torch.long)
+            with amp:
+                t_emb = model.embed_timesteps(t_steps)
         active = G.guided_step_indices(len(timesteps), settings.tg_steps)
         world_active = G.guided_step_indices(len(timesteps), settings.kf_guidance_steps)
         stochastic = settings.sampler == "ddpm" or settings.eta > 0
@@ -475,7 +480,7 @@ class Sampler:
         state = {"cond": cond, "pad": pad, "pad_k": (pad.repeat(k, 1) if k > 1 else pad) if padded else None,
                  "noise_pad": pad[..., None] if padded else None, "len_t": len_t, "keys": keys,
                  "fmask": fmask if inpaint or grad_on else None, "kf_values": kf_values if inpaint or grad_on else None,
-                 "key_idx": key_idx, "key_val": key_val, "world": world}
+                 "key_idx": key_idx, "key_val": key_val, "world": world, "t_steps": t_steps, "t_emb": t_emb}
         history = [] if settings.return_history else None
         if inpaint:  # q_sample's host coefficient tables are built on first use: now, not in the loop
             scheduler.add_noise(kf_values[:1], kf_values[:1], timesteps[0])
@@ -485,13 +490,16 @@ class Sampler:
             noise = _Noise(n=n, d=d, dtype=dtype, keys=st["keys"], pad=st["noise_pad"], generator=generator,
                            batch=b, device=device)
             cond_s, pad_s, pad_k, len_s = st["cond"], st["pad"], st["pad_k"], st["len_t"]
-            fmask_s, kf_s, world_s = st["fmask"], st["kf_values"], st["world"]
+            fmask_s, kf_s, world_s, temb_s = st["fmask"], st["kf_values"], st["world"], st["t_emb"]
 
-            def predict(x: torch.Tensor, t: int) -> torch.Tensor:
+            def predict(x: torch.Tensor, t: int, i: int) -> torch.Tensor:
                 x_in = x.repeat(k, 1, 1) if k > 1 else x
-                t_in = torch.full((k * b,), t, dtype=torch.long, device=device)
                 with amp:
-                    out = denoise(x_in, t_in, cond_s, pad_k)
+                    if temb_s is None:
+                        out = denoise(x_in, torch.full((k * b,), t, dtype=torch.long, device=device), cond_s, pad_k)
+                    else:  # views of step i's rows: no kernel
+                        out = denoise(x_in, st["t_steps"][i].expand(k * b), cond_s, pad_k,
+                                      t_emb=temb_s[i].expand(k * b, -1))
                 out = out.to(dtype)
                 if k == 1:
                     return out
@@ -516,13 +524,13 @@ class Sampler:
                 if guide and var > 0 and exact:
                     with torch.enable_grad():
                         x_in = x.detach().requires_grad_(True)
-                        x0 = predict(x_in, t)
+                        x0 = predict(x_in, t, i)
                         g_x0 = x0_grad(x0)
                         (g_xt,) = torch.autograd.grad(x0, x_in, grad_outputs=g_x0.to(x0.dtype))
                     x0 = x0.detach()
                     mean_shift = (-scale_x0 * var) * g_xt  # Eq. 5, descending ∇_{x_t} L
                 else:
-                    x0 = predict(x, t)
+                    x0 = predict(x, t, i)
                 if world_s is not None:  # world-space keyframe guidance on x̂0, then the final refinement
                     if world_active[i]:
                         x0 = G.world_keyframe_step(x0, world_s, scale=settings.kf_guidance,
