@@ -256,6 +256,32 @@ def test_prepared_condition_equals_uncached():
         torch.testing.assert_close(unmasked, masked, rtol=1e-5, atol=1e-6)
 
 
+def test_time_tokens_computed_ahead_give_the_same_output():
+    """``denoise(..., t_emb=embed_timesteps(t))`` (a sampler's per-call table) is ``denoise``
+    from ``t``; a table row broadcast over the batch is that step's token; bad tables are
+    refused naming the argument."""
+    model = tiny_model(feature_dim=12).eval()
+    b, n = 3, 10
+    g = torch.Generator().manual_seed(2)
+    emb = torch.randn(b, model.config.text_dim, generator=g)
+    kf = Keyframes(torch.rand(b, n, generator=g) < 0.3, torch.randn(b, n, 12, generator=g))
+    x = torch.randn(b, n, 12, generator=g)
+    t = torch.tensor([7, 7, 7])
+    with torch.no_grad():
+        cond = model.encode_condition(emb, kf)
+        plain = model.denoise(x, t, cond)
+        table = model.embed_timesteps(torch.tensor([999, 7, 0]))
+        assert table.shape == (3, model.config.d_model)
+        ahead = model.denoise(x, t, cond, t_emb=table[1].expand(b, -1))
+        torch.testing.assert_close(ahead, plain, rtol=1e-5, atol=1e-6)
+        other = model.denoise(x, t, cond, t_emb=table[0].expand(b, -1))
+        assert not torch.allclose(other, plain)  # the token is what the decoder uses
+        with pytest.raises(ValueError, match="t_emb"):
+            model.denoise(x, t, cond, t_emb=table[:2])
+        with pytest.raises(ValueError, match="integer"):
+            model.embed_timesteps(torch.tensor([0.5]))
+
+
 def test_padded_linear_is_the_same_product():
     """aligned_linear's padding (odd sizes to a multiple of 8, for cuBLAS's fast kernels on
     CUDA) only adds zeros: same output and same gradients as the plain layer."""
