@@ -17,6 +17,7 @@
 #                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
+#     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
@@ -84,6 +85,12 @@ case "$P" in
     step sample1_autotune 240 env DIFFKFC_COMPILE_MODE=max-autotune-no-cudagraphs "$PY" $S --batch 1 --configs paper \
       --paths compiled --budget-s 200 --json "$WORK/sample1_autotune.json"
     ;;
+  sdpa)  # the decoder's attention kernels (DIFFKFC_SDPA): PyTorch's choice, Flash, efficient; recorded loops
+    for K in default flash efficient; do
+      step sdpa_$K 90 env DIFFKFC_SDPA=${K#default} "$PY" $S --batch 1,512 --configs paper --paths graph \
+        --json "$WORK/sdpa_$K.json"
+    done
+    ;;
   train)  # eager: fast and reference
     step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
     ;;
@@ -122,7 +129,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 sample1_autotune train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
+    echo "usage: $0 PART... (kernels check sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -18,8 +18,8 @@ from .. import ops
 from ..ops.choice import forced_backend as _forced_backend
 from .config import GLOBAL_WINDOW
 
-__all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sinusoidal_embedding", "TimestepEmbedding",
-           "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
+__all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS",
+           "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -230,6 +230,36 @@ def sdpa_key_mask(key_mask: torch.Tensor | None) -> torch.Tensor | None:
     return key_mask[:, None, None, :] | ~key_mask.any(-1)[:, None, None, None]
 
 
+SDPA_BACKENDS = ("flash", "efficient", "cudnn", "math")
+
+
+def sdpa_backends() -> tuple[str, ...] | None:
+    """The SDPA kernels the decoder may use (``DIFFKFC_SDPA``: a comma-separated subset of
+    :data:`SDPA_BACKENDS`; unset = PyTorch's own choice, which takes cuDNN's attention first
+    on Hopper in bf16). A knob for measuring the choice (at batch 1 a step's 16 attention
+    calls are latency, not FLOPs), not a default."""
+    setting = os.environ.get("DIFFKFC_SDPA", "")
+    if not setting:
+        return None
+    names = tuple(n.strip() for n in setting.split(",") if n.strip())
+    bad = [n for n in names if n not in SDPA_BACKENDS]
+    if bad or not names:
+        raise ValueError(f"DIFFKFC_SDPA must be a comma-separated subset of {SDPA_BACKENDS}, got {setting!r}")
+    return names
+
+
+def _sdpa(q, k, v, attn_mask, dropout_p):
+    names = sdpa_backends()
+    if names is None:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    kinds = {"flash": SDPBackend.FLASH_ATTENTION, "efficient": SDPBackend.EFFICIENT_ATTENTION,
+             "cudnn": SDPBackend.CUDNN_ATTENTION, "math": SDPBackend.MATH}
+    with sdpa_kernel([kinds[n] for n in names]):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+
+
 class _Attention(nn.Module):
     """Multi-head attention on ``F.scaled_dot_product_attention`` with an SDPA-ready mask
     (:func:`sdpa_key_mask`, ``None`` = attend every key)."""
@@ -268,8 +298,7 @@ class _Attention(nn.Module):
                 k, v = k.to(q.dtype), v.to(q.dtype)
         else:
             q, k, v = self.qkv(x).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
-                                             dropout_p=self.dropout if self.training else 0.0)
+        out = _sdpa(q, k, v, attn_mask, self.dropout if self.training else 0.0)
         return self.out(out.transpose(1, 2).reshape(b, n, d))
 
 

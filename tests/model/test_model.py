@@ -354,3 +354,28 @@ def test_padded_weights_and_positions_are_kept_until_they_change():
     torch.testing.assert_close(p, sinusoidal_embedding(torch.arange(9), model.config.d_model))
     model.to(torch.float64)
     assert model._positions(9, "cpu").dtype == torch.float64
+
+
+def test_sdpa_backend_knob(monkeypatch):
+    """DIFFKFC_SDPA restricts the decoder's attention kernels (a measuring knob): the
+    same output with the math kernel on the CPU; a bad name is refused naming the variable;
+    a kernel that cannot run the call fails rather than silently running another."""
+    model = tiny_model(feature_dim=12).eval()
+    b, n = 2, 8
+    g = torch.Generator().manual_seed(3)
+    emb = torch.randn(b, model.config.text_dim, generator=g)
+    kf = Keyframes(torch.rand(b, n, generator=g) < 0.3, torch.randn(b, n, 12, generator=g))
+    x = torch.randn(b, n, 12, generator=g)
+    t = torch.tensor([5, 900])
+    with torch.no_grad():
+        cond = model.encode_condition(emb, kf)
+        plain = model.denoise(x, t, cond)
+        monkeypatch.setenv("DIFFKFC_SDPA", "math")
+        assert layers.sdpa_backends() == ("math",)
+        torch.testing.assert_close(model.denoise(x, t, cond), plain, rtol=1e-5, atol=1e-6)
+        monkeypatch.setenv("DIFFKFC_SDPA", "math, bogus")
+        with pytest.raises(ValueError, match="DIFFKFC_SDPA"):
+            model.denoise(x, t, cond)
+        monkeypatch.setenv("DIFFKFC_SDPA", "cudnn")  # no cuDNN attention for CPU tensors
+        with pytest.raises(RuntimeError):
+            model.denoise(x, t, cond)
