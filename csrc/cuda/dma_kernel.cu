@@ -134,6 +134,42 @@ __device__ __forceinline__ int band_hi(int i, int w, int n) {  // exclusive
   return h < n ? static_cast<int>(h) : n;
 }
 
+// The LOCAL kernels (narrow windows: a block's union band of frames fits its threads):
+// the block compacts the valid keys of its band itself, from the mask bytes, instead of
+// reading the cnt / pos workspace of dma_compact_kernel. One dependent global load
+// (the band's mask bytes) instead of two (cnt, then pos) before the key rows, and no
+// scan kernel. Block-wide; every thread of the block must call it (a ballot). Writes
+// s_cnt[f] = #valid frames among band frames [0, f) for f <= len, and s_pos[c] = the
+// absolute position of the c-th valid frame. len <= THREADS.
+template <int THREADS>
+struct BandShared {
+  int cnt[THREADS + 1];
+  int pos[THREADS];
+  int warp[THREADS / 32];
+};
+
+template <int THREADS>
+__device__ __forceinline__ void band_compact(const uint8_t* __restrict__ valid_row, int ulo, int len,
+                                             BandShared<THREADS>& s) {
+  const int tid = threadIdx.x;
+  const int lane = tid & 31;
+  const int wid = tid >> 5;
+  const bool v = tid < len && valid_row[ulo + tid] != 0;
+  const unsigned bal = __ballot_sync(0xffffffffu, v);
+  const int before = __popc(bal & ((1u << lane) - 1u));
+  __syncthreads();  // the previous band's use of s is over
+  if (lane == 0) s.warp[wid] = __popc(bal);
+  __syncthreads();
+  int off = 0;
+#pragma unroll
+  for (int k = 0; k < THREADS / 32; ++k) off += k < wid ? s.warp[k] : 0;
+  const int excl = off + before;
+  if (tid <= len) s.cnt[tid] = excl;  // tid == len: the band's total (v is false there)
+  if (v) s.pos[excl] = ulo + tid;
+  if (len == THREADS && tid == THREADS - 1) s.cnt[THREADS] = excl + (v ? 1 : 0);
+  __syncthreads();
+}
+
 __global__ void __launch_bounds__(kScanThreads)
     dma_compact_kernel(const uint8_t* __restrict__ valid, int64_t batch, int n, int32_t* __restrict__ cnt,
                        int32_t* __restrict__ pos) {
@@ -151,6 +187,7 @@ struct FwdParams {
   float* lse;
   const int32_t* cnt;
   const int32_t* pos;
+  const uint8_t* valid;  // [B, N] (the LOCAL kernels read it instead of cnt / pos)
   int64_t bh_total;
   int heads;
   int n;
@@ -160,7 +197,7 @@ struct FwdParams {
   acc_t<T> scale_log2;
 };
 
-template <typename T, int VEC, int NCH, int G, bool EXACT>
+template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
 __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kernel(const FwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
@@ -169,6 +206,7 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kern
   extern __shared__ __align__(16) unsigned char smem[];
   T* sk = reinterpret_cast<T*>(smem);
   T* sv = sk + static_cast<size_t>(p.bk) * p.dh;
+  __shared__ BandShared<LOCAL ? kThreads : 32> band;
 
   const int tid = threadIdx.x;
   const int g = tid / G;
@@ -190,15 +228,29 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kern
 
     // the four counts are independent loads, issued together (the blocks are latency-bound)
     const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
-    const int blo = cnt[band_lo(q0, w)];
-    const int bhi = cnt[band_hi(qlast, w, n)];
+    int blo, bhi, c_lo = 0, c_hi = 0;
+    const int32_t* rows = pos;
+    if constexpr (LOCAL) {
+      const int ulo = band_lo(q0, w);
+      const int len = band_hi(qlast, w, n) - ulo;
+      band_compact<kThreads>(p.valid + b * n, ulo, len, band);
+      blo = 0;
+      bhi = band.cnt[len];
+      if (active) {
+        c_lo = band.cnt[band_lo(i, w) - ulo];
+        c_hi = band.cnt[band_hi(i, w, n) - ulo];
+      }
+      rows = band.pos;
+    } else {
+      blo = cnt[band_lo(q0, w)];
+      bhi = cnt[band_hi(qlast, w, n)];
+      if (active) {
+        c_lo = cnt[band_lo(i, w)];
+        c_hi = cnt[band_hi(i, w, n)];
+      }
+    }
     A qr[EPT], acc[EPT];
     S::zero(acc);
-    int c_lo = 0, c_hi = 0;
-    if (active) {
-      c_lo = cnt[band_lo(i, w)];
-      c_hi = cnt[band_hi(i, w, n)];
-    }
     if (c_hi > c_lo) {  // a query without keys reads nothing (at 5 % valid, w = 2: ~77 % of them)
       S::load(p.q + head + static_cast<int64_t>(i) * dh, t, dh, qr);
     } else {
@@ -209,8 +261,8 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kern
     for (int ct = blo; ct < bhi; ct += p.bk) {
       const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
       __syncthreads();  // the previous tile is consumed
-      copy_rows<T, S::kVector>(sk, p.k + head, pos, ct, nk, dh);
-      copy_rows<T, S::kVector>(sv, p.v + head, pos, ct, nk, dh);
+      copy_rows<T, S::kVector>(sk, p.k + head, rows, ct, nk, dh);
+      copy_rows<T, S::kVector>(sv, p.v + head, rows, ct, nk, dh);
       __syncthreads();
       const int c_end = c_hi < ct + nk ? c_hi : ct + nk;
       for (int c = c_lo > ct ? c_lo : ct; c < c_end; ++c) {
@@ -253,6 +305,7 @@ struct BwdParams {
   T* dv;
   const int32_t* cnt;
   const int32_t* pos;
+  const uint8_t* valid;
   acc_t<T>* delta;
   int64_t bh_total;
   int heads;
@@ -265,7 +318,7 @@ struct BwdParams {
 };
 
 // dq and delta. Same layout as the forward: query groups, key tiles in shared memory.
-template <typename T, int VEC, int NCH, int G, bool EXACT>
+template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
 __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
@@ -274,6 +327,7 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
   extern __shared__ __align__(16) unsigned char smem[];
   T* sk = reinterpret_cast<T*>(smem);
   T* sv = sk + static_cast<size_t>(p.bk) * p.dh;
+  __shared__ BandShared<LOCAL ? kThreads : 32> band;
 
   const int tid = threadIdx.x;
   const int g = tid / G;
@@ -295,16 +349,31 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
 
     // the counts and the lse are independent loads, issued together (the blocks are latency-bound)
     const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
-    const int blo = cnt[band_lo(q0, w)];
-    const int bhi = cnt[band_hi(qlast, w, n)];
     A qr[EPT], dor[EPT], dq[EPT];
     S::zero(dq);
-    int c_lo = 0, c_hi = 0;
+    int blo, bhi, c_lo = 0, c_hi = 0;
+    const int32_t* rows = pos;
     A delta = A(0), lse2 = neg_inf<A>();
-    if (active) {
-      lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
-      c_lo = cnt[band_lo(i, w)];
-      c_hi = cnt[band_hi(i, w, n)];
+    if constexpr (LOCAL) {
+      if (active) lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);  // issued before the band's compaction
+      const int ulo = band_lo(q0, w);
+      const int len = band_hi(qlast, w, n) - ulo;
+      band_compact<kThreads>(p.valid + b * n, ulo, len, band);
+      blo = 0;
+      bhi = band.cnt[len];
+      if (active) {
+        c_lo = band.cnt[band_lo(i, w) - ulo];
+        c_hi = band.cnt[band_hi(i, w, n) - ulo];
+      }
+      rows = band.pos;
+    } else {
+      blo = cnt[band_lo(q0, w)];
+      bhi = cnt[band_hi(qlast, w, n)];
+      if (active) {
+        lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+        c_lo = cnt[band_lo(i, w)];
+        c_hi = cnt[band_hi(i, w, n)];
+      }
     }
     if (lse2 > neg_inf<A>()) {  // else: no key (or past the end): zero gradient, delta 0, nothing read
       const int64_t row = head + static_cast<int64_t>(i) * dh;
@@ -323,8 +392,8 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
     for (int ct = blo; ct < bhi; ct += p.bk) {
       const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
       __syncthreads();
-      copy_rows<T, S::kVector>(sk, p.k + head, pos, ct, nk, dh);
-      copy_rows<T, S::kVector>(sv, p.v + head, pos, ct, nk, dh);
+      copy_rows<T, S::kVector>(sk, p.k + head, rows, ct, nk, dh);
+      copy_rows<T, S::kVector>(sv, p.v + head, rows, ct, nk, dh);
       __syncthreads();
       const int c_end = c_hi < ct + nk ? c_hi : ct + nk;
       for (int c = c_lo > ct ? c_lo : ct; c < c_end; ++c) {
@@ -351,7 +420,7 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
 __host__ __device__ constexpr size_t round16(size_t x) { return (x + 15) / 16 * 16; }
 
 // dk and dv, key-centric: key groups; query tiles (q, dO, lse, delta) in shared memory.
-template <typename T, int VEC, int NCH, int G, bool EXACT>
+template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
 __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
@@ -378,7 +447,12 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv
     const int32_t* cnt = p.cnt + b * (n + 1);
     const int64_t head = bh * n * dh;
     const int j = k0 + g;
-    const bool active = j < n && cnt[j + 1] > cnt[j];
+    bool active = j < n;
+    if constexpr (LOCAL) {
+      active = active && p.valid[b * n + j] != 0;
+    } else {
+      active = active && cnt[j + 1] > cnt[j];
+    }
     const int qlo = band_lo(j, w);
     const int qhi = band_hi(j, w, n);
 
@@ -453,26 +527,48 @@ cudaError_t launch_compact(const uint8_t* valid, int32_t* cnt, int32_t* pos, int
   return cudaGetLastError();
 }
 
+// Whether the LOCAL kernels take these inputs: asked for (DmaForwardArgs::local), and the
+// union band of a block's rows (R rows plus the window on each side) fits its threads.
+inline bool use_local(bool asked, int rows_per_block, int window) {
+  return asked && static_cast<int64_t>(rows_per_block) + 2 * static_cast<int64_t>(window) <= kThreads;
+}
+
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-cudaError_t launch_fwd(const FwdParams<T>& p, cudaStream_t stream) {
+cudaError_t launch_fwd(const FwdParams<T>& p, bool local, const uint8_t* valid, int64_t batch, cudaStream_t stream) {
   constexpr int BQ = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + BQ - 1) / BQ);
   const size_t smem = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
-  dma_fwd_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+  if (use_local(local, BQ, p.window)) {
+    dma_fwd_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+    return cudaGetLastError();
+  }
+  cudaError_t err = launch_compact(valid, const_cast<int32_t*>(p.cnt), const_cast<int32_t*>(p.pos), batch, p.n, stream);
+  if (err != cudaSuccess) return err;
+  dma_fwd_kernel<T, VEC, NCH, G, EXACT, false><<<grid_for(blocks), kThreads, smem, stream>>>(p);
   return cudaGetLastError();
 }
 
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-cudaError_t launch_bwd(const BwdParams<T>& p, cudaStream_t stream) {
+cudaError_t launch_bwd(const BwdParams<T>& p, bool local, const uint8_t* valid, int64_t batch, cudaStream_t stream) {
   using A = acc_t<T>;
   constexpr int R = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + R - 1) / R);
   const size_t tiles = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
-  dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
-  cudaError_t err = cudaGetLastError();
-  if (err != cudaSuccess) return err;
   const size_t smem = round16(2 * sizeof(A) * p.bk) + tiles;
-  dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+  cudaError_t err;
+  if (use_local(local, R, p.window)) {
+    dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
+    err = cudaGetLastError();
+    if (err != cudaSuccess) return err;
+    dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+    return cudaGetLastError();
+  }
+  err = launch_compact(valid, const_cast<int32_t*>(p.cnt), const_cast<int32_t*>(p.pos), batch, p.n, stream);
+  if (err != cudaSuccess) return err;
+  dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT, false><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
+  err = cudaGetLastError();
+  if (err != cudaSuccess) return err;
+  dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT, false><<<grid_for(blocks), kThreads, smem, stream>>>(p);
   return cudaGetLastError();
 }
 
@@ -524,12 +620,11 @@ cudaError_t forward_typed(const DmaForwardArgs& a, cudaStream_t stream) {
   p.window = static_cast<int>(a.window < a.n ? a.window : a.n);
   p.bk = tile_rows(dh, sizeof(T));
   p.scale_log2 = static_cast<A>(a.scale * kLog2e);
-  cudaError_t err = launch_compact(a.valid, a.cnt, a.pos, a.batch, n, stream);
-  if (err != cudaSuccess) return err;
+  p.valid = a.valid;
   const bool aligned = aligned16(a.q) && aligned16(a.k) && aligned16(a.v) && aligned16(a.out);
   return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
     return launch_fwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
-        p, stream);
+        p, a.local, a.valid, a.batch, stream);
   });
 }
 
@@ -559,13 +654,12 @@ cudaError_t backward_typed(const DmaBackwardArgs& a, cudaStream_t stream) {
   p.bk = tile_rows(dh, sizeof(T));
   p.scale = static_cast<A>(a.scale);
   p.scale_log2 = static_cast<A>(a.scale * kLog2e);
-  cudaError_t err = launch_compact(a.valid, a.cnt, a.pos, a.batch, n, stream);
-  if (err != cudaSuccess) return err;
+  p.valid = a.valid;
   const bool aligned = aligned16(a.grad_out) && aligned16(a.q) && aligned16(a.k) && aligned16(a.v) &&
                        aligned16(a.out) && aligned16(a.grad_q) && aligned16(a.grad_k) && aligned16(a.grad_v);
   return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
     return launch_bwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
-        p, stream);
+        p, a.local, a.valid, a.batch, stream);
   });
 }
 

@@ -44,6 +44,9 @@ struct DmaForwardArgs {
   int64_t head_dim;  // 1 .. kDmaMaxHeadDim
   int64_t window;  // >= 0; values >= N are treated as N
   double scale;
+  // The LOCAL kernels where they apply (narrow windows): each block compacts its band's
+  // valid keys from `valid` itself; cnt / pos are then not written.
+  bool local = false;
 };
 
 struct DmaBackwardArgs {
@@ -66,6 +69,7 @@ struct DmaBackwardArgs {
   int64_t head_dim;
   int64_t window;
   double scale;
+  bool local = false;  // as DmaForwardArgs::local
 };
 
 cudaError_t dma_forward(const DmaForwardArgs& args, DType dtype, cudaStream_t stream);

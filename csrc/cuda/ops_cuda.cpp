@@ -14,6 +14,8 @@
 #include <torch/library.h>
 
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <limits>
 #include <optional>
 #include <tuple>
@@ -64,6 +66,13 @@ void check_dma_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
               "dilated_mask_attention (cuda): sequence length N must be < 2^31 - 1, got ", q.size(2));
 }
 
+// DIFFKFC_CUDA_DMA_LOCAL=1: the LOCAL DMA kernels for narrow windows (each block compacts its
+// band's valid keys itself; csrc/cuda/dma_kernel.cu). Off by default until measured on a GPU.
+bool dma_local_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_DMA_LOCAL");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
 at::Tensor dma_workspace(const at::Tensor& q) {
   const int64_t b = q.size(0), n = q.size(2);
@@ -96,6 +105,7 @@ std::tuple<at::Tensor, at::Tensor> dma_forward_cuda(const at::Tensor& q, const a
   a.head_dim = dh;
   a.window = window;
   a.scale = scale;
+  a.local = dma_local_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dma_forward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_forward");
   return {out, lse};
@@ -143,6 +153,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tenso
   a.head_dim = dh;
   a.window = window;
   a.scale = scale;
+  a.local = dma_local_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dma_backward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_backward");
   return {dq, dk, dv};

@@ -1,0 +1,59 @@
+"""The LOCAL CUDA DMA kernels (``DIFFKFC_CUDA_DMA_LOCAL=1``; csrc/cuda/dma_kernel.cu): each
+block compacts its band's valid keys from the mask itself instead of reading the scan
+kernel's cnt / pos. They visit the same keys in the same order and tiles as the default
+kernels, so outputs and gradients must be bit-identical to them, and match the reference.
+GPU only (the kernels are compile-checked everywhere by test_cuda_build.py).
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import diffkfc.ops as ops
+
+from .test_dma import check_forward_backward, make_qkv, make_valid
+
+pytestmark = [
+    pytest.mark.op("dilated_mask_attention"),
+    pytest.mark.skipif(not torch.cuda.is_available() or "cuda" not in ops.available_backends("cuda"),
+                       reason="needs a CUDA GPU and the cuda backend"),
+]
+
+
+def _outputs(q, k, v, valid, window, g):
+    q, k, v = (t.detach().requires_grad_(True) for t in (q, k, v))
+    with ops.backend("cuda"):
+        out = ops.dilated_mask_attention(q, k, v, valid, window)
+    return [out, *torch.autograd.grad(out, (q, k, v), g)]
+
+
+# Dh 64 (32 rows per block: the band fits 256 threads up to w = 112), Dh 16 (the generic
+# path, 8 rows: w <= 124), Dh 128 (16 rows: w <= 120); 113 / 125 / 121 fall back.
+@pytest.mark.parametrize("dh,windows", [(64, (0, 2, 8, 32, 112, 113)), (16, (3, 124, 125)), (128, (2, 120, 121))])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("mode", ["sparse", "half", "all", "none"])
+def test_local_kernels_equal_the_default_ones(monkeypatch, dh, windows, dtype, mode):
+    gen = torch.Generator().manual_seed(dh + len(mode))
+    shape = (3, 2, 196, dh)
+    q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
+    valid = make_valid([mode, "edges", "one"], 196, gen, "cuda")
+    g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
+    for window in windows:
+        monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "0")
+        default = _outputs(q, k, v, valid, window, g)
+        monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "1")
+        local = _outputs(q, k, v, valid, window, g)
+        for name, a, b in zip(("out", "dq", "dk", "dv"), local, default):
+            assert torch.equal(a, b), f"{name} differs at window {window}: max {(a.float() - b.float()).abs().max()}"
+
+
+@pytest.mark.parametrize("window", [0, 1, 2, 8, 30])
+@pytest.mark.parametrize("n", [1, 5, 33, 200])
+def test_local_kernels_match_the_reference(monkeypatch, window, n):
+    """Against the float64 reference, short and long rows (bands cut by both ends)."""
+    monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "1")
+    gen = torch.Generator().manual_seed(n * 31 + window)
+    for dh in (8, 64):
+        q, k, v = (make_qkv((2, 2, n, dh), "contiguous", gen, torch.float32, "cuda") for _ in range(3))
+        valid = make_valid(["sparse", "half"], n, gen, "cuda")
+        check_forward_backward("cuda", q, k, v, valid, window)
