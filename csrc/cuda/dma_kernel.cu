@@ -170,6 +170,39 @@ __device__ __forceinline__ void band_compact(const uint8_t* __restrict__ valid_r
   __syncthreads();
 }
 
+// The compacted keys of a query block (forward, dq): tiles over [blo, bhi) of `rows`, and
+// query i's own [c_lo, c_hi) (0, 0 when inactive). LOCAL: compacted by the block itself.
+struct KeyRange {
+  int blo, bhi, c_lo, c_hi;
+  const int32_t* rows;
+};
+
+template <bool LOCAL, int THREADS>
+__device__ __forceinline__ KeyRange key_range(const int32_t* __restrict__ cnt, const int32_t* pos,
+                                              const uint8_t* __restrict__ valid_row, int q0, int qlast, int i,
+                                              bool active, int w, int n, BandShared<THREADS>& band) {
+  KeyRange r{0, 0, 0, 0, pos};
+  if constexpr (LOCAL) {
+    const int ulo = band_lo(q0, w);
+    const int len = band_hi(qlast, w, n) - ulo;
+    band_compact<THREADS>(valid_row, ulo, len, band);
+    r.bhi = band.cnt[len];
+    if (active) {
+      r.c_lo = band.cnt[band_lo(i, w) - ulo];
+      r.c_hi = band.cnt[band_hi(i, w, n) - ulo];
+    }
+    r.rows = band.pos;
+  } else {  // the four counts are independent loads, issued together (the blocks are latency-bound)
+    r.blo = cnt[band_lo(q0, w)];
+    r.bhi = cnt[band_hi(qlast, w, n)];
+    if (active) {
+      r.c_lo = cnt[band_lo(i, w)];
+      r.c_hi = cnt[band_hi(i, w, n)];
+    }
+  }
+  return r;
+}
+
 __global__ void __launch_bounds__(kScanThreads)
     dma_compact_kernel(const uint8_t* __restrict__ valid, int64_t batch, int n, int32_t* __restrict__ cnt,
                        int32_t* __restrict__ pos) {
@@ -226,29 +259,10 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kern
     const int i = q0 + g;
     const bool active = i < n;
 
-    // the four counts are independent loads, issued together (the blocks are latency-bound)
     const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
-    int blo, bhi, c_lo = 0, c_hi = 0;
-    const int32_t* rows = pos;
-    if constexpr (LOCAL) {
-      const int ulo = band_lo(q0, w);
-      const int len = band_hi(qlast, w, n) - ulo;
-      band_compact<kThreads>(p.valid + b * n, ulo, len, band);
-      blo = 0;
-      bhi = band.cnt[len];
-      if (active) {
-        c_lo = band.cnt[band_lo(i, w) - ulo];
-        c_hi = band.cnt[band_hi(i, w, n) - ulo];
-      }
-      rows = band.pos;
-    } else {
-      blo = cnt[band_lo(q0, w)];
-      bhi = cnt[band_hi(qlast, w, n)];
-      if (active) {
-        c_lo = cnt[band_lo(i, w)];
-        c_hi = cnt[band_hi(i, w, n)];
-      }
-    }
+    const KeyRange kr = key_range<LOCAL>(cnt, pos, p.valid + b * n, q0, qlast, i, active, w, n, band);
+    const int blo = kr.blo, bhi = kr.bhi, c_lo = kr.c_lo, c_hi = kr.c_hi;
+    const int32_t* rows = kr.rows;
     A qr[EPT], acc[EPT];
     S::zero(acc);
     if (c_hi > c_lo) {  // a query without keys reads nothing (at 5 % valid, w = 2: ~77 % of them)
@@ -351,30 +365,12 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
     const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
     A qr[EPT], dor[EPT], dq[EPT];
     S::zero(dq);
-    int blo, bhi, c_lo = 0, c_hi = 0;
-    const int32_t* rows = pos;
     A delta = A(0), lse2 = neg_inf<A>();
-    if constexpr (LOCAL) {
-      if (active) lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);  // issued before the band's compaction
-      const int ulo = band_lo(q0, w);
-      const int len = band_hi(qlast, w, n) - ulo;
-      band_compact<kThreads>(p.valid + b * n, ulo, len, band);
-      blo = 0;
-      bhi = band.cnt[len];
-      if (active) {
-        c_lo = band.cnt[band_lo(i, w) - ulo];
-        c_hi = band.cnt[band_hi(i, w, n) - ulo];
-      }
-      rows = band.pos;
-    } else {
-      blo = cnt[band_lo(q0, w)];
-      bhi = cnt[band_hi(qlast, w, n)];
-      if (active) {
-        lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
-        c_lo = cnt[band_lo(i, w)];
-        c_hi = cnt[band_hi(i, w, n)];
-      }
-    }
+    if (active) lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+    const KeyRange kr = key_range<LOCAL>(cnt, pos, p.valid + b * n, q0, qlast, i, active, w, n, band);
+    const int blo = kr.blo, bhi = kr.bhi, c_lo = kr.c_lo;
+    int c_hi = kr.c_hi;
+    const int32_t* rows = kr.rows;
     if (lse2 > neg_inf<A>()) {  // else: no key (or past the end): zero gradient, delta 0, nothing read
       const int64_t row = head + static_cast<int64_t>(i) * dh;
       S::load(p.q + row, t, dh, qr);

@@ -256,19 +256,25 @@ def test_prepared_condition_equals_uncached():
         torch.testing.assert_close(unmasked, masked, rtol=1e-5, atol=1e-6)
 
 
+def _decoder_case(b: int, n: int, seed: int):
+    """A tiny model, ``x_t`` ``[b, n, 12]`` and its encoded condition (sparse keyframes)."""
+    model = tiny_model(feature_dim=12).eval()
+    g = torch.Generator().manual_seed(seed)
+    emb = torch.randn(b, model.config.text_dim, generator=g)
+    kf = Keyframes(torch.rand(b, n, generator=g) < 0.3, torch.randn(b, n, 12, generator=g))
+    x = torch.randn(b, n, 12, generator=g)
+    with torch.no_grad():
+        cond = model.encode_condition(emb, kf)
+    return model, b, x, cond
+
+
 def test_time_tokens_computed_ahead_give_the_same_output():
     """``denoise(..., t_emb=embed_timesteps(t))`` (a sampler's per-call table) is ``denoise``
     from ``t``; a table row broadcast over the batch is that step's token; bad tables are
     refused naming the argument."""
-    model = tiny_model(feature_dim=12).eval()
-    b, n = 3, 10
-    g = torch.Generator().manual_seed(2)
-    emb = torch.randn(b, model.config.text_dim, generator=g)
-    kf = Keyframes(torch.rand(b, n, generator=g) < 0.3, torch.randn(b, n, 12, generator=g))
-    x = torch.randn(b, n, 12, generator=g)
+    model, b, x, cond = _decoder_case(3, 10, seed=2)
     t = torch.tensor([7, 7, 7])
     with torch.no_grad():
-        cond = model.encode_condition(emb, kf)
         plain = model.denoise(x, t, cond)
         table = model.embed_timesteps(torch.tensor([999, 7, 0]))
         assert table.shape == (3, model.config.d_model)
@@ -360,15 +366,9 @@ def test_sdpa_backend_knob(monkeypatch):
     """DIFFKFC_SDPA restricts the decoder's attention kernels (a measuring knob): the
     same output with the math kernel on the CPU; a bad name is refused naming the variable;
     a kernel that cannot run the call fails rather than silently running another."""
-    model = tiny_model(feature_dim=12).eval()
-    b, n = 2, 8
-    g = torch.Generator().manual_seed(3)
-    emb = torch.randn(b, model.config.text_dim, generator=g)
-    kf = Keyframes(torch.rand(b, n, generator=g) < 0.3, torch.randn(b, n, 12, generator=g))
-    x = torch.randn(b, n, 12, generator=g)
+    model, b, x, cond = _decoder_case(2, 8, seed=3)
     t = torch.tensor([5, 900])
     with torch.no_grad():
-        cond = model.encode_condition(emb, kf)
         plain = model.denoise(x, t, cond)
         monkeypatch.setenv("DIFFKFC_SDPA", "math")
         assert layers.sdpa_backends() == ("math",)
