@@ -199,8 +199,8 @@ class DiffKFC(nn.Module):
     def embed_timesteps(self, t: torch.Tensor) -> torch.Tensor:
         """The time token ``y_t`` ``[S, d]`` of integer steps ``t`` ``[S]`` (what :meth:`denoise`
         computes from its ``t``). A sampler embeds its whole step sequence once per call and
-        passes rows of it as ``denoise(..., t_emb=)``: at batch 1 the ~9 small kernels of the
-        embedding were ~3 % of a recorded step."""
+        passes rows of it as ``denoise(..., t_emb=)``: 8 small kernels fewer per step, ~3 % of
+        the ~135 of a recorded batch-1 step by count (not timed)."""
         t = torch.as_tensor(t, device=self.motion_embed.weight.device)
         if t.dim() != 1 or t.dtype.is_floating_point:
             raise ValueError(f"t must be an integer [S] tensor, got {t.dtype} {tuple(t.shape)}")

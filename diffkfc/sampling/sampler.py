@@ -490,7 +490,8 @@ class Sampler:
             noise = _Noise(n=n, d=d, dtype=dtype, keys=st["keys"], pad=st["noise_pad"], generator=generator,
                            batch=b, device=device)
             cond_s, pad_s, pad_k, len_s = st["cond"], st["pad"], st["pad_k"], st["len_t"]
-            fmask_s, kf_s, world_s, temb_s = st["fmask"], st["kf_values"], st["world"], st["t_emb"]
+            fmask_s, kf_s, world_s = st["fmask"], st["kf_values"], st["world"]
+            tsteps_s, temb_s = st["t_steps"], st["t_emb"]
 
             def predict(x: torch.Tensor, t: int, i: int) -> torch.Tensor:
                 x_in = x.repeat(k, 1, 1) if k > 1 else x
@@ -498,7 +499,7 @@ class Sampler:
                     if temb_s is None:
                         out = denoise(x_in, torch.full((k * b,), t, dtype=torch.long, device=device), cond_s, pad_k)
                     else:  # views of step i's rows: no kernel
-                        out = denoise(x_in, st["t_steps"][i].expand(k * b), cond_s, pad_k,
+                        out = denoise(x_in, tsteps_s[i].expand(k * b), cond_s, pad_k,
                                       t_emb=temb_s[i].expand(k * b, -1))
                 out = out.to(dtype)
                 if k == 1:
