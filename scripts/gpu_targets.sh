@@ -17,6 +17,7 @@
 #                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
+#     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
 #     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
@@ -73,6 +74,10 @@ case "$P" in
       --json "$WORK/ops.json"
     step ops_local 60 env DIFFKFC_CUDA_DMA_LOCAL=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_local.json"
+    ;;
+  verify)  # the least a short call must bring: the compiled kernels' op tests (LOCAL included)
+    step tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
+      tests/ops/test_dma_cuda_local.py -k "not triton"
     ;;
   sample)
     step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text \
@@ -132,7 +137,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
+    echo "usage: $0 PART... (kernels check verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
     exit 2
     ;;
 esac
