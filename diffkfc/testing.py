@@ -1,9 +1,13 @@
-"""Shared test axes (STYLE item 6): devices, dtypes and the compiled backends present.
+"""Shared test axes (STYLE item 6): devices, dtypes and the compiled backends present;
+:func:`no_host_reads`, the detector of host syncs in a loop that must have none.
 
 Used by the test-suite and the benchmarks; importing it never fails without a GPU or
 without the compiled extension.
 """
 from __future__ import annotations
+
+import contextlib
+import threading
 
 import torch
 
@@ -49,3 +53,59 @@ def run_process_group(cmd: list[str], *, timeout: float, env=None, cwd=None):
         out, err = proc.communicate()
         raise subprocess.TimeoutExpired(cmd, timeout, output=out, stderr=err) from None
     return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+_SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", "nonzero")
+
+
+# host data turned into tensors: on a GPU each is a host-to-device copy, which a CUDA graph
+# capture refuses (pageable memory)
+_FROM_HOST = ("tensor", "as_tensor", "from_numpy")
+
+
+@contextlib.contextmanager
+def no_host_reads(where: str = "the loop"):
+    """Any read of a tensor's values back to Python (what would sync a CUDA stream and end a
+    graph capture), and any host value written into a tensor (a host-to-device copy, which a
+    capture refuses), raises inside the block — in the thread that entered it (the jobs'
+    writer thread converts the previous batch's motions while the sampling loop replays, as
+    it should). ``where`` names the block in the message."""
+    saved = {name: getattr(torch.Tensor, name) for name in (*_SYNCS, "__setitem__")}
+    saved_fns = {name: getattr(torch, name) for name in _FROM_HOST}
+    owner = threading.get_ident()
+
+    def forbid(name):
+        def f(self, *a, **k):
+            if threading.get_ident() != owner:
+                return saved[name](self, *a, **k)
+            raise AssertionError(f"host read inside {where}: Tensor.{name}")
+        return f
+
+    def forbid_fn(name):
+        fn = saved_fns[name]
+
+        def f(data, *a, **k):
+            if threading.get_ident() != owner or (name == "as_tensor" and isinstance(data, torch.Tensor)):
+                return fn(data, *a, **k)  # another thread, or no copy from the host
+            raise AssertionError(f"host data copied into a tensor inside {where}: torch.{name}")
+        return f
+
+    setitem = saved["__setitem__"]
+
+    def checked_setitem(self, index, value):
+        if threading.get_ident() == owner and not isinstance(value, torch.Tensor):
+            raise AssertionError(f"host value {value!r} written into a tensor inside {where}")
+        return setitem(self, index, value)
+
+    for name in _SYNCS:
+        setattr(torch.Tensor, name, forbid(name))
+    torch.Tensor.__setitem__ = checked_setitem
+    for name in _FROM_HOST:
+        setattr(torch, name, forbid_fn(name))
+    try:
+        yield
+    finally:
+        for name, fn in saved.items():
+            setattr(torch.Tensor, name, fn)
+        for name, fn in saved_fns.items():
+            setattr(torch, name, fn)

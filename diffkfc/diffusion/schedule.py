@@ -80,9 +80,9 @@ class NoiseSchedule(nn.Module):
     def extra_repr(self) -> str:
         return f"num_steps={self.num_steps}"
 
-    def _check_t(self, t: torch.Tensor, b: int) -> torch.Tensor:
-        """``t`` as ``[B]``; its values are checked when it lives on the CPU (a tensor on
-        another device is not read back: no host sync per training step)."""
+    def _check_t(self, t: torch.Tensor, b: int, values: bool = True) -> torch.Tensor:
+        """``t`` as ``[B]``; its values are checked when it lives on the CPU and ``values``
+        (a tensor on another device is not read back: no host sync per training step)."""
         t = torch.as_tensor(t)
         if t.dtype.is_floating_point or t.dtype == torch.bool:
             raise TypeError(f"t must be an integer tensor, got {t.dtype}")
@@ -90,7 +90,7 @@ class NoiseSchedule(nn.Module):
             t = t.expand(b)
         if t.shape != (b,):
             raise ValueError(f"t must be [B] = [{b}], got {tuple(t.shape)}")
-        if t.device.type == "cpu" and not torch.compiler.is_compiling() and bool(((t < 0) | (t >= self.num_steps)).any()):
+        if values and t.device.type == "cpu" and not torch.compiler.is_compiling() and bool(((t < 0) | (t >= self.num_steps)).any()):
             raise ValueError(f"t must lie in [0, {self.num_steps}), got {t.tolist()}")
         return t
 
@@ -100,12 +100,15 @@ class NoiseSchedule(nn.Module):
             cache[name] = getattr(self, name).detach().to("cpu", torch.float64).tolist()
         return cache[name]
 
-    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: "int | torch.Tensor") -> torch.Tensor:
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: "int | torch.Tensor", *,
+                  check_values: bool = True) -> torch.Tensor:
         """q(x_t | x_0) in closed form: ``x_t = √ᾱ_t x0 + √(1-ᾱ_t) ε`` (DDPM Eq. 4).
 
         ``t``: ``[B]`` integer tensor, or one int for the whole batch (then the coefficients
         are Python floats: nothing moves to the device). The one implementation of
         ``q_sample`` (the schedulers' ``add_noise`` and the inpainting sampler call it).
+        ``check_values=False``: ``t``'s values were checked (or drawn in range) before: the
+        training step's forward process reads nothing back.
         """
         if noise.shape != x0.shape:
             raise ValueError(f"add_noise: noise must have x0's shape {tuple(x0.shape)}, got {tuple(noise.shape)}")
@@ -113,7 +116,7 @@ class NoiseSchedule(nn.Module):
             if not 0 <= t < self.num_steps:
                 raise ValueError(f"t must lie in [0, {self.num_steps}), got {t}")
             return self._host("sqrt_alphas_cumprod")[t] * x0 + self._host("sqrt_one_minus_alphas_cumprod")[t] * noise
-        t = self._check_t(t, x0.shape[0])
+        t = self._check_t(t, x0.shape[0], values=check_values)
         return gather(self.sqrt_alphas_cumprod, t, x0) * x0 + gather(self.sqrt_one_minus_alphas_cumprod, t, x0) * noise
 
     def posterior_mean_variance(

@@ -226,6 +226,8 @@ def draw_training_inputs(
     drop_txt = _draw("rand", (b,), generator, device) < text_drop
     if t is None:
         t = _draw("randint", (b,), generator, device, high=schedule.num_steps)
+    else:  # given: checked here, once (on the CPU; the forward process does not read it back)
+        t = schedule._check_t(t, b)
     noise = _draw("randn", x0.shape, generator, device).to(x0.dtype)
     return TrainingDraws(keyframes, keep, drop_kf, drop_txt, t, noise)
 
@@ -260,7 +262,7 @@ def loss_from_draws(
     keyframes = keyframes.drop(draws.drop_kf)
     text_emb = text_emb.to(device).masked_fill(draws.drop_txt[:, None], 0.0)
     # 3. forward process, 4. denoiser
-    x_t = schedule.add_noise(x0, draws.noise, draws.t)
+    x_t = schedule.add_noise(x0, draws.noise, draws.t, check_values=False)  # checked when drawn
     amp = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext())
     with amp:
         pred = model(x_t, draws.t, text_emb, keyframes, pad)

@@ -6,9 +6,6 @@ loop reads is refreshed before a replay. The CUDA test at the end records real g
 """
 from __future__ import annotations
 
-import contextlib
-import threading
-
 import numpy as np
 import pytest
 import torch
@@ -17,63 +14,9 @@ from diffkfc.data import features_to_placement
 from diffkfc.sampling import Sampler, SampleSettings
 from diffkfc.sampling import graph as graph_mod
 from diffkfc.sampling.graph import LoopGraphs, flatten_tensors, signature
+from diffkfc.testing import no_host_reads
 
 from ._helpers import D, SKELETON, encoder, smooth_positions, tiny_model
-
-_SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", "nonzero")
-
-
-# host data turned into tensors: on a GPU each is a host-to-device copy, which a CUDA graph
-# capture refuses (pageable memory)
-_FROM_HOST = ("tensor", "as_tensor", "from_numpy")
-
-
-@contextlib.contextmanager
-def no_host_reads():
-    """Any read of a tensor's values back to Python (what would sync a CUDA stream and end a
-    graph capture), and any host value written into a tensor (a host-to-device copy, which a
-    capture refuses), raises inside the block — in the thread that runs the loop (the jobs'
-    writer thread converts the previous batch's motions meanwhile, as it should)."""
-    saved = {name: getattr(torch.Tensor, name) for name in (*_SYNCS, "__setitem__")}
-    saved_fns = {name: getattr(torch, name) for name in _FROM_HOST}
-    owner = threading.get_ident()
-
-    def forbid(name):
-        def f(self, *a, **k):
-            if threading.get_ident() != owner:
-                return saved[name](self, *a, **k)
-            raise AssertionError(f"host read inside the sampling loop: Tensor.{name}")
-        return f
-
-    def forbid_fn(name):
-        fn = saved_fns[name]
-
-        def f(data, *a, **k):
-            if threading.get_ident() != owner or (name == "as_tensor" and isinstance(data, torch.Tensor)):
-                return fn(data, *a, **k)  # another thread, or no copy from the host
-            raise AssertionError(f"host data copied into a tensor inside the sampling loop: torch.{name}")
-        return f
-
-    setitem = saved["__setitem__"]
-
-    def checked_setitem(self, index, value):
-        if threading.get_ident() == owner and not isinstance(value, torch.Tensor):
-            raise AssertionError(f"host value {value!r} written into a tensor inside the sampling loop")
-        return setitem(self, index, value)
-
-    for name in _SYNCS:
-        setattr(torch.Tensor, name, forbid(name))
-    torch.Tensor.__setitem__ = checked_setitem
-    for name in _FROM_HOST:
-        setattr(torch, name, forbid_fn(name))
-    try:
-        yield
-    finally:
-        for name, fn in saved.items():
-            setattr(torch.Tensor, name, fn)
-        for name, fn in saved_fns.items():
-            setattr(torch, name, fn)
-
 
 def _placed_sampler():
     from diffkfc.data.features import positions_to_features
@@ -115,7 +58,7 @@ def watched_replays(monkeypatch):
     replay = graph_mod._Recorded.replay
 
     def watched(self):
-        with no_host_reads():
+        with no_host_reads("the sampling loop"):
             return replay(self)
 
     monkeypatch.setattr(graph_mod._Recorded, "replay", watched)
