@@ -133,9 +133,10 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     ``triton`` kernel and dense SDPA visit all of them. So a wide window still goes to
     ``cuda`` when at most :func:`~diffkfc.ops.policy.cuda_max_density` of ``valid`` is set
     (0.25 forward only, always when a backward pass follows; the measurements are in
-    :mod:`diffkfc.ops.policy`). Reading the fraction costs one host sync, which the
-    ``cuda`` kernel makes anyway; a forced backend, ``torch.compile`` and a limit of 1
-    skip it.
+    :mod:`diffkfc.ops.policy`). Reading the fraction costs one host sync, so it is read
+    only eager and with a limit strictly between 0 and 1 (the forward-only default); a
+    forced backend, ``torch.compile`` and the limits 0 and 1 (1: the default with a
+    backward pass, so a training step reads nothing back) skip it.
     """
     dense = True
     compiling = is_compiling()
