@@ -63,14 +63,21 @@ _SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", 
 _FROM_HOST = ("tensor", "as_tensor", "from_numpy")
 
 
+def _host_index(index) -> bool:
+    """Whether an index holds host data that becomes an index tensor: a list or an array (on
+    a GPU a host-to-device copy from pageable memory, which synchronises)."""
+    parts = index if isinstance(index, tuple) else (index,)
+    return any(isinstance(i, list) or type(i).__module__ == "numpy" and hasattr(i, "shape") for i in parts)
+
+
 @contextlib.contextmanager
 def no_host_reads(where: str = "the loop"):
     """Any read of a tensor's values back to Python (what would sync a CUDA stream and end a
-    graph capture), and any host value written into a tensor (a host-to-device copy, which a
-    capture refuses), raises inside the block — in the thread that entered it (the jobs'
+    graph capture), and any host value written into a tensor or indexing one (a list or an
+    array: a host-to-device copy, which a capture refuses), raises inside the block — in the thread that entered it (the jobs'
     writer thread converts the previous batch's motions while the sampling loop replays, as
     it should). ``where`` names the block in the message."""
-    saved = {name: getattr(torch.Tensor, name) for name in (*_SYNCS, "__setitem__")}
+    saved = {name: getattr(torch.Tensor, name) for name in (*_SYNCS, "__setitem__", "__getitem__")}
     saved_fns = {name: getattr(torch, name) for name in _FROM_HOST}
     owner = threading.get_ident()
 
@@ -90,16 +97,25 @@ def no_host_reads(where: str = "the loop"):
             raise AssertionError(f"host data copied into a tensor inside {where}: torch.{name}")
         return f
 
-    setitem = saved["__setitem__"]
+    setitem, getitem = saved["__setitem__"], saved["__getitem__"]
 
     def checked_setitem(self, index, value):
-        if threading.get_ident() == owner and not isinstance(value, torch.Tensor):
-            raise AssertionError(f"host value {value!r} written into a tensor inside {where}")
+        if threading.get_ident() == owner:
+            if not isinstance(value, torch.Tensor):
+                raise AssertionError(f"host value {value!r} written into a tensor inside {where}")
+            if _host_index(index):
+                raise AssertionError(f"a tensor indexed by host data {index!r} inside {where}")
         return setitem(self, index, value)
+
+    def checked_getitem(self, index):
+        if threading.get_ident() == owner and _host_index(index):
+            raise AssertionError(f"a tensor indexed by host data {index!r} inside {where}")
+        return getitem(self, index)
 
     for name in _SYNCS:
         setattr(torch.Tensor, name, forbid(name))
     torch.Tensor.__setitem__ = checked_setitem
+    torch.Tensor.__getitem__ = checked_getitem
     for name in _FROM_HOST:
         setattr(torch, name, forbid_fn(name))
     try:

@@ -122,7 +122,7 @@ def kinematic_losses(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor
     out = {
         "pos": masked_mse(p_pred - p_gt, frame_w),
         "vel": masked_mse(v_pred - v_gt, pair_w),
-        "foot": masked_mse(v_pred[:, :, feet], foot_w),
+        "foot": masked_mse(v_pred.index_select(2, _index_on(feet, v_pred.device)), foot_w),
     }
     if placed is not None:
         out["kf_world"] = masked_mse(p_pred - p_gt, (placed & pad)[:, :, None, None])
@@ -137,6 +137,19 @@ def _skeleton(skeleton):
     from ..data.skeleton import get_skeleton
 
     return get_skeleton(skeleton)
+
+
+_INDEX_CACHE: dict[tuple[tuple[int, ...], torch.device], torch.Tensor] = {}
+
+
+def _index_on(values, device: torch.device) -> torch.Tensor:
+    """``values`` (ints) as an index tensor on ``device``, made once: indexing with the
+    list itself copies it to the device on every step (a synchronising host copy)."""
+    key = (tuple(int(v) for v in values), torch.device(device))
+    idx = _INDEX_CACHE.get(key)
+    if idx is None:
+        idx = _INDEX_CACHE[key] = torch.tensor(key[0], dtype=torch.long, device=device)
+    return idx
 
 
 def _draw(kind: str, shape, generator: torch.Generator | None, device: torch.device, **kw) -> torch.Tensor:
