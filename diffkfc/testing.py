@@ -55,7 +55,10 @@ def run_process_group(cmd: list[str], *, timeout: float, env=None, cwd=None):
     return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
 
 
-_SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", "nonzero")
+_SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", "nonzero", "argwhere",
+          "masked_select", "unique")
+# the same reads as functions of torch (their output's size depends on the values)
+_SYNC_FNS = ("nonzero", "argwhere", "masked_select", "unique")
 
 
 # host data turned into tensors: on a GPU each is a host-to-device copy, which a CUDA graph
@@ -63,22 +66,28 @@ _SYNCS = ("item", "tolist", "__bool__", "__int__", "__float__", "cpu", "numpy", 
 _FROM_HOST = ("tensor", "as_tensor", "from_numpy")
 
 
-def _host_index(index) -> bool:
-    """Whether an index holds host data that becomes an index tensor: a list or an array (on
-    a GPU a host-to-device copy from pageable memory, which synchronises)."""
-    parts = index if isinstance(index, tuple) else (index,)
-    return any(isinstance(i, list) or type(i).__module__ == "numpy" and hasattr(i, "shape") for i in parts)
+def _sync_index(index) -> str:
+    """What in an index synchronises on a GPU ("" if nothing): host data that becomes an
+    index tensor (a list or an array: a host-to-device copy from pageable memory), or a
+    boolean mask (its ``nonzero`` reads the count back)."""
+    for i in index if isinstance(index, tuple) else (index,):
+        if isinstance(i, list) or (type(i).__module__ == "numpy" and hasattr(i, "shape")):
+            return f"host data {i!r}"
+        if isinstance(i, torch.Tensor) and i.dtype == torch.bool:
+            return f"a boolean mask of shape {tuple(i.shape)}"
+    return ""
 
 
 @contextlib.contextmanager
 def no_host_reads(where: str = "the loop"):
     """Any read of a tensor's values back to Python (what would sync a CUDA stream and end a
-    graph capture), and any host value written into a tensor or indexing one (a list or an
-    array: a host-to-device copy, which a capture refuses), raises inside the block — in the thread that entered it (the jobs'
+    graph capture), any host value written into a tensor or indexing one (a list or an
+    array: a host-to-device copy, which a capture refuses) and any boolean-mask index (a
+    hidden ``nonzero``) raise inside the block — in the thread that entered it (the jobs'
     writer thread converts the previous batch's motions while the sampling loop replays, as
     it should). ``where`` names the block in the message."""
     saved = {name: getattr(torch.Tensor, name) for name in (*_SYNCS, "__setitem__", "__getitem__")}
-    saved_fns = {name: getattr(torch, name) for name in _FROM_HOST}
+    saved_fns = {name: getattr(torch, name) for name in (*_FROM_HOST, *_SYNC_FNS)}
     owner = threading.get_ident()
 
     def forbid(name):
@@ -97,19 +106,30 @@ def no_host_reads(where: str = "the loop"):
             raise AssertionError(f"host data copied into a tensor inside {where}: torch.{name}")
         return f
 
+    def forbid_sync_fn(name):
+        fn = saved_fns[name]
+
+        def f(*a, **k):
+            if threading.get_ident() != owner:
+                return fn(*a, **k)
+            raise AssertionError(f"host read inside {where}: torch.{name}")
+        return f
+
     setitem, getitem = saved["__setitem__"], saved["__getitem__"]
 
     def checked_setitem(self, index, value):
         if threading.get_ident() == owner:
             if not isinstance(value, torch.Tensor):
                 raise AssertionError(f"host value {value!r} written into a tensor inside {where}")
-            if _host_index(index):
-                raise AssertionError(f"a tensor indexed by host data {index!r} inside {where}")
+            what = _sync_index(index)
+            if what:
+                raise AssertionError(f"a tensor indexed by {what} inside {where}")
         return setitem(self, index, value)
 
     def checked_getitem(self, index):
-        if threading.get_ident() == owner and _host_index(index):
-            raise AssertionError(f"a tensor indexed by host data {index!r} inside {where}")
+        what = _sync_index(index) if threading.get_ident() == owner else ""
+        if what:
+            raise AssertionError(f"a tensor indexed by {what} inside {where}")
         return getitem(self, index)
 
     for name in _SYNCS:
@@ -118,6 +138,8 @@ def no_host_reads(where: str = "the loop"):
     torch.Tensor.__getitem__ = checked_getitem
     for name in _FROM_HOST:
         setattr(torch, name, forbid_fn(name))
+    for name in _SYNC_FNS:
+        setattr(torch, name, forbid_sync_fn(name))
     try:
         yield
     finally:

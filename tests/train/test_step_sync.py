@@ -74,3 +74,31 @@ def test_training_step_cuda_does_not_sync():
     finally:
         torch.cuda.set_sync_debug_mode(0)
     assert torch.isfinite(terms["loss"]).item()
+
+
+_X = torch.arange(6.0).view(2, 3)
+_SYNCING = {
+    "item": lambda: _X[0, 0].item(),
+    "bool": lambda: bool(_X.sum() > 0),
+    "list index": lambda: _X[:, [0, 2]],
+    "array index": lambda: _X[np.array([0, 1])],
+    "mask index": lambda: _X[_X > 2],
+    "mask write": lambda: _X.clone().__setitem__(_X > 2, torch.zeros(())),
+    "nonzero": lambda: torch.nonzero(_X),
+    "host tensor": lambda: torch.tensor([1.0]),
+    "host write": lambda: _X.clone().__setitem__(0, 1.0),
+}
+
+
+@pytest.mark.parametrize("name", list(_SYNCING))
+def test_detector_refuses_each_kind_of_host_read(name):
+    with no_host_reads("the block"), pytest.raises(AssertionError, match="inside the block"):
+        _SYNCING[name]()
+
+
+def test_detector_lets_device_work_through():
+    idx = torch.tensor([0, 2])
+    with no_host_reads("the block"):
+        out = _X[0] + _X[:, 1:].sum(-1).mean() + _X.index_select(1, idx).sum() + _X[:, idx].sum()
+        y = torch.where(_X > 2, out, _X)  # a mask through where(): no read
+    assert float(out.sum()) > 0 and y.shape == _X.shape
