@@ -7,7 +7,8 @@
 #                                            # (bench_ops --suite target) and a kernel profile
 #     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
 #                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
-#     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops, a kernel profile
+#     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops, a kernel profile,
+#                                            # the recorded loop with the fused add + LayerNorm
 #                                            # (sample1_autotune: compiled with GEMM autotuning)
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
 #     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / SDPA
@@ -88,6 +89,10 @@ case "$P" in
   sample1)  # batch 1: recorded and compiled loops, and the kernels of one 2-row denoiser call
     step sample1 200 "$PY" $S --batch 1 --configs paper,paper+text --paths graph,compiled --profile \
       --profile-batch 1 --budget-s 150 --json "$WORK/sample1.json"
+    # the fused add + LayerNorm forced at batch 1 (default: from 8,192 rows): in a recorded loop
+    # its Python launch cost is gone; the first H200 call had paper+text 70.4 -> 56.9 ms, paper 51.9 -> 51.1
+    step sample1_fused 90 env DIFFKFC_FUSED_NORM=1 "$PY" $S --batch 1 --configs paper,paper+text --paths graph \
+      --budget-s 60 --json "$WORK/sample1_fused.json"
     ;;
   sample1_autotune)  # batch 1, compiled with Inductor's GEMM autotuning (DIFFKFC_COMPILE_MODE)
     step sample1_autotune 240 env DIFFKFC_COMPILE_MODE=max-autotune-no-cudagraphs "$PY" $S --batch 1 --configs paper \
