@@ -261,8 +261,10 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
     of the ``outer`` steps is a Gauss–Newton step: ``iters``
     conjugate-gradient iterations (CGLS, per row, started at 0: the smallest correction in
     the normalised-feature metric, spread evenly over the frames before each keyframe) on
-    the linearised problem ``min_δ ‖r + J δ‖²``, with ``J δ`` by forward-mode and
-    ``Jᵀ r`` by reverse-mode AD; the correction is then blurred over time
+    the linearised problem ``min_δ ‖r + J δ‖²``, with ``J δ`` and ``Jᵀ r`` in closed form
+    (:mod:`diffkfc.sampling.world_linear`: the derivative of the decoder's root
+    integration, on the residual's feature channels only; the same map as autograd's to
+    float rounding, ~10× fewer kernels); the correction is then blurred over time
     (:meth:`WorldTargets.smooth`, ``smooth`` frames), so a keyframe is reached by a smooth
     bump rather than a jump at one frame, and the next step re-linearises and corrects
     what the blur left. (Solving through the blur instead, ``min ‖r + J S u‖²``, is
@@ -274,41 +276,39 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
     """
     if not targets.active or iters <= 0 or scale <= 0 or outer <= 0:
         return x0
-    dims = (1, 2)
-    xd = None
-    with torch.inference_mode(False), torch.enable_grad():
-        x = x0.detach().to(_GUIDANCE_DTYPE).clone()
-        for _ in range(int(outer)):
-            r, vjp_fn = torch.func.vjp(targets.residual, x)
-            xd = x.detach()
+    from .world_linear import linearize
 
-            def jvp_fn(v: torch.Tensor) -> torch.Tensor:  # J v
-                return torch.func.jvp(targets.residual, (xd,), (v,))[1]
+    dims = (1, 2)
+    pad = targets.pad[..., None]
+    with torch.no_grad():
+        x = x0.detach().to(_GUIDANCE_DTYPE)
+        for _ in range(int(outer)):
+            lin = linearize(targets, x)  # J v, Jᵀ g in closed form, on the residual's channels
 
             def vjp_s(res: torch.Tensor) -> torch.Tensor:  # Jᵀ res (real frames only)
-                return vjp_fn(res)[0] * targets.pad[..., None]
+                return lin.vjp(res) * pad
 
-            with torch.no_grad():
-                delta = torch.zeros_like(x)
-                res = r.detach().clone()                      # residual of the linear model
-                sdir = -vjp_s(res)                            # −Jᵀ r
-                pdir = sdir.clone()
-                gamma = sdir.square().sum(dims)
-                gamma0 = gamma.clone()
-                for _ in range(int(iters)):
-                    q = jvp_fn(pdir)
-                    den = q.flatten(1).square().sum(-1)     # ‖J p‖²
-                    # converged rows stop (CG on round-off would take O(1) steps in noise directions)
-                    live = (gamma > CG_TOL * gamma0) & (den > 0)
-                    alpha = torch.where(live, gamma / den.clamp_min(1e-300), torch.zeros_like(den))
-                    delta = delta + alpha[:, None, None] * pdir
-                    res = res + alpha[:, None, None, None] * q
-                    sdir = -vjp_s(res)
-                    g_new = sdir.square().sum(dims)
-                    beta = torch.where(live, g_new / gamma.clamp_min(1e-300), torch.zeros_like(g_new))
-                    pdir = sdir + beta[:, None, None] * pdir
-                    gamma = g_new
-                x = x + float(scale) * targets.smooth(delta)
+            delta = None
+            res = lin.residual                            # residual of the linear model
+            sdir = -vjp_s(res)                            # −Jᵀ r
+            pdir = sdir
+            gamma = sdir.square().sum(dims)
+            gamma0 = gamma
+            for _ in range(int(iters)):
+                q = lin.jvp(pdir)
+                den = q.flatten(1).square().sum(-1)       # ‖J p‖²
+                # converged rows stop (CG on round-off would take O(1) steps in noise directions)
+                live = (gamma > CG_TOL * gamma0) & (den > 0)
+                alpha = torch.where(live, gamma / den.clamp_min(1e-300), torch.zeros_like(den))
+                step = alpha[:, None, None] * pdir
+                delta = step if delta is None else delta + step
+                res = res + alpha[:, None, None, None] * q
+                sdir = -vjp_s(res)
+                g_new = sdir.square().sum(dims)
+                beta = torch.where(live, g_new / gamma.clamp_min(1e-300), torch.zeros_like(g_new))
+                pdir = sdir + beta[:, None, None] * pdir
+                gamma = g_new
+            x = x + float(scale) * lin.pad_channels(targets.smooth(delta))
     return x.to(x0.dtype)
 
 

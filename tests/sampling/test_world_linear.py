@@ -1,0 +1,108 @@
+"""The closed-form J v / Jᵀ g of the world-joint residual against torch.func, and the
+Gauss–Newton step built on them against the same step through torch.func."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from diffkfc.data import features_to_placement, get_skeleton
+from diffkfc.model import Keyframes
+from diffkfc.sampling import guidance as G
+from diffkfc.sampling.world_linear import linearize
+
+
+def _targets(skeleton: str, b=3, n=40, seed=0, pad=True):
+    """Random motions (normalised), placed keyframes at uneven frames (rows with 3, 2, 1:
+    unused slots), the last rows padded."""
+    sk = get_skeleton(skeleton)
+    d = sk.feature_size
+    g = torch.Generator().manual_seed(seed)
+    mean = torch.randn(d, generator=g) * 0.01
+    std = torch.rand(d, generator=g) * 0.05 + 0.05
+    raw = torch.randn(b, n, d, generator=g, dtype=torch.float64) * 0.05
+    raw[..., 0] += 0.03                               # turning
+    raw[..., 1:3] += torch.tensor([0.01, 0.02], dtype=torch.float64)  # and walking
+    raw[..., 3] += 0.9
+    place = features_to_placement(raw.float(), sk)
+    values = ((raw.float() - mean) / std)
+    idx = torch.tensor([[0, 15, 39], [10, 30, -1], [25, -1, -1]])[:b]
+    kf = Keyframes.from_indices(idx, values).with_placement(place)
+    pad_mask = torch.ones(b, n, dtype=torch.bool)
+    if pad:
+        pad_mask[1, 35:] = False
+        pad_mask[2, 30:] = False
+    targets = G.WorldTargets(kf, mean, std, skeleton, pad=pad_mask, smooth=3.0)
+    return targets, (torch.randn(b, n, d, generator=g, dtype=torch.float64) * 0.3)
+
+
+@pytest.mark.parametrize("skeleton", ["t2m", "deepmimic"])
+def test_closed_form_jvp_and_vjp_equal_autodiff(skeleton):
+    targets, x = _targets(skeleton)
+    lin = linearize(targets, x)
+    r, vjp_fn = torch.func.vjp(targets.residual, x)
+    torch.testing.assert_close(lin.residual, r, rtol=0, atol=0)
+    c = lin.channels
+    assert c == 4 + 3 * (get_skeleton(skeleton).num_joints - 1)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        v = torch.randn(x.shape, generator=g, dtype=x.dtype)
+        jv = torch.func.jvp(targets.residual, (x,), (v,))[1]
+        torch.testing.assert_close(lin.jvp(v[..., :c]), jv, rtol=1e-12, atol=1e-12)
+        w = torch.randn(r.shape, generator=g, dtype=x.dtype)
+        full = vjp_fn(w)[0]
+        assert full[..., c:].abs().max() == 0  # the residual reads only the first C channels
+        torch.testing.assert_close(lin.pad_channels(lin.vjp(w)), full, rtol=1e-12, atol=1e-12)
+    # unused keyframe slots (row 2 has one keyframe) contribute nothing either way
+    assert lin.jvp(torch.randn(x[..., :c].shape, dtype=x.dtype, generator=g))[2, 1:].abs().max() == 0
+
+
+def _autodiff_step(x0, targets, *, scale, iters, outer=1):
+    """The Gauss–Newton step of ``G.world_keyframe_step`` with J v / Jᵀ g through torch.func."""
+    x = x0.detach().to(torch.float64).clone()
+    for _ in range(outer):
+        r, vjp_fn = torch.func.vjp(targets.residual, x)
+        xd = x.detach()
+        jvp = lambda v: torch.func.jvp(targets.residual, (xd,), (v,))[1]  # noqa: E731
+        vjp = lambda w: vjp_fn(w)[0] * targets.pad[..., None]  # noqa: E731
+        delta = torch.zeros_like(x)
+        res = r.detach()
+        sdir = -vjp(res)
+        pdir, gamma = sdir, sdir.square().sum((1, 2))
+        gamma0 = gamma
+        for _ in range(iters):
+            q = jvp(pdir)
+            den = q.flatten(1).square().sum(-1)
+            live = (gamma > G.CG_TOL * gamma0) & (den > 0)
+            alpha = torch.where(live, gamma / den.clamp_min(1e-300), torch.zeros_like(den))
+            delta = delta + alpha[:, None, None] * pdir
+            res = res + alpha[:, None, None, None] * q
+            sdir = -vjp(res)
+            g_new = sdir.square().sum((1, 2))
+            beta = torch.where(live, g_new / gamma.clamp_min(1e-300), torch.zeros_like(g_new))
+            pdir, gamma = sdir + beta[:, None, None] * pdir, g_new
+        x = x + scale * targets.smooth(delta)
+    return x.to(x0.dtype)
+
+
+@pytest.mark.parametrize("skeleton", ["t2m", "deepmimic"])
+def test_gauss_newton_step_equals_the_autodiff_step(skeleton):
+    """Few CG iterations (beyond ~6 CG's own rounding grows by orders of magnitude per
+    iteration, in either formulation) and two outer steps: the same correction."""
+    targets, x = _targets(skeleton)
+    x0 = x.float()
+    for iters, outer in ((1, 1), (3, 2), (4, 1)):
+        want = _autodiff_step(x0, targets, scale=0.7, iters=iters, outer=outer)
+        got = G.world_keyframe_step(x0, targets, scale=0.7, iters=iters, outer=outer)
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+        assert (got - x0).abs().max() > 1e-3  # it moved
+        assert torch.equal(got[~targets.pad], x0[~targets.pad])  # padded frames stay
+
+
+def test_gauss_newton_step_in_inference_mode_and_lowers_the_error():
+    targets, x = _targets("deepmimic")
+    x0 = x.float()
+    with torch.inference_mode():
+        out = G.world_keyframe_step(x0, targets, scale=1.0, iters=8, outer=3)
+    assert (targets.error(out) < 0.4 * targets.error(x0)).all()
+    assert np.isfinite(out.numpy()).all()
