@@ -23,7 +23,10 @@ rows each: ``bf16`` (autocast; x_t and the scheduler in fp32) and ``bf16-true`` 
 copy of the weights, bf16 activations; x_t and the scheduler in fp32).
 
 Guidance configs: ``plain`` (1 pass), ``paper`` (keyframe CFG 2.5 + transition guidance
-r = 100, x0 mode: 2 passes), ``paper+text`` (text CFG 1.5 too: 3 passes). Each timed call
+r = 100, x0 mode: 2 passes), ``paper+text`` (text CFG 1.5 too: 3 passes), ``paper+world``
+(``paper`` with placed keyframes on the t2m skeleton, so the world-space keyframe guidance
+runs with its defaults: the path of ``diffkfc sample`` / ``demo`` / ``eval`` with keyframes
+taken from motions). Each timed call
 follows a warm-up call of the same shapes (3 steps), checked finite; the row says so. The
 card's bf16 matmul rate is measured in the run (8192² products, CUDA events); the
 denoiser's FLOPs per step are counted with ``torch.utils.flop_counter`` on the prepared
@@ -56,8 +59,14 @@ CONFIGS = {
     "paper": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="x0"),
     "paper+text": dict(kf_scale=2.5, text_scale=1.5, tg_scale=100.0, tg_mode="x0"),
     "guided-exact": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="exact"),
+    "paper+world": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="x0"),
 }
-PASSES = {"plain": 1, "paper": 2, "paper+text": 3, "guided-exact": 2}
+PASSES = {"plain": 1, "paper": 2, "paper+text": 3, "guided-exact": 2, "paper+world": 2}
+# configs whose keyframes are placed (root position and heading given) and whose sampler has
+# the skeleton and feature statistics: the world-space keyframe guidance acts, with its
+# defaults (SampleSettings.kf_guidance, kf_guidance_iters, kf_refine_iters) — the path of
+# ``diffkfc sample`` / ``demo`` / ``eval`` with keyframes taken from motions
+PLACED = {"paper+world"}
 SAMPLERS = {"ddim50": dict(sampler="ddim", steps=50), "ddpm1000": dict(sampler="ddpm", steps=None)}
 STEPS = {"ddim50": 50, "ddpm1000": 1000}
 
@@ -104,13 +113,18 @@ def matmul_rate(device: torch.device) -> dict:
     return {"tflops": 2 * n**3 / t / 1e12, "n": n, "dtype": str(dtype).replace("torch.", "")}
 
 
-def make_inputs(cfg, bs: int, n: int, device, seed: int = 0):
+def make_inputs(cfg, bs: int, n: int, device, seed: int = 0, placed: bool = False):
     g = torch.Generator().manual_seed(seed)
     emb = torch.randn(bs, cfg.text_dim, generator=g).to(device)
     mask = torch.zeros(bs, n, dtype=torch.bool)
     mask[:, :: max(1, n // 10)] = True  # ~10 % keyframes, the first frame included
-    kf = Keyframes(mask.to(device), torch.randn(bs, n, cfg.feature_dim, generator=g).to(device))
-    return emb, kf
+    values = torch.randn(bs, n, cfg.feature_dim, generator=g)
+    kf = Keyframes(mask, values)
+    if placed:  # where the keyframes put the body: the root path of a slow random motion
+        from diffkfc.data import features_to_placement
+
+        kf = kf.with_placement(features_to_placement(0.05 * values, "t2m"))
+    return emb, kf.to(device)
 
 
 @contextlib.contextmanager
@@ -266,7 +280,7 @@ def main(argv=None) -> int:
                                        for q_ in (["fp32"] if p_ == "reference" else a.precisions.split(","))]:
                         if path == "reference" and bs not in ref_batches:
                             continue
-                        if device.type != "cuda" and want != a.precisions.split(",")[0]:
+                        if device.type != "cuda" and path != "reference" and want != a.precisions.split(",")[0]:
                             continue  # every precision is fp32 off CUDA
                         case = f"{preset} B={bs} {sname} {cname} {path} {want}"
                         if a.budget_s and time.perf_counter() - t_start > a.budget_s:
@@ -278,9 +292,11 @@ def main(argv=None) -> int:
                         prec = path_precision(path, device, want)
                         m = model if path == "reference" else fast_model
                         recorded = path in ("graph", "compiled")
-                        sampler = Sampler(m, precision=prec, graph=recorded, compile=path == "compiled")
+                        world = {"skeleton": "t2m", "mean": torch.zeros(263), "std": torch.ones(263)} \
+                            if cname in PLACED else {}
+                        sampler = Sampler(m, precision=prec, graph=recorded, compile=path == "compiled", **world)
                         st = SampleSettings(**SAMPLERS[sname], **CONFIGS[cname])
-                        emb, kf = make_inputs(cfg, bs, n, device)
+                        emb, kf = make_inputs(cfg, bs, n, device, placed=cname in PLACED)
                         seeds = list(range(bs))
                         record_s = None
                         with path_context(path):

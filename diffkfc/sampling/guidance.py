@@ -205,6 +205,8 @@ class WorldTargets:
         j = self.joints.shape[2]
         self.joint_w = torch.ones(j, dtype=torch.float32, device=placed.device)
         self.joint_w[0] = math.sqrt(max(j - 1, 1))
+        # (heading, root x, root z) -> (root x, 0, root z), for world_linear's J v
+        self.root_xz = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], device=placed.device)
 
     @property
     def active(self) -> bool:
@@ -279,34 +281,30 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
     from .world_linear import linearize
 
     dims = (1, 2)
-    pad = targets.pad[..., None]
     with torch.no_grad():
         x = x0.detach().to(_GUIDANCE_DTYPE)
+        descent = None  # −std on real frames, 0 on padding: Jᵀ's output scale, sign and mask in one
         for _ in range(int(outer)):
             lin = linearize(targets, x)  # J v, Jᵀ g in closed form, on the residual's channels
-
-            def vjp_s(res: torch.Tensor) -> torch.Tensor:  # Jᵀ res (real frames only)
-                return lin.vjp(res) * pad
-
-            delta = None
-            res = lin.residual                            # residual of the linear model
-            sdir = -vjp_s(res)                            # −Jᵀ r
-            pdir = sdir
+            if descent is None:
+                descent = -lin.std * targets.pad[..., None].to(x.dtype)
+            res = lin.residual                             # residual of the linear model
+            sdir = lin.vjp(res, descent)                   # −Jᵀ r (real frames only)
+            pdir, delta = sdir, None
             gamma = sdir.square().sum(dims)
-            gamma0 = gamma
+            tol = CG_TOL * gamma
             for _ in range(int(iters)):
                 q = lin.jvp(pdir)
-                den = q.flatten(1).square().sum(-1)       # ‖J p‖²
+                den = q.square().sum((1, 2, 3))            # ‖J p‖²
                 # converged rows stop (CG on round-off would take O(1) steps in noise directions)
-                live = (gamma > CG_TOL * gamma0) & (den > 0)
-                alpha = torch.where(live, gamma / den.clamp_min(1e-300), torch.zeros_like(den))
-                step = alpha[:, None, None] * pdir
-                delta = step if delta is None else delta + step
-                res = res + alpha[:, None, None, None] * q
-                sdir = -vjp_s(res)
+                live = (gamma > tol) & (den > 0)
+                alpha = torch.where(live, gamma / den.clamp_min(1e-300), 0.0)
+                delta = alpha[:, None, None] * pdir if delta is None else torch.addcmul(delta, alpha[:, None, None], pdir)
+                res = torch.addcmul(res, alpha[:, None, None, None], q)
+                sdir = lin.vjp(res, descent)
                 g_new = sdir.square().sum(dims)
-                beta = torch.where(live, g_new / gamma.clamp_min(1e-300), torch.zeros_like(g_new))
-                pdir = sdir + beta[:, None, None] * pdir
+                beta = torch.where(live, g_new / gamma.clamp_min(1e-300), 0.0)
+                pdir = torch.addcmul(sdir, beta[:, None, None], pdir)
                 gamma = g_new
             x = x + float(scale) * lin.pad_channels(targets.smooth(delta))
     return x.to(x0.dtype)

@@ -41,7 +41,11 @@ def _reverse_cumsum(v: torch.Tensor) -> torch.Tensor:
 class WorldLinearization:
     """``r``, ``J v`` and ``Jᵀ g`` of a :class:`~diffkfc.sampling.guidance.WorldTargets`
     residual at ``x`` (normalised ``[B, N, D]``); tangents and cotangents are ``[B, N, C]``
-    over the first :attr:`channels` features (:meth:`pad_channels` widens to ``D``)."""
+    over the first :attr:`channels` features (:meth:`pad_channels` widens to ``D``).
+
+    Rotations about y act on ``(x, y, z)`` as ``v · (c, 1, c) + flip(v) · (s, 0, −s)``
+    (``flip``: ``(z, y, x)``), and on ``(x, z)`` pairs the same way, so each is two products
+    and a flip, and its transpose the same with the flip after the product."""
 
     def __init__(self, targets, x: torch.Tensor) -> None:
         j = targets.joints.shape[2]
@@ -53,18 +57,25 @@ class WorldLinearization:
         b, n = x.shape[:2]
         self.shape = (b, n, j)
         ang = _exclusive_cumsum(raw[..., 0])
-        self.cos, self.sin = torch.cos(2 * ang), -torch.sin(2 * ang)                 # [B, N]
+        cos, sin = torch.cos(2 * ang), -torch.sin(2 * ang)                            # [B, N]
         u = torch.nn.functional.pad(raw[:, :-1, 1:3], (0, 0, 1, 0))                  # u_{f-1}, 0 at f = 0
-        self.step_x = u[..., 0] * self.cos + u[..., 1] * self.sin                     # s_f
-        self.step_z = u[..., 1] * self.cos - u[..., 0] * self.sin
+        self.rot_c = torch.stack([cos, cos], -1)                                      # R on (x, z) pairs
+        self.rot_s = torch.stack([sin, -sin], -1)
+        step = u * self.rot_c + u.flip(-1) * self.rot_s                               # s_f = R_f u_{f-1}
+        self.perp = torch.stack([-2 * step[..., 1], 2 * step[..., 0]], -1)            # ∂s_f / ∂a_f
         self.idx = targets.idx                                                        # [B, K]
         k = self.idx.shape[1]
-        self.cos_k, self.sin_k = self.cos.gather(1, self.idx), self.sin.gather(1, self.idx)
+        cos_k, sin_k = cos.gather(1, self.idx)[..., None], sin.gather(1, self.idx)[..., None]
+        one, zero = torch.ones_like(cos_k), torch.zeros_like(cos_k)
+        self.rot3_c = torch.stack([cos_k, one, cos_k], -1)                            # [B, K, 1, 3]
+        self.rot3_s = torch.stack([sin_k, zero, -sin_k], -1)
         ric = raw[..., 4:].unflatten(-1, (j - 1, 3))
         ric_k = ric.gather(1, self.idx[..., None, None].expand(b, k, j - 1, 3))       # [B, K, J-1, 3]
-        ck, sk = self.cos_k[..., None], self.sin_k[..., None]
-        self.q_x = ric_k[..., 0] * ck + ric_k[..., 2] * sk                            # R p at the keyframes
-        self.q_z = ric_k[..., 2] * ck - ric_k[..., 0] * sk
+        q = ric_k * self.rot3_c + ric_k.flip(-1) * self.rot3_s                        # R p at the keyframes
+        self.perp3 = torch.stack([-2 * q[..., 2], torch.zeros_like(q[..., 1]), 2 * q[..., 0]], -1)
+        # (a, o_x, o_z) -> (o_x, 0, o_z): the root's xz offset of every joint (made with the
+        # targets, before the loop: a host tensor here would be a copy in a recorded graph)
+        self.root_xz = targets.root_xz.to(dt)
         self.weight = (targets.ok[..., None].to(dt) * targets.joint_w.to(dt))[..., None]  # [B, K, J, 1]
         self.residual = targets.residual(x)
 
@@ -73,8 +84,7 @@ class WorldLinearization:
         return torch.nn.functional.pad(v, (0, self.dim - self.channels))
 
     def _gather(self, v: torch.Tensor) -> torch.Tensor:
-        idx = self.idx.view(*self.idx.shape, *([1] * (v.dim() - 2))).expand(-1, -1, *v.shape[2:])
-        return v.gather(1, idx)
+        return v.gather(1, self.idx[..., None].expand(-1, -1, v.shape[-1]))
 
     def jvp(self, v: torch.Tensor) -> torch.Tensor:
         """``J v``: ``[B, N, C]`` (normalised features) -> ``[B, K, J, 3]``."""
@@ -82,44 +92,37 @@ class WorldLinearization:
         d = v * self.std
         dang = _exclusive_cumsum(d[..., 0])
         du = torch.nn.functional.pad(d[:, :-1, 1:3], (0, 0, 1, 0))
-        dsx = du[..., 0] * self.cos + du[..., 1] * self.sin - 2 * dang * self.step_z
-        dsz = du[..., 1] * self.cos - du[..., 0] * self.sin + 2 * dang * self.step_x
-        droot = torch.cumsum(torch.stack([dsx, dsz], -1), 1)                          # [B, N, 2]
-        dang_k = self._gather(dang)[..., None]
-        droot_k = self._gather(droot)
-        dh_k = self._gather(d[..., 3])
-        dp = self._gather(d[..., 4:]).unflatten(-1, (j - 1, 3))
-        ck, sk = self.cos_k[..., None], self.sin_k[..., None]
-        ox, oz = droot_k[..., :1], droot_k[..., 1:]
-        jx = dp[..., 0] * ck + dp[..., 2] * sk - 2 * dang_k * self.q_z + ox
-        jz = dp[..., 2] * ck - dp[..., 0] * sk + 2 * dang_k * self.q_x + oz
-        joints = torch.stack([jx, dp[..., 1], jz], -1)                                # [B, K, J-1, 3]
-        root = torch.stack([droot_k[..., 0], dh_k, droot_k[..., 1]], -1)[:, :, None]
+        ds = torch.addcmul(du * self.rot_c, du.flip(-1), self.rot_s)
+        ds = torch.addcmul(ds, dang[..., None], self.perp)
+        heading_root = self._gather(torch.cat([dang[..., None], torch.cumsum(ds, 1)], -1))  # (a, o_x, o_z)
+        pose = self._gather(d[..., 3:])                                               # (h, p) at the keyframes
+        dp = pose[..., 1:].unflatten(-1, (j - 1, 3))
+        joints = torch.addcmul(dp * self.rot3_c, dp.flip(-1), self.rot3_s)
+        joints = torch.addcmul(joints, heading_root[..., :1, None], self.perp3)
+        joints = joints + (heading_root @ self.root_xz)[:, :, None]
+        root = torch.stack([heading_root[..., 1], pose[..., 0], heading_root[..., 2]], -1)[:, :, None]
         return torch.cat([root, joints], 2) * self.weight
 
-    def vjp(self, g: torch.Tensor) -> torch.Tensor:
-        """``Jᵀ g``: ``[B, K, J, 3]`` -> ``[B, N, C]`` (normalised features)."""
+    def vjp(self, g: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+        """``Jᵀ g``: ``[B, K, J, 3]`` -> ``[B, N, C]`` (normalised features), times ``scale``
+        (broadcast to ``[B, N, C]``) where given — the feature std folded with a sign or a mask."""
         b, n, j = self.shape
         k = self.idx.shape[1]
         g = g * self.weight
         g0, gj = g[:, :, 0], g[:, :, 1:]
-        ck, sk = self.cos_k[..., None], self.sin_k[..., None]
-        gx, gy, gz = gj[..., 0], gj[..., 1], gj[..., 2]
-        cot_p = torch.stack([gx * ck - gz * sk, gy, gx * sk + gz * ck], -1).flatten(2)  # [B, K, 3 (J-1)]
-        cot_ang_k = 2 * (gz * self.q_x - gx * self.q_z).sum(-1)                         # [B, K]
-        cot_root_k = torch.stack([g0[..., 0] + gx.sum(-1), g0[..., 2] + gz.sum(-1)], -1)  # [B, K, 2]
-        # every per-keyframe cotangent into its frame: [h, root x, root z, heading, p (3 (J-1))]
-        per_k = torch.cat([g0[..., 1:2], cot_root_k, cot_ang_k[..., None], cot_p], -1)
+        cot_p = gj * self.rot3_c + (gj * self.rot3_s).flip(-1)                       # Rᵀ g
+        cot_ang_k = (gj * self.perp3).sum((-1, -2))                                   # [B, K]
+        tot = gj.sum(2) + g0                                                          # [B, K, 3]: x, z -> o
+        # every keyframe's cotangent into its frame, in the output's layout: (a, o_x, o_z, h, p)
+        per_k = torch.cat([cot_ang_k[..., None], tot[..., ::2], g0[..., 1:2], cot_p.flatten(2)], -1)
         frames = torch.zeros(b, n, per_k.shape[-1], dtype=g.dtype, device=g.device)
         frames = frames.scatter_add(1, self.idx[..., None].expand(b, k, per_k.shape[-1]), per_k)
         big = _reverse_cumsum(frames[..., 1:3])                                        # ∂/∂s_t of o_f, f ≥ t
-        cot_u = torch.stack([big[..., 0] * self.cos - big[..., 1] * self.sin,
-                             big[..., 0] * self.sin + big[..., 1] * self.cos], -1)   # ∂/∂u_{t-1}
-        cot_ang = frames[..., 3] + 2 * (big[..., 1] * self.step_x - big[..., 0] * self.step_z)
-        cot_w = _reverse_cumsum(cot_ang) - cot_ang                                     # a_f = Σ_{t<f} ω_t
-        cot_u = torch.nn.functional.pad(cot_u[:, 1:], (0, 0, 0, 1))                  # u_t enters frame t + 1
-        out = torch.cat([cot_w[..., None], cot_u, frames[..., :1], frames[..., 4:]], -1)
-        return out * self.std
+        cot_u = big * self.rot_c + (big * self.rot_s).flip(-1)                        # ∂/∂u_{t-1}
+        cot_ang = frames[..., 0] + (big * self.perp).sum(-1)
+        frames[..., 0] = _reverse_cumsum(cot_ang) - cot_ang                           # a_f = Σ_{t<f} ω_t
+        frames[..., 1:3] = torch.nn.functional.pad(cot_u[:, 1:], (0, 0, 0, 1))         # u_t enters frame t + 1
+        return frames * (self.std if scale is None else scale)
 
 
 def linearize(targets, x: torch.Tensor) -> WorldLinearization:
