@@ -7,7 +7,8 @@
 #                                            # (bench_ops --suite target) and a kernel profile
 #     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
 #                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
-#     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops, a kernel profile,
+#     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops (paper guidance, with
+#                                            # placed keyframes (world guidance), text CFG), a kernel profile,
 #                                            # the recorded loop with the fused add + LayerNorm
 #                                            # (sample1_autotune: compiled with GEMM autotuning)
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
@@ -81,13 +82,13 @@ case "$P" in
       tests/ops/test_dma_cuda_local.py -k "not triton"
     ;;
   sample)
-    step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text \
+    step sample 140 "$PY" $S --batch 512,1 --reference-batches 512 --configs paper,paper+text,paper+world \
       --paths fast,graph,reference --profile --budget-s 120 --json "$WORK/sample.json"
     step sample_unfused 80 env DIFFKFC_FUSED_NORM=0 "$PY" $S --batch 512,1 --configs paper,paper+text \
       --paths fast,graph --budget-s 60 --json "$WORK/sample_unfused.json"
     ;;
   sample1)  # batch 1: recorded and compiled loops, and the kernels of one 2-row denoiser call
-    step sample1 200 "$PY" $S --batch 1 --configs paper,paper+text --paths graph,compiled --profile \
+    step sample1 200 "$PY" $S --batch 1 --configs paper,paper+world,paper+text --paths graph,compiled --profile \
       --profile-batch 1 --budget-s 150 --json "$WORK/sample1.json"
     # the fused add + LayerNorm forced at batch 1 (default: from 8,192 rows): in a recorded loop
     # its Python launch cost is gone; the first H200 call had paper+text 70.4 -> 56.9 ms, paper 51.9 -> 51.1
