@@ -57,6 +57,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--n-basis", type=int, default=d.n_basis, help=f"Eq. 4 DCT bases m (default {d.n_basis})")
     g.add_argument("--grad-scale", type=float, default=d.grad_scale, help="MDM-grad scale (mode grad)")
     g.add_argument("--paste-keyframes", action="store_true", help="write the given keyframes into the output")
+    w = parser.add_argument_group("world-space keyframe guidance (placed keyframes: --keyframes from a motion)")
+    w.add_argument("--kf-guidance", type=float, default=d.kf_guidance,
+                   help=f"fraction of the Gauss-Newton step toward the keyframes' world joints taken at each "
+                        f"step (default {d.kf_guidance}; 0 = off)")
+    w.add_argument("--kf-guidance-iters", type=int, default=d.kf_guidance_iters,
+                   help=f"conjugate-gradient iterations per step (default {d.kf_guidance_iters})")
+    w.add_argument("--kf-guidance-steps", type=int, default=d.kf_guidance_steps,
+                   help="world guidance on the last K steps only (default: all)")
+    w.add_argument("--kf-refine-iters", type=int, default=d.kf_refine_iters,
+                   help=f"Gauss-Newton steps on the final motion (default {d.kf_refine_iters}; 0 = none)")
+    w.add_argument("--kf-guidance-smooth", type=float, default=d.kf_guidance_smooth,
+                   help=f"blur of the correction over time, frames (default {d.kf_guidance_smooth}; 0 = none)")
     g.add_argument("--seed", type=int, default=None,
                    help="seed (single mode; default: a random one, recorded in the npz and the manifest; jobs give "
                         "their own or derive one from their id)")
@@ -93,7 +105,10 @@ def settings_from_args(args: argparse.Namespace) -> SampleSettings:
     return SampleSettings(sampler=args.sampler, steps=args.steps, eta=args.eta, mode=args.mode,
                           kf_scale=args.kf_scale, text_scale=args.text_scale, tg_scale=args.tg_scale,
                           tg_mode=args.tg_mode, tg_steps=args.tg_steps, half_window=args.half_window,
-                          n_basis=args.n_basis, grad_scale=args.grad_scale, paste_keyframes=args.paste_keyframes)
+                          n_basis=args.n_basis, grad_scale=args.grad_scale, paste_keyframes=args.paste_keyframes,
+                          kf_guidance=args.kf_guidance, kf_guidance_iters=args.kf_guidance_iters,
+                          kf_guidance_steps=args.kf_guidance_steps, kf_refine_iters=args.kf_refine_iters,
+                          kf_guidance_smooth=args.kf_guidance_smooth)
 
 
 def _device(name: str) -> str:

@@ -94,3 +94,25 @@ def test_random_seed_is_drawn_and_recorded(run_dir, tmp_path):
     a, b = load_motion_npz(tmp_path / "o0" / "sample.npz"), load_motion_npz(again / "sample.npz")
     assert (a.features == b.features).all()
     shutil.rmtree(again)
+
+
+def test_world_guidance_flags_reach_the_settings(run_dir, tmp_path, capsys):
+    import argparse
+
+    from diffkfc.cli.sample import add_arguments, settings_from_args
+    from diffkfc.sampling import SampleSettings
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    d = SampleSettings()
+    st = settings_from_args(parser.parse_args([]))
+    assert (st.kf_guidance, st.kf_guidance_iters, st.kf_guidance_steps, st.kf_refine_iters, st.kf_guidance_smooth) == (
+        d.kf_guidance, d.kf_guidance_iters, d.kf_guidance_steps, d.kf_refine_iters, d.kf_guidance_smooth)
+    st = settings_from_args(parser.parse_args(["--kf-guidance", "0.5", "--kf-guidance-iters", "3",
+                                               "--kf-guidance-steps", "10", "--kf-refine-iters", "0",
+                                               "--kf-guidance-smooth", "0"]))
+    assert (st.kf_guidance, st.kf_guidance_iters, st.kf_guidance_steps, st.kf_refine_iters, st.kf_guidance_smooth) == (
+        0.5, 3, 10, 0, 0.0)
+    assert main(["sample", "--checkpoint", str(run_dir), "--text", "a", "--length", "20", "--kf-guidance-iters", "-1",
+                 "--out", str(tmp_path / "bad"), *FAST]) == 2
+    assert "kf_guidance_iters" in capsys.readouterr().err and not (tmp_path / "bad").exists()
