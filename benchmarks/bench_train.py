@@ -199,7 +199,9 @@ def _run(args, path: str, device: torch.device) -> dict:
         "loss": args.loss,
         "compiled": bool(path == "fast" and args.compile),
         "compile_mode": args.compile_mode if path == "fast" and args.compile else "",
-        "compile_scope": args.compile_scope if path == "fast" and args.compile else "",
+        "compile_scope": (("model (the whole loss failed to compile)" if getattr(loss_fn, "fallback", None)
+                           else args.compile_scope) if path == "fast" and args.compile else ""),
+        "compile_failure": getattr(loss_fn, "fallback", None),
         "length_bucket": args.length_bucket,
         "weights": "random",
         "model_tflop_per_step": step_flops / args.steps / 1e12,

@@ -30,7 +30,7 @@ set -u -o pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
 PARTS=${*:-kernels}
-PART=${PARTS// /+}
+PART=${PARTS// /-}  # the device tool brings back no file whose name has a "+"
 FINAL=${OUT:-$ROOT/gpu_out}
 WORK=/tmp/gpu_targets_$PART
 PY=${PYTHON:-python}
@@ -74,8 +74,9 @@ case "$P" in
       tests/sampling/test_graph.py tests/train/test_step_sync.py -k "not triton"
     step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
       --json "$WORK/ops.json"
-    step ops_local 60 env DIFFKFC_CUDA_DMA_LOCAL=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
-      --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_local.json"
+    # the scan-based cuda DMA kernels (the LOCAL ones are the default since 2026-12-17)
+    step ops_scan 60 env DIFFKFC_CUDA_DMA_LOCAL=0 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
+      --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_scan.json"
     ;;
   verify)  # the least a short call must bring: the compiled kernels' op tests (LOCAL included)
     step tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \

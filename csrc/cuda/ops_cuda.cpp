@@ -66,11 +66,13 @@ void check_dma_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
               "dilated_mask_attention (cuda): sequence length N must be < 2^31 - 1, got ", q.size(2));
 }
 
-// DIFFKFC_CUDA_DMA_LOCAL=1: the LOCAL DMA kernels for narrow windows (each block compacts its
-// band's valid keys itself; csrc/cuda/dma_kernel.cu). Off by default until measured on a GPU.
+// The LOCAL DMA kernels for narrow windows (each block compacts its band's valid keys itself;
+// csrc/cuda/dma_kernel.cu), on by default: on an H200 (2026-12-17, B 128 H 8 N 196 Dh 64 bf16,
+// 5 % valid) 2-4 % faster than the scan-based kernels at windows 2 and 8, forward and backward,
+// with bit-identical outputs. DIFFKFC_CUDA_DMA_LOCAL=0 runs the scan-based kernels.
 bool dma_local_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DMA_LOCAL");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return v == nullptr || std::strcmp(v, "0") != 0;
 }
 
 // int32 workspace: cnt [B, N + 1] then pos [B, N].

@@ -121,9 +121,12 @@ def padded_linear(x: torch.Tensor, layer: nn.Linear, multiple: int = 8) -> torch
 
 def _padded_weights(layer: nn.Linear, pin: int, pout: int) -> tuple[torch.Tensor, torch.Tensor | None]:
     w, b = layer.weight, layer.bias
+    # kept only for weights that track in-place changes: an inference tensor (a bf16 copy of
+    # the model made in inference mode) has no version counter, and its padding is redone
     cache = not (torch.is_grad_enabled() and (w.requires_grad or (b is not None and b.requires_grad))) \
-        and not torch.compiler.is_compiling()
-    key = (w.data_ptr(), w._version, w.dtype, w.device, None if b is None else (b.data_ptr(), b._version), pin, pout)
+        and not torch.compiler.is_compiling() and not w.is_inference() and not (b is not None and b.is_inference())
+    key = (w.data_ptr(), w._version, w.dtype, w.device, None if b is None else (b.data_ptr(), b._version), pin,
+           pout) if cache else None
     kept = layer.__dict__.get("_diffkfc_padded") if cache else None
     if kept is not None and kept[0] == key:
         return kept[1], kept[2]

@@ -44,6 +44,7 @@ setting; the paper adopts the kinematic losses without giving weights).
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -52,6 +53,7 @@ from ..model.keyframes import Keyframes
 from ..diffusion.schedule import NoiseSchedule
 
 __all__ = ["LossWeights", "TrainingDraws", "training_loss", "draw_training_inputs", "loss_from_draws", "compile_loss",
+           "CompiledLoss",
            "masked_mse", "kinematic_losses"]
 
 
@@ -305,9 +307,59 @@ def compile_loss(backend: str = "inductor", mode: str = "", dynamic: bool | None
     """:func:`loss_from_draws` under ``torch.compile``: the network's forward and backward,
     the forward process and the kinematic losses as one graph per shape (Inductor fuses the
     element-wise work of all of them; ``mode="reduce-overhead"`` replays each as a CUDA
-    graph). Pass it as ``loss_fn`` to :func:`training_loss`."""
-    kw = {"mode": mode} if mode else {}
-    return torch.compile(loss_from_draws, backend=backend, dynamic=dynamic, **kw)
+    graph). Pass it as ``loss_fn`` to :func:`training_loss`.
+
+    If the compiler fails on the whole loss (torch 2.11's Inductor did, generating Triton
+    code for it on an H200: "list indices must be integers or slices, not NoneType" in
+    ``index_expr``), the step warns once and from then on compiles the network alone, the
+    loss around it eager (:class:`CompiledLoss`)."""
+    return CompiledLoss(backend, mode, dynamic)
+
+
+def _compiler_failures() -> tuple[type, ...]:
+    kinds: list[type] = []
+    try:
+        from torch._dynamo.exc import BackendCompilerFailed
+
+        kinds.append(BackendCompilerFailed)
+    except ImportError:  # pragma: no cover - every supported torch has it
+        pass
+    try:
+        from torch._inductor.exc import InductorError
+
+        kinds.append(InductorError)
+    except ImportError:  # older torch: Inductor's errors arrive as BackendCompilerFailed
+        pass
+    return tuple(kinds)
+
+
+class CompiledLoss:
+    """:func:`loss_from_draws`, compiled whole; after a compiler failure on it, the network
+    alone compiled (the measured configuration of ``benchmarks/RESULTS.md``'s 40.8 ms H200
+    step) and the rest eager. ``fallback`` is ``None`` or the failure's message."""
+
+    def __init__(self, backend: str = "inductor", mode: str = "", dynamic: bool | None = None) -> None:
+        self._kw = {"backend": backend, "dynamic": dynamic, **({"mode": mode} if mode else {})}
+        self._whole = torch.compile(loss_from_draws, **self._kw)
+        self._nets: dict[int, tuple[torch.nn.Module, torch.nn.Module]] = {}
+        self.fallback: str | None = None
+
+    def _net(self, model: torch.nn.Module) -> torch.nn.Module:
+        if id(model) not in self._nets:
+            self._nets[id(model)] = (model, torch.compile(model, **self._kw))
+        return self._nets[id(model)][1]
+
+    def __call__(self, model, *args, **kwargs):
+        if self.fallback is None:
+            try:
+                return self._whole(model, *args, **kwargs)
+            except _compiler_failures() as exc:  # raised while compiling: nothing has run
+                lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not ln.startswith(
+                    ("Set TORCHDYNAMO", "For even more", "You can suppress"))]
+                self.fallback = f"{type(exc).__name__}: {' '.join(lines[:2])[:300]}"
+                warnings.warn(f"torch.compile failed on the whole training loss ({self.fallback}); "
+                              "compiling the network alone from now on", RuntimeWarning, stacklevel=2)
+        return loss_from_draws(self._net(model), *args, **kwargs)
 
 
 def training_loss(

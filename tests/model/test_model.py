@@ -330,6 +330,23 @@ def test_network_compiles_as_one_graph_with_dynamic_lengths():
         torch.testing.assert_close(out, net(x, t, emb, kf, pad), rtol=1e-4, atol=1e-5)
 
 
+def test_padded_linear_takes_inference_weights():
+    """A model copied in inference mode (the sampler's bf16 copy) has weights without a version
+    counter: padded_linear must neither fail on them nor keep a padding that could go stale
+    (on the H200 of 2026-12-17 every bf16-true sample with placed keyframes failed here)."""
+    from diffkfc.model.layers import padded_linear
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 5, 263)
+    with torch.inference_mode():
+        layer = torch.nn.Linear(263, 263)
+        assert layer.weight.is_inference()
+        torch.testing.assert_close(padded_linear(x, layer), layer(x))
+        assert "_diffkfc_padded" not in layer.__dict__
+        layer.weight.mul_(2.0)  # no version bump: a kept padding would be stale
+        torch.testing.assert_close(padded_linear(x, layer), layer(x))
+
+
 def test_padded_weights_and_positions_are_kept_until_they_change():
     """Without autograd the padded weights of aligned_linear are built once and rebuilt when
     the weights change; the model's position table is kept per length, device and dtype."""

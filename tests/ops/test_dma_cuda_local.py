@@ -1,7 +1,8 @@
-"""The LOCAL CUDA DMA kernels (``DIFFKFC_CUDA_DMA_LOCAL=1``; csrc/cuda/dma_kernel.cu): each
-block compacts its band's valid keys from the mask itself instead of reading the scan
-kernel's cnt / pos. They visit the same keys in the same order and tiles as the default
-kernels, so outputs and gradients must be bit-identical to them, and match the reference.
+"""The LOCAL CUDA DMA kernels (the default; ``DIFFKFC_CUDA_DMA_LOCAL=0`` turns them off;
+csrc/cuda/dma_kernel.cu): each block compacts its band's valid keys from the mask itself
+instead of reading the scan kernel's cnt / pos. They visit the same keys in the same order
+and tiles as the scan-based kernels, so outputs and gradients must be bit-identical to
+them, and match the reference.
 GPU only (the kernels are compile-checked everywhere by test_cuda_build.py).
 """
 from __future__ import annotations

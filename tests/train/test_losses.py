@@ -222,3 +222,42 @@ def test_draws_then_loss_is_training_loss():
     again, _ = training_loss(model, batch, text, SCHEDULE, weights=LossWeights.simple_only(),
                              generator=torch.Generator().manual_seed(3), loss_fn=spy, **kw)
     assert len(seen) == 1 and torch.equal(seen[0].t, draws.t) and float(again) == float(want)
+
+
+def test_compiled_loss_falls_back_to_the_network_when_the_compiler_fails_on_the_loss():
+    """A compiler failure on the whole loss (as Inductor's Triton code generation of torch 2.11
+    on an H200) leaves a warning and the network compiled alone: the same loss as eager."""
+    from diffkfc.data import get_skeleton
+    from diffkfc.training.losses import CompiledLoss, compile_loss, draw_training_inputs, loss_from_draws
+
+    graphs = []
+
+    def picky(gm, example_inputs):  # fails on graphs with the kinematic losses' root integration
+        ops = {str(n.target) for n in gm.graph.nodes if n.op in ("call_function", "call_method")}
+        graphs.append(ops)
+        if any("cumsum" in o for o in ops):
+            raise RuntimeError("code generation failed")
+        return gm.forward
+
+    torch._dynamo.reset()
+    sk = get_skeleton("deepmimic")
+    f = sk.feature_size
+    batch = _batch(b=2, n=16, f=f)
+    batch.features = batch.features * 0.1
+    model = DiffKFC(model_config("tiny", feature_dim=f, text_dim=8))
+    text = torch.randn(2, 8)
+    kw = dict(skeleton=sk, mean=torch.zeros(f), std=torch.ones(f), weights=LossWeights())
+    draws = draw_training_inputs(batch, SCHEDULE, generator=torch.Generator().manual_seed(1), keyframe_drop=0.0,
+                                 text_drop=0.0)
+    want, _ = loss_from_draws(model, batch.features, batch.mask, text, draws, SCHEDULE, **kw)
+    loss_fn = compile_loss(picky)
+    assert isinstance(loss_fn, CompiledLoss) and loss_fn.fallback is None
+    with pytest.warns(RuntimeWarning, match="compiling the network alone"):
+        got, _ = loss_fn(model, batch.features, batch.mask, text, draws, SCHEDULE, **kw)
+    assert loss_fn.fallback and "code generation failed" in loss_fn.fallback
+    torch.testing.assert_close(got, want)
+    n = len(graphs)
+    again, _ = loss_fn(model, batch.features, batch.mask, text, draws, SCHEDULE, **kw)  # no second try
+    torch.testing.assert_close(again, want)
+    assert len(graphs) == n and not any("cumsum" in o for g in graphs[1:] for o in g)
+    torch._dynamo.reset()
