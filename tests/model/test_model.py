@@ -333,7 +333,7 @@ def test_network_compiles_as_one_graph_with_dynamic_lengths():
 def test_padded_linear_takes_inference_weights():
     """A model copied in inference mode (the sampler's bf16 copy) has weights without a version
     counter: padded_linear must neither fail on them nor keep a padding that could go stale
-    (on the H200 of 2026-12-17 every bf16-true sample with placed keyframes failed here)."""
+    (on the H200 of 2026-12-17 every bf16-true sample, the CUDA default, failed here)."""
     from diffkfc.model.layers import padded_linear
 
     torch.manual_seed(0)
