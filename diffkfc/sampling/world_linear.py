@@ -15,9 +15,10 @@ into frame ``f`` ``s_f = R_f u_{f−1}`` (``s_0 = 0``) and ``o_f = Σ_{t≤f} s_
 Each Gauss–Newton step of the world-space guidance runs conjugate-gradient iterations,
 each a ``J v`` and a ``Jᵀ g``. Through ``torch.func`` those re-trace the whole decoder
 (~750 ATen calls per iteration); here they are the derivative of the formula above
-(``∂(R q)/∂a = 2 (−(R q)_z, 0, (R q)_x)``): two cumulative sums, a gather and a handful of
-products forward, scatters and reversed sums backward, ~60 calls per iteration, on the
-``C`` channels only (the rest of ``Jᵀ g`` is zero). The same linear map as autograd's, to
+(``∂(R q)/∂a = 2 (−(R q)_z, 0, (R q)_x)``): cumulative sums, two gathers and a handful of
+products forward, a scatter and reversed sums backward — with the CG updates 69 calls per
+iteration that are not views (counted on the CPU) — on the ``C`` channels only (the rest of
+``Jᵀ g`` is zero). The same linear map as autograd's, to
 float rounding (``tests/sampling/test_world_linear.py`` checks both against
 ``torch.func``, padded rows and unused keyframe slots included).
 """
