@@ -299,7 +299,8 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
                 # converged rows stop (CG on round-off would take O(1) steps in noise directions)
                 live = (gamma > tol) & (den > 0)
                 alpha = torch.where(live, gamma / den.clamp_min(1e-300), 0.0)
-                delta = alpha[:, None, None] * pdir if delta is None else torch.addcmul(delta, alpha[:, None, None], pdir)
+                a3 = alpha[:, None, None]
+                delta = a3 * pdir if delta is None else torch.addcmul(delta, a3, pdir)
                 res = torch.addcmul(res, alpha[:, None, None, None], q)
                 sdir = lin.vjp(res, descent)
                 g_new = sdir.square().sum(dims)
