@@ -220,10 +220,13 @@ def _root_trajectory(features: torch.Tensor):
     v = features[..., :-1, 1:3]
     zero = torch.zeros_like(v[..., :1, :])
     v = torch.cat([zero, v], dim=-2)  # [..., T, 2]: velocity into frame t
-    step = torch.stack([v[..., 0], torch.zeros_like(v[..., 0]), v[..., 1]], dim=-1)
-    step = rotate_y_torch(step, cos, sin)
-    root = torch.cumsum(step, dim=-2)
-    root = torch.stack([root[..., 0], features[..., 3], root[..., 2]], dim=-1)
+    # rotate_y_torch of (v_x, 0, v_z), integrated per component over [..., T] tensors: a
+    # cumsum over a stacked [..., T, 3] step (cos / sin broadcast over its last dim) crashes
+    # torch 2.11's Inductor for T >= 129 (pytorch/pytorch#180221, "list indices must be
+    # integers or slices, not NoneType"; seen compiling the training loss on an H200)
+    root_x = torch.cumsum(v[..., 0] * cos + v[..., 1] * sin, dim=-1)
+    root_z = torch.cumsum(v[..., 1] * cos - v[..., 0] * sin, dim=-1)
+    root = torch.stack([root_x, features[..., 3], root_z], dim=-1)
     return cos, sin, root
 
 

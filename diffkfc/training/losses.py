@@ -311,8 +311,10 @@ def compile_loss(backend: str = "inductor", mode: str = "", dynamic: bool | None
 
     If the compiler fails on the whole loss (torch 2.11's Inductor did, generating Triton
     code for it on an H200: "list indices must be integers or slices, not NoneType" in
-    ``index_expr``), the step warns once and from then on compiles the network alone, the
-    loss around it eager (:class:`CompiledLoss`)."""
+    ``index_expr``, pytorch/pytorch#180221: a cumsum over 129 or more frames of an input
+    with a broadcast operand, which the root integration of
+    :func:`diffkfc.data.features_to_positions` no longer builds), the step warns once and
+    from then on compiles the network alone, the loss around it eager (:class:`CompiledLoss`)."""
     return CompiledLoss(backend, mode, dynamic)
 
 
