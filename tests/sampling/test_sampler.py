@@ -291,6 +291,22 @@ def test_bf16_precision_close_to_fp32():
         sample(tiny_model(0), TEXTS, LENGTHS, settings=st, text_encoder=encoder(), seed=0, precision="fp16")
 
 
+def test_bf16_true_samples_through_padded_linears(monkeypatch):
+    """On CUDA the odd-sized products (263 features) go through padded_linear on the bf16
+    copy the sampler makes in inference mode; here forced on the CPU: the same motion as
+    the plain products (on the H200 of 2026-12-17 this path raised for every sample)."""
+    import diffkfc.model.diffkfc as net_mod
+    from diffkfc.model.layers import padded_linear
+
+    kf = keyframes(2, N, FRAMES)
+    st = SampleSettings(sampler="ddim", steps=3, kf_scale=2.5, tg_scale=100.0)
+    kw = dict(keyframes=kf, settings=st, text_encoder=encoder(), seed=[0, 1], precision="bf16-true")
+    plain = sample(tiny_model(0), TEXTS, LENGTHS, **kw)
+    monkeypatch.setattr(net_mod, "aligned_linear", padded_linear)
+    padded = sample(tiny_model(0), TEXTS, LENGTHS, **kw)
+    torch.testing.assert_close(padded.features, plain.features, rtol=0, atol=2e-2)
+
+
 def test_bf16_true_copy_follows_the_weights_and_compile_matches():
     """precision="bf16-true" runs a bf16 copy of the weights: the user's model stays fp32, and
     a change of its weights (an optimiser step, load_state_dict) is seen by the next call;
