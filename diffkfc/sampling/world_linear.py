@@ -78,7 +78,12 @@ class WorldLinearization:
         # targets, before the loop: a host tensor here would be a copy in a recorded graph)
         self.root_xz = targets.root_xz.to(dt)
         self.weight = (targets.ok[..., None].to(dt) * targets.joint_w.to(dt))[..., None]  # [B, K, J, 1]
-        self.residual = targets.residual(x)
+        # r from the same quantities (targets.residual decodes every joint of every frame)
+        root = self._gather(torch.cat([torch.cumsum(step, 1), raw[..., 3:4]], -1))      # (o_x, o_z, h)
+        offset = torch.stack([root[..., 0], torch.zeros_like(root[..., 0]), root[..., 1]], -1)
+        world = torch.cat([torch.stack([root[..., 0], root[..., 2], root[..., 1]], -1)[:, :, None],
+                           q + offset[:, :, None]], 2)
+        self.residual = (world - targets.joints.to(dt)) * self.weight
 
     def pad_channels(self, v: torch.Tensor) -> torch.Tensor:
         """``[B, N, C]`` -> ``[B, N, D]`` (zeros beyond the residual's channels)."""

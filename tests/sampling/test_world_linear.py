@@ -41,7 +41,7 @@ def test_closed_form_jvp_and_vjp_equal_autodiff(skeleton):
     targets, x = _targets(skeleton)
     lin = linearize(targets, x)
     r, vjp_fn = torch.func.vjp(targets.residual, x)
-    torch.testing.assert_close(lin.residual, r, rtol=0, atol=0)
+    torch.testing.assert_close(lin.residual, r, rtol=0, atol=1e-12)
     c = lin.channels
     assert c == 4 + 3 * (get_skeleton(skeleton).num_joints - 1)
     g = torch.Generator().manual_seed(1)
