@@ -223,7 +223,7 @@ def _root_trajectory(features: torch.Tensor):
     # rotate_y_torch of (v_x, 0, v_z), integrated per component over [..., T] tensors: a
     # cumsum over a stacked [..., T, 3] step (cos / sin broadcast over its last dim) crashes
     # torch 2.11's Inductor for T >= 129 (pytorch/pytorch#180221, "list indices must be
-    # integers or slices, not NoneType"; seen compiling the training loss on an H200)
+    # integers or slices, not NoneType": the error compiling the training loss raised on an H200)
     root_x = torch.cumsum(v[..., 0] * cos + v[..., 1] * sin, dim=-1)
     root_z = torch.cumsum(v[..., 1] * cos - v[..., 0] * sin, dim=-1)
     root = torch.stack([root_x, features[..., 3], root_z], dim=-1)
