@@ -71,7 +71,7 @@ case "$P" in
   check)  # one short call: the kernels' GPU tests (cuda, the graph sampler) and their timings
     step tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       tests/ops/test_dma_cuda_local.py tests/model/test_fused_norm.py tests/model/test_gpu.py \
-      tests/sampling/test_graph.py tests/train/test_step_sync.py -k "not triton"
+      tests/sampling/test_graph.py tests/sampling/test_world_linear.py tests/train/test_step_sync.py -k "not triton"
     step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
       --json "$WORK/ops.json"
     # the scan-based cuda DMA kernels (the LOCAL ones are the default since 2026-12-17)

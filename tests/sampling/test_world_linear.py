@@ -12,7 +12,7 @@ from diffkfc.sampling import guidance as G
 from diffkfc.sampling.world_linear import linearize
 
 
-def _targets(skeleton: str, b=3, n=40, seed=0, pad=True):
+def _targets(skeleton: str, b=3, n=40, seed=0, pad=True, device="cpu"):
     """Random motions (normalised), placed keyframes at uneven frames (rows with 3, 2, 1:
     unused slots), the last rows padded."""
     sk = get_skeleton(skeleton)
@@ -32,13 +32,19 @@ def _targets(skeleton: str, b=3, n=40, seed=0, pad=True):
     if pad:
         pad_mask[1, 35:] = False
         pad_mask[2, 30:] = False
-    targets = G.WorldTargets(kf, mean, std, skeleton, pad=pad_mask, smooth=3.0)
-    return targets, (torch.randn(b, n, d, generator=g, dtype=torch.float64) * 0.3)
+    x = torch.randn(b, n, d, generator=g, dtype=torch.float64) * 0.3
+    targets = G.WorldTargets(kf.to(device), mean.to(device), std.to(device), skeleton, pad=pad_mask.to(device),
+                             smooth=3.0)
+    return targets, x.to(device)
 
 
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("skeleton", ["t2m", "deepmimic"])
-def test_closed_form_jvp_and_vjp_equal_autodiff(skeleton):
-    targets, x = _targets(skeleton)
+def test_closed_form_jvp_and_vjp_equal_autodiff(skeleton, device):
+    targets, x = _targets(skeleton, device=device)
     lin = linearize(targets, x)
     r, vjp_fn = torch.func.vjp(targets.residual, x)
     torch.testing.assert_close(lin.residual, r, rtol=0, atol=1e-12)
@@ -46,15 +52,15 @@ def test_closed_form_jvp_and_vjp_equal_autodiff(skeleton):
     assert c == 4 + 3 * (get_skeleton(skeleton).num_joints - 1)
     g = torch.Generator().manual_seed(1)
     for _ in range(3):
-        v = torch.randn(x.shape, generator=g, dtype=x.dtype)
+        v = torch.randn(x.shape, generator=g, dtype=x.dtype).to(x.device)
         jv = torch.func.jvp(targets.residual, (x,), (v,))[1]
         torch.testing.assert_close(lin.jvp(v[..., :c]), jv, rtol=1e-12, atol=1e-12)
-        w = torch.randn(r.shape, generator=g, dtype=x.dtype)
+        w = torch.randn(r.shape, generator=g, dtype=x.dtype).to(x.device)
         full = vjp_fn(w)[0]
         assert full[..., c:].abs().max() == 0  # the residual reads only the first C channels
         torch.testing.assert_close(lin.pad_channels(lin.vjp(w)), full, rtol=1e-12, atol=1e-12)
     # unused keyframe slots (row 2 has one keyframe) contribute nothing either way
-    assert lin.jvp(torch.randn(x[..., :c].shape, dtype=x.dtype, generator=g))[2, 1:].abs().max() == 0
+    assert lin.jvp(torch.randn(x[..., :c].shape, dtype=x.dtype, generator=g).to(x.device))[2, 1:].abs().max() == 0
 
 
 def _autodiff_step(x0, targets, *, scale, iters, outer=1):
@@ -85,11 +91,12 @@ def _autodiff_step(x0, targets, *, scale, iters, outer=1):
     return x.to(x0.dtype)
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("skeleton", ["t2m", "deepmimic"])
-def test_gauss_newton_step_equals_the_autodiff_step(skeleton):
+def test_gauss_newton_step_equals_the_autodiff_step(skeleton, device):
     """Few CG iterations (beyond ~6 CG's own rounding grows by orders of magnitude per
     iteration, in either formulation) and two outer steps: the same correction."""
-    targets, x = _targets(skeleton)
+    targets, x = _targets(skeleton, device=device)
     x0 = x.float()
     for iters, outer in ((1, 1), (3, 2), (4, 1)):
         want = _autodiff_step(x0, targets, scale=0.7, iters=iters, outer=outer)
