@@ -59,8 +59,8 @@ CONFIGS = {
     "paper": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="x0"),
     "paper+text": dict(kf_scale=2.5, text_scale=1.5, tg_scale=100.0, tg_mode="x0"),
     "guided-exact": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="exact"),
-    "paper+world": dict(kf_scale=2.5, text_scale=1.0, tg_scale=100.0, tg_mode="x0"),
 }
+CONFIGS["paper+world"] = CONFIGS["paper"]  # the same settings, with placed keyframes (PLACED)
 PASSES = {"plain": 1, "paper": 2, "paper+text": 3, "guided-exact": 2, "paper+world": 2}
 # configs whose keyframes are placed (root position and heading given) and whose sampler has
 # the skeleton and feature statistics: the world-space keyframe guidance acts, with its

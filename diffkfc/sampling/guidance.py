@@ -278,14 +278,14 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
     """
     if not targets.active or iters <= 0 or scale <= 0 or outer <= 0:
         return x0
-    from .world_linear import linearize
+    from .world_linear import WorldLinearization
 
     dims = (1, 2)
     with torch.no_grad():
         x = x0.detach().to(_GUIDANCE_DTYPE)
         descent = None  # −std on real frames, 0 on padding: Jᵀ's output scale, sign and mask in one
         for _ in range(int(outer)):
-            lin = linearize(targets, x)  # J v, Jᵀ g in closed form, on the residual's channels
+            lin = WorldLinearization(targets, x)  # J v, Jᵀ g in closed form, on the residual's channels
             if descent is None:
                 descent = -lin.std * targets.pad[..., None].to(x.dtype)
             res = lin.residual                             # residual of the linear model

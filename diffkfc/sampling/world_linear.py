@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["WorldLinearization", "linearize"]
+__all__ = ["WorldLinearization"]
 
 
 def _exclusive_cumsum(v: torch.Tensor) -> torch.Tensor:
@@ -129,8 +129,3 @@ class WorldLinearization:
         frames[..., 0] = _reverse_cumsum(cot_ang) - cot_ang                           # a_f = Σ_{t<f} ω_t
         frames[..., 1:3] = torch.nn.functional.pad(cot_u[:, 1:], (0, 0, 0, 1))         # u_t enters frame t + 1
         return frames * (self.std if scale is None else scale)
-
-
-def linearize(targets, x: torch.Tensor) -> WorldLinearization:
-    """:class:`WorldLinearization` of ``targets.residual`` at ``x``."""
-    return WorldLinearization(targets, x)

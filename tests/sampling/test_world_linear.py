@@ -9,7 +9,7 @@ import torch
 from diffkfc.data import features_to_placement, get_skeleton
 from diffkfc.model import Keyframes
 from diffkfc.sampling import guidance as G
-from diffkfc.sampling.world_linear import linearize
+from diffkfc.sampling.world_linear import WorldLinearization
 
 
 def _targets(skeleton: str, b=3, n=40, seed=0, pad=True, device="cpu"):
@@ -45,7 +45,7 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.i
 @pytest.mark.parametrize("skeleton", ["t2m", "deepmimic"])
 def test_closed_form_jvp_and_vjp_equal_autodiff(skeleton, device):
     targets, x = _targets(skeleton, device=device)
-    lin = linearize(targets, x)
+    lin = WorldLinearization(targets, x)
     r, vjp_fn = torch.func.vjp(targets.residual, x)
     torch.testing.assert_close(lin.residual, r, rtol=0, atol=1e-12)
     c = lin.channels
