@@ -207,6 +207,13 @@ class WorldTargets:
         self.joint_w[0] = math.sqrt(max(j - 1, 1))
         # (heading, root x, root z) -> (root x, 0, root z), for world_linear's J v
         self.root_xz = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], device=placed.device)
+        # world_linear's sums over frames as 0/1 matrices (float64, the guidance's dtype):
+        # t < f ([N, N]); t <= idx_k and t == idx_k per used keyframe slot ([B, K, N])
+        frames = torch.arange(n, device=placed.device)
+        self.earlier = (frames[:, None] < frames[None, :]).to(torch.float64)
+        used = self.ok[..., None]
+        self.reach = ((frames <= self.idx[..., None]) & used).to(torch.float64)
+        self.hit = ((frames == self.idx[..., None]) & used).to(torch.float64)
 
     @property
     def active(self) -> bool:
@@ -235,7 +242,7 @@ class WorldTargets:
         return dist.sum(-1) / self.count.clamp_min(1)
 
 
-_GUIDANCE_DTYPE = torch.float64
+GUIDANCE_DTYPE = torch.float64
 
 
 def _gaussian_kernel(sigma: float, device) -> torch.Tensor | None:
@@ -252,7 +259,7 @@ CG_TOL = 1e-10
 
 
 def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float, iters: int,
-                        outer: int = 1) -> torch.Tensor:
+                        outer: int = 1, correction=None) -> torch.Tensor:
     """World-space keyframe guidance on the predicted ``x0`` (GMD / OmniControl style).
 
     ``L(x0) = ‖r(x0)‖²`` with ``r`` the world joints of ``x0`` at the placed keyframes
@@ -275,40 +282,47 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
     step needs no tuning to the data's units, is the same for DDPM and DDIM, and runs on
     the device with no host read, in float64: CG amplifies rounding, and in float32 the
     summation order of a padded batch would make a row's motion depend on its batch.
+    ``correction``: :func:`world_correction` or a compiled version of it (the sampler's
+    ``compile``).
     """
     if not targets.active or iters <= 0 or scale <= 0 or outer <= 0:
         return x0
+    correct = world_correction if correction is None else correction
+    with torch.no_grad():
+        x = x0.detach().to(GUIDANCE_DTYPE)
+        for _ in range(int(outer)):
+            x = x + float(scale) * correct(x, targets, int(iters))
+    return x.to(x0.dtype)
+
+
+def world_correction(x: torch.Tensor, targets: WorldTargets, iters: int) -> torch.Tensor:
+    """One Gauss–Newton correction of :func:`world_keyframe_step` (``iters >= 1`` CG
+    iterations, then the blur): ``[B, N, D]`` in ``x``'s dtype (float64), 0 on padding."""
     from .world_linear import WorldLinearization
 
     dims = (1, 2)
-    with torch.no_grad():
-        x = x0.detach().to(_GUIDANCE_DTYPE)
-        descent = None  # −std on real frames, 0 on padding: Jᵀ's output scale, sign and mask in one
-        for _ in range(int(outer)):
-            lin = WorldLinearization(targets, x)  # J v, Jᵀ g in closed form, on the residual's channels
-            if descent is None:
-                descent = -lin.std * targets.pad[..., None].to(x.dtype)
-            res = lin.residual                             # residual of the linear model
-            sdir = lin.vjp(res, descent)                   # −Jᵀ r (real frames only)
-            pdir, delta = sdir, None
-            gamma = sdir.square().sum(dims)
-            tol = CG_TOL * gamma
-            for _ in range(int(iters)):
-                q = lin.jvp(pdir)
-                den = q.square().sum((1, 2, 3))            # ‖J p‖²
-                # converged rows stop (CG on round-off would take O(1) steps in noise directions)
-                live = (gamma > tol) & (den > 0)
-                alpha = torch.where(live, gamma / den.clamp_min(1e-300), 0.0)
-                a3 = alpha[:, None, None]
-                delta = a3 * pdir if delta is None else torch.addcmul(delta, a3, pdir)
-                res = torch.addcmul(res, alpha[:, None, None, None], q)
-                sdir = lin.vjp(res, descent)
-                g_new = sdir.square().sum(dims)
-                beta = torch.where(live, g_new / gamma.clamp_min(1e-300), 0.0)
-                pdir = torch.addcmul(sdir, beta[:, None, None], pdir)
-                gamma = g_new
-            x = x + float(scale) * lin.pad_channels(targets.smooth(delta))
-    return x.to(x0.dtype)
+    lin = WorldLinearization(targets, x)               # J v, Jᵀ g in closed form, on the residual's channels
+    descent = -lin.std * targets.pad[..., None].to(x.dtype)  # Jᵀ's output scale, sign and padding mask in one
+    res = lin.residual                                 # residual of the linear model
+    sdir = lin.vjp(res, descent)                       # −Jᵀ r (real frames only)
+    pdir, delta = sdir, None
+    gamma = sdir.square().sum(dims)
+    tol = CG_TOL * gamma
+    for _ in range(int(iters)):
+        q = lin.jvp(pdir)
+        den = q.square().sum((1, 2, 3))                # ‖J p‖²
+        # converged rows stop (CG on round-off would take O(1) steps in noise directions)
+        live = (gamma > tol) & (den > 0)
+        alpha = torch.where(live, gamma / den.clamp_min(1e-300), 0.0)
+        a3 = alpha[:, None, None]
+        delta = a3 * pdir if delta is None else torch.addcmul(delta, a3, pdir)
+        res = torch.addcmul(res, alpha[:, None, None, None], q)
+        sdir = lin.vjp(res, descent)
+        g_new = sdir.square().sum(dims)
+        beta = torch.where(live, g_new / gamma.clamp_min(1e-300), 0.0)
+        pdir = torch.addcmul(sdir, beta[:, None, None], pdir)
+        gamma = g_new
+    return lin.pad_channels(targets.smooth(delta))
 
 
 def x0_to_xt_coef(alphas_cumprod: torch.Tensor, t: int) -> float:

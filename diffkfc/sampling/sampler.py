@@ -462,6 +462,7 @@ class Sampler:
                                    smooth=settings.kf_guidance_smooth, bucket=bool(graph))
             world = world if world.active else None
 
+        correct = self._world_correction(world, settings.kf_guidance_iters, (b, n, d))
         timesteps = _timesteps(scheduler)
         acp = _alphas_cumprod(scheduler).tolist()  # host floats: the loop reads no tensor
         t_steps = t_emb = None
@@ -535,10 +536,10 @@ class Sampler:
                 if world_s is not None:  # world-space keyframe guidance on x̂0, then the final refinement
                     if world_active[i]:
                         x0 = G.world_keyframe_step(x0, world_s, scale=settings.kf_guidance,
-                                                   iters=settings.kf_guidance_iters)
+                                                   iters=settings.kf_guidance_iters, correction=correct)
                     if t_prev < 0:
                         x0 = G.world_keyframe_step(x0, world_s, scale=1.0, iters=settings.kf_guidance_iters,
-                                                   outer=settings.kf_refine_iters)
+                                                   outer=settings.kf_refine_iters, correction=correct)
                 if guide and var > 0 and not exact:
                     # Eq. 5 with ∇_{x_t} L ≈ √ᾱ_t · ∇_{x̂0} L (G.x0_to_xt_coef)
                     mean_shift = (-scale_x0 * var * G.x0_to_xt_coef(acp, t)) * x0_grad(x0)
@@ -641,16 +642,44 @@ class Sampler:
         if compiled is None:
             compiled = self._compiled = {}
         if id(model) not in compiled:
-            backend = "inductor" if self.compile is True else self.compile
-            kwargs = {}
-            if backend == "inductor":
-                mode = os.environ.get("DIFFKFC_COMPILE_MODE") or None
-                if mode not in COMPILE_MODES:
-                    raise ValueError(f"DIFFKFC_COMPILE_MODE must be one of {COMPILE_MODES[1:]}, got {mode!r} "
-                                     "(modes with CUDA graphs would nest in the recorded loop)")
-                kwargs["mode"] = mode
-            compiled[id(model)] = (model, torch.compile(model.denoise, backend=backend, **kwargs))
+            compiled[id(model)] = (model, torch.compile(model.denoise, **self._compile_kwargs()))
         return compiled[id(model)][1]
+
+    def _compile_kwargs(self) -> dict:
+        backend = "inductor" if self.compile is True else self.compile
+        kwargs = {"backend": backend}
+        if backend == "inductor":
+            mode = os.environ.get("DIFFKFC_COMPILE_MODE") or None
+            if mode not in COMPILE_MODES:
+                raise ValueError(f"DIFFKFC_COMPILE_MODE must be one of {COMPILE_MODES[1:]}, got {mode!r} "
+                                 "(modes with CUDA graphs would nest in the recorded loop)")
+            kwargs["mode"] = mode
+        return kwargs
+
+    def _world_correction(self, world, iters: int, shape: tuple) -> Callable | None:
+        """:func:`~diffkfc.sampling.guidance.world_correction` through ``torch.compile`` when
+        the sampler compiles (one compiled function, kept): at batch 1 a Gauss–Newton step
+        is ~650 small kernels eagerly. Each new shape is compiled here, on zeros, before the
+        loop (never inside a graph capture). A compiler failure warns once; the guidance
+        then runs eagerly. ``None``: eager."""
+        if not self.compile or world is None or iters <= 0 or getattr(self, "_world_compiled", None) is False:
+            return None
+        if getattr(self, "_world_compiled", None) is None:
+            self._world_compiled = torch.compile(G.world_correction, dynamic=False, **self._compile_kwargs())
+            self._world_seen = set()
+        key = (shape, tuple(world.idx.shape), world.kernel is None, int(iters), world.pad.device)
+        if key not in self._world_seen:
+            try:
+                self._world_compiled(torch.zeros(shape, dtype=G.GUIDANCE_DTYPE, device=world.pad.device),
+                                     world, int(iters))
+            except Exception as exc:  # noqa: BLE001 — any compiler failure: eager guidance, said once
+                self._world_compiled = False
+                _warn_once(f"diffkfc: compiling the world-space keyframe guidance failed "
+                           f"({type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}); "
+                           "it runs eagerly")
+                return None
+            self._world_seen.add(key)
+        return self._world_compiled
 
     def _loop_graphs(self, backend):
         from .graph import LoopGraphs

@@ -15,10 +15,14 @@ into frame ``f`` ``s_f = R_f u_{f−1}`` (``s_0 = 0``) and ``o_f = Σ_{t≤f} s_
 Each Gauss–Newton step of the world-space guidance runs conjugate-gradient iterations,
 each a ``J v`` and a ``Jᵀ g``. Through ``torch.func`` those re-trace the whole decoder
 (~750 ATen calls per iteration); here they are the derivative of the formula above
-(``∂(R q)/∂a = 2 (−(R q)_z, 0, (R q)_x)``): cumulative sums, two gathers and a handful of
-products forward, a scatter and reversed sums backward — with the CG updates 69 calls per
-iteration that are not views (counted on the CPU) — on the ``C`` channels only (the rest of
-``Jᵀ g`` is zero). The same linear map as autograd's, to
+(``∂(R q)/∂a = 2 (−(R q)_z, 0, (R q)_x)``) on the ``C`` channels only (the rest of
+``Jᵀ g`` is zero). Every sum over frames is a product with a 0/1 matrix made once with the
+targets (:class:`~diffkfc.sampling.guidance.WorldTargets`): the heading's sum over earlier
+frames (``[N, N]``), the root's sum up to each keyframe (``reach`` ``[B, K, N]``) and the
+keyframes' frames (``hit``, one-hot); their transposes are the backward. No cumulative sum
+and no scatter remain, so Inductor compiles a whole Gauss–Newton step into a few kernels
+(its split-scan code for ``cumsum`` over more than 128 frames crashed on torch 2.11 when
+an operand broadcast, pytorch/pytorch#180221), and eagerly it is fewer kernels too. The same linear map as autograd's, to
 float rounding (``tests/sampling/test_world_linear.py`` checks both against
 ``torch.func``, padded rows and unused keyframe slots included).
 """
@@ -27,16 +31,6 @@ from __future__ import annotations
 import torch
 
 __all__ = ["WorldLinearization"]
-
-
-def _exclusive_cumsum(v: torch.Tensor) -> torch.Tensor:
-    """``y_f = Σ_{t<f} v_t`` along dim 1."""
-    return torch.cumsum(v, 1) - v
-
-
-def _reverse_cumsum(v: torch.Tensor) -> torch.Tensor:
-    """``y_t = Σ_{f≥t} v_f`` along dim 1 (the transpose of an inclusive cumulative sum)."""
-    return torch.flip(torch.cumsum(torch.flip(v, (1,)), 1), (1,))
 
 
 class WorldLinearization:
@@ -57,7 +51,10 @@ class WorldLinearization:
         raw = x[..., :c] * self.std + targets.mean.to(dt)[:c]
         b, n = x.shape[:2]
         self.shape = (b, n, j)
-        ang = _exclusive_cumsum(raw[..., 0])
+        self.earlier = targets.earlier.to(dt)                                         # [N, N]: t < f
+        self.reach = targets.reach.to(dt)                                             # [B, K, N]: t <= idx_k
+        self.hit = targets.hit.to(dt)                                                 # [B, K, N]: t == idx_k
+        ang = raw[..., 0] @ self.earlier                                              # a_f = Σ_{t<f} ω_t
         cos, sin = torch.cos(2 * ang), -torch.sin(2 * ang)                            # [B, N]
         u = torch.nn.functional.pad(raw[:, :-1, 1:3], (0, 0, 1, 0))                  # u_{f-1}, 0 at f = 0
         self.rot_c = torch.stack([cos, cos], -1)                                      # R on (x, z) pairs
@@ -79,29 +76,26 @@ class WorldLinearization:
         self.root_xz = targets.root_xz.to(dt)
         self.weight = (targets.ok[..., None].to(dt) * targets.joint_w.to(dt))[..., None]  # [B, K, J, 1]
         # r from the same quantities (targets.residual decodes every joint of every frame)
-        root = self._gather(torch.cat([torch.cumsum(step, 1), raw[..., 3:4]], -1))      # (o_x, o_z, h)
-        offset = torch.stack([root[..., 0], torch.zeros_like(root[..., 0]), root[..., 1]], -1)
-        world = torch.cat([torch.stack([root[..., 0], root[..., 2], root[..., 1]], -1)[:, :, None],
-                           q + offset[:, :, None]], 2)
+        o = self.reach @ step                                                         # (o_x, o_z) [B, K, 2]
+        h = raw[..., 3].gather(1, self.idx)                                           # [B, K]
+        offset = torch.stack([o[..., 0], torch.zeros_like(h), o[..., 1]], -1)
+        world = torch.cat([torch.stack([o[..., 0], h, o[..., 1]], -1)[:, :, None], q + offset[:, :, None]], 2)
         self.residual = (world - targets.joints.to(dt)) * self.weight
 
     def pad_channels(self, v: torch.Tensor) -> torch.Tensor:
         """``[B, N, C]`` -> ``[B, N, D]`` (zeros beyond the residual's channels)."""
         return torch.nn.functional.pad(v, (0, self.dim - self.channels))
 
-    def _gather(self, v: torch.Tensor) -> torch.Tensor:
-        return v.gather(1, self.idx[..., None].expand(-1, -1, v.shape[-1]))
-
     def jvp(self, v: torch.Tensor) -> torch.Tensor:
         """``J v``: ``[B, N, C]`` (normalised features) -> ``[B, K, J, 3]``."""
         b, n, j = self.shape
         d = v * self.std
-        dang = _exclusive_cumsum(d[..., 0])
+        dang = d[..., 0] @ self.earlier                                               # [B, N]
         du = torch.nn.functional.pad(d[:, :-1, 1:3], (0, 0, 1, 0))
         ds = torch.addcmul(du * self.rot_c, du.flip(-1), self.rot_s)
         ds = torch.addcmul(ds, dang[..., None], self.perp)
-        heading_root = self._gather(torch.cat([dang[..., None], torch.cumsum(ds, 1)], -1))  # (a, o_x, o_z)
-        pose = self._gather(d[..., 3:])                                               # (h, p) at the keyframes
+        heading_root = torch.cat([dang.gather(1, self.idx)[..., None], self.reach @ ds], -1)  # (a, o_x, o_z)
+        pose = self.hit @ d[..., 3:]                                                  # (h, p) at the keyframes
         dp = pose[..., 1:].unflatten(-1, (j - 1, 3))
         joints = torch.addcmul(dp * self.rot3_c, dp.flip(-1), self.rot3_s)
         joints = torch.addcmul(joints, heading_root[..., :1, None], self.perp3)
@@ -112,20 +106,18 @@ class WorldLinearization:
     def vjp(self, g: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
         """``Jᵀ g``: ``[B, K, J, 3]`` -> ``[B, N, C]`` (normalised features), times ``scale``
         (broadcast to ``[B, N, C]``) where given — the feature std folded with a sign or a mask."""
-        b, n, j = self.shape
-        k = self.idx.shape[1]
         g = g * self.weight
         g0, gj = g[:, :, 0], g[:, :, 1:]
         cot_p = gj * self.rot3_c + (gj * self.rot3_s).flip(-1)                       # Rᵀ g
         cot_ang_k = (gj * self.perp3).sum((-1, -2))                                   # [B, K]
         tot = gj.sum(2) + g0                                                          # [B, K, 3]: x, z -> o
-        # every keyframe's cotangent into its frame, in the output's layout: (a, o_x, o_z, h, p)
-        per_k = torch.cat([cot_ang_k[..., None], tot[..., ::2], g0[..., 1:2], cot_p.flatten(2)], -1)
-        frames = torch.zeros(b, n, per_k.shape[-1], dtype=g.dtype, device=g.device)
-        frames = frames.scatter_add(1, self.idx[..., None].expand(b, k, per_k.shape[-1]), per_k)
-        big = _reverse_cumsum(frames[..., 1:3])                                        # ∂/∂s_t of o_f, f ≥ t
+        # every keyframe's cotangent into its frame: (a, h, p)
+        per_k = torch.cat([cot_ang_k[..., None], g0[..., 1:2], cot_p.flatten(2)], -1)
+        frames = self.hit.mT @ per_k                                                  # [B, N, 2 + 3 (J - 1)]
+        big = self.reach.mT @ tot[..., ::2]                                           # ∂/∂s_t of o_k, t <= idx_k
         cot_u = big * self.rot_c + (big * self.rot_s).flip(-1)                        # ∂/∂u_{t-1}
         cot_ang = frames[..., 0] + (big * self.perp).sum(-1)
-        frames[..., 0] = _reverse_cumsum(cot_ang) - cot_ang                           # a_f = Σ_{t<f} ω_t
-        frames[..., 1:3] = torch.nn.functional.pad(cot_u[:, 1:], (0, 0, 0, 1))         # u_t enters frame t + 1
-        return frames * (self.std if scale is None else scale)
+        out = torch.cat([(cot_ang @ self.earlier.mT)[..., None],                     # a_f = Σ_{t<f} ω_t
+                         torch.nn.functional.pad(cot_u[:, 1:], (0, 0, 0, 1)),          # u_t enters frame t + 1
+                         frames[..., 1:]], -1)
+        return out * (self.std if scale is None else scale)

@@ -234,3 +234,30 @@ def test_training_loss_has_the_world_keyframe_term():
     assert model.keyframe_embed.weight.grad[:, 2 * D:].abs().sum() > 0  # the placement inputs are used
     _, off = training_loss(model, batch, torch.randn(2, 8), NoiseSchedule(), weights=LossWeights(kf_world=0.0), **kw)
     assert "kf_world" not in off
+
+
+def test_a_compiling_sampler_compiles_the_world_guidance(monkeypatch, capsys):
+    """``compile=`` runs the Gauss–Newton corrections through torch.compile, compiled before
+    the loop, with the eager result; a compiler failure warns once and samples eagerly."""
+    sampler, kf, _ = _placed_problem()
+    eager = _sample(sampler, kf, kf_guidance=1.0, kf_refine_iters=2).features
+    compiled = Sampler(GaussianDenoiser(), mean=sampler.mean, std=sampler.std, skeleton=SKELETON, compile="aot_eager")
+    got = _sample(compiled, kf, kf_guidance=1.0, kf_refine_iters=2).features
+    torch.testing.assert_close(got, eager, rtol=0, atol=1e-5)
+    assert compiled._world_compiled not in (None, False) and len(compiled._world_seen) == 1
+
+    real_compile = torch.compile
+
+    def failing(fn, **kw):
+        if fn is G.world_correction:
+            def boom(*a, **k):
+                raise RuntimeError("compiler exploded")
+            return boom
+        return real_compile(fn, **kw)
+
+    monkeypatch.setattr(torch, "compile", failing)
+    broken = Sampler(GaussianDenoiser(), mean=sampler.mean, std=sampler.std, skeleton=SKELETON, compile="aot_eager")
+    out = _sample(broken, kf, kf_guidance=1.0, kf_refine_iters=2).features
+    assert "world-space keyframe guidance failed (RuntimeError: compiler exploded)" in capsys.readouterr().err
+    assert broken._world_compiled is False
+    torch.testing.assert_close(out, eager, rtol=0, atol=1e-5)

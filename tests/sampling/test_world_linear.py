@@ -113,3 +113,15 @@ def test_gauss_newton_step_in_inference_mode_and_lowers_the_error():
         out = G.world_keyframe_step(x0, targets, scale=1.0, iters=8, outer=3)
     assert (targets.error(out) < 0.4 * targets.error(x0)).all()
     assert np.isfinite(out.numpy()).all()
+
+
+def test_a_gauss_newton_correction_traces_as_one_graph():
+    """No cumulative sum, scatter or host read in a correction: torch.compile sees one graph
+    (the sampler's ``compile`` compiles it; Inductor's split-scan ``cumsum`` crashed on torch
+    2.11 when an operand broadcast)."""
+    targets, x = _targets("t2m")
+    torch._dynamo.reset()
+    explained = torch._dynamo.explain(G.world_correction)(x, targets, 3)
+    assert explained.graph_count == 1 and explained.graph_break_count == 0, explained.break_reasons
+    ops = {str(node.target) for g in explained.graphs for node in g.graph.nodes if node.op == "call_function"}
+    assert not any("cumsum" in o or "scatter" in o for o in ops), ops
