@@ -20,6 +20,7 @@
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
+#     bash scripts/gpu_targets.sh sampling_tests  # the graph sampler's and world guidance's GPU tests
 #     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
@@ -77,6 +78,10 @@ case "$P" in
     # the scan-based cuda DMA kernels (the LOCAL ones are the default since 2026-12-17)
     step ops_scan 60 env DIFFKFC_CUDA_DMA_LOCAL=0 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_scan.json"
+    ;;
+  sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
+    step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
+      tests/sampling/test_world_linear.py tests/sampling/test_world_guidance.py tests/train/test_step_sync.py
     ;;
   verify)  # the least a short call must bring: the compiled kernels' op tests (LOCAL included)
     step tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
@@ -144,7 +149,7 @@ case "$P" in
       --json "$WORK/train_graphs.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
+    echo "usage: $0 PART... (kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
     exit 2
     ;;
 esac
