@@ -119,8 +119,8 @@ case "$P" in
     step train_wide_sdpa 40 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
       --json "$WORK/train_wide_sdpa.json"
     ;;
-  compiled)  # the whole loss compiled (length buckets of 32)
-    step train_compiled 170 "$PY" $T --paths fast --compile --length-bucket 32 --profile 3 \
+  compiled)  # the whole loss compiled (length buckets of 32), and the reference path in the same run
+    step train_compiled 190 "$PY" $T --paths fast,reference --compile --length-bucket 32 --profile 3 \
       --json "$WORK/train_compiled.json"
     ;;
   compiled_wide)  # the whole loss compiled, the global DMA block on triton, then on dense SDPA
