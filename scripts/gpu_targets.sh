@@ -12,10 +12,10 @@
 #                                            # the recorded loop with the fused add + LayerNorm
 #                                            # (sample1_autotune: compiled with GEMM autotuning)
 #     bash scripts/gpu_targets.sh train      # training step, eager: fast and reference
-#     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / SDPA
+#     bash scripts/gpu_targets.sh train_wide # the same with the global DMA block on triton / cuda
 #     bash scripts/gpu_targets.sh compiled   # training step, the whole loss compiled (length
-#                                            # buckets of 32); compiled_wide: global block on
-#                                            # triton, then on SDPA;
+#                                            # buckets of 32; the global block on dense SDPA);
+#                                            # compiled_wide: on triton, then on cuda;
 #                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
@@ -114,20 +114,19 @@ case "$P" in
   train)  # eager: fast and reference
     step train 80 "$PY" $T --paths fast,reference --json "$WORK/train.json"
     ;;
-  train_wide)  # eager, the global DMA block on triton and on dense SDPA
-    step train_wide_triton 40 env DIFFKFC_CUDA_MAX_DENSITY=0 "$PY" $T --paths fast --json "$WORK/train_wide_triton.json"
-    step train_wide_sdpa 40 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T --paths fast \
-      --json "$WORK/train_wide_sdpa.json"
+  train_wide)  # eager, the global DMA block on triton and on cuda (the default since 2026-12-17: dense SDPA)
+    step train_wide_triton 40 env DIFFKFC_WIDE_BACKEND=triton "$PY" $T --paths fast --json "$WORK/train_wide_triton.json"
+    step train_wide_cuda 40 env DIFFKFC_CUDA_MAX_DENSITY=1 "$PY" $T --paths fast --json "$WORK/train_wide_cuda.json"
     ;;
   compiled)  # the whole loss compiled (length buckets of 32), and the reference path in the same run
     step train_compiled 190 "$PY" $T --paths fast,reference --compile --length-bucket 32 --profile 3 \
       --json "$WORK/train_compiled.json"
     ;;
-  compiled_wide)  # the whole loss compiled, the global DMA block on triton, then on dense SDPA
-    step train_compiled_wide_triton 130 env DIFFKFC_CUDA_MAX_DENSITY=0 "$PY" $T \
+  compiled_wide)  # the whole loss compiled, the global DMA block on triton, then on cuda
+    step train_compiled_wide_triton 130 env DIFFKFC_WIDE_BACKEND=triton "$PY" $T \
       --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_triton.json"
-    step train_compiled_wide_sdpa 130 env DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference "$PY" $T \
-      --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_sdpa.json"
+    step train_compiled_wide_cuda 130 env DIFFKFC_CUDA_MAX_DENSITY=1 "$PY" $T \
+      --paths fast --compile --length-bucket 32 --json "$WORK/train_compiled_wide_cuda.json"
     ;;
   compiled_triton)  # the whole loss compiled, every DMA block on the Triton kernels (traced by Inductor)
     step train_compiled_triton 150 env DIFFKFC_BACKEND=triton "$PY" $T --paths fast --compile --length-bucket 32 \

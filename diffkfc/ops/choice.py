@@ -88,7 +88,7 @@ def available_backends(device: torch.device | str | None = None) -> list[str]:
 
 @_constant_result
 def choose_backend(op: str, device: torch.device, window: int | None = None, dense: bool = True, *,
-                   dtype: torch.dtype | None = None, head_dim: int | None = None) -> str:
+                   dtype: torch.dtype | None = None, head_dim: int | None = None, wide: str | None = None) -> str:
     """The backend ``op`` will use on ``device`` (forced one, else the fastest that can run).
 
     The order is :data:`~diffkfc.ops.policy.PREFERENCE` (cuda → triton → cpp → reference),
@@ -97,7 +97,9 @@ def choose_backend(op: str, device: torch.device, window: int | None = None, den
     ``DIFFKFC_CUDA_MAX_WINDOW``) the tensor-core ``triton`` kernel, or else dense SDPA
     (``reference``), is chosen instead — unless ``dense`` is False: few tokens valid, as
     :func:`dma_backend` finds from the inputs. ``dtype`` and ``head_dim`` let each backend
-    refuse inputs its kernels do not take.
+    refuse inputs its kernels do not take. ``wide``: the backend for such a window,
+    ``triton`` or ``reference`` (default :func:`~diffkfc.ops.policy.wide_backend` forward
+    only; :func:`dma_backend` passes the one for a backward pass to come).
 
     Under ``torch.compile`` the choice is made once, when the function is traced (the
     ``ContextVar`` holding a forced backend cannot be traced), and baked into the graph.
@@ -111,10 +113,11 @@ def choose_backend(op: str, device: torch.device, window: int | None = None, den
             raise RuntimeError(f"{op}: forced backend {forced!r} cannot run: {why}")
         return forced
     too_wide = dense and window is not None and "cuda" in implemented and window > policy.cuda_max_window()
+    wide = policy.wide_backend(False) if wide is None else wide
     for name in implemented:
         if name == "triton" and inputs.device.type == "cpu" and not policy.TRITON_ON_CPU:
             continue  # the Triton interpreter is for tests: used on CPU only when forced
-        if too_wide and (name == "cuda" or (name == "triton" and policy.wide_backend() == "reference")):
+        if too_wide and (name == "cuda" or (name == "triton" and wide == "reference")):
             log.debug("%s: window %d > DIFFKFC_CUDA_MAX_WINDOW over dense tokens: skipping backend %s", op,
                       window, name)
             continue
@@ -132,22 +135,23 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     only visits valid keys (its cost grows with the valid fraction), the tensor-core
     ``triton`` kernel and dense SDPA visit all of them. So a wide window still goes to
     ``cuda`` when at most :func:`~diffkfc.ops.policy.cuda_max_density` of ``valid`` is set
-    (0.25 forward only, always when a backward pass follows; the measurements are in
-    :mod:`diffkfc.ops.policy`). Reading the fraction costs one host sync, so it is read
-    only eager and with a limit strictly between 0 and 1 (the forward-only default); a
-    forced backend, ``torch.compile`` and the limits 0 and 1 (1: the default with a
-    backward pass, so a training step reads nothing back) skip it.
+    (0.25 forward only, never when a backward pass follows; the measurements are in
+    :mod:`diffkfc.ops.policy`), and otherwise to :func:`~diffkfc.ops.policy.wide_backend`
+    (``triton`` forward only, dense SDPA with a backward pass). Reading the fraction costs
+    one host sync, so it is read only eager and with a limit strictly between 0 and 1 (the
+    forward-only default); a forced backend, ``torch.compile`` and the limits 0 and 1 (0:
+    the default with a backward pass, so a training step reads nothing back) skip it.
     """
     dense = True
     compiling = is_compiling()
+    backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
     if window > policy.cuda_max_window() and (compiling or (
             forced_backend() is None
             and can_run("cuda", q.device, "dilated_mask_attention", dtype=q.dtype, head_dim=q.shape[-1])[0])):
-        backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
         limit = policy.cuda_max_density(backward)
-        if limit >= 1.0:  # no host read at 1 (the default with a backward pass): eager and compiled alike
+        if limit >= 1.0:  # no host read at 1: eager and compiled alike
             dense = False
-        elif limit <= 0.0:  # nor at 0: always the wide-window backend
+        elif limit <= 0.0:  # nor at 0 (the default with a backward pass): always the wide-window backend
             dense = True
         elif not compiling:  # (under compile a forward-only wide window stays dense: no host read)
             dense = int(valid.count_nonzero()) > limit * valid.numel()
@@ -161,7 +165,8 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
         cap = policy.cuda_max_window()
         window = cap + 1 if window > cap else 0
         head_dim = _HEAD_DIM_LIMIT if head_dim <= _HEAD_DIM_LIMIT else _HEAD_DIM_LIMIT + 1
-    return choose_backend("dilated_mask_attention", q.device, window, dense, dtype=q.dtype, head_dim=int(head_dim))
+    return choose_backend("dilated_mask_attention", q.device, window, dense, dtype=q.dtype, head_dim=int(head_dim),
+                          wide=policy.wide_backend(backward))
 
 
 _HEAD_DIM_LIMIT = 256  # the largest head size of the cuda and triton DMA kernels (backends/cuda.py, triton/dma.py)

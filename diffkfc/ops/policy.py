@@ -28,19 +28,23 @@ variable that overrides it and the measurement it comes from (``benchmarks/RESUL
     at 5 % and 0.478 ms at 100 % valid in bf16 against ``triton``'s 0.132–0.147 ms: a cost
     linear in the fraction crosses near 0.23 (fp32: 0.056 / 0.495 against 0.239, near
     0.45; the lower crossing is kept).
-  * with a backward pass to come, 1.0 (always ``cuda``): the ``paper`` training step took
-    111.5 ms with ``cuda`` for the global block against 258.2 ms with ``triton`` on an H200
-    (RESULTS.md, "GPU — NVIDIA H200 … (later run)"; likely Triton JIT compiles in the timed
-    steps, a repeat is still to run), and the op benchmark puts the two on par at
-    training's ~55 % valid tokens. Against it (RESULTS.md, "Issue 16, second day", H200,
-    B128 H8 N196 bf16, all tokens valid, GPU time): forward + backward ``cuda`` 3.52 ms,
-    ``triton`` 0.33 ms, dense masked SDPA 0.55 ms (wall 3.53 / 1.09 / 0.78 ms); the
-    model-level comparison (``DIFFKFC_CUDA_MAX_DENSITY=0 DIFFKFC_WIDE_BACKEND=reference``,
-    ``scripts/gpu_targets.sh train``) is still to run before this default changes.
+  * with a backward pass to come, 0 (never ``cuda``: the wide-window backend below, and
+    no host read). Measured at the model level on an H200 (RESULTS.md, "Issue 16, ninth
+    session"): the eager ``paper`` training step (batch 64, bf16) took 42.9 ms with the
+    global block on dense SDPA, 48.6 ms on ``triton`` and 67.6 ms on ``cuda`` (the former
+    default, 1.0; the ``cuda`` row in a second call on the same warm machine). The op
+    benchmark ranks ``cuda`` last too (B128 H8 N196 bf16, all tokens valid, forward +
+    backward, GPU / wall time: ``cuda`` 3.26 / 3.28 ms, ``triton`` 0.33 / 1.23, dense masked
+    SDPA 0.55 / 0.94; RESULTS.md, "eighth session"): eagerly ``triton``'s launches cost
+    more than its GPU time saves. The
+    compiled step with the global block on ``triton`` or SDPA is still to be timed.
 
-:func:`wide_backend` — ``DIFFKFC_WIDE_BACKEND``, ``triton`` (default) or ``reference``: which
-  backend takes a wide window over dense tokens once ``cuda`` is passed over (``triton``'s
-  tensor-core kernel, or dense SDPA).
+:func:`wide_backend` — ``DIFFKFC_WIDE_BACKEND``, ``triton`` or ``reference`` (dense SDPA):
+  which backend takes a wide window over dense tokens once ``cuda`` is passed over. Default
+  ``triton`` forward only (its tensor-core forward, GPU / wall time 0.095 / 0.121 ms
+  against masked SDPA's 0.211 / 0.227 ms for the global window over all-valid tokens,
+  same H200 run) and ``reference`` with a
+  backward pass to come (the model-level times above); the variable sets both.
 
 Thresholds inside the kernels stay with them: the CPU kernel's switch to blocked GEMMs
 (``csrc/cpu/dma.cpp``, measured crossover 12–17 keys on a Xeon) and the Triton tile sizes
@@ -57,8 +61,9 @@ TRITON_ON_CPU = False
 
 CUDA_MAX_WINDOW = 32
 CUDA_MAX_DENSITY_FORWARD = 0.25
-CUDA_MAX_DENSITY_BACKWARD = 1.0
-WIDE_BACKEND = "triton"
+CUDA_MAX_DENSITY_BACKWARD = 0.0
+WIDE_BACKEND_FORWARD = "triton"
+WIDE_BACKEND_BACKWARD = "reference"
 WIDE_BACKENDS = ("triton", "reference")
 
 
@@ -80,15 +85,16 @@ def cuda_max_window() -> int:
 
 def cuda_max_density(backward: bool) -> float:
     """Largest valid-token fraction for which ``cuda`` keeps a wide window
-    (``DIFFKFC_CUDA_MAX_DENSITY``; default 1.0 with a backward pass to come, 0.25 forward only)."""
+    (``DIFFKFC_CUDA_MAX_DENSITY``; default 0.25 forward only, 0 with a backward pass to come)."""
     return _env("DIFFKFC_CUDA_MAX_DENSITY", CUDA_MAX_DENSITY_BACKWARD if backward else CUDA_MAX_DENSITY_FORWARD,
                 float)
 
 
-def wide_backend() -> str:
-    """The backend for a wide window over dense tokens (``DIFFKFC_WIDE_BACKEND``: ``triton``,
-    the default, or ``reference``, dense SDPA)."""
-    name = os.environ.get("DIFFKFC_WIDE_BACKEND") or WIDE_BACKEND
+def wide_backend(backward: bool = False) -> str:
+    """The backend for a wide window over dense tokens (``DIFFKFC_WIDE_BACKEND``: ``triton``
+    or ``reference``, dense SDPA; default ``triton`` forward only, ``reference`` with a
+    backward pass to come)."""
+    name = os.environ.get("DIFFKFC_WIDE_BACKEND") or (WIDE_BACKEND_BACKWARD if backward else WIDE_BACKEND_FORWARD)
     if name not in WIDE_BACKENDS:
         raise ValueError(f"DIFFKFC_WIDE_BACKEND must be one of {WIDE_BACKENDS}, got {name!r}")
     return name

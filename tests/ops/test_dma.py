@@ -164,6 +164,7 @@ def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
     with pytest.raises(ValueError, match="DIFFKFC_CUDA_MAX_WINDOW"):
         choose(op, gpu, 195)
     monkeypatch.delenv("DIFFKFC_CUDA_MAX_WINDOW")
+    assert choose(op, gpu, 195, wide="reference") == "reference"  # dma_backend's choice with a backward pass
     monkeypatch.setenv("DIFFKFC_WIDE_BACKEND", "reference")  # dense SDPA for wide windows instead
     assert choose(op, gpu, 195) == "reference" and choose(op, gpu, 8) == "cuda"
     assert choose(op, gpu, 195, dense=False) == "cuda"
@@ -180,15 +181,16 @@ def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
 
 def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monkeypatch):
     """A wide window over a sparse ``valid`` still goes to cuda (it visits valid keys
-    only): up to DIFFKFC_CUDA_MAX_DENSITY of the tokens, 0.25 forward only and always with
-    a backward pass to come; a forced backend is kept. (can_run is patched; the choice is made
+    only): up to DIFFKFC_CUDA_MAX_DENSITY of the tokens, 0.25 forward only and never with
+    a backward pass to come (then dense SDPA: measured faster at the model level); a forced
+    backend is kept. (can_run is patched; the choice is made
     from the inputs' values only, so CPU tensors stand in for GPU ones.)"""
     present = {"cuda", "triton", "reference"}
     patch_can_run(monkeypatch, present)
     monkeypatch.setattr(ops.choice, "choose_backend", lambda op, device, window=None, dense=True, **inputs: (
         "cuda" if window is None or window <= 32 or (not dense and "cuda" in present)
-        else ("triton" if "triton" in present else "reference")))
-    for var in ("DIFFKFC_BACKEND", "DIFFKFC_CUDA_MAX_WINDOW", "DIFFKFC_CUDA_MAX_DENSITY"):
+        else ("triton" if "triton" in present and inputs.get("wide") == "triton" else "reference")))
+    for var in ("DIFFKFC_BACKEND", "DIFFKFC_CUDA_MAX_WINDOW", "DIFFKFC_CUDA_MAX_DENSITY", "DIFFKFC_WIDE_BACKEND"):
         monkeypatch.delenv(var, raising=False)
     q = torch.zeros(2, 1, 100, 4)
     qg = q.clone().requires_grad_(True)
@@ -201,22 +203,28 @@ def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monk
     assert ops.dma_backend(q, q, q, valid_with(200), 8) == "cuda"  # narrow: always cuda
     assert ops.dma_backend(q, q, q, valid_with(50), 99) == "cuda"  # 25 %, forward only
     assert ops.dma_backend(q, q, q, valid_with(52), 99) == "triton"
-    assert ops.dma_backend(qg, q, q, valid_with(200), 99) == "cuda"  # backward to come: always
+    with monkeypatch.context() as m:  # backward to come: dense SDPA, however few are valid, and no count
+        m.setattr(torch.Tensor, "count_nonzero", lambda *a, **k: pytest.fail("read the valid count"))
+        assert ops.dma_backend(qg, q, q, valid_with(2), 99) == "reference"
+        assert ops.dma_backend(qg, q, q, valid_with(200), 8) == "cuda"  # narrow: always cuda
+        m.setenv("DIFFKFC_WIDE_BACKEND", "triton")
+        assert ops.dma_backend(qg, q, q, valid_with(200), 99) == "triton"
     with torch.no_grad():
         assert ops.dma_backend(qg, q, q, valid_with(100), 99) == "triton"
     with monkeypatch.context() as m:  # under torch.compile: the same choice wherever no host read is needed
         m.setattr(ops.choice, "is_compiling", lambda: True)
-        assert ops.dma_backend(qg, q, q, valid_with(200), 99) == "cuda"  # backward to come
+        assert ops.dma_backend(qg, q, q, valid_with(200), 99) == "reference"  # backward to come
         assert ops.dma_backend(q, q, q, valid_with(10), 99) == "triton"  # forward only: dense, no count
         assert ops.dma_backend(q, q, q, valid_with(10), 8) == "cuda"
     monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "0.9")
     assert ops.dma_backend(q, q, q, valid_with(170), 99) == "cuda"
     assert ops.dma_backend(q, q, q, valid_with(190), 99) == "triton"
-    assert ops.dma_backend(qg, q, q, valid_with(190), 99) == "triton"
+    assert ops.dma_backend(qg, q, q, valid_with(170), 99) == "cuda"
+    assert ops.dma_backend(qg, q, q, valid_with(190), 99) == "reference"
     monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "0")  # never: no host read either
     with monkeypatch.context() as m:
         m.setattr(torch.Tensor, "count_nonzero", lambda *a, **k: pytest.fail("read the valid count"))
-        assert ops.dma_backend(qg, q, q, valid_with(1), 99) == "triton"
+        assert ops.dma_backend(q, q, q, valid_with(1), 99) == "triton"
     monkeypatch.setenv("DIFFKFC_CUDA_MAX_DENSITY", "half")
     with pytest.raises(ValueError, match="DIFFKFC_CUDA_MAX_DENSITY"):
         ops.dma_backend(q, q, q, valid_with(10), 99)
