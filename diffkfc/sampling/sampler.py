@@ -660,12 +660,13 @@ class Sampler:
         """:func:`~diffkfc.sampling.guidance.world_correction` through ``torch.compile`` when
         the sampler compiles (one compiled function, kept): at batch 1 a Gauss–Newton step
         is ~650 small kernels eagerly. Each new shape is compiled here, on zeros, before the
-        loop (never inside a graph capture). A compiler failure warns once; the guidance
+        loop (never inside a graph capture); as for the denoiser, a second shape makes
+        dynamo compile a graph with dynamic sizes. A compiler failure warns once; the guidance
         then runs eagerly. ``None``: eager."""
         if not self.compile or world is None or iters <= 0 or getattr(self, "_world_compiled", None) is False:
             return None
         if getattr(self, "_world_compiled", None) is None:
-            self._world_compiled = torch.compile(G.world_correction, dynamic=False, **self._compile_kwargs())
+            self._world_compiled = torch.compile(G.world_correction, **self._compile_kwargs())
             self._world_seen = set()
         key = (shape, tuple(world.idx.shape), world.kernel is None, int(iters), world.pad.device)
         if key not in self._world_seen:

@@ -245,6 +245,10 @@ def test_a_compiling_sampler_compiles_the_world_guidance(monkeypatch, capsys):
     got = _sample(compiled, kf, kf_guidance=1.0, kf_refine_iters=2).features
     torch.testing.assert_close(got, eager, rtol=0, atol=1e-5)
     assert compiled._world_compiled not in (None, False) and len(compiled._world_seen) == 1
+    shorter, kf2, _ = _placed_problem(n=48)  # a second shape
+    torch.testing.assert_close(_sample(compiled, kf2, kf_guidance=1.0, kf_refine_iters=2).features,
+                               _sample(shorter, kf2, kf_guidance=1.0, kf_refine_iters=2).features, rtol=0, atol=1e-5)
+    assert len(compiled._world_seen) == 2
 
     real_compile = torch.compile
 
