@@ -15,8 +15,9 @@ Two paths per case, in the same process:
 * ``graph``: ``fast`` with the whole loop recorded as one CUDA graph (``graph=True``; CUDA
   only): its warm-up is one full call (records the graph and replays it, timed as
   ``record_seconds``), then the timed call replays it with the same shapes;
-* ``compiled``: ``graph`` with the denoiser through ``torch.compile`` (inductor; the
-  warm-up call compiles too).
+* ``compiled``: ``graph`` with the denoiser, and with placed keyframes the world-space
+  guidance's Gauss–Newton corrections, through ``torch.compile`` (inductor; the warm-up
+  call compiles too).
 
 ``--precisions`` gives the fast / graph / compiled paths' precision on CUDA, one set of
 rows each: ``bf16`` (autocast; x_t and the scheduler in fp32) and ``bf16-true`` (a bf16
