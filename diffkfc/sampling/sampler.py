@@ -671,8 +671,9 @@ class Sampler:
         key = (shape, tuple(world.idx.shape), world.kernel is None, int(iters), world.pad.device)
         if key not in self._world_seen:
             try:
-                self._world_compiled(torch.zeros(shape, dtype=G.GUIDANCE_DTYPE, device=world.pad.device),
-                                     world, int(iters))
+                with torch.no_grad():  # as world_keyframe_step calls it (dynamo guards on the grad mode)
+                    self._world_compiled(torch.zeros(shape, dtype=G.GUIDANCE_DTYPE, device=world.pad.device),
+                                         world, int(iters))
             except Exception as exc:  # noqa: BLE001 — any compiler failure: eager guidance, said once
                 self._world_compiled = False
                 _warn_once(f"diffkfc: compiling the world-space keyframe guidance failed "
