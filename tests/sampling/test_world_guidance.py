@@ -161,7 +161,10 @@ def test_world_guidance_lowers_world_kerr_monotonically():
 def test_world_guidance_step_is_gauss_newton():
     """A Gauss–Newton step lowers the error; more CG iterations and a second step lower it more."""
     _, kf, targets = _placed_problem()
-    x0 = torch.randn(kf.values.shape) * 0.3
+    # a fixed draw: a 2-iteration step is a linearised solve, and on ~1 in 60 random starts
+    # one row's nonlinear error rises a little (the draw came from the global generator,
+    # so the test depended on what ran before it)
+    x0 = torch.randn(kf.values.shape, generator=torch.Generator().manual_seed(0)) * 0.3
     e0 = targets.error(x0)
     e1 = targets.error(G.world_keyframe_step(x0, targets, scale=1.0, iters=2))
     e8 = targets.error(G.world_keyframe_step(x0, targets, scale=1.0, iters=8, outer=5))
