@@ -17,8 +17,6 @@ The model never runs the loop; the sampler does::
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from .schedule import NoiseSchedule
@@ -26,7 +24,6 @@ from .schedule import NoiseSchedule
 __all__ = ["StepOutput", "DDPMScheduler", "DDIMScheduler", "spaced_timesteps"]
 
 
-@dataclass(frozen=True)
 class StepOutput:
     """One reverse step.
 
@@ -35,13 +32,29 @@ class StepOutput:
         pred_x0: the model's x0 (as given).
         mean: the step's mean (after ``mean_shift``), ``prev_sample = mean + √Σ_noise · z``.
         variance: ``Σ_t``, ``[B, 1, …, 1]`` — the posterior variance ``β̃`` of this
-            (respaced) step; the scale of transition guidance (Eq. 5).
+            (respaced) step; the scale of transition guidance (Eq. 5). Made when first read
+            (at batch 1 a sampling step is made of small kernels, and the sampler takes
+            the variance from the host schedule).
     """
 
-    prev_sample: torch.Tensor
-    pred_x0: torch.Tensor
-    mean: torch.Tensor
-    variance: torch.Tensor
+    __slots__ = ("prev_sample", "pred_x0", "mean", "_variance")
+
+    def __init__(self, prev_sample: torch.Tensor, pred_x0: torch.Tensor, mean: torch.Tensor, variance) -> None:
+        self.prev_sample, self.pred_x0, self.mean = prev_sample, pred_x0, mean
+        self._variance = variance  # a tensor, or a function making it
+
+    @property
+    def variance(self) -> torch.Tensor:
+        if callable(self._variance):
+            self._variance = self._variance()
+        return self._variance
+
+
+def _combine(a: "float | torch.Tensor", x: torch.Tensor, b: "float | torch.Tensor", y: torch.Tensor) -> torch.Tensor:
+    """``a x + b y``: two kernels for host coefficients, three for per-row tensors."""
+    if isinstance(a, float) and isinstance(b, float):
+        return torch.add(x * a, y, alpha=b)
+    return a * x + b * y
 
 
 def spaced_timesteps(num_train_steps: int, n: int) -> torch.Tensor:
@@ -178,6 +191,8 @@ class _Scheduler:
             mean = mean + mean_shift  # Eq. 5: μ̂ = μ + r Σ ∇L_tr, the caller passes r·Σ·∇
         if noise_std is None:  # deterministic step (DDIM, eta = 0): draw nothing
             prev = mean
+        elif isinstance(noise_std, float):
+            prev = torch.add(mean, self._noise(sample, generator, noise), alpha=noise_std)
         else:
             prev = mean + noise_std * self._noise(sample, generator, noise)
         return StepOutput(prev_sample=prev, pred_x0=model_output, mean=mean, variance=variance)
@@ -210,9 +225,10 @@ class DDPMScheduler(_Scheduler):
         """
         t = self._check(model_output, t, sample)
         x0 = model_output
-        mean = self._coef("coef_x0", t, sample) * x0 + self._coef("coef_xt", t, sample) * sample
+        mean = _combine(self._coef("coef_x0", t, sample), x0, self._coef("coef_xt", t, sample), sample)
         std = self._coef("posterior_std", t, sample)
-        return self._finish(mean, self._variance(t, sample), std, model_output, sample, generator, mean_shift, noise)
+        return self._finish(mean, lambda: self._variance(t, sample), std, model_output, sample, generator,
+                            mean_shift, noise)
 
 
 class DDIMScheduler(_Scheduler):
@@ -250,7 +266,13 @@ class DDIMScheduler(_Scheduler):
         """
         t = self._check(model_output, t, sample)
         x0 = model_output
-        eps = (sample - self._coef("sqrt_alpha_bar", t, sample) * x0) / self._coef("sqrt_one_minus_alpha_bar", t, sample)
-        mean = self._coef("sqrt_alpha_bar_prev", t, sample) * x0 + self._coef("ddim_eps_coef", t, sample) * eps
+        sab, s1m = self._coef("sqrt_alpha_bar", t, sample), self._coef("sqrt_one_minus_alpha_bar", t, sample)
+        sabp, ce = self._coef("sqrt_alpha_bar_prev", t, sample), self._coef("ddim_eps_coef", t, sample)
+        if isinstance(sab, float):  # host coefficients: μ = (√ᾱ_{t'} − c √ᾱ_t / √(1−ᾱ_t)) x̂0 + c / √(1−ᾱ_t) x_t
+            mean = _combine(sabp - ce * sab / s1m, x0, ce / s1m, sample)
+        else:
+            eps = (sample - sab * x0) / s1m
+            mean = sabp * x0 + ce * eps
         std = self._coef("ddim_std", t, sample) if self.eta > 0 else None
-        return self._finish(mean, self._variance(t, sample), std, model_output, sample, generator, mean_shift, noise)
+        return self._finish(mean, lambda: self._variance(t, sample), std, model_output, sample, generator,
+                            mean_shift, noise)

@@ -64,14 +64,15 @@ def plan_passes(settings: SampleSettings, has_keyframes: bool) -> tuple[str, ...
 def combine(preds: dict[str, torch.Tensor], settings: SampleSettings) -> torch.Tensor:
     """The guided ``x0`` from the per-condition predictions (formula in the module doc)."""
     s, g = float(settings.kf_scale), float(settings.text_scale)
-    if PASS_CK in preds and PASS_C0 in preds:
-        kf_term = s * (preds[PASS_CK] - preds[PASS_C0])
-    else:
-        kf_term = None
-    base = preds[PASS_C0] if PASS_C0 in preds else preds[PASS_CK]
-    if PASS_00 in preds:
-        base = preds[PASS_00] + g * (preds[PASS_C0] - preds[PASS_00])
-    return base if kf_term is None else base + kf_term
+    # each term a + w·(b − a) is one lerp kernel (at batch 1 a step is made of small kernels)
+    if PASS_00 not in preds:
+        if PASS_CK in preds and PASS_C0 in preds:
+            return torch.lerp(preds[PASS_C0], preds[PASS_CK], s)
+        return preds[PASS_C0] if PASS_C0 in preds else preds[PASS_CK]
+    base = torch.lerp(preds[PASS_00], preds[PASS_C0], g)
+    if PASS_CK in preds:
+        return torch.add(base, preds[PASS_CK] - preds[PASS_C0], alpha=s)
+    return base
 
 
 def bucket_size(k: int) -> int:

@@ -543,7 +543,7 @@ class Sampler:
                 if guide and var > 0 and not exact:
                     # Eq. 5 with ∇_{x_t} L ≈ √ᾱ_t · ∇_{x̂0} L (G.x0_to_xt_coef)
                     mean_shift = (-scale_x0 * var * G.x0_to_xt_coef(acp, t)) * x0_grad(x0)
-                if mean_shift is not None:
+                if mean_shift is not None and padded:  # (all frames real: nothing to mask)
                     mean_shift = mean_shift * pad_s[..., None]
                 if history is not None:
                     history.append(x0.detach().to("cpu", torch.float32).clone())
@@ -551,7 +551,8 @@ class Sampler:
                 step_noise = (noise.draw() if t_prev >= 0 else torch.zeros_like(x)) if stochastic else None
                 out = scheduler.step(x0, t, x, mean_shift=mean_shift, noise=step_noise)
                 x = out.prev_sample
-                x = x * pad_s[..., None]
+                if padded:
+                    x = x * pad_s[..., None]
                 if callback is not None:
                     callback(i, len(timesteps))
             return x
