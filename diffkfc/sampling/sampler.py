@@ -43,12 +43,11 @@ saved for backward) and the denoiser call of a guided step under ``torch.enable_
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import sys
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import torch
 

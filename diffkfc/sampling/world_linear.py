@@ -88,7 +88,7 @@ class WorldLinearization:
 
     def jvp(self, v: torch.Tensor) -> torch.Tensor:
         """``J v``: ``[B, N, C]`` (normalised features) -> ``[B, K, J, 3]``."""
-        b, n, j = self.shape
+        j = self.shape[2]
         d = v * self.std
         dang = d[..., 0] @ self.earlier                                               # [B, N]
         du = torch.nn.functional.pad(d[:, :-1, 1:3], (0, 0, 1, 0))

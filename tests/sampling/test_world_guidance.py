@@ -17,7 +17,7 @@ from diffkfc.sampling import Sampler, SampleSettings
 from diffkfc.sampling import guidance as G
 from diffkfc.sampling.references import keyframes_from_references, load_reference, parse_keyframe_spec
 
-from ._helpers import D, SKELETON, reference_npz
+from ._helpers import D, SKELETON
 
 SAMPLE = Path(os.environ.get("DIFFKFC_HUMANML3D_SAMPLE", Path(__file__).resolve().parents[2].parent / "shared" / "data"
                              / "humanml3d_sample")) / "new_joint_vecs_012314.npy"
