@@ -358,6 +358,7 @@ def main(argv=None) -> int:
     p.add_argument("--min-run-time", type=float, default=None, help="seconds of timing per measurement")
     p.add_argument("--no-flex", action="store_true", help="skip flex_attention")
     p.add_argument("--no-dct", action="store_true")
+    p.add_argument("--no-attention", action="store_true", help="the DCT rows alone")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args(argv)
     device = torch.device(args.device)
@@ -383,8 +384,9 @@ def main(argv=None) -> int:
         rows += dct_rows((1, 64, 512), device, mrt)
         dump(rows)
     done = list(rows)
-    rows = done + attention_rows(suites(device)[suite], dtypes, device, mrt, not args.no_flex,
-                                 on_rows=lambda r: dump(done + r))
+    if not args.no_attention:
+        rows = done + attention_rows(suites(device)[suite], dtypes, device, mrt, not args.no_flex,
+                                     on_rows=lambda r: dump(done + r))
     dump(rows)
     print_table(rows, dev_name, rates)
     return 0 if not any(r.note.startswith("WRONG") for r in rows) else 1

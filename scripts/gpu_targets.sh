@@ -72,12 +72,16 @@ case "$P" in
   check)  # one short call: the kernels' GPU tests (cuda, the graph sampler) and their timings
     step tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       tests/ops/test_dma_cuda_local.py tests/model/test_fused_norm.py tests/model/test_gpu.py \
-      tests/sampling/test_graph.py tests/sampling/test_world_linear.py tests/train/test_step_sync.py -k "not triton"
+      tests/ops/test_dct_cuda_early.py tests/sampling/test_graph.py tests/sampling/test_world_linear.py \
+      tests/train/test_step_sync.py -k "not triton"
     step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
       --json "$WORK/ops.json"
     # the scan-based cuda DMA kernels (the LOCAL ones are the default since 2026-12-17)
     step ops_scan 60 env DIFFKFC_CUDA_DMA_LOCAL=0 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_scan.json"
+    # the DCT kernel with its zero rows written before the window loads (opt-in until measured)
+    step ops_dct_early 40 env DIFFKFC_CUDA_DCT_EARLY=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
+      --min-run-time 0.05 --json "$WORK/ops_dct_early.json"
     ;;
   sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \

@@ -54,18 +54,21 @@ constexpr int kTileBlocksPerSm = 1;
 #else
 constexpr int kTileBlocksPerSm = 4;
 #endif
-template <typename T>
-constexpr int tile_blocks_per_sm() { return std::is_same<T, double>::value ? 1 : kTileBlocksPerSm; }
+template <typename T, bool EARLY = false>
+constexpr int tile_blocks_per_sm() {
+  // EARLY's stores before the loads need a few more registers: at 64 they spilled 40 bytes
+  return std::is_same<T, double>::value ? 1 : (EARLY && kTileBlocksPerSm > 3 ? 3 : kTileBlocksPerSm);
+}
 
 // Shared memory of dct_tile_kernel: residuals [K, lmax, 32] and gradient rows [N, 32] of the
 // accumulation type, basis [lmax, mmax], key starts and frames [K] int32 each, the
-// keyframe-row mask [N] bytes.
+// keyframe-row mask and the window-coverage mask [N] bytes each.
 __host__ __device__ constexpr size_t tile_res_bytes(int64_t n, int64_t lmax, int64_t k, size_t acc) {
   return align16((static_cast<size_t>(k) * lmax + static_cast<size_t>(n)) * kTileCols * acc);
 }
 __host__ __device__ constexpr size_t tile_smem_bytes(int64_t n, int64_t lmax, int64_t mmax, int64_t k, size_t acc) {
   return tile_res_bytes(n, lmax, k, acc) + align16(static_cast<size_t>(lmax) * mmax * acc) +
-         align16(2 * sizeof(int32_t) * static_cast<size_t>(k)) + align16(static_cast<size_t>(n));
+         align16(2 * sizeof(int32_t) * static_cast<size_t>(k)) + 2 * align16(static_cast<size_t>(n));
 }
 
 template <typename T>
@@ -210,9 +213,12 @@ __global__ void __launch_bounds__(kDctThreads, 1) dct_kernel(const DctParams<T> 
   }
 }
 
-// One block per (b, tile of 32 columns); see the top of the file.
-template <typename T>
-__global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile_kernel(const DctParams<T> p) {
+// One block per (b, tile of 32 columns); see the top of the file. EARLY: the gradient rows no
+// window covers (and keyframe rows, padding) are written as zeros as soon as the keys are
+// known, before the window loads, so those stores overlap the loads' latency; at the end
+// only the covered rows are written (same values, same bits).
+template <typename T, bool EARLY>
+__global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY>()) dct_tile_kernel(const DctParams<T> p) {
   using A = acc_t<T>;
   extern __shared__ __align__(16) unsigned char smem[];
   const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
@@ -260,10 +266,14 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile
         const int ki = static_cast<int>(key);
         int start = ki - hw > 0 ? ki - hw : 0;
         if (start > len - L) start = len - L;
-        km[ki] = 1;
         sstart[kk] = start;
         skey[kk] = ki;
         ++mine;
+        if (EARLY) {  // km: 1 = some window covers the row (every writer stores 1), 2 = keyframe row
+          for (int r = 0; r < L; ++r) km[start + r] = 1;
+        } else {
+          km[ki] = 1;
+        }
       } else {
         skey[kk] = -1;
         if (key != -1 && tile == 0) atomicOr(p.error, 1);
@@ -271,9 +281,24 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile
     }
     if (mine) atomicAdd(&s_count, mine);
     for (int idx = tid; idx < L * m; idx += blockDim.x) sbasis[idx] = static_cast<A>(dct_basis(idx / m, idx % m, L));
+    if (EARLY) {
+      __syncthreads();  // the coverage marks are in; keyframe rows override them
+      for (int kk = tid; kk < K; kk += blockDim.x) {
+        if (skey[kk] >= 0) km[skey[kk]] = 2;
+      }
+    }
     __syncthreads();  // keymask, keys, s_count and the basis are ready
     const int kb = s_count;
     const A coef = kb > 0 ? A(1) / (static_cast<A>(L) * static_cast<A>(kb)) : A(0);
+    // a row written from the accumulated window residuals (else zero)
+    auto computed = [&](int i) { return i < len && km[i] == (EARLY ? 1 : 0); };
+    if (EARLY && col_ok) {
+      T* gcol = p.grad + b * n * D + c;
+#pragma unroll 1
+      for (int i = grp; i < n; i += kTileGroups) {
+        if (!computed(i)) gcol[static_cast<int64_t>(i) * D] = from_acc<T>(A(0));
+      }
+    }
 
     // Residuals: warp grp takes keyframes grp, grp + 8, ...; lane = column. One read of
     // each window entry: G into shared memory and the m <= 16 coefficients in registers,
@@ -335,8 +360,12 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T>()) dct_tile
         }
       }
       for (int i = grp; i < n; i += kTileGroups) {  // keyframe rows and padding: 0
-        const A v = (i < len && km[i] == 0) ? sacc[i * kTileCols + lane] : A(0);
-        p.grad[(b * n + i) * D + c] = from_acc<T>(v);
+        if (EARLY) {
+          if (computed(i)) p.grad[(b * n + i) * D + c] = from_acc<T>(sacc[i * kTileCols + lane]);
+        } else {
+          const A v = computed(i) ? sacc[i * kTileCols + lane] : A(0);
+          p.grad[(b * n + i) * D + c] = from_acc<T>(v);
+        }
       }
     }
 
@@ -394,7 +423,11 @@ cudaError_t launch_dct(const DctArgs& a, cudaStream_t stream) {
     }
     if (p.tiles > 0) {
       const size_t smem = tile_smem_bytes(p.n, p.lmax, p.mmax, p.k, sizeof(A));
-      dct_tile_kernel<T><<<grid_for(p.batch * p.tiles), kDctThreads, smem, stream>>>(p);
+      if (a.early_zero) {
+        dct_tile_kernel<T, true><<<grid_for(p.batch * p.tiles), kDctThreads, smem, stream>>>(p);
+      } else {
+        dct_tile_kernel<T, false><<<grid_for(p.batch * p.tiles), kDctThreads, smem, stream>>>(p);
+      }
       cudaError_t err = cudaGetLastError();
       if (err != cudaSuccess) return err;
     }

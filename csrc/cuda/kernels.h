@@ -117,6 +117,7 @@ struct DctArgs {
   int64_t keys;
   int64_t half_window;
   int64_t n_basis;
+  bool early_zero = false;  // tiled kernel: zero rows written before the window loads
 };
 
 int64_t dct_resid_rows(int64_t n, int64_t half_window);

@@ -75,6 +75,13 @@ bool dma_local_requested() {
   return v == nullptr || std::strcmp(v, "0") != 0;
 }
 
+// The tiled DCT kernel's early zero rows (csrc/cuda/dct_kernel.cu, EARLY): opt-in with
+// DIFFKFC_CUDA_DCT_EARLY=1 until an H100/H200 measurement decides; same outputs, bit for bit.
+bool dct_early_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_DCT_EARLY");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
 at::Tensor dma_workspace(const at::Tensor& q) {
   const int64_t b = q.size(0), n = q.size(2);
@@ -250,6 +257,7 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
   a.keys = k;
   a.half_window = half_window;
   a.n_basis = n_basis;
+  a.early_zero = dct_early_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dct_smoothness(a, dtype, stream), "dct_smoothness");
   // One 4-byte copy (synchronises the stream): bad keys / lengths were ignored safely by

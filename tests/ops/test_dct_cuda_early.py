@@ -1,0 +1,57 @@
+"""The tiled CUDA DCT kernel's early zero rows (``DIFFKFC_CUDA_DCT_EARLY=1``;
+csrc/cuda/dct_kernel.cu, ``EARLY``): the rows no window covers are written before the window
+loads instead of after. Every value is computed in the same order, so loss and gradient
+must be bit-identical to the default kernel's, and match the reference.
+GPU only (the kernel is compile-checked everywhere by test_cuda_build.py).
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import diffkfc.ops as ops
+from diffkfc import reference
+
+pytestmark = [
+    pytest.mark.op("dct_smoothness"),
+    pytest.mark.skipif(not torch.cuda.is_available() or "cuda" not in ops.available_backends("cuda"),
+                       reason="needs a CUDA GPU and the cuda backend"),
+]
+
+
+def _inputs(b, n, d, k, gen, dtype):
+    x = torch.randn(b, n, d, generator=gen)
+    lengths = torch.randint(1, n + 1, (b,), generator=gen)
+    key_idx = (torch.rand(b, k, generator=gen) * lengths[:, None]).long()
+    key_idx[0, :] = -1  # a row with no keyframes
+    if b > 2:
+        key_idx[2, : k // 2] = key_idx[2, 0].item()  # repeated keyframes: overlapping windows
+        key_idx[1, -1] = -1
+    key_val = torch.randn(b, k, d, generator=gen)
+    return [t.to("cuda") for t in (x.to(dtype), key_idx, key_val.to(dtype), lengths)]
+
+
+def _run(x, key_idx, key_val, lengths, hw, nb):
+    with ops.backend("cuda"):
+        return ops.dct_smoothness(x, key_idx, key_val, hw, nb, lengths)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64], ids=["fp32", "bf16", "fp64"])
+@pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (3, 7, 31, 4, 5, 16),
+                                           (6, 1, 5, 2, 0, 1), (3, 120, 64, 1, 10, 4)])
+def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k, hw, nb):
+    gen = torch.Generator().manual_seed(b * 1000 + n + d)
+    x, key_idx, key_val, lengths = _inputs(b, n, d, k, gen, dtype)
+    monkeypatch.setenv("DIFFKFC_CUDA_DCT_EARLY", "0")
+    loss0, grad0 = _run(x, key_idx, key_val, lengths, hw, nb)
+    monkeypatch.setenv("DIFFKFC_CUDA_DCT_EARLY", "1")
+    grad_poison = torch.full_like(grad0, float("nan"))  # the allocator may hand this memory back
+    del grad_poison
+    loss1, grad1 = _run(x, key_idx, key_val, lengths, hw, nb)
+    assert torch.equal(loss1, loss0)
+    assert torch.equal(grad1, grad0)
+    ref_loss, ref_grad = reference.dct_smoothness(x.double().cpu(), key_idx.cpu(), key_val.double().cpu(), hw, nb,
+                                                  lengths.cpu())
+    tol = 1e-10 if dtype == torch.float64 else (1e-5 if dtype == torch.float32 else 2e-2)
+    assert torch.allclose(loss1.double().cpu(), ref_loss, rtol=tol, atol=tol)
+    assert torch.allclose(grad1.double().cpu(), ref_grad, rtol=tol, atol=tol)
