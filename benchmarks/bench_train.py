@@ -115,7 +115,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         if args.compile_scope == "model":  # the network only (diffkfc train under DDP)
             model = torch.compile(net, dynamic=dynamic, **({"mode": args.compile_mode} if args.compile_mode else {}))
         else:  # the whole loss (diffkfc train --compile on one process)
-            loss_fn = compile_loss("inductor", args.compile_mode, dynamic)
+            loss_fn = compile_loss("inductor", args.compile_mode, dynamic, inductor_options(args.inductor_options))
     step = TrainStep(
         model=model, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
         amp_dtype=amp, grad_clip=1.0,
@@ -164,7 +164,8 @@ def _run(args, path: str, device: torch.device) -> dict:
         flops.append(float(counter.get_total_flops()))
     # Warm up on every prepared batch at least once: each padded length may need its own
     # JIT specialisation (Triton kernels, compiled graphs), which must not land in the timed steps.
-    warmup = max(args.warmup, len(prepared))
+    # CUDA graphs (cudagraph trees): a shape's first call warms up, its second records the graph
+    warmup = max(args.warmup, (3 if step.cuda_graphs else 1) * len(prepared))
     for i in range(1, warmup):
         one(i)
     if device.type == "cuda":
@@ -199,6 +200,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "loss": args.loss,
         "compiled": bool(path == "fast" and args.compile),
         "compile_mode": args.compile_mode if path == "fast" and args.compile else "",
+        "inductor_options": inductor_options(args.inductor_options) if path == "fast" and args.compile else {},
         "compile_scope": (("model (the whole loss failed to compile)" if getattr(loss_fn, "fallback", None)
                            else args.compile_scope) if path == "fast" and args.compile else ""),
         "compile_failure": getattr(loss_fn, "fallback", None),
@@ -254,6 +256,27 @@ def print_table(row: dict) -> None:
           f"at least once); peak memory = {row['peak_memory_kind']}; weights random")
 
 
+def inductor_options(text: str) -> dict:
+    """``key=value,key=value`` -> Inductor settings (ints, floats, true/false; else strings)."""
+    out: dict = {}
+    for item in filter(None, (t.strip() for t in (text or "").split(","))):
+        if "=" not in item:
+            raise SystemExit(f"bench_train: --inductor-options wants key=value items, got {item!r}")
+        key, value = (t.strip() for t in item.split("=", 1))
+        low = value.lower()
+        if low in ("true", "false"):
+            out[key] = low == "true"
+        else:
+            try:
+                out[key] = int(value)
+            except ValueError:
+                try:
+                    out[key] = float(value)
+                except ValueError:
+                    out[key] = value
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="small", choices=["paper", "small", "tiny"])
@@ -271,6 +294,8 @@ def main(argv=None) -> int:
     p.add_argument("--paths", default="fast,reference", help="comma list of fast, reference (same run)")
     p.add_argument("--compile", action="store_true", help="torch.compile the model on the fast path")
     p.add_argument("--backend", default=None, help="the fast path's operator backend (default: automatic)")
+    p.add_argument("--inductor-options", default="",
+                   help="Inductor settings for the compiled loss, key=value,... (e.g. combo_kernels=true)")
     p.add_argument("--compile-scope", default="loss", choices=["loss", "model"],
                    help="with --compile: the whole loss (network + forward process + kinematic losses, as "
                         "diffkfc train --compile) or the network only (as under DDP)")

@@ -18,6 +18,7 @@
 #                                            # compiled_wide: on triton, then on cuda;
 #                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs)
+#     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
 #     bash scripts/gpu_targets.sh sampling_tests  # the graph sampler's and world guidance's GPU tests
@@ -151,8 +152,12 @@ case "$P" in
     step train_graphs 150 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
+  combo)  # the whole loss compiled with Inductor's combo kernels (independent small kernels launched as one)
+    step train_combo 170 "$PY" $T --paths fast --compile --inductor-options combo_kernels=true --length-bucket 32 \
+      --json "$WORK/train_combo.json"
+    ;;
   *)
-    echo "usage: $0 PART... (kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs tune minimal)" >&2
+    echo "usage: $0 PART... (kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs combo tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -303,7 +303,8 @@ def loss_from_draws(
     return loss, out
 
 
-def compile_loss(backend: str = "inductor", mode: str = "", dynamic: bool | None = None):
+def compile_loss(backend: str = "inductor", mode: str = "", dynamic: bool | None = None,
+                 options: dict | None = None):
     """:func:`loss_from_draws` under ``torch.compile``: the network's forward and backward,
     the forward process and the kinematic losses as one graph per shape (Inductor fuses the
     element-wise work of all of them; ``mode="reduce-overhead"`` replays each as a CUDA
@@ -314,8 +315,12 @@ def compile_loss(backend: str = "inductor", mode: str = "", dynamic: bool | None
     ``index_expr``, pytorch/pytorch#180221: a cumsum over 129 or more frames of an input
     with a broadcast operand, which the root integration of
     :func:`diffkfc.data.features_to_positions` no longer builds), the step warns once and
-    from then on compiles the network alone, the loss around it eager (:class:`CompiledLoss`)."""
-    return CompiledLoss(backend, mode, dynamic)
+    from then on compiles the network alone, the loss around it eager (:class:`CompiledLoss`).
+
+    ``options``: Inductor settings (``torch.compile(options=...)``, e.g. ``{"combo_kernels":
+    True}``); with a ``mode`` too, the mode's own settings are added to them (torch.compile
+    takes one or the other)."""
+    return CompiledLoss(backend, mode, dynamic, options)
 
 
 def _compiler_failures() -> tuple[type, ...]:
@@ -340,8 +345,15 @@ class CompiledLoss:
     alone compiled (the measured configuration of ``benchmarks/RESULTS.md``'s 40.8 ms H200
     step) and the rest eager. ``fallback`` is ``None`` or the failure's message."""
 
-    def __init__(self, backend: str = "inductor", mode: str = "", dynamic: bool | None = None) -> None:
-        self._kw = {"backend": backend, "dynamic": dynamic, **({"mode": mode} if mode else {})}
+    def __init__(self, backend: str = "inductor", mode: str = "", dynamic: bool | None = None,
+                 options: dict | None = None) -> None:
+        self._kw = {"backend": backend, "dynamic": dynamic}
+        if options:
+            from torch._inductor import list_mode_options
+
+            self._kw["options"] = {**(list_mode_options(mode) if mode else {}), **options}
+        elif mode:
+            self._kw["mode"] = mode
         self._whole = torch.compile(loss_from_draws, **self._kw)
         self._nets: dict[int, tuple[torch.nn.Module, torch.nn.Module]] = {}
         self.fallback: str | None = None
