@@ -106,7 +106,8 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
         cfg = dma._Blocks(consts["BLOCK_M"], 0, 4, 1)
     else:
         consts = dict(BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
-                      F64=dtype == torch.float64, PREC=prec, UPCAST=False)
+                      F64=dtype == torch.float64, PREC=prec, UPCAST=False,
+                      BAND=window < 195)  # as for N = 196 frames: no band test for a global window
     ck = triton.compile(_source(fn, dtype, consts, scale_ty), target=GPUTarget("cuda", arch, 32),
                         options=dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages))
     regs, spill, sass = _resources(ck.asm["cubin"])

@@ -19,6 +19,8 @@ Conventions shared by all kernels:
   parts (``hi + lo``), since Triton passes Python floats as float32.
 * ``UPCAST`` (set only under the interpreter, for bfloat16) feeds ``tl.dot`` float32
   copies of its operands, because the interpreter's ``tl.dot`` mishandles bfloat16.
+* ``BAND`` (constexpr) applies ``|i - j| <= WINDOW``; the host passes ``False`` when the
+  window spans every key (``WINDOW >= N - 1``), which skips that test on every score.
 * ``PREC`` is ``tl.dot``'s ``input_precision`` for float32 inputs (``"tf32x3"``,
   ``"tf32"`` or ``"ieee"``; ``None``, the default, otherwise). Probabilities and ``dS`` are cast to the
   input dtype before their products, as in FlashAttention-2; accumulation is in float32.
@@ -65,6 +67,14 @@ def _band(offs_q, offs_k, WINDOW):
 
 
 @triton.jit
+def _key_bias(valid_row, offs_n, n_ok, acc_t: tl.constexpr):
+    """``0`` for valid keys, ``-inf`` for invalid and out-of-range ones: added to the scores
+    (one add per score instead of a select; ``x + 0`` is exact, so the result is the same)."""
+    key_ok = tl.load(valid_row + offs_n, mask=n_ok, other=0) != 0
+    return tl.where(key_ok, 0.0, float("-inf")).to(acc_t)
+
+
+@triton.jit
 def _tile_ptrs(base, offs_row, offs_d, s_row, s_d):
     """Pointers of a ``[rows, BLOCK_D]`` tile (row offsets widened to int64)."""
     return base + offs_row.to(tl.int64)[:, None] * s_row + offs_d[None, :] * s_d
@@ -80,7 +90,7 @@ def _dma_fwd_kernel(
     H, N, DH, WINDOW,
     qk_scale_hi, qk_scale_lo,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
-    F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr,
+    F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
 ):
     n_tiles = tl.cdiv(N, BLOCK_M)
     pid = tl.program_id(0)
@@ -114,11 +124,12 @@ def _dma_fwd_kernel(
         kv_mask = n_ok[:, None] & d_ok[None, :]
         k = tl.load(_tile_ptrs(k_base, offs_n, offs_d, s_kn, s_kd), mask=kv_mask, other=0.0)
         v = tl.load(_tile_ptrs(v_base, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
-        key_ok = tl.load(valid_base + offs_n, mask=n_ok, other=0) != 0
+        kbias = _key_bias(valid_base, offs_n, n_ok, acc_t)
 
         qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
-        allowed = key_ok[None, :] & _band(offs_m, offs_n, WINDOW)
-        s = tl.where(allowed, _scaled(qk, qk_scale_hi, qk_scale_lo, F64), float("-inf"))
+        s = _scaled(qk, qk_scale_hi, qk_scale_lo, F64) + kbias[None, :]
+        if BAND:
+            s = tl.where(_band(offs_m, offs_n, WINDOW), s, float("-inf"))
 
         m_new = tl.maximum(m_i, tl.max(s, 1))
         shift = tl.where(m_new == float("-inf"), 0.0, m_new)  # no -inf - -inf
@@ -181,7 +192,7 @@ def _dma_bwd_dq_kernel(
     H, N, DH, WINDOW,
     scale_hi, scale_lo, qk_scale_hi, qk_scale_lo,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
-    F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr,
+    F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
 ):
     """``dQ = scale · dS @ K`` for one query tile, over the key tiles of its band."""
     n_tiles = tl.cdiv(N, BLOCK_M)
@@ -216,11 +227,12 @@ def _dma_bwd_dq_kernel(
         kv_mask = n_ok[:, None] & d_ok[None, :]
         k = tl.load(_tile_ptrs(k_base, offs_n, offs_d, s_kn, s_kd), mask=kv_mask, other=0.0)
         v = tl.load(_tile_ptrs(v_base, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
-        key_ok = tl.load(valid_base + offs_n, mask=n_ok, other=0) != 0
+        kbias = _key_bias(valid_base, offs_n, n_ok, acc_t)
 
         qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
-        allowed = key_ok[None, :] & _band(offs_m, offs_n, WINDOW)
-        s = tl.where(allowed, _scaled(qk, qk_scale_hi, qk_scale_lo, F64), float("-inf"))
+        s = _scaled(qk, qk_scale_hi, qk_scale_lo, F64) + kbias[None, :]
+        if BAND:
+            s = tl.where(_band(offs_m, offs_n, WINDOW), s, float("-inf"))
         p = tl.exp2(s - lse2[:, None])  # masked: 2^-inf = 0 (lse2 is finite or +inf)
         dp = _mm(do, tl.trans(v), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         ds = p * (dp - delta[:, None])
@@ -243,7 +255,7 @@ def _dma_bwd_dkdv_kernel(
     H, N, DH, WINDOW,
     scale_hi, scale_lo, qk_scale_hi, qk_scale_lo,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
-    F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr,
+    F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
 ):
     """``dV = Pᵀ @ dO``, ``dK = scale · dSᵀ @ Q`` for one key tile (``BLOCK_N`` keys), over
     the query tiles (``BLOCK_M``) of its band. The band is symmetric, so every key tile owns
@@ -265,7 +277,7 @@ def _dma_bwd_dkdv_kernel(
     kv_mask = n_ok[:, None] & d_ok[None, :]
     k = tl.load(_tile_ptrs(K + b * s_kb + h * s_kh, offs_n, offs_d, s_kn, s_kd), mask=kv_mask, other=0.0)
     v = tl.load(_tile_ptrs(V + b * s_vb + h * s_vh, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
-    key_ok = tl.load(VALID + b * N + offs_n, mask=n_ok, other=0) != 0
+    kbias = _key_bias(VALID + b * N, offs_n, n_ok, acc_t)
     q_base = Q + b * s_qb + h * s_qh
     do_base = DO + b * s_gb + h * s_gh
 
@@ -285,8 +297,9 @@ def _dma_bwd_dkdv_kernel(
 
         # Transposed scores [BLOCK_N, BLOCK_M]: keys on rows.
         qk_t = _mm(k, tl.trans(q), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
-        allowed = key_ok[:, None] & _band(offs_n, offs_m, WINDOW)
-        s_t = tl.where(allowed, _scaled(qk_t, qk_scale_hi, qk_scale_lo, F64), float("-inf"))
+        s_t = _scaled(qk_t, qk_scale_hi, qk_scale_lo, F64) + kbias[:, None]
+        if BAND:
+            s_t = tl.where(_band(offs_n, offs_m, WINDOW), s_t, float("-inf"))
         p_t = tl.exp2(s_t - lse2[None, :])
         dv = _mm(p_t.to(do.dtype), do, dv, PREC, UPCAST, F64)
         dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)

@@ -199,6 +199,14 @@ else:
         return kernel
 
 
+def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
+    """``valid`` ``[B, N]`` as contiguous int8 bytes: a view of a contiguous bool mask (no
+    copy, no kernel), else a conversion."""
+    if valid.dtype == torch.bool and valid.is_contiguous():
+        return valid.view(torch.int8)
+    return valid.to(torch.int8).contiguous()
+
+
 def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True):
     b, h, n, dh = q.shape
     out = torch.empty((b, h, n, dh), dtype=q.dtype, device=q.device)
@@ -211,11 +219,11 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
     grid = (triton.cdiv(n, cfg.block_m) * b * h,)
     with _device(q):
         wrap_triton(_k._dma_fwd_kernel)[grid](
-            q, k, v, valid.to(torch.int8), out, lse,
+            q, k, v, _mask_bytes(valid), out, lse,
             *_strides(q), *_strides(k), *_strides(v), *_strides(out),
             h, n, dh, window, qk_hi, qk_lo,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
-            F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q),
+            F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q), BAND=window < n - 1,
             num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
     return out, lse
@@ -230,7 +238,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
         return dq, dk, dv
     block_d = _block_d(dh)
     f64, prec, upcast = q.dtype == torch.float64, _precision(q.dtype), _upcast(q)
-    valid8 = valid.to(torch.int8)
+    valid8 = _mask_bytes(valid)
     s_hi, s_lo = _split(scale)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
@@ -247,7 +255,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
             *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),
             h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            BAND=window < n - 1, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
         cfg = _blocks("dkdv", q, block_d, window)
         wrap_triton(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(n, cfg.block_n) * b * h,)](
@@ -255,7 +263,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
             *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dk), *_strides(dv),
             h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            BAND=window < n - 1, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
     return dq, dk, dv
 
