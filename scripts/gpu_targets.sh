@@ -75,14 +75,28 @@ case "$P" in
       tests/ops/test_dma_cuda_local.py tests/model/test_fused_norm.py tests/model/test_gpu.py \
       tests/ops/test_dct_cuda_early.py tests/sampling/test_graph.py tests/sampling/test_world_linear.py \
       tests/train/test_step_sync.py -k "not triton"
+    # the Triton kernels on the GPU (key bias and BAND since 2026-12-17, third session)
+    step tests_triton 100 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton.py tests/ops/test_dma.py \
+      -k "triton"
     step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
       --json "$WORK/ops.json"
-    # the scan-based cuda DMA kernels (the LOCAL ones are the default since 2026-12-17)
-    step ops_scan 60 env DIFFKFC_CUDA_DMA_LOCAL=0 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
-      --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_scan.json"
     # the DCT kernel with its zero rows written before the window loads (opt-in until measured)
     step ops_dct_early 40 env DIFFKFC_CUDA_DCT_EARLY=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
       --min-run-time 0.05 --json "$WORK/ops_dct_early.json"
+    ;;
+  changed)  # the GPU tests of the kernels changed on 2026-12-17 (third session): the DCT's early zero rows, the Triton DMA
+    step tests_changed 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct_cuda_early.py \
+      tests/ops/test_triton.py tests/ops/test_dma.py -k "triton or early"
+    ;;
+  ops)  # the kernel targets (bench_ops --suite target), and the DCT with its early zero rows
+    step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
+      --json "$WORK/ops.json"
+    step ops_dct_early 40 env DIFFKFC_CUDA_DCT_EARLY=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
+      --min-run-time 0.05 --json "$WORK/ops_dct_early.json"
+    ;;
+  sample1_short)  # batch 1, recorded and compiled loops, no profile
+    step sample1 160 "$PY" $S --batch 1 --configs paper,paper+world,paper+text --paths graph,compiled \
+      --budget-s 120 --json "$WORK/sample1.json"
     ;;
   sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
@@ -157,7 +171,7 @@ case "$P" in
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs combo tune minimal)" >&2
     exit 2
     ;;
 esac
