@@ -86,13 +86,16 @@ case "$P" in
     ;;
   changed)  # the GPU tests of the kernels changed on 2026-12-17 (third session): the DCT's early zero rows, the Triton DMA
     step tests_changed 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct_cuda_early.py \
-      tests/ops/test_triton.py tests/ops/test_dma.py -k "triton or early"
+      tests/ops/test_triton.py tests/ops/test_dma.py tests/ops/test_dma_cuda_local.py -k "triton or early or overlap"
     ;;
   ops)  # the kernel targets (bench_ops --suite target), and the DCT with its early zero rows
     step ops 90 "$PY" benchmarks/bench_ops.py --suite target --dtypes bfloat16 --no-flex --min-run-time 0.05 \
       --json "$WORK/ops.json"
     step ops_dct_early 40 env DIFFKFC_CUDA_DCT_EARLY=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
       --min-run-time 0.05 --json "$WORK/ops_dct_early.json"
+    # the LOCAL dq kernel with its first key tile overlapped (opt-in until measured)
+    step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
+      --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
     ;;
   sample1_short)  # batch 1, recorded and compiled loops, no profile
     step sample1 160 "$PY" $S --batch 1 --configs paper,paper+world,paper+text --paths graph,compiled \

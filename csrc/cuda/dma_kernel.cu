@@ -332,7 +332,11 @@ struct BwdParams {
 };
 
 // dq and delta. Same layout as the forward: query groups, key tiles in shared memory.
-template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
+// OVERLAP: the first key tile's copy into shared memory is issued before delta = dO . O is
+// reduced, so the q / dO / O row loads and the K / V tile loads are in flight together (one
+// memory latency instead of two per block; the blocks are latency-bound). Same operations
+// in the same order: bit-identical results.
+template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL, bool OVERLAP = false>
 __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
@@ -371,7 +375,27 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
     const int blo = kr.blo, bhi = kr.bhi, c_lo = kr.c_lo;
     int c_hi = kr.c_hi;
     const int32_t* rows = kr.rows;
-    if (lse2 > neg_inf<A>()) {  // else: no key (or past the end): zero gradient, delta 0, nothing read
+    const bool has_key = lse2 > neg_inf<A>();  // else: no key (or past the end): zero gradient, delta 0, nothing read
+    if constexpr (OVERLAP) {
+      A orow[EPT];
+      if (has_key) {
+        const int64_t row = head + static_cast<int64_t>(i) * dh;
+        S::load(p.q + row, t, dh, qr);
+        S::load(p.dout + row, t, dh, dor);
+        S::load(p.out + row, t, dh, orow);
+      } else {
+        S::zero(qr);
+        S::zero(dor);
+        c_hi = c_lo;  // as before: a query whose lse is -inf visits no key
+      }
+      if (blo < bhi) {  // the first key tile, while the row loads are in flight
+        const int nk = bhi - blo < p.bk ? bhi - blo : p.bk;
+        __syncthreads();
+        copy_rows<T, S::kVector>(sk, p.k + head, rows, blo, nk, dh);
+        copy_rows<T, S::kVector>(sv, p.v + head, rows, blo, nk, dh);
+      }
+      if (has_key) delta = group_sum<G>(S::dot(dor, orow), gmask);
+    } else if (has_key) {
       const int64_t row = head + static_cast<int64_t>(i) * dh;
       S::load(p.q + row, t, dh, qr);
       S::load(p.dout + row, t, dh, dor);
@@ -387,9 +411,11 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
 
     for (int ct = blo; ct < bhi; ct += p.bk) {
       const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
-      __syncthreads();
-      copy_rows<T, S::kVector>(sk, p.k + head, rows, ct, nk, dh);
-      copy_rows<T, S::kVector>(sv, p.v + head, rows, ct, nk, dh);
+      if (!OVERLAP || ct != blo) {
+        __syncthreads();
+        copy_rows<T, S::kVector>(sk, p.k + head, rows, ct, nk, dh);
+        copy_rows<T, S::kVector>(sv, p.v + head, rows, ct, nk, dh);
+      }
       __syncthreads();
       const int c_end = c_hi < ct + nk ? c_hi : ct + nk;
       for (int c = c_lo > ct ? c_lo : ct; c < c_end; ++c) {
@@ -545,7 +571,8 @@ cudaError_t launch_fwd(const FwdParams<T>& p, bool local, const uint8_t* valid, 
 }
 
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-cudaError_t launch_bwd(const BwdParams<T>& p, bool local, const uint8_t* valid, int64_t batch, cudaStream_t stream) {
+cudaError_t launch_bwd(const BwdParams<T>& p, bool local, bool overlap, const uint8_t* valid, int64_t batch,
+                       cudaStream_t stream) {
   using A = acc_t<T>;
   constexpr int R = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + R - 1) / R);
@@ -553,7 +580,11 @@ cudaError_t launch_bwd(const BwdParams<T>& p, bool local, const uint8_t* valid, 
   const size_t smem = round16(2 * sizeof(A) * p.bk) + tiles;
   cudaError_t err;
   if (use_local(local, R, p.window)) {
-    dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
+    if (overlap) {
+      dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT, true, true><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
+    } else {
+      dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
+    }
     err = cudaGetLastError();
     if (err != cudaSuccess) return err;
     dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, smem, stream>>>(p);
@@ -655,7 +686,7 @@ cudaError_t backward_typed(const DmaBackwardArgs& a, cudaStream_t stream) {
                        aligned16(a.out) && aligned16(a.grad_q) && aligned16(a.grad_k) && aligned16(a.grad_v);
   return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
     return launch_bwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
-        p, a.local, a.valid, a.batch, stream);
+        p, a.local, a.dq_overlap, a.valid, a.batch, stream);
   });
 }
 

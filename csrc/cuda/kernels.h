@@ -70,6 +70,7 @@ struct DmaBackwardArgs {
   int64_t window;
   double scale;
   bool local = false;  // as DmaForwardArgs::local
+  bool dq_overlap = false;  // LOCAL dq kernel: the first key tile's copy overlaps the row loads
 };
 
 cudaError_t dma_forward(const DmaForwardArgs& args, DType dtype, cudaStream_t stream);

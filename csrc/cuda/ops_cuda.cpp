@@ -82,6 +82,13 @@ bool dct_early_requested() {
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
+// The LOCAL dq kernel's overlapped first key tile (csrc/cuda/dma_kernel.cu, OVERLAP): opt-in
+// with DIFFKFC_CUDA_DQ_OVERLAP=1 until an H100/H200 measurement decides; same outputs, bit for bit.
+bool dq_overlap_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_DQ_OVERLAP");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
 at::Tensor dma_workspace(const at::Tensor& q) {
   const int64_t b = q.size(0), n = q.size(2);
@@ -163,6 +170,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tenso
   a.window = window;
   a.scale = scale;
   a.local = dma_local_requested();
+  a.dq_overlap = dq_overlap_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dma_backward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_backward");
   return {dq, dk, dv};

@@ -58,3 +58,24 @@ def test_local_kernels_match_the_reference(monkeypatch, window, n):
         q, k, v = (make_qkv((2, 2, n, dh), "contiguous", gen, torch.float32, "cuda") for _ in range(3))
         valid = make_valid(["sparse", "half"], n, gen, "cuda")
         check_forward_backward("cuda", q, k, v, valid, window)
+
+
+@pytest.mark.parametrize("dh,windows", [(64, (0, 2, 8, 32, 112)), (16, (3, 124)), (128, (2, 120))])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("mode", ["sparse", "all", "none"])
+def test_overlapped_dq_kernel_equals_the_default_one(monkeypatch, dh, windows, dtype, mode):
+    """``DIFFKFC_CUDA_DQ_OVERLAP=1``: the LOCAL dq kernel issues its first key tile's copy
+    before reducing delta; the same operations in the same order, so bit-identical."""
+    gen = torch.Generator().manual_seed(7 * dh + len(mode))
+    shape = (3, 2, 196, dh)
+    q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
+    valid = make_valid([mode, "edges", "one"], 196, gen, "cuda")
+    g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
+    monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "1")
+    for window in windows:
+        monkeypatch.setenv("DIFFKFC_CUDA_DQ_OVERLAP", "0")
+        default = _outputs(q, k, v, valid, window, g)
+        monkeypatch.setenv("DIFFKFC_CUDA_DQ_OVERLAP", "1")
+        overlapped = _outputs(q, k, v, valid, window, g)
+        for name, a, b in zip(("out", "dq", "dk", "dv"), overlapped, default):
+            assert torch.equal(a, b), f"{name} differs at window {window}: max {(a.float() - b.float()).abs().max()}"
