@@ -102,11 +102,11 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
         dma._interpreting = interpreting
     fn = KERNELS[kind]
     if kind == "pre":
-        consts = dict(BLOCK_M=16 if block_d > 128 else 32, BLOCK_D=block_d)
+        consts = dict(BLOCK_M=16 if block_d > 128 else 32, BLOCK_D=block_d, DH=dh)
         cfg = dma._Blocks(consts["BLOCK_M"], 0, 4, 1)
     else:
         consts = dict(BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
-                      F64=dtype == torch.float64, PREC=prec, UPCAST=False,
+                      F64=dtype == torch.float64, PREC=prec, UPCAST=False, DH=dh,
                       BAND=window < 195)  # as for N = 196 frames: no band test for a global window
     ck = triton.compile(_source(fn, dtype, consts, scale_ty), target=GPUTarget("cuda", arch, 32),
                         options=dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages))

@@ -19,6 +19,8 @@ Conventions shared by all kernels:
   parts (``hi + lo``), since Triton passes Python floats as float32.
 * ``UPCAST`` (set only under the interpreter, for bfloat16) feeds ``tl.dot`` float32
   copies of its operands, because the interpreter's ``tl.dot`` mishandles bfloat16.
+* ``DH`` is a constexpr: at ``DH == BLOCK_D`` the head-dim masks of every load and store
+  fold away (one compiled kernel per head size).
 * ``BAND`` (constexpr) applies ``|i - j| <= WINDOW``; the host passes ``False`` when the
   window spans every key (``WINDOW >= N - 1``), which skips that test on every score.
 * ``PREC`` is ``tl.dot``'s ``input_precision`` for float32 inputs (``"tf32x3"``,
@@ -87,7 +89,7 @@ def _dma_fwd_kernel(
     s_kb, s_kh, s_kn, s_kd,
     s_vb, s_vh, s_vn, s_vd,
     s_ob, s_oh, s_on, s_od,
-    H, N, DH, WINDOW,
+    H, N, DH: tl.constexpr, WINDOW,
     qk_scale_hi, qk_scale_lo,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
@@ -153,7 +155,7 @@ def _dma_bwd_preprocess_kernel(
     OUT, DO, DELTA,
     s_ob, s_oh, s_on, s_od,
     s_gb, s_gh, s_gn, s_gd,
-    H, N, DH,
+    H, N, DH: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_D: tl.constexpr,
 ):
     """``DELTA[bh, i] = Σ_d dO[i, d] · O[i, d]`` (accumulator dtype)."""
@@ -189,7 +191,7 @@ def _dma_bwd_dq_kernel(
     s_vb, s_vh, s_vn, s_vd,
     s_gb, s_gh, s_gn, s_gd,
     s_dqb, s_dqh, s_dqn, s_dqd,
-    H, N, DH, WINDOW,
+    H, N, DH: tl.constexpr, WINDOW,
     scale_hi, scale_lo, qk_scale_hi, qk_scale_lo,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
@@ -252,7 +254,7 @@ def _dma_bwd_dkdv_kernel(
     s_gb, s_gh, s_gn, s_gd,
     s_dkb, s_dkh, s_dkn, s_dkd,
     s_dvb, s_dvh, s_dvn, s_dvd,
-    H, N, DH, WINDOW,
+    H, N, DH: tl.constexpr, WINDOW,
     scale_hi, scale_lo, qk_scale_hi, qk_scale_lo,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
