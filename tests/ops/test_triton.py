@@ -280,7 +280,11 @@ def test_kernels_compile_for_sm90_with_wgmma_and_no_spills():
     uses wgmma (HGMMA in the SASS) and spills no registers; float64 compiles (FMA)."""
     lines = _aot(["--arch", "90", "--dtype", "float16", "--dh", "64", "--window", "2", "64", "--kind", "fwd", "dq", "dkdv"])
     lines += _aot(["--arch", "90", "--dtype", "bfloat16", "--dh", "128", "--window", "64"])
-    assert len(lines) == 10, lines
+    # the global window (N = 196: window 195, the band test compiled out) and a head size
+    # that is not a power of two (Dh 24 in 32-wide tiles: the head-dim masks stay)
+    lines += _aot(["--arch", "90", "--dtype", "bfloat16", "--dh", "64", "24", "--window", "195", "--kind", "fwd",
+                   "dq", "dkdv"])
+    assert len(lines) == 16, lines
     for line in lines:
         if not line.startswith("pre"):
             assert "HGMMA" in line, line
