@@ -62,13 +62,13 @@ constexpr int tile_blocks_per_sm() {
 
 // Shared memory of dct_tile_kernel: residuals [K, lmax, 32] and gradient rows [N, 32] of the
 // accumulation type, basis [lmax, mmax], key starts and frames [K] int32 each, the
-// keyframe-row mask and the window-coverage mask [N] bytes each.
+// row mask [N] bytes (keyframe rows; with EARLY: 1 = some window covers the row, 2 = keyframe row).
 __host__ __device__ constexpr size_t tile_res_bytes(int64_t n, int64_t lmax, int64_t k, size_t acc) {
   return align16((static_cast<size_t>(k) * lmax + static_cast<size_t>(n)) * kTileCols * acc);
 }
 __host__ __device__ constexpr size_t tile_smem_bytes(int64_t n, int64_t lmax, int64_t mmax, int64_t k, size_t acc) {
   return tile_res_bytes(n, lmax, k, acc) + align16(static_cast<size_t>(lmax) * mmax * acc) +
-         align16(2 * sizeof(int32_t) * static_cast<size_t>(k)) + 2 * align16(static_cast<size_t>(n));
+         align16(2 * sizeof(int32_t) * static_cast<size_t>(k)) + align16(static_cast<size_t>(n));
 }
 
 template <typename T>

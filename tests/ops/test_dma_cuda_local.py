@@ -28,6 +28,18 @@ def _outputs(q, k, v, valid, window, g):
     return [out, *torch.autograd.grad(out, (q, k, v), g)]
 
 
+def _assert_switch_changes_no_bit(monkeypatch, variable, q, k, v, valid, windows, g):
+    """Outputs and gradients with the environment switch ``variable`` at 1 equal those at 0."""
+    for window in windows:
+        monkeypatch.setenv(variable, "0")
+        off = _outputs(q, k, v, valid, window, g)
+        monkeypatch.setenv(variable, "1")
+        on = _outputs(q, k, v, valid, window, g)
+        for name, a, b in zip(("out", "dq", "dk", "dv"), on, off):
+            assert torch.equal(a, b), (f"{name} differs with {variable}=1 at window {window}: "
+                                       f"max {(a.float() - b.float()).abs().max()}")
+
+
 # Dh 64 (32 rows per block: the band fits 256 threads up to w = 112), Dh 16 (the generic
 # path, 8 rows: w <= 124), Dh 128 (16 rows: w <= 120); 113 / 125 / 121 fall back.
 @pytest.mark.parametrize("dh,windows", [(64, (0, 2, 8, 32, 112, 113)), (16, (3, 124, 125)), (128, (2, 120, 121))])
@@ -39,13 +51,7 @@ def test_local_kernels_equal_the_default_ones(monkeypatch, dh, windows, dtype, m
     q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
     valid = make_valid([mode, "edges", "one"], 196, gen, "cuda")
     g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
-    for window in windows:
-        monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "0")
-        default = _outputs(q, k, v, valid, window, g)
-        monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "1")
-        local = _outputs(q, k, v, valid, window, g)
-        for name, a, b in zip(("out", "dq", "dk", "dv"), local, default):
-            assert torch.equal(a, b), f"{name} differs at window {window}: max {(a.float() - b.float()).abs().max()}"
+    _assert_switch_changes_no_bit(monkeypatch, "DIFFKFC_CUDA_DMA_LOCAL", q, k, v, valid, windows, g)
 
 
 @pytest.mark.parametrize("window", [0, 1, 2, 8, 30])
@@ -72,10 +78,4 @@ def test_overlapped_dq_kernel_equals_the_default_one(monkeypatch, dh, windows, d
     valid = make_valid([mode, "edges", "one"], 196, gen, "cuda")
     g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
     monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "1")
-    for window in windows:
-        monkeypatch.setenv("DIFFKFC_CUDA_DQ_OVERLAP", "0")
-        default = _outputs(q, k, v, valid, window, g)
-        monkeypatch.setenv("DIFFKFC_CUDA_DQ_OVERLAP", "1")
-        overlapped = _outputs(q, k, v, valid, window, g)
-        for name, a, b in zip(("out", "dq", "dk", "dv"), overlapped, default):
-            assert torch.equal(a, b), f"{name} differs at window {window}: max {(a.float() - b.float()).abs().max()}"
+    _assert_switch_changes_no_bit(monkeypatch, "DIFFKFC_CUDA_DQ_OVERLAP", q, k, v, valid, windows, g)
