@@ -200,9 +200,10 @@ else:
 
 
 def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
-    """``valid`` ``[B, N]`` as contiguous int8 bytes: a view of a contiguous bool mask (no
-    copy, no kernel), else a conversion."""
-    if valid.dtype == torch.bool and valid.is_contiguous():
+    """``valid`` ``[B, N]`` as contiguous int8 bytes: eager, a view of a contiguous bool mask
+    (no copy, no kernel launch); else, and under ``torch.compile`` (where Inductor folds the
+    conversion into its graph), a conversion."""
+    if valid.dtype == torch.bool and valid.is_contiguous() and not torch.compiler.is_compiling():
         return valid.view(torch.int8)
     return valid.to(torch.int8).contiguous()
 
