@@ -18,6 +18,11 @@ DEVICES = ["cpu"] + (["cuda"] if HAS_CUDA else [])
 DTYPES = [torch.float32, torch.float16, torch.bfloat16]
 
 
+def has_cuda_backend() -> bool:
+    """A CUDA GPU and the compiled ``cuda`` backend (the kernel-variant tests need both)."""
+    return HAS_CUDA and "cuda" in ops.available_backends("cuda")
+
+
 def compiled_backends() -> list[str]:
     return [b for b in ("cpp", "cuda", "triton") if b in ops.available_backends()]
 

@@ -10,13 +10,11 @@ import pytest
 import torch
 
 import diffkfc.ops as ops
+from diffkfc.testing import has_cuda_backend
 from diffkfc import reference
 
-pytestmark = [
-    pytest.mark.op("dct_smoothness"),
-    pytest.mark.skipif(not torch.cuda.is_available() or "cuda" not in ops.available_backends("cuda"),
-                       reason="needs a CUDA GPU and the cuda backend"),
-]
+pytestmark = [pytest.mark.op("dct_smoothness"),
+              pytest.mark.skipif(not has_cuda_backend(), reason="needs a CUDA GPU and the cuda backend")]
 
 
 def _inputs(b, n, d, k, gen, dtype):

@@ -11,14 +11,12 @@ import pytest
 import torch
 
 import diffkfc.ops as ops
+from diffkfc.testing import has_cuda_backend
 
 from .test_dma import check_forward_backward, make_qkv, make_valid
 
-pytestmark = [
-    pytest.mark.op("dilated_mask_attention"),
-    pytest.mark.skipif(not torch.cuda.is_available() or "cuda" not in ops.available_backends("cuda"),
-                       reason="needs a CUDA GPU and the cuda backend"),
-]
+pytestmark = [pytest.mark.op("dilated_mask_attention"),
+              pytest.mark.skipif(not has_cuda_backend(), reason="needs a CUDA GPU and the cuda backend")]
 
 
 def _outputs(q, k, v, valid, window, g):
