@@ -97,6 +97,12 @@ case "$P" in
     step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
     ;;
+  variants)  # the two opt-in kernel variants alone (the default path's timings come from gpu_check.sh's bench)
+    step ops_dct_early 40 env DIFFKFC_CUDA_DCT_EARLY=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
+      --min-run-time 0.05 --json "$WORK/ops_dct_early.json"
+    step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
+      --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
+    ;;
   sample1_short)  # batch 1, recorded and compiled loops, no profile
     step sample1 160 "$PY" $S --batch 1 --configs paper,paper+world,paper+text --paths graph,compiled \
       --budget-s 120 --json "$WORK/sample1.json"
@@ -174,7 +180,7 @@ case "$P" in
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops variants sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs combo tune minimal)" >&2
     exit 2
     ;;
 esac
