@@ -298,32 +298,46 @@ def world_keyframe_step(x0: torch.Tensor, targets: WorldTargets, *, scale: float
 
 def world_correction(x: torch.Tensor, targets: WorldTargets, iters: int) -> torch.Tensor:
     """One Gauss–Newton correction of :func:`world_keyframe_step` (``iters >= 1`` CG
-    iterations, then the blur): ``[B, N, D]`` in ``x``'s dtype (float64), 0 on padding."""
+    iterations, then the blur): ``[B, N, D]`` in ``x``'s dtype (float64), 0 on padding.
+
+    CGLS on ``min_δ ‖r + J P δ‖²`` from ``δ = 0``, run in the residual space: every search
+    direction is ``p = −P Jᵀ y`` for a ``[B, K, J, 3]`` vector ``y``, so ``J p = −A y``
+    with ``A = J P Jᵀ`` (:meth:`~diffkfc.sampling.world_linear.WorldLinearization.normal_map`,
+    made once, on ``[B, K, ·]`` tensors), ``‖P Jᵀ r‖² = rᵀ A r``, and ``A p``'s update
+    ``A y ← A r + β A y`` needs no second product. The same iterates as CGLS with ``J v`` and
+    ``Jᵀ g`` over every frame in each iteration (to float rounding; ``test_world_linear.py``),
+    one ``A`` product per iteration and one ``Jᵀ`` at the end."""
     from .world_linear import WorldLinearization
 
-    dims = (1, 2)
     lin = WorldLinearization(targets, x)               # J v, Jᵀ g in closed form, on the residual's channels
-    descent = -lin.std * targets.pad[..., None].to(x.dtype)  # Jᵀ's output scale, sign and padding mask in one
+    normal = lin.normal_map(targets.pad)               # y -> J P Jᵀ y
     res = lin.residual                                 # residual of the linear model
-    sdir = lin.vjp(res, descent)                       # −Jᵀ r (real frames only)
-    pdir, delta = sdir, None
-    gamma = sdir.square().sum(dims)
+    y_dir, a_dir = res, normal(res)                    # p = −P Jᵀ y_dir, J p = −a_dir
+    gamma = _dot(res, a_dir)                           # ‖P Jᵀ r‖²
     tol = CG_TOL * gamma
-    for _ in range(int(iters)):
-        q = lin.jvp(pdir)
-        den = q.square().sum((1, 2, 3))                # ‖J p‖²
+    y_delta = None
+    for i in range(int(iters)):
+        den = _dot(a_dir, a_dir)                       # ‖J p‖²
         # converged rows stop (CG on round-off would take O(1) steps in noise directions)
         live = (gamma > tol) & (den > 0)
         alpha = torch.where(live, gamma / den.clamp_min(1e-300), 0.0)
-        a3 = alpha[:, None, None]
-        delta = a3 * pdir if delta is None else torch.addcmul(delta, a3, pdir)
-        res = torch.addcmul(res, alpha[:, None, None, None], q)
-        sdir = lin.vjp(res, descent)
-        g_new = sdir.square().sum(dims)
+        y_delta = alpha * y_dir if y_delta is None else torch.addcmul(y_delta, alpha, y_dir)
+        if i == int(iters) - 1:
+            break
+        res = torch.addcmul(res, alpha, a_dir, value=-1.0)  # r + α J p
+        a_res = normal(res)
+        g_new = _dot(res, a_res)
         beta = torch.where(live, g_new / gamma.clamp_min(1e-300), 0.0)
-        pdir = torch.addcmul(sdir, beta[:, None, None], pdir)
+        y_dir, a_dir = torch.addcmul(res, beta, y_dir), torch.addcmul(a_res, beta, a_dir)
         gamma = g_new
+    delta = lin.vjp(y_delta, -lin.std * targets.pad[..., None].to(x.dtype))  # δ = −P Jᵀ y_δ (real frames only)
     return lin.pad_channels(targets.smooth(delta))
+
+
+def _dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per-row dot products of ``[B, ...]`` tensors as ``[B, 1, 1, 1]`` (one batched product)."""
+    b = u.shape[0]
+    return (u.reshape(b, 1, -1) @ v.reshape(b, -1, 1)).view(b, 1, 1, 1)
 
 
 def x0_to_xt_coef(alphas_cumprod: torch.Tensor, t: int) -> float:

@@ -30,7 +30,12 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["WorldLinearization"]
+__all__ = ["WorldLinearization", "NORMAL_MATRIX_MAX"]
+
+# On CUDA :meth:`WorldLinearization.normal_map` makes the normal matrix itself, ``[B, M, M]``
+# with ``M = 3 J K``, up to this many entries (batch 1 with 10 keyframes on the t2m skeleton:
+# 435,600); above, it applies it in factored form (no ``M²`` memory per row).
+NORMAL_MATRIX_MAX = 1 << 21
 
 
 class WorldLinearization:
@@ -88,7 +93,6 @@ class WorldLinearization:
 
     def jvp(self, v: torch.Tensor) -> torch.Tensor:
         """``J v``: ``[B, N, C]`` (normalised features) -> ``[B, K, J, 3]``."""
-        j = self.shape[2]
         d = v * self.std
         dang = d[..., 0] @ self.earlier                                               # [B, N]
         du = torch.nn.functional.pad(d[:, :-1, 1:3], (0, 0, 1, 0))
@@ -96,28 +100,92 @@ class WorldLinearization:
         ds = torch.addcmul(ds, dang[..., None], self.perp)
         heading_root = torch.cat([dang.gather(1, self.idx)[..., None], self.reach @ ds], -1)  # (a, o_x, o_z)
         pose = self.hit @ d[..., 3:]                                                  # (h, p) at the keyframes
-        dp = pose[..., 1:].unflatten(-1, (j - 1, 3))
-        joints = torch.addcmul(dp * self.rot3_c, dp.flip(-1), self.rot3_s)
+        return self._keyframe_jvp(heading_root, pose[..., 0], pose[..., 1:].unflatten(-1, (self.shape[2] - 1, 3)))
+
+    def _keyframe_jvp(self, heading_root: torch.Tensor, h: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """``W L z``: the residual's tangent from the keyframes' own quantities, the heading and
+        root offset ``(a, o_x, o_z)`` ``[B, K, 3]``, the root height ``h`` ``[B, K]`` and the
+        facing-frame joints ``p`` ``[B, K, J-1, 3]`` (raw units)."""
+        joints = torch.addcmul(p * self.rot3_c, p.flip(-1), self.rot3_s)
         joints = torch.addcmul(joints, heading_root[..., :1, None], self.perp3)
         joints = joints + (heading_root @ self.root_xz)[:, :, None]
-        root = torch.stack([heading_root[..., 1], pose[..., 0], heading_root[..., 2]], -1)[:, :, None]
+        root = torch.stack([heading_root[..., 1], h, heading_root[..., 2]], -1)[:, :, None]
         return torch.cat([root, joints], 2) * self.weight
 
-    def vjp(self, g: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
-        """``Jᵀ g``: ``[B, K, J, 3]`` -> ``[B, N, C]`` (normalised features), times ``scale``
-        (broadcast to ``[B, N, C]``) where given — the feature std folded with a sign or a mask."""
+    def _keyframe_vjp(self, g: torch.Tensor):
+        """``Lᵀ W g``, the transpose of :meth:`_keyframe_jvp`: ``(a, (o_x, o_z), h, p)`` cotangents
+        ``[B, K]``, ``[B, K, 2]``, ``[B, K]``, ``[B, K, J-1, 3]``."""
         g = g * self.weight
         g0, gj = g[:, :, 0], g[:, :, 1:]
         cot_p = gj * self.rot3_c + (gj * self.rot3_s).flip(-1)                       # Rᵀ g
         cot_ang_k = (gj * self.perp3).sum((-1, -2))                                   # [B, K]
         tot = gj.sum(2) + g0                                                          # [B, K, 3]: x, z -> o
+        return cot_ang_k, tot[..., ::2], g0[..., 1], cot_p
+
+    def vjp(self, g: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+        """``Jᵀ g``: ``[B, K, J, 3]`` -> ``[B, N, C]`` (normalised features), times ``scale``
+        (broadcast to ``[B, N, C]``) where given — the feature std folded with a sign or a mask."""
+        cot_ang_k, cot_o, cot_h, cot_p = self._keyframe_vjp(g)
         # every keyframe's cotangent into its frame: (a, h, p)
-        per_k = torch.cat([cot_ang_k[..., None], g0[..., 1:2], cot_p.flatten(2)], -1)
+        per_k = torch.cat([cot_ang_k[..., None], cot_h[..., None], cot_p.flatten(2)], -1)
         frames = self.hit.mT @ per_k                                                  # [B, N, 2 + 3 (J - 1)]
-        big = self.reach.mT @ tot[..., ::2]                                           # ∂/∂s_t of o_k, t <= idx_k
+        big = self.reach.mT @ cot_o                                                   # ∂/∂s_t of o_k, t <= idx_k
         cot_u = big * self.rot_c + (big * self.rot_s).flip(-1)                        # ∂/∂u_{t-1}
         cot_ang = frames[..., 0] + (big * self.perp).sum(-1)
         out = torch.cat([(cot_ang @ self.earlier.mT)[..., None],                     # a_f = Σ_{t<f} ω_t
                          torch.nn.functional.pad(cot_u[:, 1:], (0, 0, 0, 1)),          # u_t enters frame t + 1
                          frames[..., 1:]], -1)
         return out * (self.std if scale is None else scale)
+
+    def normal_map(self, pad: torch.Tensor, dense: bool | None = None):
+        """``y -> J P Jᵀ y`` on ``[B, K, J, 3]`` (``P``: the real frames, ``pad`` ``[B, N]``), the
+        normal matrix of the residual space, as a function.
+
+        ``J = W L G S``: ``S`` the feature std, ``G`` the features' map to each keyframe's
+        own quantities ``z_k = (a, o_x, o_z, h, p)`` and ``W L`` theirs to the residual
+        (:meth:`_keyframe_jvp`, local to the keyframe). So ``J P Jᵀ = W L Σ Lᵀ W`` with
+        ``Σ = G S² P Gᵀ``, made here once: ``h`` and ``p`` read only their keyframe's frame, so
+        their part of ``Σ`` is diagonal (``std² · P`` at the frame); the heading and root
+        offsets ``(a, o)`` read channels 0-2 of every earlier frame, and theirs is a dense
+        ``[3K, 3K]`` block per row (from ``Gᵀ`` on the ``3K`` unit cotangents). Applying it
+        touches only ``[B, K, ·]`` tensors, where ``J v`` and ``Jᵀ g`` run over every frame.
+
+        ``dense``: make ``A`` itself (``[B, M, M]``, ``M = 3 J K``), so that a product is one
+        batched matvec instead of ~24 small operations. Default: on CUDA up to
+        :data:`NORMAL_MATRIX_MAX` entries (a few rows: there each small operation is a kernel
+        launch's latency); on the CPU, where making ``A`` costs more than it saves, never."""
+        b, n, _ = self.shape
+        k = self.idx.shape[1]
+        dt = self.std.dtype
+        p = pad.to(dt)
+        eye = torch.eye(2, dtype=dt, device=p.device)
+        # Gᵀ on the unit cotangents of a_k (channel 0 only) and of o_k (channels 0-2), [B, ·, N, 3]
+        e_a = torch.nn.functional.pad((self.hit @ self.earlier.mT)[..., None], (0, 2))  # [B, K, N, 3]
+        big = self.reach[:, :, None, :, None] * eye[:, None, :]                       # [B, K, 2, N, 2]
+        cot_u = big * self.rot_c[:, None, None] + (big * self.rot_s[:, None, None]).flip(-1)
+        cot_ang = (big * self.perp[:, None, None]).sum(-1)                            # [B, K, 2, N]
+        e_o = torch.cat([(cot_ang @ self.earlier.mT)[..., None],
+                         torch.nn.functional.pad(cot_u[..., 1:, :], (0, 0, 0, 1))], -1).flatten(1, 2)
+        e = torch.cat([e_a, e_o], 1).flatten(2)                                      # [B, 3K, 3N]
+        w = (p[..., None] * self.std[:3].square()).flatten(1)                         # S² P on channels 0-2
+        sigma_ao = (e * w[:, None]) @ e.mT                                            # [B, 3K, 3K]
+        sigma_hp = (self.hit @ p[..., None]) * self.std[3:].square()                  # [B, K, C - 3]
+        sigma_h, sigma_p = sigma_hp[..., 0], sigma_hp[..., 1:].unflatten(-1, (self.shape[2] - 1, 3))
+
+        def apply(y: torch.Tensor) -> torch.Tensor:
+            cot_a, cot_o, cot_h, cot_p = self._keyframe_vjp(y)
+            z = (sigma_ao @ torch.cat([cot_a, cot_o.flatten(1)], -1)[..., None])[..., 0]  # [B, 3K]
+            heading_root = torch.cat([z[:, :k, None], z[:, k:].unflatten(-1, (k, 2))], -1)
+            return self._keyframe_jvp(heading_root, cot_h * sigma_h, cot_p * sigma_p)
+
+        m = k * self.shape[2] * 3
+        if dense is None:
+            dense = p.is_cuda and b * m * m <= NORMAL_MATRIX_MAX
+        if not dense:
+            return apply
+        # few rows: A itself, [B, M, M] (A is symmetric: its columns are A's rows), made by
+        # applying the map to the M unit vectors at once; then a product is one batched matvec
+        basis = torch.eye(m, dtype=dt, device=p.device).expand(b, m, m).unflatten(-1, (k, self.shape[2], 3))
+        a = torch.func.vmap(apply, in_dims=1, out_dims=1)(basis).flatten(2)            # [B, M, M]
+        return lambda y: (a @ y.flatten(1)[..., None]).view(y.shape)
+

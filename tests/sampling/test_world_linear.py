@@ -63,6 +63,29 @@ def test_closed_form_jvp_and_vjp_equal_autodiff(skeleton, device):
     assert lin.jvp(torch.randn(x[..., :c].shape, dtype=x.dtype, generator=g).to(x.device))[2, 1:].abs().max() == 0
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dense", [False, True])
+@pytest.mark.parametrize("skeleton", ["t2m", "deepmimic"])
+def test_normal_map_is_j_p_jt(skeleton, dense, device):
+    """``normal_map`` (factored, or the matrix itself) is ``y -> J P Jᵀ y`` with the frame-space
+    J v / Jᵀ g, padded rows and unused keyframe slots included; the matrix is symmetric."""
+    targets, x = _targets(skeleton, device=device)
+    lin = WorldLinearization(targets, x)
+    normal = lin.normal_map(targets.pad, dense=dense)
+    g = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        y = torch.randn(lin.residual.shape, generator=g, dtype=x.dtype).to(x.device)
+        want = lin.jvp(lin.vjp(y) * targets.pad[..., None])
+        torch.testing.assert_close(normal(y), want, rtol=1e-12, atol=1e-12)
+    y1, y2 = (torch.randn(lin.residual.shape, generator=g, dtype=x.dtype).to(x.device) for _ in range(2))
+    torch.testing.assert_close((normal(y1) * y2).sum((1, 2, 3)), (y1 * normal(y2)).sum((1, 2, 3)), rtol=1e-12, atol=1e-12)
+
+
+def _dense_normal_map(monkeypatch, dense: bool) -> None:
+    original = WorldLinearization.normal_map
+    monkeypatch.setattr(WorldLinearization, "normal_map", lambda self, pad, dense_=None: original(self, pad, dense))
+
+
 def _autodiff_step(x0, targets, *, scale, iters, outer=1):
     """The Gauss–Newton step of ``G.world_keyframe_step`` with J v / Jᵀ g through torch.func."""
     x = x0.detach().to(torch.float64).clone()
@@ -93,9 +116,12 @@ def _autodiff_step(x0, targets, *, scale, iters, outer=1):
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("skeleton", ["t2m", "deepmimic"])
-def test_gauss_newton_step_equals_the_autodiff_step(skeleton, device):
+@pytest.mark.parametrize("dense", [False, True])
+def test_gauss_newton_step_equals_the_autodiff_step(skeleton, device, dense, monkeypatch):
     """Few CG iterations (beyond ~6 CG's own rounding grows by orders of magnitude per
-    iteration, in either formulation) and two outer steps: the same correction."""
+    iteration, in either formulation) and two outer steps: the same correction as CGLS
+    with J v / Jᵀ g through torch.func over every frame, the normal map factored or dense."""
+    _dense_normal_map(monkeypatch, dense)
     targets, x = _targets(skeleton, device=device)
     x0 = x.float()
     for iters, outer in ((1, 1), (3, 2), (4, 1)):
@@ -115,10 +141,12 @@ def test_gauss_newton_step_in_inference_mode_and_lowers_the_error():
     assert np.isfinite(out.numpy()).all()
 
 
-def test_a_gauss_newton_correction_traces_as_one_graph():
+@pytest.mark.parametrize("dense", [False, True])
+def test_a_gauss_newton_correction_traces_as_one_graph(dense, monkeypatch):
     """No cumulative sum, scatter or host read in a correction: torch.compile sees one graph
     (the sampler's ``compile`` compiles it; Inductor's split-scan ``cumsum`` crashed on torch
-    2.11 when an operand broadcast)."""
+    2.11 when an operand broadcast), the dense normal matrix's ``vmap`` included."""
+    _dense_normal_map(monkeypatch, dense)
     targets, x = _targets("t2m")
     torch._dynamo.reset()
     explained = torch._dynamo.explain(G.world_correction)(x, targets, 3)
