@@ -25,6 +25,12 @@ and no scatter remain, so Inductor compiles a whole Gauss–Newton step into a f
 an operand broadcast, pytorch/pytorch#180221), and eagerly it is fewer kernels too. The same linear map as autograd's, to
 float rounding (``tests/sampling/test_world_linear.py`` checks both against
 ``torch.func``, padded rows and unused keyframe slots included).
+
+CG itself runs in the residual space (:func:`~diffkfc.sampling.guidance.world_correction`):
+its one product per iteration is with the normal matrix ``J P Jᵀ``
+(:meth:`WorldLinearization.normal_map`), which factors through each keyframe's own
+quantities and is made once per correction, so the iterations touch ``[B, K, ·]`` tensors
+only and ``Jᵀ`` over every frame runs once, at the end.
 """
 from __future__ import annotations
 
