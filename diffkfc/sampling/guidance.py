@@ -215,6 +215,17 @@ class WorldTargets:
         used = self.ok[..., None]
         self.reach = ((frames <= self.idx[..., None]) & used).to(torch.float64)
         self.hit = ((frames == self.idx[..., None]) & used).to(torch.float64)
+        self._constants = self._constants_of(torch.float64)  # the guidance's dtype: once, not per correction
+
+    def _constants_of(self, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+        weight = (self.ok[..., None].to(dtype) * self.joint_w.to(dtype))[..., None]  # [B, K, J, 1]
+        return (self.std.to(dtype), self.mean.to(dtype), self.root_xz.to(dtype), weight, self.joints.to(dtype))
+
+    def constants(self, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+        """``(std, mean, root_xz, weight, joints)`` in ``dtype`` for
+        :class:`~diffkfc.sampling.world_linear.WorldLinearization` (``weight``: the residual's
+        per-joint weight times ``ok``, ``[B, K, J, 1]``), made with the targets for float64."""
+        return self._constants if dtype == torch.float64 else self._constants_of(dtype)
 
     @property
     def active(self) -> bool:

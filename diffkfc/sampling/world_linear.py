@@ -58,8 +58,9 @@ class WorldLinearization:
         c = 4 + 3 * (j - 1)
         self.channels, self.dim = c, x.shape[-1]
         dt = x.dtype
-        self.std = targets.std.to(dt)[:c]
-        raw = x[..., :c] * self.std + targets.mean.to(dt)[:c]
+        std, mean, root_xz, self.weight, joints = targets.constants(dt)
+        self.std = std[:c]
+        raw = x[..., :c] * self.std + mean[:c]
         b, n = x.shape[:2]
         self.shape = (b, n, j)
         self.earlier = targets.earlier.to(dt)                                         # [N, N]: t < f
@@ -84,14 +85,13 @@ class WorldLinearization:
         self.perp3 = torch.stack([-2 * q[..., 2], torch.zeros_like(q[..., 1]), 2 * q[..., 0]], -1)
         # (a, o_x, o_z) -> (o_x, 0, o_z): the root's xz offset of every joint (made with the
         # targets, before the loop: a host tensor here would be a copy in a recorded graph)
-        self.root_xz = targets.root_xz.to(dt)
-        self.weight = (targets.ok[..., None].to(dt) * targets.joint_w.to(dt))[..., None]  # [B, K, J, 1]
+        self.root_xz = root_xz
         # r from the same quantities (targets.residual decodes every joint of every frame)
         o = self.reach @ step                                                         # (o_x, o_z) [B, K, 2]
         h = raw[..., 3].gather(1, self.idx)                                           # [B, K]
         offset = torch.stack([o[..., 0], torch.zeros_like(h), o[..., 1]], -1)
         world = torch.cat([torch.stack([o[..., 0], h, o[..., 1]], -1)[:, :, None], q + offset[:, :, None]], 2)
-        self.residual = (world - targets.joints.to(dt)) * self.weight
+        self.residual = (world - joints) * self.weight
 
     def pad_channels(self, v: torch.Tensor) -> torch.Tensor:
         """``[B, N, C]`` -> ``[B, N, D]`` (zeros beyond the residual's channels)."""
