@@ -160,8 +160,7 @@ class WorldLinearization:
         batched matvec instead of ~24 small operations. Default: on CUDA up to
         :data:`NORMAL_MATRIX_MAX` entries (a few rows: there each small operation is a kernel
         launch's latency); on the CPU, where making ``A`` costs more than it saves, never."""
-        b, n, _ = self.shape
-        k = self.idx.shape[1]
+        b, k = self.idx.shape
         dt = self.std.dtype
         p = pad.to(dt)
         eye = torch.eye(2, dtype=dt, device=p.device)
