@@ -32,7 +32,7 @@ of ``r``, always in the ``x0`` form, with the network run without keyframes.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 
@@ -146,6 +146,27 @@ def guided_step_indices(n_steps: int, tg_steps: int | None) -> Sequence[bool]:
 # ----------------------------------------------------------------------------- world space
 
 
+class WorldConstants(NamedTuple):
+    """The targets' tensors that :class:`~diffkfc.sampling.world_linear.WorldLinearization`
+    reads, in its dtype: the feature ``std`` and ``mean`` ``[D]``, ``root_xz`` ``[3, 3]``
+    (``(a, o_x, o_z) -> (o_x, 0, o_z)``), the residual's per-joint ``weight`` times ``ok``
+    ``[B, K, J, 1]``, the target ``joints`` ``[B, K, J, 3]``, the rotations' ``signs`` ``[6, 3]``,
+    ``std_sq`` ``[D]``, ``pad`` ``[B, N]`` (1 on real frames), ``neg_std_pad`` ``[B, N, D]``
+    (``−std · pad``: the correction's scale) and ``eye`` (the unit vectors the normal matrix
+    is made from where it is made, else ``[2, 2]``)."""
+
+    std: torch.Tensor
+    mean: torch.Tensor
+    root_xz: torch.Tensor
+    weight: torch.Tensor
+    joints: torch.Tensor
+    signs: torch.Tensor
+    std_sq: torch.Tensor
+    pad: torch.Tensor
+    neg_std_pad: torch.Tensor
+    eye: torch.Tensor
+
+
 class WorldTargets:
     """Where the placed keyframes put the body: the world-space keyframe guidance targets.
 
@@ -167,6 +188,7 @@ class WorldTargets:
             dev = keyframes.values.device
             self.pad = (torch.ones(b, n, dtype=torch.bool, device=dev) if pad is None else pad.to(dev).clone())
             self.kernel = _gaussian_kernel(smooth, dev)
+            self._constants = self._constants_of(GUIDANCE_DTYPE)  # the guidance's dtype: once, not per correction
 
     def smooth(self, v: torch.Tensor) -> torch.Tensor:
         """A correction ``[B, N, D]`` blurred over time (Gaussian, ``smooth`` frames) within
@@ -208,6 +230,11 @@ class WorldTargets:
         self.joint_w[0] = math.sqrt(max(j - 1, 1))
         # (heading, root x, root z) -> (root x, 0, root z), for world_linear's J v
         self.root_xz = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], device=placed.device)
+        # world_linear's sign vectors, so that its rotations are products, not stacks of slices
+        # (s = sin 2a, c = cos 2a): R's (−s, s) on (x, z) pairs, ∂/∂a's (−2, 2), then on (x, y, z)
+        # (c, 1, c) = c·(1, 0, 1) + (0, 1, 0), (−s, 0, s) and ∂/∂a's (−2, 0, 2)
+        self.signs = torch.tensor([[-1.0, 1.0, 0.0], [-2.0, 2.0, 0.0], [1.0, 0.0, 1.0], [0.0, 1.0, 0.0],
+                                   [-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0]], device=placed.device)
         # world_linear's sums over frames as 0/1 matrices (float64, the guidance's dtype):
         # t < f ([N, N]); t <= idx_k and t == idx_k per used keyframe slot ([B, K, N])
         frames = torch.arange(n, device=placed.device)
@@ -215,17 +242,23 @@ class WorldTargets:
         used = self.ok[..., None]
         self.reach = ((frames <= self.idx[..., None]) & used).to(torch.float64)
         self.hit = ((frames == self.idx[..., None]) & used).to(torch.float64)
-        self._constants = self._constants_of(torch.float64)  # the guidance's dtype: once, not per correction
 
-    def _constants_of(self, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+    def _constants_of(self, dtype: torch.dtype) -> "WorldConstants":
+        from .world_linear import dense_normal_matrix
+
         weight = (self.ok[..., None].to(dtype) * self.joint_w.to(dtype))[..., None]  # [B, K, J, 1]
-        return (self.std.to(dtype), self.mean.to(dtype), self.root_xz.to(dtype), weight, self.joints.to(dtype))
+        std, pad = self.std.to(dtype), self.pad.to(dtype)
+        b, k, j = self.joints.shape[:3]
+        m = 3 * j * k
+        eye = torch.eye(m if dense_normal_matrix(b, m, pad.device) else 2, dtype=dtype, device=pad.device)
+        return WorldConstants(std, self.mean.to(dtype), self.root_xz.to(dtype), weight, self.joints.to(dtype),
+                              self.signs.to(dtype), std.square(), pad, -std * pad[..., None], eye)
 
-    def constants(self, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
-        """``(std, mean, root_xz, weight, joints)`` in ``dtype`` for
-        :class:`~diffkfc.sampling.world_linear.WorldLinearization` (``weight``: the residual's
-        per-joint weight times ``ok``, ``[B, K, J, 1]``), made with the targets for float64."""
-        return self._constants if dtype == torch.float64 else self._constants_of(dtype)
+    def constants(self, dtype: torch.dtype) -> "WorldConstants":
+        """:class:`WorldConstants` in ``dtype`` for
+        :class:`~diffkfc.sampling.world_linear.WorldLinearization`, made with the targets for
+        the guidance's float64 (in a recorded loop each would otherwise be a kernel per correction)."""
+        return self._constants if dtype == GUIDANCE_DTYPE else self._constants_of(dtype)
 
     @property
     def active(self) -> bool:
@@ -321,7 +354,7 @@ def world_correction(x: torch.Tensor, targets: WorldTargets, iters: int) -> torc
     from .world_linear import WorldLinearization
 
     lin = WorldLinearization(targets, x)               # J v, Jᵀ g in closed form, on the residual's channels
-    normal = lin.normal_map(targets.pad)               # y -> J P Jᵀ y
+    normal = lin.normal_map()               # y -> J P Jᵀ y
     res = lin.residual                                 # residual of the linear model
     y_dir, a_dir = res, normal(res)                    # p = −P Jᵀ y_dir, J p = −a_dir
     gamma = _dot(res, a_dir)                           # ‖P Jᵀ r‖²
@@ -341,7 +374,7 @@ def world_correction(x: torch.Tensor, targets: WorldTargets, iters: int) -> torc
         beta = torch.where(live, g_new / gamma.clamp_min(1e-300), 0.0)
         y_dir, a_dir = torch.addcmul(res, beta, y_dir), torch.addcmul(a_res, beta, a_dir)
         gamma = g_new
-    delta = lin.vjp(y_delta, -lin.std * targets.pad[..., None].to(x.dtype))  # δ = −P Jᵀ y_δ (real frames only)
+    delta = lin.vjp(y_delta, lin.neg_std_pad)         # δ = −P Jᵀ y_δ (real frames only)
     return lin.pad_channels(targets.smooth(delta))
 
 

@@ -36,12 +36,18 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["WorldLinearization", "NORMAL_MATRIX_MAX"]
+__all__ = ["WorldLinearization", "NORMAL_MATRIX_MAX", "dense_normal_matrix"]
 
 # On CUDA :meth:`WorldLinearization.normal_map` makes the normal matrix itself, ``[B, M, M]``
 # with ``M = 3 J K``, up to this many entries (batch 1 with 10 keyframes on the t2m skeleton:
 # 435,600); above, it applies it in factored form (no ``M²`` memory per row).
 NORMAL_MATRIX_MAX = 1 << 21
+
+
+def dense_normal_matrix(rows: int, m: int, device) -> bool:
+    """Whether :meth:`WorldLinearization.normal_map` makes the ``[rows, m, m]`` matrix itself by
+    default: on CUDA, up to :data:`NORMAL_MATRIX_MAX` entries."""
+    return torch.device(device).type == "cuda" and rows * m * m <= NORMAL_MATRIX_MAX
 
 
 class WorldLinearization:
@@ -58,39 +64,42 @@ class WorldLinearization:
         c = 4 + 3 * (j - 1)
         self.channels, self.dim = c, x.shape[-1]
         dt = x.dtype
-        std, mean, root_xz, self.weight, joints = targets.constants(dt)
-        self.std = std[:c]
-        raw = x[..., :c] * self.std + mean[:c]
+        const = targets.constants(dt)
+        std, mean, root_xz, self.weight, joints = const[:5]
+        pair_s, pair_perp, axis_c, axis_y, axis_s, axis_perp = const.signs[:, None]     # [1, 3] each
+        self.std, self.std_sq, self.pad, self.eye = std[:c], const.std_sq[:c], const.pad, const.eye
+        self.neg_std_pad = const.neg_std_pad[..., :c]                                 # −std · P: the correction's scale
+        raw = torch.addcmul(mean[:c], x[..., :c], self.std)
         b, n = x.shape[:2]
         self.shape = (b, n, j)
         self.earlier = targets.earlier.to(dt)                                         # [N, N]: t < f
         self.reach = targets.reach.to(dt)                                             # [B, K, N]: t <= idx_k
         self.hit = targets.hit.to(dt)                                                 # [B, K, N]: t == idx_k
         ang = raw[..., 0] @ self.earlier                                              # a_f = Σ_{t<f} ω_t
-        cos, sin = torch.cos(2 * ang), -torch.sin(2 * ang)                            # [B, N]
+        cos, sin = torch.cos(2 * ang)[..., None], torch.sin(2 * ang)[..., None]       # [B, N, 1]
         u = torch.nn.functional.pad(raw[:, :-1, 1:3], (0, 0, 1, 0))                  # u_{f-1}, 0 at f = 0
-        self.rot_c = torch.stack([cos, cos], -1)                                      # R on (x, z) pairs
-        self.rot_s = torch.stack([sin, -sin], -1)
-        step = u * self.rot_c + u.flip(-1) * self.rot_s                               # s_f = R_f u_{f-1}
-        self.perp = torch.stack([-2 * step[..., 1], 2 * step[..., 0]], -1)            # ∂s_f / ∂a_f
+        # R on (x, z) pairs: v · (c, c) + flip(v) · (−s, s) (each a product with a constant
+        # sign vector, made with the targets: no stack of slices)
+        self.rot_c = cos                                                              # [B, N, 1]
+        self.rot_s = sin * pair_s[..., :2]                                            # [B, N, 2]
+        step = torch.addcmul(u * self.rot_c, u.flip(-1), self.rot_s)                  # s_f = R_f u_{f-1}
+        self.perp = step.flip(-1) * pair_perp[..., :2]                                # ∂s_f / ∂a_f = 2 (−s_z, s_x)
         self.idx = targets.idx                                                        # [B, K]
         k = self.idx.shape[1]
-        cos_k, sin_k = cos.gather(1, self.idx)[..., None], sin.gather(1, self.idx)[..., None]
-        one, zero = torch.ones_like(cos_k), torch.zeros_like(cos_k)
-        self.rot3_c = torch.stack([cos_k, one, cos_k], -1)                            # [B, K, 1, 3]
-        self.rot3_s = torch.stack([sin_k, zero, -sin_k], -1)
+        cos_k, sin_k = cos[..., 0].gather(1, self.idx), sin[..., 0].gather(1, self.idx)
+        self.rot3_c = torch.addcmul(axis_y, cos_k[..., None, None], axis_c)           # (c, 1, c) [B, K, 1, 3]
+        self.rot3_s = sin_k[..., None, None] * axis_s                                 # (−s, 0, s)
         ric = raw[..., 4:].unflatten(-1, (j - 1, 3))
         ric_k = ric.gather(1, self.idx[..., None, None].expand(b, k, j - 1, 3))       # [B, K, J-1, 3]
-        q = ric_k * self.rot3_c + ric_k.flip(-1) * self.rot3_s                        # R p at the keyframes
-        self.perp3 = torch.stack([-2 * q[..., 2], torch.zeros_like(q[..., 1]), 2 * q[..., 0]], -1)
+        q = torch.addcmul(ric_k * self.rot3_c, ric_k.flip(-1), self.rot3_s)           # R p at the keyframes
+        self.perp3 = q.flip(-1) * axis_perp                                           # 2 (−q_z, 0, q_x)
         # (a, o_x, o_z) -> (o_x, 0, o_z): the root's xz offset of every joint (made with the
         # targets, before the loop: a host tensor here would be a copy in a recorded graph)
         self.root_xz = root_xz
         # r from the same quantities (targets.residual decodes every joint of every frame)
-        o = self.reach @ step                                                         # (o_x, o_z) [B, K, 2]
-        h = raw[..., 3].gather(1, self.idx)                                           # [B, K]
-        offset = torch.stack([o[..., 0], torch.zeros_like(h), o[..., 1]], -1)
-        world = torch.cat([torch.stack([o[..., 0], h, o[..., 1]], -1)[:, :, None], q + offset[:, :, None]], 2)
+        offset = (self.reach @ step) @ root_xz[1:]                                    # (o_x, 0, o_z) [B, K, 3]
+        root = torch.addcmul(offset, raw[..., 3].gather(1, self.idx)[..., None], axis_y)  # (o_x, h, o_z)
+        world = torch.cat([root[:, :, None], q + offset[:, :, None]], 2)
         self.residual = (world - joints) * self.weight
 
     def pad_channels(self, v: torch.Tensor) -> torch.Tensor:
@@ -143,8 +152,8 @@ class WorldLinearization:
                          frames[..., 1:]], -1)
         return out * (self.std if scale is None else scale)
 
-    def normal_map(self, pad: torch.Tensor, dense: bool | None = None):
-        """``y -> J P Jᵀ y`` on ``[B, K, J, 3]`` (``P``: the real frames, ``pad`` ``[B, N]``), the
+    def normal_map(self, dense: bool | None = None):
+        """``y -> J P Jᵀ y`` on ``[B, K, J, 3]`` (``P``: the targets' real frames), the
         normal matrix of the residual space, as a function.
 
         ``J = W L G S``: ``S`` the feature std, ``G`` the features' map to each keyframe's
@@ -161,9 +170,8 @@ class WorldLinearization:
         :data:`NORMAL_MATRIX_MAX` entries (a few rows: there each small operation is a kernel
         launch's latency); on the CPU, where making ``A`` costs more than it saves, never."""
         b, k = self.idx.shape
-        dt = self.std.dtype
-        p = pad.to(dt)
-        eye = torch.eye(2, dtype=dt, device=p.device)
+        dt, p = self.std.dtype, self.pad
+        eye = self.eye[:2, :2]
         # Gᵀ on the unit cotangents of a_k (channel 0 only) and of o_k (channels 0-2), [B, ·, N, 3]
         e_a = torch.nn.functional.pad((self.hit @ self.earlier.mT)[..., None], (0, 2))  # [B, K, N, 3]
         big = self.reach[:, :, None, :, None] * eye[:, None, :]                       # [B, K, 2, N, 2]
@@ -172,9 +180,9 @@ class WorldLinearization:
         e_o = torch.cat([(cot_ang @ self.earlier.mT)[..., None],
                          torch.nn.functional.pad(cot_u[..., 1:, :], (0, 0, 0, 1))], -1).flatten(1, 2)
         e = torch.cat([e_a, e_o], 1).flatten(2)                                      # [B, 3K, 3N]
-        w = (p[..., None] * self.std[:3].square()).flatten(1)                         # S² P on channels 0-2
+        w = (p[..., None] * self.std_sq[:3]).flatten(1)                               # S² P on channels 0-2
         sigma_ao = (e * w[:, None]) @ e.mT                                            # [B, 3K, 3K]
-        sigma_hp = (self.hit @ p[..., None]) * self.std[3:].square()                  # [B, K, C - 3]
+        sigma_hp = (self.hit @ p[..., None]) * self.std_sq[3:]                        # [B, K, C - 3]
         sigma_h, sigma_p = sigma_hp[..., 0], sigma_hp[..., 1:].unflatten(-1, (self.shape[2] - 1, 3))
 
         def apply(y: torch.Tensor) -> torch.Tensor:
@@ -185,12 +193,14 @@ class WorldLinearization:
 
         m = k * self.shape[2] * 3
         if dense is None:
-            dense = p.is_cuda and b * m * m <= NORMAL_MATRIX_MAX
+            dense = dense_normal_matrix(b, m, p.device)
         if not dense:
             return apply
         # few rows: A itself, [B, M, M] (A is symmetric: its columns are A's rows), made by
-        # applying the map to the M unit vectors at once; then a product is one batched matvec
-        basis = torch.eye(m, dtype=dt, device=p.device).expand(b, m, m).unflatten(-1, (k, self.shape[2], 3))
+        # applying the map to the M unit vectors at once (made with the targets where this is
+        # the default); then a product is one batched matvec
+        eye = self.eye if self.eye.shape[0] == m else torch.eye(m, dtype=dt, device=p.device)
+        basis = eye.expand(b, m, m).unflatten(-1, (k, self.shape[2], 3))
         a = torch.func.vmap(apply, in_dims=1, out_dims=1)(basis).flatten(2)            # [B, M, M]
         return lambda y: (a @ y.flatten(1)[..., None]).view(y.shape)
 

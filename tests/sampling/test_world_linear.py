@@ -71,7 +71,7 @@ def test_normal_map_is_j_p_jt(skeleton, dense, device):
     J v / Jᵀ g, padded rows and unused keyframe slots included; the matrix is symmetric."""
     targets, x = _targets(skeleton, device=device)
     lin = WorldLinearization(targets, x)
-    normal = lin.normal_map(targets.pad, dense=dense)
+    normal = lin.normal_map(dense=dense)
     g = torch.Generator().manual_seed(2)
     for _ in range(3):
         y = torch.randn(lin.residual.shape, generator=g, dtype=x.dtype).to(x.device)
@@ -83,7 +83,7 @@ def test_normal_map_is_j_p_jt(skeleton, dense, device):
 
 def _dense_normal_map(monkeypatch, dense: bool) -> None:
     original = WorldLinearization.normal_map
-    monkeypatch.setattr(WorldLinearization, "normal_map", lambda self, pad, dense_=None: original(self, pad, dense))
+    monkeypatch.setattr(WorldLinearization, "normal_map", lambda self, dense_=None: original(self, dense))
 
 
 def _autodiff_step(x0, targets, *, scale, iters, outer=1):
