@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -234,18 +233,32 @@ def test_lse_is_base2_and_minus_inf_without_keys():
     assert (lse2[0] == float("-inf")).all()
 
 
-@pytest.mark.skipif(HAS_CUDA, reason="interpreter timing; on the GPU see benchmarks/bench_ops.py")
-def test_band_limits_the_work():
-    """A narrow band visits 2-3 key tiles per query tile, global attention all of them."""
-    q, k, v, valid = _inputs(1, 1, 256, 16, seed=12, p_valid=1.0, empty_rows=())
-
-    def timed(window):
-        dma.dilated_mask_attention(q, k, v, valid, window, 0.25)  # warm-up (compile)
-        t = time.perf_counter()
-        dma.dilated_mask_attention(q, k, v, valid, window, 0.25)
-        return time.perf_counter() - t
-
-    assert timed(2) * 2.5 < timed(255)
+@pytest.mark.parametrize("window", [2, 255])
+def test_band_limits_the_work(window):
+    """A narrow band reads only the key tiles that reach each query tile (and the backward's
+    dk / dv only the query tiles that reach each key tile). With 16 × 16 tiles, window 2 and
+    256 tokens the first query tile's loop covers keys [0, 32) and the first key tile's
+    queries [0, 32): values, queries and output gradients poisoned with NaN beyond that
+    leave those tiles' results finite. The global window reads them (NaN): the check can fail."""
+    n, reach, tile = 256, 32, 16
+    q, k, v, valid = _inputs(1, 1, n, 16, seed=12, p_valid=1.0, empty_rows=())
+    q, k, v = (t.requires_grad_(True) for t in (q, k, v))
+    poisoned = torch.arange(n, device=q.device)[:, None] >= reach
+    nan = torch.tensor(float("nan"), device=q.device)
+    blocks = (tile, tile, 4, 1)
+    with dma.tile_override(fwd=blocks, dq=blocks, dkdv=blocks):
+        # forward and dq: the first query tile against values poisoned beyond its keys
+        out = dma.dilated_mask_attention(q, k, torch.where(poisoned, nan, v), valid, window, 0.25)
+        (dq,) = torch.autograd.grad(out[..., :tile, :].sum(), (q,))
+        # dk / dv: the first key tile against queries and output gradients poisoned beyond its queries
+        out2 = dma.dilated_mask_attention(torch.where(poisoned, nan, q), k, v, valid, window, 0.25)
+        grad = torch.where(poisoned, nan, torch.ones_like(out2))
+        dk, dv = torch.autograd.grad(out2, (k, v), grad)
+    first = [t[..., :tile, :] for t in (out, dq, dk, dv)]
+    if window < reach - tile:
+        assert all(torch.isfinite(t).all() for t in first)
+    else:
+        assert all(torch.isnan(t).all() for t in first)
 
 
 # ----------------------------------------------------------------------------- compiled for Hopper
