@@ -148,6 +148,10 @@ def _index_on(values, device: torch.device) -> torch.Tensor:
     """``values`` (ints) as an index tensor on ``device``, made once: indexing with the
     list itself copies it to the device on every step (a synchronising host copy)."""
     key = (tuple(int(v) for v in values), torch.device(device))
+    if torch.compiler.is_compiling():
+        # a constant of the graph: a cached tensor made inside it would be a graph output,
+        # which CUDA graphs (reduce-overhead) overwrite on the next replay
+        return torch.tensor(key[0], dtype=torch.long, device=device)
     idx = _INDEX_CACHE.get(key)
     if idx is None:
         idx = _INDEX_CACHE[key] = torch.tensor(key[0], dtype=torch.long, device=device)

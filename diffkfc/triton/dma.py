@@ -201,9 +201,12 @@ else:
 
 def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
     """``valid`` ``[B, N]`` as contiguous int8 bytes: eager, a view of a contiguous bool mask
-    (no copy, no kernel launch); else, and under ``torch.compile`` (where Inductor folds the
-    conversion into its graph), a conversion."""
-    if valid.dtype == torch.bool and valid.is_contiguous() and not torch.compiler.is_compiling():
+    (no copy, no kernel launch); else, and when traced (where Inductor folds the conversion
+    into its graph), a conversion."""
+    # traced (torch.compile, and the fake / functional tensors of its op tracing, where
+    # is_compiling() is False): Inductor cannot lower a bool -> int8 view (torch 2.11)
+    traced = type(valid) is not torch.Tensor or torch.compiler.is_compiling()
+    if valid.dtype == torch.bool and valid.is_contiguous() and not traced:
         return valid.view(torch.int8)
     return valid.to(torch.int8).contiguous()
 

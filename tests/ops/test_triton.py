@@ -94,12 +94,13 @@ def test_tile_override_is_used_and_matches_reference(tiles):
     """The tiles benchmarks/tune_triton.py tries: other block shapes than the default give
     the same result (and are really used: _blocks returns them inside the block only)."""
     q, k, v, valid = _inputs(2, 1, 45, 16, seed=3)
+    default = tuple(dma._blocks("fwd", q, 16, 3))
     with dma.tile_override(**tiles):
         for kind, tile in tiles.items():
             assert tuple(dma._blocks(kind, q, 16, 3)) == tile
         _check(q, k, v, valid, 3)
         _check(q, k, v, valid, 44)
-    assert tuple(dma._blocks("fwd", q, 16, 3)) == (16, 16, 4, 1)  # restored
+    assert tuple(dma._blocks("fwd", q, 16, 3)) == default != tiles["fwd"]  # restored
     with pytest.raises(ValueError, match="kinds must be among"):
         with dma.tile_override(bwd=(16, 16, 4, 1)):
             pass
@@ -231,6 +232,22 @@ def test_lse_is_base2_and_minus_inf_without_keys():
     fin = torch.isfinite(want)
     assert (lse2.double()[fin] - want[fin]).abs().max() <= 1e-5
     assert (lse2[0] == float("-inf")).all()
+
+
+def test_mask_bytes_view_only_eager():
+    """Eager, the bool mask reaches the kernels as an int8 view (no conversion kernel); traced
+    (the fake tensors of torch.compile's op tracing), a conversion, since Inductor cannot
+    lower a bool -> int8 view (it failed so under fullgraph compile on an H200)."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    valid = torch.tensor([[True, False, True]])
+    eager = dma._mask_bytes(valid)
+    assert eager.dtype == torch.int8 and torch._C._is_alias_of(valid, eager) and eager.tolist() == [[1, 0, 1]]
+    with FakeTensorMode() as mode:
+        fake = mode.from_tensor(valid)
+        traced = dma._mask_bytes(fake)
+        assert torch._C._is_alias_of(fake, fake.view(torch.int8))  # the check sees views of fakes too
+    assert traced.dtype == torch.int8 and not torch._C._is_alias_of(fake, traced)
 
 
 @pytest.mark.parametrize("window", [2, 255])

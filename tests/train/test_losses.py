@@ -261,3 +261,20 @@ def test_compiled_loss_falls_back_to_the_network_when_the_compiler_fails_on_the_
     torch.testing.assert_close(again, want)
     assert len(graphs) == n and not any("cumsum" in o for g in graphs[1:] for o in g)
     torch._dynamo.reset()
+
+
+def test_index_constant_is_not_cached_from_inside_a_compiled_graph():
+    """``_index_on`` under ``torch.compile`` makes the index inside the graph, uncached: a
+    cached tensor made there is a graph output, which CUDA graphs (``reduce-overhead``)
+    overwrite on the next replay (the compiled training step failed so on an H200)."""
+    from diffkfc.training import losses
+
+    values = (3, 1, 4, 1, 5, 9, 2, 6)  # a key no other test uses
+    key = (values, torch.device("cpu"))
+    losses._INDEX_CACHE.pop(key, None)
+    x = torch.arange(10.0)
+    f = torch.compile(lambda t: t.index_select(0, losses._index_on(values, t.device)), backend="eager", fullgraph=True)
+    assert torch.equal(f(x), x[list(values)])
+    assert key not in losses._INDEX_CACHE
+    assert torch.equal(losses._index_on(values, x.device), torch.tensor(values))  # eager: cached
+    assert key in losses._INDEX_CACHE
