@@ -76,14 +76,16 @@ bool dma_local_requested() {
 }
 
 // The tiled DCT kernel's early zero rows (csrc/cuda/dct_kernel.cu, EARLY): opt-in with
-// DIFFKFC_CUDA_DCT_EARLY=1 until an H100/H200 measurement decides; same outputs, bit for bit.
+// DIFFKFC_CUDA_DCT_EARLY=1; same outputs, bit for bit. Measured slower on an H200 (2026-12-17:
+// 0.183 against 0.149 ms GPU at B 512; benchmarks/RESULTS.md), so off by default.
 bool dct_early_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DCT_EARLY");
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
 // The LOCAL dq kernel's overlapped first key tile (csrc/cuda/dma_kernel.cu, OVERLAP): opt-in
-// with DIFFKFC_CUDA_DQ_OVERLAP=1 until an H100/H200 measurement decides; same outputs, bit for bit.
+// with DIFFKFC_CUDA_DQ_OVERLAP=1; same outputs, bit for bit. No faster on an H200 (2026-12-17:
+// 0.174 / 0.218 ms forward + backward at windows 2 / 8, as without), so off by default.
 bool dq_overlap_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DQ_OVERLAP");
   return v != nullptr && std::strcmp(v, "1") == 0;
