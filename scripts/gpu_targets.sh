@@ -22,6 +22,7 @@
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
 #     bash scripts/gpu_targets.sh sampling_tests  # the graph sampler's and world guidance's GPU tests
+#     bash scripts/gpu_targets.sh world      # one world-guidance correction at batch 1: calls, times, kernels
 #     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
@@ -107,6 +108,11 @@ case "$P" in
     step sample1 160 "$PY" $S --batch 1 --configs paper,paper+world,paper+text --paths graph,compiled \
       --budget-s 120 --json "$WORK/sample1.json"
     ;;
+  world)  # one world-guidance correction (batch 1, the normal matrix itself, then factored): its
+          # ATen calls, eager and graph-replayed time, and its kernels (benchmarks/profile_world.py)
+    step world_b1 60 "$PY" benchmarks/profile_world.py --batch 1
+    step world_b1_factored 60 "$PY" benchmarks/profile_world.py --batch 1 --dense off
+    ;;
   sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
       tests/sampling/test_world_linear.py tests/sampling/test_world_guidance.py tests/train/test_step_sync.py
@@ -180,7 +186,7 @@ case "$P" in
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops variants sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops variants world sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs combo tune minimal)" >&2
     exit 2
     ;;
 esac

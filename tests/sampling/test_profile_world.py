@@ -1,0 +1,30 @@
+"""benchmarks/profile_world.py runs (a small CPU smoke run) and counts what it claims."""
+import importlib.util
+import re
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("profile_world", REPO / "benchmarks" / "profile_world.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_profile_world_smoke(capsys, monkeypatch):
+    from diffkfc.sampling import world_linear
+
+    # the script overrides the default choice of normal matrix: keep it to this test
+    monkeypatch.setattr(world_linear, "dense_normal_matrix", world_linear.dense_normal_matrix)
+    calls = {}
+    for dense in ("off", "on"):
+        mod = _load()
+        assert mod.main(["--device", "cpu", "--length", "40", "--keyframes", "4", "--iters", "3", "--reps", "1",
+                         "--rows", "3", "--dense", dense]) == 0
+        out = capsys.readouterr().out
+        assert f"normal matrix {'itself' if dense == 'on' else 'factored'}" in out and "eager:" in out
+        calls[dense] = int(re.search(r"ATen calls per correction \(non-view\): (\d+)", out).group(1))
+    # the matrix itself: one batched matvec per CG iteration instead of the factored ~24 operations
+    assert calls["on"] < calls["off"]
