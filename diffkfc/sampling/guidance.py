@@ -362,16 +362,18 @@ def world_correction(x: torch.Tensor, targets: WorldTargets, iters: int) -> torc
     y_delta = None
     for i in range(int(iters)):
         den = _dot(a_dir, a_dir)                       # ‖J p‖²
-        # converged rows stop (CG on round-off would take O(1) steps in noise directions)
-        live = (gamma > tol) & (den > 0)
-        alpha = torch.where(live, gamma / den.clamp_min(1e-300), 0.0)
+        # converged rows stop (CG on round-off would take O(1) steps in noise directions):
+        # α = 0 where γ <= tol, and where ‖J p‖² = 0 (γ / 0 is inf or nan, made 0)
+        alpha = torch.nan_to_num(torch.where(gamma > tol, gamma, 0.0) / den, nan=0.0, posinf=0.0)
         y_delta = alpha * y_dir if y_delta is None else torch.addcmul(y_delta, alpha, y_dir)
         if i == int(iters) - 1:
             break
         res = torch.addcmul(res, alpha, a_dir, value=-1.0)  # r + α J p
         a_res = normal(res)
         g_new = _dot(res, a_res)
-        beta = torch.where(live, g_new / gamma.clamp_min(1e-300), 0.0)
+        # a stopped row keeps its residual (α = 0), so its γ stays <= tol and α stays 0;
+        # β = 0 where γ = 0 (rows without keyframes: 0 / 0)
+        beta = torch.nan_to_num(g_new / gamma, nan=0.0, posinf=0.0)
         y_dir, a_dir = torch.addcmul(res, beta, y_dir), torch.addcmul(a_res, beta, a_dir)
         gamma = g_new
     delta = lin.vjp(y_delta, lin.neg_std_pad)         # δ = −P Jᵀ y_δ (real frames only)

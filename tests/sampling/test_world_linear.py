@@ -132,6 +132,31 @@ def test_gauss_newton_step_equals_the_autodiff_step(skeleton, device, dense, mon
         assert torch.equal(got[~targets.pad], x0[~targets.pad])  # padded frames stay
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dense", [False, True])
+def test_a_row_without_keyframes_is_left_alone(device, dense, monkeypatch):
+    """A row with no placed keyframe (zero residual, γ = 0: CG's α and β are 0 / 0 there)
+    gets an exactly zero, finite correction, and the other rows get what they get alone."""
+    _dense_normal_map(monkeypatch, dense)
+    targets, x = _targets("t2m", device=device)
+    sk = get_skeleton("t2m")
+    idx = torch.tensor([[5, 20], [-1, -1], [12, -1]])
+    values = torch.randn(3, x.shape[1], sk.feature_size, generator=torch.Generator().manual_seed(4)) * 0.1
+
+    def keyframes(rows):
+        kf = Keyframes.from_indices(idx[rows], values[rows])
+        return kf.with_placement(features_to_placement(values[rows] * 0.1, sk)).to(device)
+
+    mean, std = targets.mean.cpu(), targets.std.cpu()
+    both = G.WorldTargets(keyframes([0, 1, 2]), mean, std, "t2m", pad=targets.pad, smooth=3.0)
+    out = G.world_correction(x, both, 8)
+    assert torch.isfinite(out).all() and torch.equal(out[1], torch.zeros_like(out[1]))
+    assert out[0].abs().max() > 1e-3 and out[2].abs().max() > 1e-3
+    rows = [0, 2]
+    alone = G.WorldTargets(keyframes(rows), mean, std, "t2m", pad=targets.pad[rows], smooth=3.0)
+    torch.testing.assert_close(G.world_correction(x[rows], alone, 8), out[rows], rtol=0, atol=1e-9)
+
+
 def test_gauss_newton_step_in_inference_mode_and_lowers_the_error():
     targets, x = _targets("deepmimic")
     x0 = x.float()
