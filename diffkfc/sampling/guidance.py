@@ -151,8 +151,8 @@ class WorldConstants(NamedTuple):
     reads, in its dtype: the feature ``std`` and ``mean`` ``[D]``, ``root_xz`` ``[3, 3]``
     (``(a, o_x, o_z) -> (o_x, 0, o_z)``), the residual's per-joint ``weight`` times ``ok``
     ``[B, K, J, 1]``, the target ``joints`` ``[B, K, J, 3]``, the rotations' ``signs`` ``[6, 3]``,
-    ``std_sq`` ``[D]``, ``pad`` ``[B, N]`` (1 on real frames), ``neg_std_pad`` ``[B, N, D]``
-    (``−std · pad``: the correction's scale) and ``eye`` (the unit vectors the normal matrix
+    ``std_sq`` ``[D]``, ``pad`` ``[B, N]`` (1 on real frames), ``neg_std_pad`` ``[B, N, C]``
+    (``−std · pad`` on the residual's ``C`` feature channels: the correction's scale) and ``eye`` (the unit vectors the normal matrix
     is made from where it is made, else ``[2, 2]``)."""
 
     std: torch.Tensor
@@ -249,10 +249,10 @@ class WorldTargets:
         weight = (self.ok[..., None].to(dtype) * self.joint_w.to(dtype))[..., None]  # [B, K, J, 1]
         std, pad = self.std.to(dtype), self.pad.to(dtype)
         b, k, j = self.joints.shape[:3]
-        m = 3 * j * k
+        m, c = 3 * j * k, 4 + 3 * (j - 1)  # the normal matrix's size; the residual's feature channels
         eye = torch.eye(m if dense_normal_matrix(b, m, pad.device) else 2, dtype=dtype, device=pad.device)
         return WorldConstants(std, self.mean.to(dtype), self.root_xz.to(dtype), weight, self.joints.to(dtype),
-                              self.signs.to(dtype), std.square(), pad, -std * pad[..., None], eye)
+                              self.signs.to(dtype), std.square(), pad, -std[:c] * pad[..., None], eye)
 
     def constants(self, dtype: torch.dtype) -> "WorldConstants":
         """:class:`WorldConstants` in ``dtype`` for
@@ -354,7 +354,7 @@ def world_correction(x: torch.Tensor, targets: WorldTargets, iters: int) -> torc
     from .world_linear import WorldLinearization
 
     lin = WorldLinearization(targets, x)               # J v, Jᵀ g in closed form, on the residual's channels
-    normal = lin.normal_map()               # y -> J P Jᵀ y
+    normal = lin.normal_map()                          # y -> J P Jᵀ y
     res = lin.residual                                 # residual of the linear model
     y_dir, a_dir = res, normal(res)                    # p = −P Jᵀ y_dir, J p = −a_dir
     gamma = _dot(res, a_dir)                           # ‖P Jᵀ r‖²
@@ -376,7 +376,7 @@ def world_correction(x: torch.Tensor, targets: WorldTargets, iters: int) -> torc
         beta = torch.nan_to_num(g_new / gamma, nan=0.0, posinf=0.0)
         y_dir, a_dir = torch.addcmul(res, beta, y_dir), torch.addcmul(a_res, beta, a_dir)
         gamma = g_new
-    delta = lin.vjp(y_delta, lin.neg_std_pad)         # δ = −P Jᵀ y_δ (real frames only)
+    delta = lin.vjp(y_delta, lin.neg_std_pad)          # δ = −P Jᵀ y_δ (real frames only)
     return lin.pad_channels(targets.smooth(delta))
 
 

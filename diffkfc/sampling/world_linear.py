@@ -68,7 +68,7 @@ class WorldLinearization:
         std, mean, root_xz, self.weight, joints = const[:5]
         pair_s, pair_perp, axis_c, axis_y, axis_s, axis_perp = const.signs[:, None]     # [1, 3] each
         self.std, self.std_sq, self.pad, self.eye = std[:c], const.std_sq[:c], const.pad, const.eye
-        self.neg_std_pad = const.neg_std_pad[..., :c]                                 # −std · P: the correction's scale
+        self.neg_std_pad = const.neg_std_pad                                          # −std · P: the correction's scale
         raw = torch.addcmul(mean[:c], x[..., :c], self.std)
         b, n = x.shape[:2]
         self.shape = (b, n, j)
