@@ -53,8 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default backend: inductor); use with "
                         "--length-bucket 32 (each padded length compiles its own graph, at most 8)")
     g.add_argument("--compile-mode", default=d.compile_mode, choices=[m for m in COMPILE_MODES if m],
-                   help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape; use with "
-                        "--length-bucket)")
+                   help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape, use with "
+                        "--length-bucket; paper preset, batch 64, one H200: 20.3 ms per step against 30.0 "
+                        "without, benchmarks/RESULTS.md)")
     g.add_argument("--length-bucket", type=int, default=d.length_bucket, metavar="FRAMES",
                    help="pad each batch to a multiple of this many frames (few shapes for --compile; 0 = the "
                         "batch's longest motion, the default)")
