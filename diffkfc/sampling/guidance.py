@@ -152,8 +152,8 @@ class WorldConstants(NamedTuple):
     (``(a, o_x, o_z) -> (o_x, 0, o_z)``), the residual's per-joint ``weight`` times ``ok``
     ``[B, K, J, 1]``, the target ``joints`` ``[B, K, J, 3]``, the rotations' ``signs`` ``[6, 3]``,
     ``std_sq`` ``[D]``, ``pad`` ``[B, N]`` (1 on real frames), ``neg_std_pad`` ``[B, N, C]``
-    (``−std · pad`` on the residual's ``C`` feature channels: the correction's scale) and ``eye`` (the unit vectors the normal matrix
-    is made from where it is made, else ``[2, 2]``)."""
+    (``−std · pad`` on the residual's ``C`` feature channels: the correction's scale) and
+    ``eye``, the identity of size ``max(K, 3)`` (unit vectors the normal matrix is made with)."""
 
     std: torch.Tensor
     mean: torch.Tensor
@@ -244,13 +244,11 @@ class WorldTargets:
         self.hit = ((frames == self.idx[..., None]) & used).to(torch.float64)
 
     def _constants_of(self, dtype: torch.dtype) -> "WorldConstants":
-        from .world_linear import dense_normal_matrix
-
         weight = (self.ok[..., None].to(dtype) * self.joint_w.to(dtype))[..., None]  # [B, K, J, 1]
         std, pad = self.std.to(dtype), self.pad.to(dtype)
-        b, k, j = self.joints.shape[:3]
-        m, c = 3 * j * k, 4 + 3 * (j - 1)  # the normal matrix's size; the residual's feature channels
-        eye = torch.eye(m if dense_normal_matrix(b, m, pad.device) else 2, dtype=dtype, device=pad.device)
+        k, j = self.joints.shape[1:3]
+        c = 4 + 3 * (j - 1)  # the residual's feature channels
+        eye = torch.eye(max(k, 3), dtype=dtype, device=pad.device)
         return WorldConstants(std, self.mean.to(dtype), self.root_xz.to(dtype), weight, self.joints.to(dtype),
                               self.signs.to(dtype), std.square(), pad, -std[:c] * pad[..., None], eye)
 

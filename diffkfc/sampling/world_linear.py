@@ -165,42 +165,60 @@ class WorldLinearization:
         ``[3K, 3K]`` block per row (from ``Gᵀ`` on the ``3K`` unit cotangents). Applying it
         touches only ``[B, K, ·]`` tensors, where ``J v`` and ``Jᵀ g`` run over every frame.
 
-        ``dense``: make ``A`` itself (``[B, M, M]``, ``M = 3 J K``), so that a product is one
-        batched matvec instead of ~24 small operations. Default: on CUDA up to
+        ``dense``: make ``A`` itself (``[B, M, M]``, ``M = 3 J K``; :meth:`_normal_matrix`: two
+        batched products and the joints' ``3 × 3`` blocks), so that a product is one batched
+        matvec instead of ~22 small operations. Default: on CUDA up to
         :data:`NORMAL_MATRIX_MAX` entries (a few rows: there each small operation is a kernel
         launch's latency); on the CPU, where making ``A`` costs more than it saves, never."""
         b, k = self.idx.shape
-        dt, p = self.std.dtype, self.pad
-        eye = self.eye[:2, :2]
-        # Gᵀ on the unit cotangents of a_k (channel 0 only) and of o_k (channels 0-2), [B, ·, N, 3]
+        j = self.shape[2]
+        p, eye = self.pad, self.eye                                                   # eye: [max(K, 3)]²
+        # Gᵀ on the unit cotangents of a_k (channel 0 only) and of o_k (channels 0-2), [B, K, ·, N, 3]
         e_a = torch.nn.functional.pad((self.hit @ self.earlier.mT)[..., None], (0, 2))  # [B, K, N, 3]
-        big = self.reach[:, :, None, :, None] * eye[:, None, :]                       # [B, K, 2, N, 2]
+        big = self.reach[:, :, None, :, None] * eye[:2, None, :2]                     # [B, K, 2, N, 2]
         cot_u = big * self.rot_c[:, None, None] + (big * self.rot_s[:, None, None]).flip(-1)
         cot_ang = (big * self.perp[:, None, None]).sum(-1)                            # [B, K, 2, N]
         e_o = torch.cat([(cot_ang @ self.earlier.mT)[..., None],
-                         torch.nn.functional.pad(cot_u[..., 1:, :], (0, 0, 0, 1))], -1).flatten(1, 2)
-        e = torch.cat([e_a, e_o], 1).flatten(2)                                      # [B, 3K, 3N]
+                         torch.nn.functional.pad(cot_u[..., 1:, :], (0, 0, 0, 1))], -1)  # [B, K, 2, N, 3]
+        e = torch.cat([e_a[:, :, None], e_o], 2).flatten(3).flatten(1, 2)            # [B, 3K, 3N], (k, (a, o_x, o_z))
         w = (p[..., None] * self.std_sq[:3]).flatten(1)                               # S² P on channels 0-2
         sigma_ao = (e * w[:, None]) @ e.mT                                            # [B, 3K, 3K]
         sigma_hp = (self.hit @ p[..., None]) * self.std_sq[3:]                        # [B, K, C - 3]
-        sigma_h, sigma_p = sigma_hp[..., 0], sigma_hp[..., 1:].unflatten(-1, (self.shape[2] - 1, 3))
+        sigma_h, sigma_p = sigma_hp[..., 0], sigma_hp[..., 1:].unflatten(-1, (j - 1, 3))
+
+        m = k * j * 3
+        if dense is None:
+            dense = dense_normal_matrix(b, m, p.device)
+        if dense:
+            a = self._normal_matrix(sigma_ao, sigma_h, sigma_p)                       # [B, M, M]
+            return lambda y: (a @ y.flatten(1)[..., None]).view(y.shape)
 
         def apply(y: torch.Tensor) -> torch.Tensor:
             cot_a, cot_o, cot_h, cot_p = self._keyframe_vjp(y)
-            z = (sigma_ao @ torch.cat([cot_a, cot_o.flatten(1)], -1)[..., None])[..., 0]  # [B, 3K]
-            heading_root = torch.cat([z[:, :k, None], z[:, k:].unflatten(-1, (k, 2))], -1)
-            return self._keyframe_jvp(heading_root, cot_h * sigma_h, cot_p * sigma_p)
+            z = sigma_ao @ torch.cat([cot_a[..., None], cot_o], -1).flatten(1)[..., None]  # [B, 3K, 1]
+            return self._keyframe_jvp(z.view(b, k, 3), cot_h * sigma_h, cot_p * sigma_p)
 
-        m = k * self.shape[2] * 3
-        if dense is None:
-            dense = dense_normal_matrix(b, m, p.device)
-        if not dense:
-            return apply
-        # few rows: A itself, [B, M, M] (A is symmetric: its columns are A's rows), made by
-        # applying the map to the M unit vectors at once (made with the targets where this is
-        # the default); then a product is one batched matvec
-        eye = self.eye if self.eye.shape[0] == m else torch.eye(m, dtype=dt, device=p.device)
-        basis = eye.expand(b, m, m).unflatten(-1, (k, self.shape[2], 3))
-        a = torch.func.vmap(apply, in_dims=1, out_dims=1)(basis).flatten(2)            # [B, M, M]
-        return lambda y: (a @ y.flatten(1)[..., None]).view(y.shape)
+        return apply
+
+    def _normal_matrix(self, sigma_ao: torch.Tensor, sigma_h: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
+        """``A = W L Σ Lᵀ W`` itself, ``[B, M, M]`` over ``(k, j, c)``: ``U Σ_ao Uᵀ`` with ``U = W L``
+        on the heading and root offsets (``[M, 3K]``, block-diagonal over the keyframes: a
+        keyframe's residual reads only its own ``(a, o_x, o_z)``), plus ``W L`` on the height
+        and joints, which is local to each joint: a ``3 × 3`` block ``w² R diag(σ_p) Rᵀ`` per
+        joint (``R`` the keyframe's rotation; the root's ``diag(0, w² σ_h, 0)``) on the diagonal."""
+        b, k = self.idx.shape
+        j = self.shape[2]
+        eye3 = self.eye[:3, :3]
+        # U: ∂r_{k, j, c} / ∂(a, o_x, o_z)_k = w_{k, j} (perp3_{k, j, c}, root_xz[1, c], root_xz[2, c])
+        perp3 = torch.nn.functional.pad(self.perp3, (0, 0, 1, 0))                     # [B, K, J, 3], 0 at the root
+        u = torch.addcmul(self.root_xz.mT, perp3[..., None], eye3[0]) * self.weight[..., None]  # [B, K, J, 3, 3]
+        u = (u.flatten(2, 3)[:, :, :, None, :] * self.eye[:k, None, :k, None]).reshape(b, 3 * j * k, 3 * k)
+        a = (u @ sigma_ao) @ u.mT                                                     # [B, M, M]
+        # R = diag(rot3_c) + diag(rot3_s) · flip on (x, y, z); the root's is I
+        rot = torch.addcmul(self.rot3_c.mT * eye3, self.rot3_s.mT, eye3.flip(-1))     # [B, K, 3, 3]
+        rot = torch.cat([eye3.expand(b, k, 1, 3, 3), rot[:, :, None].expand(b, k, j - 1, 3, 3)], 2)
+        sigma = torch.cat([(sigma_h[..., None] * eye3[1])[:, :, None], sigma_p], 2)  # [B, K, J, 3]: (0, σ_h, 0) at the root
+        blocks = ((rot * sigma[..., None, :]) @ rot.mT) * self.weight[..., None].square()  # [B, K, J, 3, 3]
+        a.view(b, k * j, 3, k * j, 3).diagonal(dim1=1, dim2=3).add_(blocks.flatten(1, 2).permute(0, 2, 3, 1))
+        return a
 

@@ -170,7 +170,7 @@ def test_gauss_newton_step_in_inference_mode_and_lowers_the_error():
 def test_a_gauss_newton_correction_traces_as_one_graph(dense, monkeypatch):
     """No cumulative sum, scatter or host read in a correction: torch.compile sees one graph
     (the sampler's ``compile`` compiles it; Inductor's split-scan ``cumsum`` crashed on torch
-    2.11 when an operand broadcast), the dense normal matrix's ``vmap`` included."""
+    2.11 when an operand broadcast), the dense normal matrix's in-place block diagonal included."""
     _dense_normal_map(monkeypatch, dense)
     targets, x = _targets("t2m")
     torch._dynamo.reset()
