@@ -177,8 +177,8 @@ case "$P" in
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
     step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
     ;;
-  graphs)  # the whole loss compiled with CUDA graphs (reduce-overhead)
-    step train_graphs 150 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
+  graphs)  # the whole loss compiled with CUDA graphs (reduce-overhead), and the pure-PyTorch step in the same run
+    step train_graphs 170 "$PY" $T --paths fast,reference --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
   combo)  # the whole loss compiled with Inductor's combo kernels (independent small kernels launched as one)
