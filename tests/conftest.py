@@ -3,7 +3,9 @@
 Triton kernels run on the CPU through Triton's interpreter when no GPU is present, so
 ``TRITON_INTERPRET=1`` is set here, before anything imports triton.
 """
+import importlib.util
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -16,6 +18,23 @@ import diffkfc.ops as ops  # noqa: E402  (after TRITON_INTERPRET)
 requires_gpu = pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs a CUDA GPU (run scripts/gpu_check.sh on the device machine)"
 )
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def repo_script():
+    """``load(relative_path)``: a script of the repository (``benchmarks/``, ``scripts/``)
+    imported as a module, for the tests that run its ``main``."""
+    def load(relative: str):
+        path = REPO / relative
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load
 
 
 @pytest.fixture(scope="session")

@@ -5,28 +5,17 @@ minutes cold. ``DIFFKFC_SKIP_WHEEL_CHECK=1`` skips it, saying so.
 """
 from __future__ import annotations
 
-import importlib.util
 import os
 import shutil
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load_check():
-    spec = importlib.util.spec_from_file_location("wheel_check", ROOT / "scripts" / "wheel_check.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.mark.slow
-def test_cpu_wheel_installs_into_a_fresh_venv_and_runs():
+def test_cpu_wheel_installs_into_a_fresh_venv_and_runs(repo_script):
     if os.environ.get("DIFFKFC_SKIP_WHEEL_CHECK") == "1":
         pytest.skip("DIFFKFC_SKIP_WHEEL_CHECK=1")
     missing = [tool for tool in ("g++",) if shutil.which(tool) is None]
     assert not missing, f"the wheel check needs {missing} (a C++ compiler builds the extension)"
     pytest.importorskip("build", reason="the sdist needs `build` (pip install build; in the test extra)")
-    assert _load_check().main() == 0
+    assert repo_script("scripts/wheel_check.py").main() == 0

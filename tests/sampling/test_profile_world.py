@@ -1,26 +1,15 @@
 """benchmarks/profile_world.py runs (a small CPU smoke run) and counts what it claims."""
-import importlib.util
 import re
-from pathlib import Path
-
-REPO = Path(__file__).resolve().parents[2]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("profile_world", REPO / "benchmarks" / "profile_world.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_profile_world_smoke(capsys, monkeypatch):
+def test_profile_world_smoke(capsys, monkeypatch, repo_script):
     from diffkfc.sampling import world_linear
 
     # the script overrides the default choice of normal matrix: keep it to this test
     monkeypatch.setattr(world_linear, "dense_normal_matrix", world_linear.dense_normal_matrix)
     calls = {}
     for dense in ("off", "on"):
-        mod = _load()
+        mod = repo_script("benchmarks/profile_world.py")
         assert mod.main(["--device", "cpu", "--length", "40", "--keyframes", "4", "--iters", "3", "--reps", "1",
                          "--rows", "3", "--dense", dense]) == 0
         out = capsys.readouterr().out

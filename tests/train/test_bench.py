@@ -1,14 +1,9 @@
 """benchmarks/bench_train.py runs and writes its JSON (a tiny CPU smoke run)."""
-import importlib.util
 import json
 
-from .conftest import REPO
 
-
-def test_bench_train_smoke(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("bench_train", REPO / "benchmarks" / "bench_train.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+def test_bench_train_smoke(tmp_path, capsys, repo_script):
+    bench = repo_script("benchmarks/bench_train.py")
     out = tmp_path / "b.json"
     assert bench.main(["--preset", "tiny", "--batch-size", "2", "--steps", "2", "--warmup", "1", "--device", "cpu",
                        "--max-frames", "48", "--json", str(out)]) == 0
