@@ -18,7 +18,8 @@
 #                                            # compiled_wide: on triton, then on cuda;
 #                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs); graphs_cdt: with
-#                                            # coordinate-descent tuning of the generated kernels
+#                                            # coordinate-descent tuning of the generated kernels;
+#                                            # graphs_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
@@ -187,12 +188,16 @@ case "$P" in
     step train_graphs_cdt 260 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
       --inductor-options coordinate_descent_tuning=true --json "$WORK/train_graphs_cdt.json"
     ;;
+  graphs_triton)  # the CUDA-graph training step with every DMA block on the Triton kernels, fast path only
+    step train_graphs_triton 200 env DIFFKFC_BACKEND=triton "$PY" $T --paths fast --compile \
+      --compile-mode reduce-overhead --length-bucket 32 --json "$WORK/train_graphs_triton.json"
+    ;;
   combo)  # the whole loss compiled with Inductor's combo kernels (independent small kernels launched as one)
     step train_combo 170 "$PY" $T --paths fast --compile --inductor-options combo_kernels=true --length-bucket 32 \
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops variants world sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops variants world sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton combo tune minimal)" >&2
     exit 2
     ;;
 esac
