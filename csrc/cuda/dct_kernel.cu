@@ -43,6 +43,7 @@ constexpr size_t kTileSmemBytes = 48 * 1024;           // no opt-in needed
 __host__ __device__ constexpr size_t align16(size_t x) { return (x + 15) / 16 * 16; }
 
 constexpr int kTileMaxBasis = 16;                      // n_basis the tiled kernel takes
+constexpr int kTileFewBasis = 4;                       // n_basis of the kernel with fewer coefficient registers
 constexpr int kTileLoadRows = 12;                      // window rows one warp loads at once (L = 11 at hw 5)
 
 // Resident tile blocks per SM the register budget is set for: unbounded, the compiler took
@@ -54,10 +55,18 @@ constexpr int kTileBlocksPerSm = 1;
 #else
 constexpr int kTileBlocksPerSm = 4;
 #endif
-template <typename T, bool EARLY = false>
+// With m <= 4 (the paper's n_basis) the kernel keeps 4 coefficients in registers, not 16:
+// bounded to 5 blocks per SM (shared memory allows 5 at K = 10, N = 196), 48 registers and no
+// spills on sm_90a (unbounded: 95; at 4 blocks the compiler spilled 4 bytes). The earlier
+// measurement (EARLY at 3 blocks per SM 0.183 ms, the default at 4 0.149) says the kernel is
+// bound by the blocks an SM keeps in flight.
+constexpr int kTileFewBlocksPerSm = 5;
+template <typename T, bool EARLY = false, int MB = kTileMaxBasis>
 constexpr int tile_blocks_per_sm() {
   // EARLY's stores before the loads need a few more registers: at 64 they spilled 40 bytes
-  return std::is_same<T, double>::value ? 1 : (EARLY && kTileBlocksPerSm > 3 ? 3 : kTileBlocksPerSm);
+  return std::is_same<T, double>::value ? 1
+         : (MB <= kTileFewBasis && kTileBlocksPerSm > 1) ? kTileFewBlocksPerSm
+         : (EARLY && kTileBlocksPerSm > 3 ? 3 : kTileBlocksPerSm);
 }
 
 // Shared memory of dct_tile_kernel: residuals [K, lmax, 32] and gradient rows [N, 32] of the
@@ -217,8 +226,8 @@ __global__ void __launch_bounds__(kDctThreads, 1) dct_kernel(const DctParams<T> 
 // window covers (and keyframe rows, padding) are written as zeros as soon as the keys are
 // known, before the window loads, so those stores overlap the loads' latency; at the end
 // only the covered rows are written (same values, same bits).
-template <typename T, bool EARLY>
-__global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY>()) dct_tile_kernel(const DctParams<T> p) {
+template <typename T, bool EARLY, int MB>
+__global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>()) dct_tile_kernel(const DctParams<T> p) {
   using A = acc_t<T>;
   extern __shared__ __align__(16) unsigned char smem[];
   const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
@@ -312,9 +321,9 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY>()) d
       const T* xcol = p.x + (b * n + start) * D + c;
       const A kv = to_acc(p.key_val[(b * K + kk) * D + c]);
       A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;  // row r at rr[r * kTileCols]
-      A cf[kTileMaxBasis];
+      A cf[MB];
 #pragma unroll
-      for (int e = 0; e < kTileMaxBasis; ++e) cf[e] = A(0);
+      for (int e = 0; e < MB; ++e) cf[e] = A(0);
       // kTileLoadRows rows are loaded before any is used: one load latency per chunk, not per row
       for (int r0 = 0; r0 < L; r0 += kTileLoadRows) {
         A g[kTileLoadRows];
@@ -329,7 +338,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY>()) d
           if (r < L) {
             rr[r * kTileCols] = g[j];
 #pragma unroll
-            for (int e = 0; e < kTileMaxBasis; ++e) {
+            for (int e = 0; e < MB; ++e) {
               if (e < m) cf[e] += sbasis[r * m + e] * g[j];
             }
           }
@@ -338,7 +347,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY>()) d
       for (int r = 0; r < L; ++r) {
         A s = A(0);
 #pragma unroll
-        for (int e = 0; e < kTileMaxBasis; ++e) {
+        for (int e = 0; e < MB; ++e) {
           if (e < m) s += sbasis[r * m + e] * cf[e];
         }
         const A res = s - rr[r * kTileCols];
@@ -423,10 +432,13 @@ cudaError_t launch_dct(const DctArgs& a, cudaStream_t stream) {
     }
     if (p.tiles > 0) {
       const size_t smem = tile_smem_bytes(p.n, p.lmax, p.mmax, p.k, sizeof(A));
+      const unsigned grid = grid_for(p.batch * p.tiles);
       if (a.early_zero) {
-        dct_tile_kernel<T, true><<<grid_for(p.batch * p.tiles), kDctThreads, smem, stream>>>(p);
+        dct_tile_kernel<T, true, kTileMaxBasis><<<grid, kDctThreads, smem, stream>>>(p);
+      } else if (a.few_basis && p.mmax <= kTileFewBasis) {
+        dct_tile_kernel<T, false, kTileFewBasis><<<grid, kDctThreads, smem, stream>>>(p);
       } else {
-        dct_tile_kernel<T, false><<<grid_for(p.batch * p.tiles), kDctThreads, smem, stream>>>(p);
+        dct_tile_kernel<T, false, kTileMaxBasis><<<grid, kDctThreads, smem, stream>>>(p);
       }
       cudaError_t err = cudaGetLastError();
       if (err != cudaSuccess) return err;

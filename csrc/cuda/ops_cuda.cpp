@@ -83,6 +83,15 @@ bool dct_early_requested() {
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
+// The tiled DCT kernel with 4 coefficient registers where m <= 4 (csrc/cuda/dct_kernel.cu,
+// kTileFewBasis; the paper's 4 bases): 48 registers and 5 blocks per SM on sm_90 against 64
+// and 4; the same sums in the same order, bit for bit. DIFFKFC_CUDA_DCT_FEW=0 runs the
+// 16-register kernel for every m (to measure one against the other).
+bool dct_few_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_DCT_FEW");
+  return v == nullptr || std::strcmp(v, "0") != 0;
+}
+
 // The LOCAL dq kernel's overlapped first key tile (csrc/cuda/dma_kernel.cu, OVERLAP): opt-in
 // with DIFFKFC_CUDA_DQ_OVERLAP=1; same outputs, bit for bit. No faster on an H200 (2026-12-17:
 // 0.174 / 0.218 ms forward + backward at windows 2 / 8, as without), so off by default.
@@ -268,6 +277,7 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
   a.half_window = half_window;
   a.n_basis = n_basis;
   a.early_zero = dct_early_requested();
+  a.few_basis = dct_few_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dct_smoothness(a, dtype, stream), "dct_smoothness");
   // One 4-byte copy (synchronises the stream): bad keys / lengths were ignored safely by

@@ -1,7 +1,8 @@
-"""The tiled CUDA DCT kernel's early zero rows (``DIFFKFC_CUDA_DCT_EARLY=1``;
-csrc/cuda/dct_kernel.cu, ``EARLY``): the rows no window covers are written before the window
-loads instead of after. Every value is computed in the same order, so loss and gradient
-must be bit-identical to the default kernel's, and match the reference.
+"""The tiled CUDA DCT kernel's variants (csrc/cuda/dct_kernel.cu): the early zero rows
+(``DIFFKFC_CUDA_DCT_EARLY=1``, ``EARLY``: the rows no window covers are written before the
+window loads instead of after) and the 4-coefficient kernel the default takes where
+``n_basis <= 4`` (``DIFFKFC_CUDA_DCT_FEW=0`` turns it off). Every value is computed in the same
+order, so loss and gradient must be bit-identical to the default kernel's, and match the reference.
 GPU only (the kernel is compile-checked everywhere by test_cuda_build.py).
 """
 from __future__ import annotations
@@ -44,6 +45,27 @@ def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k
     loss0, grad0 = _run(x, key_idx, key_val, lengths, hw, nb)
     monkeypatch.setenv("DIFFKFC_CUDA_DCT_EARLY", "1")
     grad_poison = torch.full_like(grad0, float("nan"))  # the allocator may hand this memory back
+    del grad_poison
+    loss1, grad1 = _run(x, key_idx, key_val, lengths, hw, nb)
+    assert torch.equal(loss1, loss0)
+    assert torch.equal(grad1, grad0)
+    ref_loss, ref_grad = reference.dct_smoothness(x.double().cpu(), key_idx.cpu(), key_val.double().cpu(), hw, nb,
+                                                  lengths.cpu())
+    tol = 1e-10 if dtype == torch.float64 else (1e-5 if dtype == torch.float32 else 2e-2)
+    assert torch.allclose(loss1.double().cpu(), ref_loss, rtol=tol, atol=tol)
+    assert torch.allclose(grad1.double().cpu(), ref_grad, rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64], ids=["fp32", "bf16", "fp64"])
+@pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (6, 1, 5, 2, 0, 1),
+                                           (3, 120, 64, 1, 10, 4), (3, 50, 40, 4, 5, 7)])
+def test_few_basis_kernel_equals_the_general_one(monkeypatch, dtype, b, n, d, k, hw, nb):
+    gen = torch.Generator().manual_seed(b * 7 + n + d)
+    x, key_idx, key_val, lengths = _inputs(b, n, d, k, gen, dtype)
+    monkeypatch.setenv("DIFFKFC_CUDA_DCT_FEW", "0")
+    loss0, grad0 = _run(x, key_idx, key_val, lengths, hw, nb)
+    monkeypatch.delenv("DIFFKFC_CUDA_DCT_FEW")
+    grad_poison = torch.full_like(grad0, float("nan"))
     del grad_poison
     loss1, grad1 = _run(x, key_idx, key_val, lengths, hw, nb)
     assert torch.equal(loss1, loss0)
