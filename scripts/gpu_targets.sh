@@ -26,7 +26,7 @@
 #     bash scripts/gpu_targets.sh sampling_tests  # the graph sampler's and world guidance's GPU tests
 #     bash scripts/gpu_targets.sh world      # one world-guidance correction at batch 1: calls, times, kernels
 #     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
-#     bash scripts/gpu_targets.sh dct_few    # the DCT's GPU tests; its target with and without the 4-coefficient kernel
+#     bash scripts/gpu_targets.sh dct_few    # the DCT target with and without the 4-coefficient kernel
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
@@ -101,10 +101,8 @@ case "$P" in
     step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
     ;;
-  dct_few)  # the DCT's tests (the 4-coefficient kernel against the general one, bit for bit), then the DCT
-    # target with the 4-coefficient kernel (the default) and without (DIFFKFC_CUDA_DCT_FEW=0)
-    step tests_dct 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct_cuda_early.py tests/ops/test_dct.py \
-      -k "cuda or few or early"
+  dct_few)  # the DCT target with the 4-coefficient kernel (the default) and without (DIFFKFC_CUDA_DCT_FEW=0);
+    # its GPU tests are tests/ops/test_dct_cuda_early.py (gpu_check.sh, check)
     step ops_dct 40 "$PY" benchmarks/bench_ops.py --suite target --no-attention --min-run-time 0.05 \
       --json "$WORK/ops_dct.json"
     step ops_dct_general 40 env DIFFKFC_CUDA_DCT_FEW=0 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
