@@ -25,6 +25,7 @@
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
 #     bash scripts/gpu_targets.sh sampling_tests  # the graph sampler's and world guidance's GPU tests
 #     bash scripts/gpu_targets.sh world      # one world-guidance correction at batch 1: calls, times, kernels
+#                                            # (world_b8: batch 8, dense against factored)
 #     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
 #     bash scripts/gpu_targets.sh dct_few    # the DCT target with and without the 4-coefficient kernel
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
@@ -123,6 +124,10 @@ case "$P" in
     step world_b1 60 "$PY" benchmarks/profile_world.py --batch 1
     step world_b1_factored 60 "$PY" benchmarks/profile_world.py --batch 1 --dense off
     ;;
+  world_b8)  # the same at batch 8, the normal matrix itself (past NORMAL_MATRIX_MAX) against factored
+    step world_b8_dense 60 "$PY" benchmarks/profile_world.py --batch 8 --dense on --rows 10
+    step world_b8_factored 60 "$PY" benchmarks/profile_world.py --batch 8 --dense off --rows 10
+    ;;
   sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
       tests/sampling/test_world_linear.py tests/sampling/test_world_guidance.py tests/train/test_step_sync.py
@@ -205,7 +210,7 @@ case "$P" in
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_few variants world sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_few variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton combo tune minimal)" >&2
     exit 2
     ;;
 esac
