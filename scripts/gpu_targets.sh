@@ -20,6 +20,7 @@
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs); graphs_cdt: with
 #                                            # coordinate-descent tuning of the generated kernels;
 #                                            # graphs_triton: every DMA block on Triton
+#     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
@@ -205,12 +206,22 @@ case "$P" in
     step train_graphs_triton 200 env DIFFKFC_BACKEND=triton "$PY" $T --paths fast --compile \
       --compile-mode reduce-overhead --length-bucket 32 --json "$WORK/train_graphs_triton.json"
     ;;
+  train_cli)  # the loop users run: `diffkfc train` on the carried data (.carry/deepmimic), paper preset,
+    # compiled with CUDA graphs (logging, EMA and checkpoints around the graph-replayed step), then resumed
+    rm -rf /tmp/train_cli
+    step train_cli 200 "$PY" -m diffkfc train --data .carry/deepmimic --out /tmp/train_cli --preset paper \
+      --compile --compile-mode reduce-overhead --length-bucket 32 --batch-size 64 --max-steps 300 \
+      --save-every 150 --log-every 50
+    step train_cli_resume 120 "$PY" -m diffkfc train --resume /tmp/train_cli --compile --compile-mode reduce-overhead \
+      --length-bucket 32 --batch-size 64 --max-steps 400 --save-every 100 --log-every 50
+    cp /tmp/train_cli/log.jsonl "$WORK/train_cli_log.jsonl" 2>/dev/null || true
+    ;;
   combo)  # the whole loss compiled with Inductor's combo kernels (independent small kernels launched as one)
     step train_combo 170 "$PY" $T --paths fast --compile --inductor-options combo_kernels=true --length-bucket 32 \
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_few variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_few variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = TrainConfig()
     g = parser.add_argument_group("run")
     g.add_argument("--data", default=None, metavar="DIR",
-                   help="HumanML3D-format data set directory (default: the embedded DeepMimic clips)")
+                   help="HumanML3D-format data set directory (default: the --resume run's, else the embedded DeepMimic clips)")
     g.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default: the --resume run's, else runs/diffkfc); an existing run there "
                         "needs --resume or --overwrite")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
 
 __all__ = ["TrainConfig", "PRECISIONS", "TEXT_ENCODERS"]
@@ -22,8 +23,8 @@ class TrainConfig:
     """A training run (paper defaults: Adam, lr 1e-4, batch 64, 500K steps).
 
     Attributes:
-        data: HumanML3D-format data set directory; ``None`` = the embedded DeepMimic
-            clips (:func:`diffkfc.data.ensure_deepmimic`).
+        data: HumanML3D-format data set directory; ``None`` = the resumed run's, else the
+            embedded DeepMimic clips (:func:`diffkfc.data.ensure_deepmimic`).
         out: run directory (``log.jsonl``, ``checkpoints/step-XXXXXXXX/``); ``None`` = the
             run directory of ``resume``, else ``runs/diffkfc``. An existing non-empty run
             directory is an error unless ``resume`` or ``overwrite`` is set.
@@ -148,25 +149,33 @@ class TrainConfig:
             object.__setattr__(self, name, dict(getattr(self, name)))
 
     def resolved(self) -> "TrainConfig":
-        """This config with ``out``, ``preset`` and ``max_steps`` made concrete (see the
-        attributes); reads the resumed checkpoint's config when ``resume`` is set."""
+        """This config with ``out``, ``preset``, ``max_steps`` and ``augment`` made concrete
+        (see the attributes); with ``resume``, what is not given (``data``, ``preset``,
+        ``max_steps``, ``augment``, ``out``) is the resumed run's."""
         from ..model.checkpoint import read_config, resolve_checkpoint
 
-        preset, max_steps, out = self.preset, self.max_steps, self.out
+        data, preset, max_steps, out, augment = self.data, self.preset, self.max_steps, self.out, self.augment
         if self.resume is not None:
             ckpt = resolve_checkpoint(self.resume, what="--resume")
             train = read_config(ckpt).get("train") or {}
+            # what the run was given: a resumed run goes on with its own data set and augmentation
+            if data is None and train.get("data") is not None:
+                data = train["data"]
+                if not Path(data).is_dir():
+                    raise ValueError(f"--resume {self.resume}: the run's data set {data} is not a directory here; "
+                                     "pass --data")
             preset = preset or train.get("preset")
             max_steps = max_steps or train.get("max_steps")
+            augment = augment or train.get("augment")
             if out is None:
                 from .loop import run_dir_of
 
                 out = str(run_dir_of(ckpt))
-        embedded = self.data is None
+        embedded = data is None
         preset = preset or ("small" if embedded else "paper")
         max_steps = max_steps or (EMBEDDED_MAX_STEPS if embedded else 500_000)
-        augment = self.augment or ("clips" if embedded else "none")
-        return dataclasses.replace(self, preset=preset, max_steps=int(max_steps), out=out or DEFAULT_OUT,
+        augment = augment or ("clips" if embedded else "none")
+        return dataclasses.replace(self, data=data, preset=preset, max_steps=int(max_steps), out=out or DEFAULT_OUT,
                                    augment=augment)
 
     def dataset_options(self) -> dict[str, Any]:

@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from diffkfc.model.checkpoint import load_checkpoint, load_optimizer_state
+from diffkfc.model.checkpoint import load_checkpoint, load_optimizer_state, read_config
 from diffkfc.cli.train import TrainConfig, add_arguments, config_from_args, train
 from diffkfc.training.state import weights_digest
 
@@ -196,10 +196,23 @@ def test_rerun_without_resume_leaves_the_run_intact(tiny_data, tmp_path):
 
 
 def test_resume_run_continues_in_that_run(tiny_data, tmp_path):
+    tiny_data = shutil.copytree(tiny_data, tmp_path / "data")  # this test moves it
     run = tmp_path / "run"
     train(tiny_config(tiny_data, run, max_steps=2))
-    # --resume RUN without --out continues in RUN, up to the new max_steps
-    ckpt = train(tiny_config(tiny_data, None, max_steps=3, resume=str(run)))
+    # --resume RUN without --out continues in RUN, up to the new max_steps, and without --data
+    # on the run's data set (not the embedded clips) with the run's augmentation
+    resumed = tiny_config(tiny_data, None, max_steps=3, resume=str(run)).replace(data=None)
+    assert (resumed.resolved().data, resumed.resolved().augment) == (str(tiny_data), "none")
+    ckpt = train(resumed)
     assert ckpt == run / "checkpoints" / "step-00000003"
+    assert read_config(ckpt)["train"]["data"] == str(tiny_data)
+    # a run whose data set is gone: a clear error, not the embedded clips
+    moved = tmp_path / "moved"
+    tiny_data.rename(moved)
+    try:
+        with pytest.raises(ValueError, match="the run's data set .* is not a directory here; pass --data"):
+            resumed.resolved()
+    finally:
+        moved.rename(tiny_data)
     steps = [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()]
     assert steps[-1] == 3 and steps == sorted(steps)
