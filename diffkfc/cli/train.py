@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 
 from diffkfc.training import TrainConfig, train
 from diffkfc.training.config import COMPILE_MODES, PRECISIONS, TEXT_ENCODERS
@@ -44,9 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="frozen text encoder (default: the preset's, minilm for paper/small); embeddings come from "
                         "<data>/text_cache.safetensors, built on first use")
     g.add_argument("--text-encoder-path", default=None, metavar="DIR", help="local weights (required for clip)")
-    g.add_argument("--split", default=d.split, help=f"data split (default: {d.split})")
+    g.add_argument("--split", default=None, help=f"data split (default: {d.split})")
     g.add_argument("--device", default=None, help="cpu | cuda (default: cuda:LOCAL_RANK when available)")
-    g.add_argument("--precision", default=d.precision, choices=PRECISIONS,
+    g.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="auto = bf16 autocast on CUDA, fp32 on CPU (default: auto)")
     g.add_argument("--compile", nargs="?", const="inductor", default="", metavar="BACKEND",
                    help="torch.compile the training loss: network, forward process and kinematic losses "
@@ -56,47 +55,71 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape, use with "
                         "--length-bucket; paper preset, batch 64, one H200: 20.3 ms per step against 30.0 "
                         "without, benchmarks/RESULTS.md)")
-    g.add_argument("--length-bucket", type=int, default=d.length_bucket, metavar="FRAMES",
+    g.add_argument("--length-bucket", type=int, default=None, metavar="FRAMES",
                    help="pad each batch to a multiple of this many frames (few shapes for --compile; 0 = the "
                         "batch's longest motion, the default)")
     g.add_argument("--num-workers", type=int, default=d.num_workers, help="data-loader workers (default: 0)")
-    o = parser.add_argument_group("optimisation")
-    o.add_argument("--batch-size", type=int, default=d.batch_size,
+    o = parser.add_argument_group("optimisation", "with --resume, each of these not given (and --split, "
+                                   "--precision, --length-bucket, the logging options) is the run's")
+    o.add_argument("--batch-size", type=int, default=None,
                    help=f"samples per process and step (default: {d.batch_size})")
     o.add_argument("--max-steps", type=int, default=None,
                    help="total steps (default: the resumed run's; 30000 on the embedded data, 500000 otherwise)")
-    o.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default: {d.lr})")
-    o.add_argument("--grad-clip", type=float, default=d.grad_clip, help="max gradient norm, 0 = off (default: 1.0)")
-    o.add_argument("--ema-decay", type=float, default=d.ema_decay, help=f"EMA decay (default: {d.ema_decay})")
-    o.add_argument("--no-ema-warmup", dest="ema_warmup", action="store_false",
+    o.add_argument("--lr", type=float, default=None, help=f"Adam learning rate (default: {d.lr})")
+    o.add_argument("--grad-clip", type=float, default=None, help="max gradient norm, 0 = off (default: 1.0)")
+    o.add_argument("--ema-decay", type=float, default=None, help=f"EMA decay (default: {d.ema_decay})")
+    o.add_argument("--no-ema-warmup", dest="ema_warmup", action="store_false", default=None,
                    help="use the EMA decay from step 0 (default: min(decay, (1+t)/(10+t)))")
-    o.add_argument("--seed", type=int, default=d.seed, help="run seed (default: 0)")
-    o.add_argument("--keyframe-rate", type=float, default=d.keyframe_rate, help="keyframe fraction (default: 0.05)")
-    o.add_argument("--keyframe-drop", type=float, default=d.keyframe_drop, help="P(no keyframes) (default: 0.1)")
-    o.add_argument("--text-drop", type=float, default=d.text_drop, help="P(no text) (default: 0.1)")
-    o.add_argument("--placement-drop", type=float, default=d.placement_drop,
+    o.add_argument("--seed", type=int, default=None, help="run seed (default: 0)")
+    o.add_argument("--keyframe-rate", type=float, default=None, help="keyframe fraction (default: 0.05)")
+    o.add_argument("--keyframe-drop", type=float, default=None, help="P(no keyframes) (default: 0.1)")
+    o.add_argument("--text-drop", type=float, default=None, help="P(no text) (default: 0.1)")
+    o.add_argument("--placement-drop", type=float, default=None,
                    help="P(a keyframe is given without its placement, pose only) (default: 0.2)")
     o.add_argument("--augment", default=None, choices=["none", "clips"],
                    help="clips: crops of every length + speed 0.8-1.25 (default on the embedded data); none")
     o.add_argument("--kf-world-weight", type=float, default=None,
                    help="weight of the world-space keyframe loss (default: LossWeights.kf_world)")
     s = parser.add_argument_group("logging and checkpoints")
-    s.add_argument("--save-every", type=int, default=d.save_every, help=f"steps between checkpoints (default: {d.save_every})")
-    s.add_argument("--log-every", type=int, default=d.log_every, help=f"steps between log.jsonl lines (default: {d.log_every})")
-    s.add_argument("--keep-last", type=int, default=d.keep_last, help="keep the newest N checkpoints, 0 = all (default: 0)")
+    s.add_argument("--save-every", type=int, default=None, help=f"steps between checkpoints (default: {d.save_every})")
+    s.add_argument("--log-every", type=int, default=None, help=f"steps between log.jsonl lines (default: {d.log_every})")
+    s.add_argument("--keep-last", type=int, default=None, help="keep the newest N checkpoints, 0 = all (default: 0)")
+
+
+# Settings a resumed run goes on with when the command line does not give them (so that
+# `diffkfc train --resume RUN` continues RUN as it was trained, not with the defaults).
+RUN_SETTINGS = ("split", "precision", "length_bucket", "batch_size", "lr", "grad_clip", "ema_decay", "ema_warmup",
+                "seed", "keyframe_rate", "keyframe_drop", "text_drop", "placement_drop", "save_every", "log_every",
+                "keep_last", "loss_weights")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(
-        data=args.data, out=args.out, resume=args.resume, overwrite=args.overwrite, preset=args.preset, text_encoder=args.text_encoder,
-        text_encoder_path=args.text_encoder_path, split=args.split, device=args.device, precision=args.precision,
-        num_workers=args.num_workers, batch_size=args.batch_size, max_steps=args.max_steps, lr=args.lr,
-        grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
+    """The run's :class:`TrainConfig`: what the command line gives; with ``--resume``, the
+    resumed run's value of each :data:`RUN_SETTINGS` entry not given; else the defaults."""
+    given = dict(
+        split=args.split, precision=args.precision, length_bucket=args.length_bucket, batch_size=args.batch_size,
+        lr=args.lr, grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
         keyframe_rate=args.keyframe_rate, keyframe_drop=args.keyframe_drop, text_drop=args.text_drop,
-        save_every=args.save_every, log_every=args.log_every, keep_last=args.keep_last,
-        placement_drop=args.placement_drop, augment=args.augment, compile=args.compile,
-        compile_mode=args.compile_mode, length_bucket=args.length_bucket,
-        loss_weights={} if args.kf_world_weight is None else {"kf_world": args.kf_world_weight},
+        placement_drop=args.placement_drop, save_every=args.save_every, log_every=args.log_every,
+        keep_last=args.keep_last,
+        loss_weights=None if args.kf_world_weight is None else {"kf_world": args.kf_world_weight},
+    )
+    given = {k: v for k, v in given.items() if v is not None}
+    if args.resume is not None:
+        from diffkfc.model.checkpoint import read_config, resolve_checkpoint
+
+        try:
+            run = read_config(resolve_checkpoint(args.resume, what="--resume")).get("train") or {}
+        except FileNotFoundError:  # train() reports it, with where it looked
+            run = {}
+        for name in RUN_SETTINGS:
+            if name not in given and run.get(name) is not None:
+                given[name] = run[name]
+    return TrainConfig(
+        data=args.data, out=args.out, resume=args.resume, overwrite=args.overwrite, preset=args.preset,
+        text_encoder=args.text_encoder, text_encoder_path=args.text_encoder_path, device=args.device,
+        num_workers=args.num_workers, max_steps=args.max_steps, augment=args.augment, compile=args.compile,
+        compile_mode=args.compile_mode, **given,
     )
 
 

@@ -216,3 +216,26 @@ def test_resume_run_continues_in_that_run(tiny_data, tmp_path):
         moved.rename(tiny_data)
     steps = [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()]
     assert steps[-1] == 3 and steps == sorted(steps)
+
+
+def test_cli_resume_goes_on_with_the_runs_settings(tiny_data, tmp_path):
+    """`diffkfc train --resume RUN` without the run's options continues it as it was trained
+    (batch size, lr, seed, keyframe rates, ...), not with the defaults; given options win."""
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    run = tmp_path / "run"
+    first = config_from_args(parser.parse_args([
+        "--data", str(tiny_data), "--out", str(run), "--preset", "tiny", "--text-encoder", "hash", "--batch-size", "3",
+        "--lr", "3e-4", "--seed", "5", "--keyframe-rate", "0.2", "--no-ema-warmup", "--length-bucket", "16",
+        "--kf-world-weight", "0.5", "--max-steps", "2", "--save-every", "2", "--log-every", "1"]))
+    train(first)
+    resumed = config_from_args(parser.parse_args(["--resume", str(run), "--max-steps", "3"]))
+    for name in ("batch_size", "lr", "seed", "keyframe_rate", "ema_warmup", "length_bucket", "loss_weights",
+                 "save_every", "log_every"):
+        assert getattr(resumed, name) == getattr(first, name), name
+    assert resumed.resolved().data == str(tiny_data)
+    assert train(resumed) == run / "checkpoints" / "step-00000003"
+    over = config_from_args(parser.parse_args(["--resume", str(run), "--lr", "1e-5", "--batch-size", "2"]))
+    assert (over.lr, over.batch_size, over.seed) == (1e-5, 2, 5)
+    # without --resume: the defaults
+    assert config_from_args(parser.parse_args(["--data", "d"])).batch_size == TrainConfig().batch_size
