@@ -103,12 +103,12 @@ case "$P" in
     step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
     ;;
-  dct_few)  # the DCT target with the 4-coefficient kernel (the default) and without (DIFFKFC_CUDA_DCT_FEW=0);
+  dct_few)  # the DCT target with the general tile kernel (the default) and the 4-coefficient one (DIFFKFC_CUDA_DCT_FEW=1);
     # its GPU tests are tests/ops/test_dct_cuda_early.py (gpu_check.sh, check)
     step ops_dct 40 "$PY" benchmarks/bench_ops.py --suite target --no-attention --min-run-time 0.05 \
       --json "$WORK/ops_dct.json"
-    step ops_dct_general 40 env DIFFKFC_CUDA_DCT_FEW=0 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
-      --min-run-time 0.05 --json "$WORK/ops_dct_general.json"
+    step ops_dct_few 40 env DIFFKFC_CUDA_DCT_FEW=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
+      --min-run-time 0.05 --json "$WORK/ops_dct_few.json"
     ;;
   variants)  # the two opt-in kernel variants alone (the default path's timings come from gpu_check.sh's bench)
     step ops_dct_early 40 env DIFFKFC_CUDA_DCT_EARLY=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \

@@ -16,8 +16,9 @@
 //   in keyframe order, to the gradient rows it owns (rows = warp mod 8) and writes them.
 //   x is read once where a window covers it, grad written once. Where m <= 4 (the paper's 4
 //   bases) a variant keeps 4 coefficients in registers and sums each gradient row from the
-//   covering windows as it writes it (no gradient rows in shared memory): 5 blocks per SM. Each block writes its share of the loss to `partial`;
-//   `dct_loss_kernel` sums a row's tiles in order.
+//   covering windows as it writes it (no gradient rows in shared memory): 5 blocks per SM;
+//   opt-in with DIFFKFC_CUDA_DCT_FEW=1 until measured. Each block writes its share of the
+//   loss to `partial`; `dct_loss_kernel` sums a row's tiles in order.
 // * `dct_kernel` (any size): one block per batch row b, one thread per feature column, the
 //   residual per column in the `resid` workspace, the gradient accumulated in `gbuf`.
 // Both are deterministic (fixed summation orders, no floating-point atomics).

@@ -85,11 +85,11 @@ bool dct_early_requested() {
 
 // The tiled DCT kernel with 4 coefficient registers where m <= 4 (csrc/cuda/dct_kernel.cu,
 // kTileFewBasis; the paper's 4 bases): 48 registers and 5 blocks per SM on sm_90 against 64
-// and 4; the same sums in the same order, bit for bit. DIFFKFC_CUDA_DCT_FEW=0 runs the
-// 16-register kernel for every m (to measure one against the other).
+// and 4; the same sums in the same order, bit for bit. Opt-in with DIFFKFC_CUDA_DCT_FEW=1
+// until a GPU has run its tests and timed it against the general kernel (gpu_targets.sh dct_few).
 bool dct_few_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DCT_FEW");
-  return v == nullptr || std::strcmp(v, "0") != 0;
+  return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
 // The LOCAL dq kernel's overlapped first key tile (csrc/cuda/dma_kernel.cu, OVERLAP): opt-in

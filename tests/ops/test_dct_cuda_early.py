@@ -1,7 +1,7 @@
 """The tiled CUDA DCT kernel's variants (csrc/cuda/dct_kernel.cu): the early zero rows
 (``DIFFKFC_CUDA_DCT_EARLY=1``, ``EARLY``: the rows no window covers are written before the
-window loads instead of after) and the 4-coefficient kernel the default takes where
-``n_basis <= 4`` (``DIFFKFC_CUDA_DCT_FEW=0`` turns it off). Every value is computed in the same
+window loads instead of after) and the 4-coefficient kernel for ``n_basis <= 4``
+(``DIFFKFC_CUDA_DCT_FEW=1``, opt-in until measured). Every value is computed in the same
 order, so loss and gradient must be bit-identical to the default kernel's, and match the reference.
 GPU only (the kernel is compile-checked everywhere by test_cuda_build.py).
 """
@@ -64,7 +64,7 @@ def test_few_basis_kernel_equals_the_general_one(monkeypatch, dtype, b, n, d, k,
     x, key_idx, key_val, lengths = _inputs(b, n, d, k, gen, dtype)
     monkeypatch.setenv("DIFFKFC_CUDA_DCT_FEW", "0")
     loss0, grad0 = _run(x, key_idx, key_val, lengths, hw, nb)
-    monkeypatch.delenv("DIFFKFC_CUDA_DCT_FEW")
+    monkeypatch.setenv("DIFFKFC_CUDA_DCT_FEW", "1")
     grad_poison = torch.full_like(grad0, float("nan"))
     del grad_poison
     loss1, grad1 = _run(x, key_idx, key_val, lengths, hw, nb)
