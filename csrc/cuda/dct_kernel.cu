@@ -17,7 +17,7 @@
 //   x is read once where a window covers it, grad written once. Where m <= 4 (the paper's 4
 //   bases) a variant keeps 4 coefficients in registers and sums each gradient row from the
 //   covering windows as it writes it (no gradient rows in shared memory): 5 blocks per SM;
-//   opt-in with DIFFKFC_CUDA_DCT_FEW=1 until measured. Each block writes its share of the
+//   opt-in with DIFFKFC_CUDA_DCT_FEW=1 (measured slower: 0.193 against 0.149 ms at B 512, H100). Each block writes its share of the
 //   loss to `partial`; `dct_loss_kernel` sums a row's tiles in order.
 // * `dct_kernel` (any size): one block per batch row b, one thread per feature column, the
 //   residual per column in the `resid` workspace, the gradient accumulated in `gbuf`.
@@ -61,8 +61,10 @@ constexpr int kTileBlocksPerSm = 4;
 // With m <= 4 (the paper's n_basis) the kernel keeps 4 coefficients in registers, not 16, and
 // no gradient rows in shared memory (tile_direct: 15 KiB at K = 10, N = 196 instead of 39):
 // bounded to 5 blocks per SM, 48 registers and no spills on sm_90a (unbounded: 95 registers;
-// 6 blocks spilled 72 bytes). The earlier measurement (EARLY at 3 blocks per SM 0.183 ms, the
-// default at 4 0.149) says the kernel is bound by the blocks an SM keeps in flight.
+// 6 blocks spilled 72 bytes). Written on the guess that the kernel is bound by the blocks an
+// SM keeps in flight (EARLY at 3 blocks per SM took 0.183 ms, the default at 4 0.149); measured
+// slower (H100, same run: 0.193 against 0.149 ms at B 512), so that guess was wrong or the
+// per-row window scan costs more than the occupancy gains (not separated: not profiled).
 constexpr int kTileFewBlocksPerSm = 5;
 template <bool EARLY, int MB>
 constexpr bool tile_direct() { return MB <= kTileFewBasis && !EARLY; }

@@ -85,8 +85,9 @@ bool dct_early_requested() {
 
 // The tiled DCT kernel with 4 coefficient registers where m <= 4 (csrc/cuda/dct_kernel.cu,
 // kTileFewBasis; the paper's 4 bases): 48 registers and 5 blocks per SM on sm_90 against 64
-// and 4; the same sums in the same order, bit for bit. Opt-in with DIFFKFC_CUDA_DCT_FEW=1
-// until a GPU has run its tests and timed it against the general kernel (gpu_targets.sh dct_few).
+// and 4; the same sums in the same order, bit for bit (tests pass on an H100). Opt-in with
+// DIFFKFC_CUDA_DCT_FEW=1: measured slower on an H100 (2026-12-17, same run: 0.193 against
+// 0.149 ms GPU at B 512, 0.036 against 0.027 at B 64; benchmarks/RESULTS.md), so off by default.
 bool dct_few_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DCT_FEW");
   return v != nullptr && std::strcmp(v, "1") == 0;
