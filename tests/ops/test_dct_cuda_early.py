@@ -35,15 +35,14 @@ def _run(x, key_idx, key_val, lengths, hw, nb):
         return ops.dct_smoothness(x, key_idx, key_val, hw, nb, lengths)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64], ids=["fp32", "bf16", "fp64"])
-@pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (3, 7, 31, 4, 5, 16),
-                                           (6, 1, 5, 2, 0, 1), (3, 120, 64, 1, 10, 4)])
-def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k, hw, nb):
-    gen = torch.Generator().manual_seed(b * 1000 + n + d)
+def _variant_matches(monkeypatch, variable, dtype, seed, b, n, d, k, hw, nb):
+    """The kernel with ``variable=1`` gives the default kernel's (``variable=0``) loss and
+    gradient bit for bit, and both match the reference."""
+    gen = torch.Generator().manual_seed(seed)
     x, key_idx, key_val, lengths = _inputs(b, n, d, k, gen, dtype)
-    monkeypatch.setenv("DIFFKFC_CUDA_DCT_EARLY", "0")
+    monkeypatch.setenv(variable, "0")
     loss0, grad0 = _run(x, key_idx, key_val, lengths, hw, nb)
-    monkeypatch.setenv("DIFFKFC_CUDA_DCT_EARLY", "1")
+    monkeypatch.setenv(variable, "1")
     grad_poison = torch.full_like(grad0, float("nan"))  # the allocator may hand this memory back
     del grad_poison
     loss1, grad1 = _run(x, key_idx, key_val, lengths, hw, nb)
@@ -56,22 +55,18 @@ def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k
     assert torch.allclose(grad1.double().cpu(), ref_grad, rtol=tol, atol=tol)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64], ids=["fp32", "bf16", "fp64"])
+DTYPES = pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64], ids=["fp32", "bf16", "fp64"])
+
+
+@DTYPES
+@pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (3, 7, 31, 4, 5, 16),
+                                           (6, 1, 5, 2, 0, 1), (3, 120, 64, 1, 10, 4)])
+def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k, hw, nb):
+    _variant_matches(monkeypatch, "DIFFKFC_CUDA_DCT_EARLY", dtype, b * 1000 + n + d, b, n, d, k, hw, nb)
+
+
+@DTYPES
 @pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (6, 1, 5, 2, 0, 1),
                                            (3, 120, 64, 1, 10, 4), (3, 50, 40, 4, 5, 7)])
 def test_few_basis_kernel_equals_the_general_one(monkeypatch, dtype, b, n, d, k, hw, nb):
-    gen = torch.Generator().manual_seed(b * 7 + n + d)
-    x, key_idx, key_val, lengths = _inputs(b, n, d, k, gen, dtype)
-    monkeypatch.setenv("DIFFKFC_CUDA_DCT_FEW", "0")
-    loss0, grad0 = _run(x, key_idx, key_val, lengths, hw, nb)
-    monkeypatch.setenv("DIFFKFC_CUDA_DCT_FEW", "1")
-    grad_poison = torch.full_like(grad0, float("nan"))
-    del grad_poison
-    loss1, grad1 = _run(x, key_idx, key_val, lengths, hw, nb)
-    assert torch.equal(loss1, loss0)
-    assert torch.equal(grad1, grad0)
-    ref_loss, ref_grad = reference.dct_smoothness(x.double().cpu(), key_idx.cpu(), key_val.double().cpu(), hw, nb,
-                                                  lengths.cpu())
-    tol = 1e-10 if dtype == torch.float64 else (1e-5 if dtype == torch.float32 else 2e-2)
-    assert torch.allclose(loss1.double().cpu(), ref_loss, rtol=tol, atol=tol)
-    assert torch.allclose(grad1.double().cpu(), ref_grad, rtol=tol, atol=tol)
+    _variant_matches(monkeypatch, "DIFFKFC_CUDA_DCT_FEW", dtype, b * 7 + n + d, b, n, d, k, hw, nb)
