@@ -103,8 +103,8 @@ case "$P" in
     step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
     ;;
-  dct_few)  # the DCT target with the general tile kernel (the default) and the 4-coefficient one (DIFFKFC_CUDA_DCT_FEW=1,
-    # slower on an H100 2026-12-17: 0.193 against 0.149 ms at B 512);
+  dct_few)  # the DCT target with the general tile kernel (the default) and the 4-coefficient one (DIFFKFC_CUDA_DCT_FEW=1;
+    # its first version, which also summed each gradient row as it wrote it, was slower on an H100: 0.193 against 0.149 ms);
     # its GPU tests are tests/ops/test_dct_cuda_early.py (gpu_check.sh, check)
     step ops_dct 40 "$PY" benchmarks/bench_ops.py --suite target --no-attention --min-run-time 0.05 \
       --json "$WORK/ops_dct.json"

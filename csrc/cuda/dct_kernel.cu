@@ -15,10 +15,9 @@
 //   of different keyframes (lane = column), then each warp adds every window's residual,
 //   in keyframe order, to the gradient rows it owns (rows = warp mod 8) and writes them.
 //   x is read once where a window covers it, grad written once. Where m <= 4 (the paper's 4
-//   bases) a variant keeps 4 coefficients in registers and sums each gradient row from the
-//   covering windows as it writes it (no gradient rows in shared memory): 5 blocks per SM;
-//   opt-in with DIFFKFC_CUDA_DCT_FEW=1 (measured slower: 0.193 against 0.149 ms at B 512, H100). Each block writes its share of the
-//   loss to `partial`; `dct_loss_kernel` sums a row's tiles in order.
+//   bases) a variant keeps 4 coefficients in registers instead of 16, for 5 blocks per SM
+//   (opt-in, DIFFKFC_CUDA_DCT_FEW=1). Each block writes its share of the loss to `partial`;
+//   `dct_loss_kernel` sums a row's tiles in order.
 // * `dct_kernel` (any size): one block per batch row b, one thread per feature column, the
 //   residual per column in the `resid` workspace, the gradient accumulated in `gbuf`.
 // Both are deterministic (fixed summation orders, no floating-point atomics).
@@ -58,16 +57,14 @@ constexpr int kTileBlocksPerSm = 1;
 #else
 constexpr int kTileBlocksPerSm = 4;
 #endif
-// With m <= 4 (the paper's n_basis) the kernel keeps 4 coefficients in registers, not 16, and
-// no gradient rows in shared memory (tile_direct: 15 KiB at K = 10, N = 196 instead of 39):
-// bounded to 5 blocks per SM, 48 registers and no spills on sm_90a (unbounded: 95 registers;
-// 6 blocks spilled 72 bytes). Written on the guess that the kernel is bound by the blocks an
-// SM keeps in flight (EARLY at 3 blocks per SM took 0.183 ms, the default at 4 0.149); measured
-// slower (H100, same run: 0.193 against 0.149 ms at B 512), so that guess was wrong or the
-// per-row window scan costs more than the occupancy gains (not separated: not profiled).
+// With m <= 4 (the paper's n_basis) the kernel keeps 4 coefficients in registers, not 16:
+// bounded to 5 blocks per SM (shared memory allows 5 at K = 10, N = 196), 48 registers and no
+// spills on sm_90a (at 4 blocks the compiler spilled 4 bytes). A test of the guess that the
+// kernel is bound by the blocks an SM keeps in flight (EARLY at 3 blocks per SM took 0.183 ms,
+// the default at 4 0.149). A first version that also summed each gradient row from its
+// covering windows as it wrote it (no gradient rows in shared memory) was slower on an H100:
+// 0.193 against 0.149 ms at B 512 (benchmarks/RESULTS.md); this one is not yet measured.
 constexpr int kTileFewBlocksPerSm = 5;
-template <bool EARLY, int MB>
-constexpr bool tile_direct() { return MB <= kTileFewBasis && !EARLY; }
 template <typename T, bool EARLY = false, int MB = kTileMaxBasis>
 constexpr int tile_blocks_per_sm() {
   // EARLY's stores before the loads need a few more registers: at 64 they spilled 40 bytes
@@ -76,15 +73,14 @@ constexpr int tile_blocks_per_sm() {
          : (EARLY && kTileBlocksPerSm > 3 ? 3 : kTileBlocksPerSm);
 }
 
-// Shared memory of dct_tile_kernel: residuals [K, lmax, 32] and gradient rows [N, 32] (not in
-// the 4-coefficient kernel, tile_direct) of the accumulation type, basis [lmax, mmax], key starts and frames [K] int32 each, the
+// Shared memory of dct_tile_kernel: residuals [K, lmax, 32] and gradient rows [N, 32] of the
+// accumulation type, basis [lmax, mmax], key starts and frames [K] int32 each, the
 // row mask [N] bytes (keyframe rows; with EARLY: 1 = some window covers the row, 2 = keyframe row).
 __host__ __device__ constexpr size_t tile_res_bytes(int64_t n, int64_t lmax, int64_t k, size_t acc) {
   return align16((static_cast<size_t>(k) * lmax + static_cast<size_t>(n)) * kTileCols * acc);
 }
-__host__ __device__ constexpr size_t tile_smem_bytes(int64_t n, int64_t lmax, int64_t mmax, int64_t k, size_t acc,
-                                                     bool direct = false) {  // direct: no gradient rows
-  return tile_res_bytes(direct ? 0 : n, lmax, k, acc) + align16(static_cast<size_t>(lmax) * mmax * acc) +
+__host__ __device__ constexpr size_t tile_smem_bytes(int64_t n, int64_t lmax, int64_t mmax, int64_t k, size_t acc) {
+  return tile_res_bytes(n, lmax, k, acc) + align16(static_cast<size_t>(lmax) * mmax * acc) +
          align16(2 * sizeof(int32_t) * static_cast<size_t>(k)) + align16(static_cast<size_t>(n));
 }
 
@@ -239,12 +235,9 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>(
   using A = acc_t<T>;
   extern __shared__ __align__(16) unsigned char smem[];
   const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
-  // DIRECT (the 4-coefficient kernel): no gradient rows in shared memory; each row is summed
-  // from the windows that cover it, in keyframe order, when it is written
-  constexpr bool DIRECT = tile_direct<EARLY, MB>();
   A* sres = reinterpret_cast<A*>(smem);  // [K, lmax, kTileCols]
-  A* sacc = sres + static_cast<size_t>(K) * lmax * kTileCols;  // [n, kTileCols] (not DIRECT)
-  A* sbasis = reinterpret_cast<A*>(smem + tile_res_bytes(DIRECT ? 0 : n, lmax, K, sizeof(A)));
+  A* sacc = sres + static_cast<size_t>(K) * lmax * kTileCols;  // [n, kTileCols]
+  A* sbasis = reinterpret_cast<A*>(smem + tile_res_bytes(n, lmax, K, sizeof(A)));
   int32_t* sstart = reinterpret_cast<int32_t*>(reinterpret_cast<unsigned char*>(sbasis) +
                                                align16(static_cast<size_t>(lmax) * p.mmax * sizeof(A)));
   int32_t* skey = sstart + K;
@@ -276,9 +269,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>(
     __syncthreads();  // the previous block's shared memory is consumed
     for (int i = tid; i < n; i += blockDim.x) km[i] = 0;
     // warp grp owns gradient rows grp, grp + 8, ... from here to the write-out: no sync needed
-    if (!DIRECT) {
-      for (int i = grp; i < n; i += kTileGroups) sacc[i * kTileCols + lane] = A(0);
-    }
+    for (int i = grp; i < n; i += kTileGroups) sacc[i * kTileCols + lane] = A(0);
     if (tid == 0) s_count = 0;
     __syncthreads();
     int mine = 0;
@@ -370,30 +361,15 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>(
     }
     __syncthreads();  // every residual of the tile is in shared memory
 
-    if (DIRECT && col_ok) {
-      // grad rows: each warp sums, for each row it owns, the residuals of the windows that
-      // cover it in keyframe order (the same sums, in the same order, as the sacc path below)
-      const A w = A(-2) * coef;
-      for (int i = grp; i < n; i += kTileGroups) {
-        A v = A(0);
-        if (computed(i)) {
-          for (int kk = 0; kk < K; ++kk) {
-            const int r = i - sstart[kk];
-            if (skey[kk] >= 0 && r >= 0 && r < L) v += w * sres[(static_cast<int64_t>(kk) * lmax + r) * kTileCols + lane];
-          }
-        }
-        p.grad[(b * n + i) * D + c] = from_acc<T>(v);
-      }
-    } else if (col_ok) {
+    if (col_ok) {
       // grad rows: each warp adds, to the rows it owns, every window's residual in keyframe order
-      const A w = A(-2) * coef;
       for (int kk = 0; kk < K; ++kk) {
         const int ki = skey[kk];
         if (ki < 0) continue;
         const int start = sstart[kk];
         const A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;
         for (int r = ((grp - start) % kTileGroups + kTileGroups) % kTileGroups; r < L; r += kTileGroups) {
-          sacc[(start + r) * kTileCols + lane] += w * rr[r * kTileCols];
+          sacc[(start + r) * kTileCols + lane] += A(-2) * coef * rr[r * kTileCols];
         }
       }
       for (int i = grp; i < n; i += kTileGroups) {  // keyframe rows and padding: 0
@@ -460,8 +436,7 @@ cudaError_t launch_dct(const DctArgs& a, cudaStream_t stream) {
     }
     if (p.tiles > 0) {
       const bool few = !a.early_zero && a.few_basis && p.mmax <= kTileFewBasis;
-      // the 4-coefficient kernel keeps no gradient rows in shared memory (tile_direct)
-      const size_t smem = tile_smem_bytes(p.n, p.lmax, p.mmax, p.k, sizeof(A), few);
+      const size_t smem = tile_smem_bytes(p.n, p.lmax, p.mmax, p.k, sizeof(A));
       const unsigned grid = grid_for(p.batch * p.tiles);
       if (a.early_zero) {
         dct_tile_kernel<T, true, kTileMaxBasis><<<grid, kDctThreads, smem, stream>>>(p);

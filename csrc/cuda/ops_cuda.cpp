@@ -85,9 +85,9 @@ bool dct_early_requested() {
 
 // The tiled DCT kernel with 4 coefficient registers where m <= 4 (csrc/cuda/dct_kernel.cu,
 // kTileFewBasis; the paper's 4 bases): 48 registers and 5 blocks per SM on sm_90 against 64
-// and 4; the same sums in the same order, bit for bit (tests pass on an H100). Opt-in with
-// DIFFKFC_CUDA_DCT_FEW=1: measured slower on an H100 (2026-12-17, same run: 0.193 against
-// 0.149 ms GPU at B 512, 0.036 against 0.027 at B 64; benchmarks/RESULTS.md), so off by default.
+// and 4; the same sums in the same order, bit for bit. Opt-in with DIFFKFC_CUDA_DCT_FEW=1
+// until measured (a first version, which also summed each gradient row as it wrote it, was
+// slower on an H100: 0.193 against 0.149 ms GPU at B 512; benchmarks/RESULTS.md).
 bool dct_few_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DCT_FEW");
   return v != nullptr && std::strcmp(v, "1") == 0;
