@@ -28,7 +28,8 @@
 #     bash scripts/gpu_targets.sh world      # one world-guidance correction at batch 1: calls, times, kernels
 #                                            # (world_b8: batch 8, dense against factored)
 #     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
-#     bash scripts/gpu_targets.sh dct_few    # the DCT target with and without the 4-coefficient kernel
+#     bash scripts/gpu_targets.sh dct_few    # the DCT target: default, 4-coefficient and lean tile kernels
+#     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
@@ -110,6 +111,29 @@ case "$P" in
       --json "$WORK/ops_dct.json"
     step ops_dct_few 40 env DIFFKFC_CUDA_DCT_FEW=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
       --min-run-time 0.05 --json "$WORK/ops_dct_few.json"
+    # the kernel with fewer shared-memory accesses (window in registers, 16-byte basis rows, ballot row masks)
+    step ops_dct_lean 40 env DIFFKFC_CUDA_DCT_LEAN=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
+      --min-run-time 0.05 --json "$WORK/ops_dct_lean.json"
+    ;;
+  ncu_dct)  # Nsight Compute's view of the DCT tile kernel at the target shape (B 512, N 196, D 263, K 10, hw 5,
+    # m 4, fp32): throughput, memory, occupancy and warp stall reasons, for the default and the lean kernel
+    cat >"$WORK/dct_once.py" <<'PYEOF'
+import torch, diffkfc.ops as ops
+g = torch.Generator(device="cuda").manual_seed(0)
+B, N, D, K = 512, 196, 263, 10
+x = torch.randn(B, N, D, device="cuda", generator=g)
+key_idx = torch.stack([torch.randperm(N, device="cuda", generator=g)[:K] for _ in range(B)])
+key_val = torch.randn(B, K, D, device="cuda", generator=g)
+lengths = torch.full((B,), N, device="cuda", dtype=torch.long)
+for _ in range(4):
+    ops.dct_smoothness(x, key_idx, key_val, 5, 4, lengths)
+torch.cuda.synchronize()
+PYEOF
+    for V in default lean; do
+      step "ncu_dct_$V" 120 env DIFFKFC_CUDA_DCT_LEAN=$([ $V = lean ] && echo 1 || echo 0) \
+        ncu --clock-control none -k "regex:dct_(tile|lean)" --launch-skip 2 --launch-count 1 --set detailed \
+        --section WarpStateStats --section SchedulerStats --section SourceCounters "$PY" "$WORK/dct_once.py"
+    done
     ;;
   variants)  # the two opt-in kernel variants alone (the default path's timings come from gpu_check.sh's bench)
     step ops_dct_early 40 env DIFFKFC_CUDA_DCT_EARLY=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
@@ -222,7 +246,7 @@ case "$P" in
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_few variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_few ncu_dct variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -395,6 +395,181 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>(
   }
 }
 
+// Rows a warp of dct_lean_kernel owns (i = warp + 8 j, j < 32): one mask word per warp.
+constexpr int kLeanMaxRows = kTileGroups * 32;
+
+// dct_tile_kernel's sums in the same order (so the same bits), with fewer shared-memory
+// accesses per block (the L1/shared pipe serves them and the global accesses alike):
+// the whole window (L <= kTileLoadRows) stays in registers from its load to its residual,
+// which is stored once; where m == 4 (fp32) a basis row is one 16-byte load; which rows
+// a warp writes from the window sums is one ballot (no row mask in shared memory), and
+// only covered rows are zeroed and read back; the valid keys are counted by the barrier
+// (__syncthreads_count). Takes lmax <= kTileLoadRows, n <= kLeanMaxRows, K <= kDctThreads.
+// Opt-in (DIFFKFC_CUDA_DCT_LEAN=1) until measured.
+template <typename T, int MB>
+__global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, false, MB>()) dct_lean_kernel(const DctParams<T> p) {
+  using A = acc_t<T>;
+  extern __shared__ __align__(16) unsigned char smem[];
+  const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
+  A* sres = reinterpret_cast<A*>(smem);  // [K, lmax, kTileCols]
+  A* sacc = sres + static_cast<size_t>(K) * lmax * kTileCols;  // [n, kTileCols]
+  A* sbasis = reinterpret_cast<A*>(smem + tile_res_bytes(n, lmax, K, sizeof(A)));
+  int32_t* sstart = reinterpret_cast<int32_t*>(reinterpret_cast<unsigned char*>(sbasis) +
+                                               align16(static_cast<size_t>(lmax) * p.mmax * sizeof(A)));
+  int32_t* skey = sstart + K;
+  __shared__ A red[kDctThreads / 32];
+
+  const int tid = threadIdx.x;
+  const int lane = tid % kTileCols;
+  const int grp = tid / kTileCols;
+  const int64_t total = p.batch * p.tiles;
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t b = blk / p.tiles;
+    const int tile = static_cast<int>(blk - b * p.tiles);
+    const int64_t key = tid < K ? p.key_idx[b * K + tid] : -1;
+    int64_t len64 = p.lengths[b];
+    if (len64 < 1 || len64 > n) {
+      if (tid == 0 && tile == 0) atomicOr(p.error, 2);
+      len64 = len64 < 0 ? 0 : (len64 > n ? n : len64);
+    }
+    const int len = static_cast<int>(len64);
+    const int64_t lw = 2 * static_cast<int64_t>(hw) + 1;
+    const int L = static_cast<int>(lw < len ? lw : len);
+    const int m = p.nb < L ? p.nb : L;
+    const int c = tile * kTileCols + lane;
+    const bool col_ok = c < D;
+
+    __syncthreads();  // the previous block's shared memory is consumed
+    int mine = 0;
+    if (tid < K) {
+      if (key >= 0 && key < len) {
+        const int ki = static_cast<int>(key);
+        int start = ki - hw > 0 ? ki - hw : 0;
+        if (start > len - L) start = len - L;
+        sstart[tid] = start;
+        skey[tid] = ki;
+        mine = 1;
+      } else {
+        skey[tid] = -1;
+        if (key != -1 && tile == 0) atomicOr(p.error, 1);
+      }
+    }
+    for (int idx = tid; idx < L * m; idx += blockDim.x) sbasis[idx] = static_cast<A>(dct_basis(idx / m, idx % m, L));
+    const int kb = __syncthreads_count(mine);  // keys, starts and the basis are ready
+    const A coef = kb > 0 ? A(1) / (static_cast<A>(L) * static_cast<A>(kb)) : A(0);
+
+    // The rows of this warp (i = grp + 8 j, lane j decides row j): covered by a window
+    // (zeroed, then summed), and of those the ones written from the sums (not a keyframe
+    // row, not padding; the others are written as zeros).
+    const int my_row = grp + kTileGroups * lane;
+    bool cov = false, keyrow = false;
+    for (int kk = 0; kk < K; ++kk) {
+      const int ki = skey[kk];
+      if (ki < 0) continue;
+      const int s = sstart[kk];
+      cov = cov || (my_row >= s && my_row < s + L);
+      keyrow = keyrow || my_row == ki;
+    }
+    const unsigned covered = __ballot_sync(0xffffffffu, cov);
+    const unsigned written = __ballot_sync(0xffffffffu, cov && !keyrow && my_row < len);
+    const int rows_w = n > grp ? (n - grp + kTileGroups - 1) / kTileGroups : 0;
+    for (int j = 0; j < rows_w; ++j) {
+      if ((covered >> j) & 1u) sacc[(grp + kTileGroups * j) * kTileCols + lane] = A(0);
+    }
+
+    // A basis row of the window: bj[e] = D[j, e] for e < m.
+    auto basis_row = [&](int j, A(&bj)[MB]) {
+      if constexpr (MB == 4 && std::is_same<A, float>::value) {
+        if (m == 4) {
+          const float4 v = reinterpret_cast<const float4*>(sbasis)[j];
+          bj[0] = v.x;
+          bj[1] = v.y;
+          bj[2] = v.z;
+          bj[3] = v.w;
+          return;
+        }
+      }
+#pragma unroll
+      for (int e = 0; e < MB; ++e) bj[e] = e < m ? sbasis[j * m + e] : A(0);
+    };
+
+    // Residuals: warp grp takes keyframes grp, grp + 8, ...; lane = column.
+    A sq = A(0);
+    for (int kk = grp; kk < K; kk += kTileGroups) {
+      const int ki = skey[kk];
+      if (ki < 0 || !col_ok) continue;
+      const int start = sstart[kk];
+      const int own = ki - start;
+      const T* xcol = p.x + (b * n + start) * D + c;
+      const A kv = to_acc(p.key_val[(b * K + kk) * D + c]);
+      A g[kTileLoadRows];
+#pragma unroll
+      for (int j = 0; j < kTileLoadRows; ++j) {
+        g[j] = (j < L && j != own) ? to_acc(xcol[static_cast<int64_t>(j) * D]) : kv;
+      }
+      A cf[MB];
+#pragma unroll
+      for (int e = 0; e < MB; ++e) cf[e] = A(0);
+#pragma unroll
+      for (int j = 0; j < kTileLoadRows; ++j) {
+        if (j < L) {
+          A bj[MB];
+          basis_row(j, bj);
+#pragma unroll
+          for (int e = 0; e < MB; ++e) {
+            if (e < m) cf[e] += bj[e] * g[j];
+          }
+        }
+      }
+      A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;  // row r at rr[r * kTileCols]
+#pragma unroll
+      for (int j = 0; j < kTileLoadRows; ++j) {
+        if (j < L) {
+          A bj[MB];
+          basis_row(j, bj);
+          A s = A(0);
+#pragma unroll
+          for (int e = 0; e < MB; ++e) {
+            if (e < m) s += bj[e] * cf[e];
+          }
+          const A res = s - g[j];
+          rr[j * kTileCols] = res;
+          sq += res * res;
+        }
+      }
+    }
+    __syncthreads();  // every residual of the tile is in shared memory
+
+    if (col_ok) {
+      for (int kk = 0; kk < K; ++kk) {
+        const int ki = skey[kk];
+        if (ki < 0) continue;
+        const int start = sstart[kk];
+        const A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;
+        for (int r = ((grp - start) % kTileGroups + kTileGroups) % kTileGroups; r < L; r += kTileGroups) {
+          sacc[(start + r) * kTileCols + lane] += A(-2) * coef * rr[r * kTileCols];
+        }
+      }
+      T* gcol = p.grad + b * n * D + c;
+      for (int j = 0; j < rows_w; ++j) {
+        const int i = grp + kTileGroups * j;
+        const A v = ((written >> j) & 1u) ? sacc[i * kTileCols + lane] : A(0);
+        gcol[static_cast<int64_t>(i) * D] = from_acc<T>(v);
+      }
+    }
+
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) sq += __shfl_xor_sync(0xffffffffu, sq, o);
+    if ((tid & 31) == 0) red[tid >> 5] = sq;
+    __syncthreads();
+    if (tid == 0) {
+      A tot = A(0);
+      for (int w = 0; w < static_cast<int>(blockDim.x >> 5); ++w) tot += red[w];
+      p.partial[blk] = coef * tot;
+    }
+  }
+}
+
 // loss[b] = the sum of its tiles' shares, in tile order.
 template <typename A>
 __global__ void dct_loss_kernel(const A* partial, A* loss, int64_t batch, int tiles) {
@@ -436,9 +611,15 @@ cudaError_t launch_dct(const DctArgs& a, cudaStream_t stream) {
     }
     if (p.tiles > 0) {
       const bool few = !a.early_zero && a.few_basis && p.mmax <= kTileFewBasis;
+      const bool lean = !a.early_zero && a.lean && p.lmax <= kTileLoadRows && p.n <= kLeanMaxRows &&
+                        p.k <= kDctThreads;
       const size_t smem = tile_smem_bytes(p.n, p.lmax, p.mmax, p.k, sizeof(A));
       const unsigned grid = grid_for(p.batch * p.tiles);
-      if (a.early_zero) {
+      if (lean && p.mmax <= kTileFewBasis) {
+        dct_lean_kernel<T, kTileFewBasis><<<grid, kDctThreads, smem, stream>>>(p);
+      } else if (lean) {
+        dct_lean_kernel<T, kTileMaxBasis><<<grid, kDctThreads, smem, stream>>>(p);
+      } else if (a.early_zero) {
         dct_tile_kernel<T, true, kTileMaxBasis><<<grid, kDctThreads, smem, stream>>>(p);
       } else if (few) {
         dct_tile_kernel<T, false, kTileFewBasis><<<grid, kDctThreads, smem, stream>>>(p);

@@ -120,6 +120,7 @@ struct DctArgs {
   int64_t n_basis;
   bool early_zero = false;  // tiled kernel: zero rows written before the window loads
   bool few_basis = false;   // tiled kernel: the 4-coefficient kernel where m <= 4
+  bool lean = false;        // the tiled kernel with fewer shared-memory accesses (dct_lean_kernel)
 };
 
 int64_t dct_resid_rows(int64_t n, int64_t half_window);

@@ -93,6 +93,15 @@ bool dct_few_requested() {
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
+// The tiled DCT kernel with fewer shared-memory accesses per block (csrc/cuda/dct_kernel.cu,
+// dct_lean_kernel: the window kept in registers, 16-byte basis rows, the written rows from
+// one ballot); the same sums in the same order, bit for bit. Opt-in with
+// DIFFKFC_CUDA_DCT_LEAN=1 until measured.
+bool dct_lean_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_DCT_LEAN");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+
 // The LOCAL dq kernel's overlapped first key tile (csrc/cuda/dma_kernel.cu, OVERLAP): opt-in
 // with DIFFKFC_CUDA_DQ_OVERLAP=1; same outputs, bit for bit. No faster on an H200 (2026-12-17:
 // 0.174 / 0.218 ms forward + backward at windows 2 / 8, as without), so off by default.
@@ -279,6 +288,7 @@ std::tuple<at::Tensor, at::Tensor> dct_smoothness_cuda(const at::Tensor& x, cons
   a.n_basis = n_basis;
   a.early_zero = dct_early_requested();
   a.few_basis = dct_few_requested();
+  a.lean = dct_lean_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dct_smoothness(a, dtype, stream), "dct_smoothness");
   // One 4-byte copy (synchronises the stream): bad keys / lengths were ignored safely by

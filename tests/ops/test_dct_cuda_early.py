@@ -1,7 +1,9 @@
 """The tiled CUDA DCT kernel's variants (csrc/cuda/dct_kernel.cu): the early zero rows
 (``DIFFKFC_CUDA_DCT_EARLY=1``, ``EARLY``: the rows no window covers are written before the
-window loads instead of after) and the 4-coefficient kernel for ``n_basis <= 4``
-(``DIFFKFC_CUDA_DCT_FEW=1``, opt-in until measured). Every value is computed in the same
+window loads instead of after), the 4-coefficient kernel for ``n_basis <= 4``
+(``DIFFKFC_CUDA_DCT_FEW=1``) and the kernel with fewer shared-memory accesses
+(``DIFFKFC_CUDA_DCT_LEAN=1``, windows of at most 12 rows, N <= 256; other shapes fall back to
+the default kernel), opt-in until measured. Every value is computed in the same
 order, so loss and gradient must be bit-identical to the default kernel's, and match the reference.
 GPU only (the kernel is compile-checked everywhere by test_cuda_build.py).
 """
@@ -70,3 +72,11 @@ def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k
                                            (3, 120, 64, 1, 10, 4), (3, 50, 40, 4, 5, 7)])
 def test_few_basis_kernel_equals_the_general_one(monkeypatch, dtype, b, n, d, k, hw, nb):
     _variant_matches(monkeypatch, "DIFFKFC_CUDA_DCT_FEW", dtype, b * 7 + n + d, b, n, d, k, hw, nb)
+
+
+@DTYPES
+@pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (6, 1, 5, 2, 0, 1),
+                                           (3, 50, 40, 12, 5, 11), (3, 256, 70, 9, 5, 4), (4, 256, 32, 20, 4, 2),
+                                           (3, 257, 33, 4, 5, 4), (3, 120, 64, 1, 10, 4), (3, 7, 31, 4, 5, 16)])
+def test_lean_kernel_equals_the_default_one(monkeypatch, dtype, b, n, d, k, hw, nb):
+    _variant_matches(monkeypatch, "DIFFKFC_CUDA_DCT_LEAN", dtype, b * 13 + n + d, b, n, d, k, hw, nb)
