@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import platform
 import resource
@@ -49,16 +50,35 @@ def device_name(device: torch.device) -> str:
     return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
 
 
+def _group_picks(group: int, take: int) -> list[int]:
+    """Which of a run of ``group`` length-sorted batches to time: ``take`` evenly spaced ones
+    (all when ``take`` is 0 or more), so the timed batches span the run's lengths."""
+    if take <= 0 or take >= group:
+        return list(range(group))
+    return sorted({round(j * (group - 1) / (take - 1)) for j in range(take)}) if take > 1 else [group // 2]
+
+
 def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: int, max_len: int, seed: int = 0,
-                      bucket: int = 0):
+                      bucket: int = 0, group: int = 0, take: int = 0):
     """An endless stream of ``(MotionBatch, text_emb)`` with random lengths (CPU tensors),
     padded to the longest (``bucket``: to a multiple of it, at most ``max_len``, as
-    ``diffkfc train --length-bucket``)."""
+    ``diffkfc train --length-bucket``). ``group``: lengths drawn ``group`` batches at a time,
+    sorted (longest first) and cut into ``group`` batches, as ``diffkfc train
+    --group-by-length``; of each such run ``take`` evenly spaced batches are yielded."""
     g = torch.Generator().manual_seed(seed)
     enc = HashEncoder(dim=text_dim)
     captions = [f"a person does motion number {i}" for i in range(256)]
-    while True:
-        lengths = torch.randint(min_len, max_len + 1, (batch,), generator=g)
+
+    def lengths_stream():
+        while True:
+            if not group:
+                yield torch.randint(min_len, max_len + 1, (batch,), generator=g)
+                continue
+            pool = torch.randint(min_len, max_len + 1, (group * batch,), generator=g).sort(descending=True).values
+            for j in _group_picks(group, take):
+                yield pool[j * batch:(j + 1) * batch][torch.randperm(batch, generator=g)]
+
+    for lengths in lengths_stream():
         n = int(lengths.max())
         if bucket:
             n = max(n, min(-(-n // bucket) * bucket, max_len))
@@ -68,19 +88,26 @@ def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: i
         yield MotionBatch(feats, lengths, mask, texts, [""] * batch), enc.encode(texts)
 
 
-def dataset_batches(root: str, batch: int, text_dim: int, seed: int = 0):
+def dataset_batches(root: str, batch: int, text_dim: int, seed: int = 0, bucket: int = 0, group: int = 0,
+                    take: int = 0):
     from diffkfc.data import MotionDataset, collate_motions
     from diffkfc.training.text import ensure_text_cache
 
     ds = MotionDataset(root, "train")
     cache = ensure_text_cache(root, "hash", ds.all_captions(), dim=text_dim)
-    steps = StepBatches(ds, ShardedBatches(len(ds), batch_size=batch, seed=seed), collate_motions,
-                        start=0, stop=10**9)
+    batches = ShardedBatches(len(ds), batch_size=batch, seed=seed, group=group,
+                             lengths=ds.nominal_lengths() if group else None)
+    collate = (functools.partial(collate_motions, pad_multiple=bucket, max_frames=ds.max_length) if bucket
+               else collate_motions)
+    steps = StepBatches(ds, batches, collate, start=0, stop=10**9)
+    picks = _group_picks(group, take) if group else [0]
+    period = group if group else 1
     i = 0
     while True:
-        _, b = steps[i]
+        for j in picks:
+            _, b = steps[i * period + j]
+            yield b, cache.encode(list(b.texts))
         i += 1
-        yield b, cache.encode(list(b.texts))
     # (never returns)
 
 
@@ -125,12 +152,15 @@ def _run(args, path: str, device: torch.device) -> dict:
                          std=torch.as_tensor(std, device=device),
                          weights=LossWeights.simple_only() if args.loss == "simple" else LossWeights()),
     )
+    n_prepared = min(args.steps, 16)
     if args.data:
-        stream = dataset_batches(args.data, args.batch_size, cfg.text_dim)
+        stream = dataset_batches(args.data, args.batch_size, cfg.text_dim, bucket=args.length_bucket,
+                                 group=args.group_by_length, take=n_prepared)
     else:
         stream = synthetic_batches(args.batch_size, cfg.feature_dim, cfg.text_dim, min_len=args.min_frames,
-                                   max_len=args.max_frames, bucket=args.length_bucket)
-    prepared = [next(stream) for _ in range(min(args.steps, 16))]  # data time is not measured
+                                   max_len=args.max_frames, bucket=args.length_bucket, group=args.group_by_length,
+                                   take=n_prepared)
+    prepared = [next(stream) for _ in range(n_prepared)]  # data time is not measured
     if device.type == "cuda":  # as diffkfc train's DataLoader(pin_memory=True): asynchronous copies
         prepared = [(b.pin_memory(), emb.pin_memory()) for b, emb in prepared]
 
@@ -205,6 +235,9 @@ def _run(args, path: str, device: torch.device) -> dict:
                            else args.compile_scope) if path == "fast" and args.compile else ""),
         "compile_failure": getattr(loss_fn, "fallback", None),
         "length_bucket": args.length_bucket,
+        "group_by_length": args.group_by_length,
+        "mean_padded_frames": sum(int(b.features.shape[1]) for b, _ in prepared) / len(prepared),
+        "mean_frames": sum(float(b.lengths.float().mean()) for b, _ in prepared) / len(prepared),
         "weights": "random",
         "model_tflop_per_step": step_flops / args.steps / 1e12,
         "model_tflops": step_flops / elapsed / 1e12,
@@ -252,8 +285,10 @@ def print_table(row: dict) -> None:
     widths = [max(len(k), len(c)) for (k, _), c in zip(cols, cells)]
     print("  ".join(k.ljust(w) for (k, _), w in zip(cols, widths)))
     print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
-    print(f"data: {row['data']}; {row['steps']} timed steps after {row['warmup']} warm-up (every prepared batch "
-          f"at least once); peak memory = {row['peak_memory_kind']}; weights random")
+    grouping = f", batches grouped by length (runs of {row['group_by_length']})" if row.get("group_by_length") else ""
+    print(f"data: {row['data']}{grouping}; mean length {row['mean_frames']:.1f} frames, padded to "
+          f"{row['mean_padded_frames']:.1f}; {row['steps']} timed steps after {row['warmup']} warm-up (every prepared "
+          f"batch at least once); peak memory = {row['peak_memory_kind']}; weights random")
 
 
 def inductor_options(text: str) -> dict:
@@ -302,6 +337,9 @@ def main(argv=None) -> int:
     p.add_argument("--compile-mode", default="", help="torch.compile mode with --compile (e.g. reduce-overhead)")
     p.add_argument("--length-bucket", type=int, default=0, metavar="FRAMES",
                    help="pad batches to a multiple of this many frames (as diffkfc train --length-bucket)")
+    p.add_argument("--group-by-length", type=int, default=0, metavar="G",
+                   help="batches of similar length, as diffkfc train --group-by-length G: the timed batches are "
+                        "evenly spaced over a run of G length-sorted batches (default 0: random batches)")
     p.add_argument("--loss", default="full", choices=["full", "simple"],
                    help="full (Eq. 3 + the kinematic terms, as diffkfc train) or simple (Eq. 3 only)")
     p.add_argument("--json", default=None, help="write the result here")
@@ -312,6 +350,8 @@ def main(argv=None) -> int:
         p.error("--steps and --warmup must be >= 1")
     if args.profile < 0:
         p.error("--profile must be >= 0")
+    if args.group_by_length < 0:
+        p.error("--group-by-length must be >= 0")
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_sample import matmul_rate
 

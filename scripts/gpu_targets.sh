@@ -19,7 +19,8 @@
 #                                            # compiled_triton: every DMA block on Triton
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs); graphs_cdt: with
 #                                            # coordinate-descent tuning of the generated kernels;
-#                                            # graphs_triton: every DMA block on Triton
+#                                            # graphs_triton: every DMA block on Triton;
+#                                            # graphs_grouped: on length-grouped batches
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
@@ -222,6 +223,11 @@ PYEOF
     step train_graphs 170 "$PY" $T --paths fast,reference --compile --compile-mode reduce-overhead --length-bucket 32 \
       --json "$WORK/train_graphs.json"
     ;;
+  graphs_grouped)  # the CUDA-graph training step on length-grouped batches (diffkfc train --group-by-length 50:
+    # the timed batches evenly spaced over a run of 50 length-sorted ones), and the pure-PyTorch step on the same batches
+    step train_graphs_grouped 230 "$PY" $T --paths fast,reference --compile --compile-mode reduce-overhead \
+      --length-bucket 32 --group-by-length 50 --json "$WORK/train_graphs_grouped.json"
+    ;;
   graphs_cdt)  # the same with Inductor's coordinate-descent tuning of its generated kernels (reductions:
     # the LayerNorm / dropout backward), fast path only
     step train_graphs_cdt 260 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
@@ -246,7 +252,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_few ncu_dct variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_few ncu_dct variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -58,9 +58,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--length-bucket", type=int, default=None, metavar="FRAMES",
                    help="pad each batch to a multiple of this many frames (few shapes for --compile; 0 = the "
                         "batch's longest motion, the default)")
+    g.add_argument("--group-by-length", type=int, default=None, metavar="G",
+                   help="batches of similar length: each run of G batches of the shuffled epoch sorted by length, "
+                        "so batches are padded less (e.g. 50; 0 = random batches, the default; not with --augment "
+                        "clips)")
     g.add_argument("--num-workers", type=int, default=d.num_workers, help="data-loader workers (default: 0)")
     o = parser.add_argument_group("optimisation", "with --resume, each of these not given (and --split, "
-                                   "--precision, --length-bucket, the logging options) is the run's")
+                                   "--precision, --length-bucket, --group-by-length, the logging options) is the run's")
     o.add_argument("--batch-size", type=int, default=None,
                    help=f"samples per process and step (default: {d.batch_size})")
     o.add_argument("--max-steps", type=int, default=None,
@@ -88,7 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 # Settings a resumed run goes on with when the command line does not give them (so that
 # `diffkfc train --resume RUN` continues RUN as it was trained, not with the defaults).
-RUN_SETTINGS = ("split", "precision", "length_bucket", "batch_size", "lr", "grad_clip", "ema_decay", "ema_warmup",
+RUN_SETTINGS = ("split", "precision", "length_bucket", "group_by_length", "batch_size", "lr", "grad_clip", "ema_decay", "ema_warmup",
                 "seed", "keyframe_rate", "keyframe_drop", "text_drop", "placement_drop", "save_every", "log_every",
                 "keep_last", "loss_weights")
 
@@ -97,7 +101,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The run's :class:`TrainConfig`: what the command line gives; with ``--resume``, the
     resumed run's value of each :data:`RUN_SETTINGS` entry not given; else the defaults."""
     given = dict(
-        split=args.split, precision=args.precision, length_bucket=args.length_bucket, batch_size=args.batch_size,
+        split=args.split, precision=args.precision, length_bucket=args.length_bucket,
+        group_by_length=args.group_by_length, batch_size=args.batch_size,
         lr=args.lr, grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
         keyframe_rate=args.keyframe_rate, keyframe_drop=args.keyframe_drop, text_drop=args.text_drop,
         placement_drop=args.placement_drop, save_every=args.save_every, log_every=args.log_every,

@@ -324,6 +324,14 @@ class MotionDataset(torch.utils.data.Dataset):
     def texts_of(self, name: str) -> list[str]:
         return list(self._texts[name])
 
+    def nominal_lengths(self) -> np.ndarray:
+        """Each item's length without random crops or speed changes (``int64 [len(self)]``):
+        its whole length in units, at most ``max_length``. With HumanML3D's own crops an item
+        comes out this long or one unit shorter; for length-grouped batches."""
+        u = self.unit_length
+        cap = (self.max_length // u) * u
+        return np.array([min((len(it["motion"]) // u) * u, cap) for it in self._items], dtype=np.int64)
+
     def all_captions(self) -> list[str]:
         """Every distinct caption of the split, in first-seen order."""
         seen: dict[str, None] = {}

@@ -73,6 +73,11 @@ class TrainConfig:
             data's ``max_length``), so that batches share a few shapes (compiled kernels
             and CUDA graphs are per shape); ``0`` = pad to the longest motion of the batch.
             Padding frames are masked out of the model and the loss.
+        group_by_length: ``0`` = batches drawn at random (the default); ``G > 0`` = each run
+            of ``G`` global batches of the epoch's shuffled order sorted by length, so a batch
+            holds motions of similar length and is padded less (``ShardedBatches``; the
+            samples of an epoch and the exact resume are unchanged). Needs lengths known
+            before a sample is drawn: not with ``augment="clips"`` (crops of random length).
     """
 
     data: str | None = None
@@ -107,6 +112,7 @@ class TrainConfig:
     compile: str = ""
     compile_mode: str = ""
     length_bucket: int = 0
+    group_by_length: int = 0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_steps", "save_every", "log_every"):
@@ -115,7 +121,7 @@ class TrainConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
-        for name in ("keep_last", "num_workers", "seed", "length_bucket"):
+        for name in ("keep_last", "num_workers", "seed", "length_bucket", "group_by_length"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")

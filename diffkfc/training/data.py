@@ -12,6 +12,13 @@ Data order: the samples form an endless stream of per-epoch permutations
 and rank ``r`` keeps positions ``r·B .. (r+1)·B - 1`` of that window — a
 ``DistributedSampler`` whose epochs may end inside a batch, so data sets smaller than
 one global batch work too. Each sample is seen once per epoch across all ranks.
+
+Length grouping (``group > 0`` with the samples' ``lengths``): each run of ``group · G``
+positions of an epoch's permutation is sorted by length, longest first in even runs and
+shortest first in odd ones (so neighbouring runs meet at similar lengths), as Hugging
+Face's ``group_by_length``. A batch then holds motions of similar length and is padded
+far less (a batch costs about its padded length); which samples an epoch holds, and the
+exact resume, are unchanged.
 """
 from __future__ import annotations
 
@@ -49,7 +56,8 @@ def seed_globals(seed: int) -> None:
 class ShardedBatches:
     """Which dataset indices rank ``rank`` trains on at each step (see module docstring)."""
 
-    def __init__(self, num_samples: int, *, batch_size: int, world_size: int = 1, rank: int = 0, seed: int = 0) -> None:
+    def __init__(self, num_samples: int, *, batch_size: int, world_size: int = 1, rank: int = 0, seed: int = 0,
+                 lengths: Sequence[int] | None = None, group: int = 0) -> None:
         if num_samples < 1:
             raise ValueError("ShardedBatches: the data set is empty")
         if batch_size < 1:
@@ -61,6 +69,16 @@ class ShardedBatches:
         self.world_size = int(world_size)
         self.rank = int(rank)
         self.seed = int(seed)
+        if isinstance(group, bool) or not isinstance(group, int) or group < 0:
+            raise ValueError(f"ShardedBatches: group must be an int >= 0, got {group!r}")
+        self.group = int(group)
+        self._lengths = None
+        if self.group:
+            if lengths is None:
+                raise ValueError("ShardedBatches: group > 0 needs the samples' lengths")
+            self._lengths = np.asarray(lengths, dtype=np.int64).reshape(-1)
+            if self._lengths.shape[0] != self.n:
+                raise ValueError(f"ShardedBatches: lengths has {self._lengths.shape[0]} entries for {self.n} samples")
         self._perms: dict[int, np.ndarray] = {}
 
     @property
@@ -72,10 +90,24 @@ class ShardedBatches:
         if perm is None:
             g = torch.Generator().manual_seed(step_seed(self.seed, epoch, 0, 2**16))
             perm = torch.randperm(self.n, generator=g).numpy()
+            if self.group:
+                perm = self._grouped(perm)
             if len(self._perms) > 4:
                 self._perms.pop(min(self._perms))
             self._perms[epoch] = perm
         return perm
+
+    def _grouped(self, perm: np.ndarray) -> np.ndarray:
+        """Each run of ``group · global_batch`` positions sorted by length (stably), longest
+        first in even runs, shortest first in odd ones."""
+        run = self.group * self.global_batch
+        out = perm.copy()
+        for k, a in enumerate(range(0, self.n, run)):
+            chunk = perm[a:a + run]
+            key = self._lengths[chunk]
+            order = np.argsort(-key if k % 2 == 0 else key, kind="stable")
+            out[a:a + run] = chunk[order]
+        return out
 
     def position(self, step: int) -> tuple[int, int]:
         """``(epoch, offset in epoch)`` of the first sample of global step ``step``."""
@@ -92,7 +124,7 @@ class ShardedBatches:
     def state_dict(self, step: int) -> dict[str, Any]:
         epoch, offset = self.position(step)
         return {"epoch": epoch, "offset": offset, "step": int(step), "num_samples": self.n,
-                "batch_size": self.batch_size, "world_size": self.world_size, "seed": self.seed}
+                "batch_size": self.batch_size, "world_size": self.world_size, "seed": self.seed, "group": self.group}
 
 
 def reseed_dataset(dataset: Any, seed: int) -> None:

@@ -325,8 +325,16 @@ class Trainer:
                              placement_drop=cfg.placement_drop,
                              text_drop=cfg.text_drop),
         )
+        lengths = None
+        if cfg.group_by_length:
+            if getattr(dataset, "random_crop", False) and getattr(dataset, "crop", None) == "uniform":
+                raise ValueError("group_by_length: the data set crops motions to random lengths (augment='clips'), "
+                                 "so batches cannot be grouped by length; use augment='none' (--augment none)")
+            if not hasattr(dataset, "nominal_lengths"):
+                raise ValueError(f"group_by_length: {type(dataset).__name__} has no nominal_lengths()")
+            lengths = dataset.nominal_lengths()
         self.batches = ShardedBatches(len(dataset), batch_size=cfg.batch_size, world_size=ctx.world_size,
-                                      rank=ctx.rank, seed=cfg.seed)
+                                      rank=ctx.rank, seed=cfg.seed, lengths=lengths, group=cfg.group_by_length)
         self._collate = (functools.partial(collate_motions, pad_multiple=cfg.length_bucket,
                                            max_frames=getattr(dataset, "max_length", None))
                          if cfg.length_bucket else collate_motions)

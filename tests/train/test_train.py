@@ -227,11 +227,11 @@ def test_cli_resume_goes_on_with_the_runs_settings(tiny_data, tmp_path):
     first = config_from_args(parser.parse_args([
         "--data", str(tiny_data), "--out", str(run), "--preset", "tiny", "--text-encoder", "hash", "--batch-size", "3",
         "--lr", "3e-4", "--seed", "5", "--keyframe-rate", "0.2", "--no-ema-warmup", "--length-bucket", "16",
-        "--kf-world-weight", "0.5", "--max-steps", "2", "--save-every", "2", "--log-every", "1"]))
+        "--group-by-length", "2", "--kf-world-weight", "0.5", "--max-steps", "2", "--save-every", "2", "--log-every", "1"]))
     train(first)
     resumed = config_from_args(parser.parse_args(["--resume", str(run), "--max-steps", "3"]))
-    for name in ("batch_size", "lr", "seed", "keyframe_rate", "ema_warmup", "length_bucket", "loss_weights",
-                 "save_every", "log_every"):
+    for name in ("batch_size", "lr", "seed", "keyframe_rate", "ema_warmup", "length_bucket", "group_by_length",
+                 "loss_weights", "save_every", "log_every"):
         assert getattr(resumed, name) == getattr(first, name), name
     assert resumed.resolved().data == str(tiny_data)
     assert train(resumed) == run / "checkpoints" / "step-00000003"
