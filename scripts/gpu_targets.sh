@@ -159,6 +159,10 @@ PYEOF
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
       tests/sampling/test_world_linear.py tests/sampling/test_world_guidance.py tests/train/test_step_sync.py
     ;;
+  dct_tests)  # the CUDA DCT kernels' GPU tests: every variant bit for bit against the default, and the reference
+    step dct_tests 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct_cuda_early.py tests/ops/test_dct.py \
+      -k "cuda or few or early or lean"
+    ;;
   verify)  # the least a short call must bring: the compiled kernels' op tests (LOCAL included)
     step tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       tests/ops/test_dma_cuda_local.py -k "not triton"
@@ -252,7 +256,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_few ncu_dct variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
