@@ -25,7 +25,9 @@ Rules:
   per line): ``{"id", "line", "status": "ok"|"skipped"|"error", "message", "files", "rank"}``.
   At the end each rank drops ``manifest.rank<r>.done``; rank 0 waits for all of them (up to
   ``merge_timeout`` s) and writes ``manifest.jsonl``: the latest record of every line, in line
-  order. :func:`read_manifest` reads the merged file or the parts together.
+  order. :func:`read_manifest` reads the merged file or the parts together. A run of one
+  process removes its part, its ``.done`` and ``manifest.merged`` once merged (a killed
+  run keeps its part, so the next run's manifest still holds the killed run's records).
 * A malformed line or a failing job is recorded with its error; the rest proceed.
 * ``html`` in ``formats``: at the end rank 0 writes ``index.html``, the browser viewer
   over every motion in ``out`` (:func:`diffkfc.viewer.write_viewer`).
@@ -455,6 +457,9 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
     if rank == 0 and not _merge(out_dir, world, merge_timeout):
         print(f"diffkfc sample: not every rank finished within {merge_timeout}s; "
               f"read the parts with diffkfc.sampling.jobs.read_manifest({str(out_dir)!r})", file=sys.stderr)
+    elif world == 1:  # one process: manifest.jsonl holds every record; no other rank reads the rest
+        for name in (f"manifest.rank{rank}.jsonl", f"manifest.rank{rank}.done", MERGED):
+            (out_dir / name).unlink(missing_ok=True)
     elif rank != 0:
         # Stay until rank 0 has merged: under torchrun a rank that exits first (non-zero
         # when it recorded errors) gets its siblings killed mid-work.

@@ -74,6 +74,8 @@ def test_kill_and_resume(tmp_path, sampler):
     assert _outputs(out) == {f"job{i}.npz" for i in range(6)}
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.npz") if p.name in mtimes} == mtimes  # not redone
     assert not list(out.glob(".*tmp*"))  # no temporary left behind
+    # one process: only manifest.jsonl is left of the bookkeeping, and it holds the killed run's records too
+    assert sorted(p.name for p in out.glob("manifest*")) == [J.MANIFEST]
     man = [json.loads(line) for line in (out / J.MANIFEST).read_text().splitlines()]
     assert len(man) == 11 and [m["line"] for m in man] == sorted(m["line"] for m in man)
     by = {m["id"]: m for m in man if m["id"]}
@@ -174,6 +176,7 @@ def test_cli_single(tmp_path, ckpt):
                              "--checkpoint", str(ckpt), "--sampler", "ddim", "--steps", "3", "--out", str(out),
                              "--formats", "npz,bvh", "--seed", "4", "--id", "jump"))
     assert rc == 0 and (out / "jump.npz").is_file() and (out / "jump.bvh").is_file()
+    assert sorted(p.name for p in out.iterdir()) == ["jump.bvh", "jump.npz", "manifest.jsonl"]
     rec = load_motion_npz(out / "jump.npz")
     assert rec.seed == 4 and list(rec.keyframe_idx) == [0, 15, 29] and rec.length == 30
     rc = run_from_args(_args("--text", "waves", "--keyframes", f"{ref}:", "--edit", "upper", "--length", "20",
