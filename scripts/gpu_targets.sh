@@ -163,6 +163,15 @@ PYEOF
     step dct_tests 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct_cuda_early.py tests/ops/test_dct.py \
       -k "cuda or few or early or lean"
     ;;
+  profile_dma)  # per-kernel GPU time of the DMA forward + backward at the target shape (compaction, forward,
+    # dq + delta, dk / dv), windows 2 and 8, cuda and triton (benchmarks/profile_ops.py)
+    for W in 2 8; do
+      for BK in cuda triton; do
+        step "profile_dma_${BK}_w$W" 60 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 --dtype bfloat16 \
+          --window $W --backend $BK --rows 8
+      done
+    done
+    ;;
   verify)  # the least a short call must bring: the compiled kernels' op tests (LOCAL included)
     step tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       tests/ops/test_dma_cuda_local.py -k "not triton"
@@ -256,7 +265,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
