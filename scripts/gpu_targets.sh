@@ -29,7 +29,7 @@
 #     bash scripts/gpu_targets.sh world      # one world-guidance correction at batch 1: calls, times, kernels
 #                                            # (world_b8: batch 8, dense against factored)
 #     bash scripts/gpu_targets.sh sdpa       # batch 1 and 512, recorded: the decoder's SDPA kernels
-#     bash scripts/gpu_targets.sh dct_few    # the DCT target: default, 4-coefficient and lean tile kernels
+#     bash scripts/gpu_targets.sh dct_few    # the DCT target: the lean (default), tile and 4-coefficient kernels
 #     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #
@@ -105,16 +105,15 @@ case "$P" in
     step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
     ;;
-  dct_few)  # the DCT target with the general tile kernel (the default) and the 4-coefficient one (DIFFKFC_CUDA_DCT_FEW=1;
-    # its first version, which also summed each gradient row as it wrote it, was slower on an H100: 0.193 against 0.149 ms);
-    # its GPU tests are tests/ops/test_dct_cuda_early.py (gpu_check.sh, check)
+  dct_few)  # the DCT target: the lean tile kernel (the default since 2026-12-17: 0.092 ms GPU at B 512 on an H200),
+    # the tile kernel (DIFFKFC_CUDA_DCT_LEAN=0: 0.150) and its 4-coefficient form (DIFFKFC_CUDA_DCT_FEW=1: 0.101);
+    # their GPU tests are tests/ops/test_dct_cuda_early.py (dct_tests, gpu_check.sh, check)
     step ops_dct 40 "$PY" benchmarks/bench_ops.py --suite target --no-attention --min-run-time 0.05 \
       --json "$WORK/ops_dct.json"
-    step ops_dct_few 40 env DIFFKFC_CUDA_DCT_FEW=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
-      --min-run-time 0.05 --json "$WORK/ops_dct_few.json"
-    # the kernel with fewer shared-memory accesses (window in registers, 16-byte basis rows, ballot row masks)
-    step ops_dct_lean 40 env DIFFKFC_CUDA_DCT_LEAN=1 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
-      --min-run-time 0.05 --json "$WORK/ops_dct_lean.json"
+    step ops_dct_tile 40 env DIFFKFC_CUDA_DCT_LEAN=0 "$PY" benchmarks/bench_ops.py --suite target --no-attention \
+      --min-run-time 0.05 --json "$WORK/ops_dct_tile.json"
+    step ops_dct_few 40 env DIFFKFC_CUDA_DCT_LEAN=0 DIFFKFC_CUDA_DCT_FEW=1 "$PY" benchmarks/bench_ops.py --suite target \
+      --no-attention --min-run-time 0.05 --json "$WORK/ops_dct_few.json"
     ;;
   ncu_dct)  # Nsight Compute's view of the DCT tile kernel at the target shape (B 512, N 196, D 263, K 10, hw 5,
     # m 4, fp32): throughput, memory, occupancy and warp stall reasons, for the default and the lean kernel

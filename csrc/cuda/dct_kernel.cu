@@ -18,6 +18,8 @@
 //   bases) a variant keeps 4 coefficients in registers instead of 16, for 5 blocks per SM
 //   (opt-in, DIFFKFC_CUDA_DCT_FEW=1). Each block writes its share of the loss to `partial`;
 //   `dct_loss_kernel` sums a row's tiles in order.
+// * `dct_lean_kernel` (the default where windows have <= 12 rows and N <= 256): the tile
+//   kernel's sums in the same order with fewer shared-memory accesses (see there).
 // * `dct_kernel` (any size): one block per batch row b, one thread per feature column, the
 //   residual per column in the `resid` workspace, the gradient accumulated in `gbuf`.
 // Both are deterministic (fixed summation orders, no floating-point atomics).
@@ -405,7 +407,8 @@ constexpr int kLeanMaxRows = kTileGroups * 32;
 // a warp writes from the window sums is one ballot (no row mask in shared memory), and
 // only covered rows are zeroed and read back; the valid keys are counted by the barrier
 // (__syncthreads_count). Takes lmax <= kTileLoadRows, n <= kLeanMaxRows, K <= kDctThreads.
-// Opt-in (DIFFKFC_CUDA_DCT_LEAN=1) until measured.
+// The default where it applies (DIFFKFC_CUDA_DCT_LEAN=0: dct_tile_kernel): on an H200 at
+// B 512, N 196, D 263, K 10, hw 5, m 4 (fp32) 0.092 ms GPU against the tile kernel's 0.150.
 template <typename T, int MB>
 __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, false, MB>()) dct_lean_kernel(const DctParams<T> p) {
   using A = acc_t<T>;

@@ -86,8 +86,10 @@ bool dct_early_requested() {
 // The tiled DCT kernel with 4 coefficient registers where m <= 4 (csrc/cuda/dct_kernel.cu,
 // kTileFewBasis; the paper's 4 bases): 48 registers and 5 blocks per SM on sm_90 against 64
 // and 4; the same sums in the same order, bit for bit. Opt-in with DIFFKFC_CUDA_DCT_FEW=1
-// until measured (a first version, which also summed each gradient row as it wrote it, was
-// slower on an H100: 0.193 against 0.149 ms GPU at B 512; benchmarks/RESULTS.md).
+// (a first version, which also summed each gradient row as it wrote it, was slower on an
+// H100: 0.193 against 0.149 ms GPU at B 512; this one took 0.101 against 0.150 on an H200,
+// and the lean kernel, the default, 0.092; benchmarks/RESULTS.md). Only with
+// DIFFKFC_CUDA_DCT_LEAN=0 (the lean kernel has its own 4-coefficient form).
 bool dct_few_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DCT_FEW");
   return v != nullptr && std::strcmp(v, "1") == 0;
@@ -95,11 +97,12 @@ bool dct_few_requested() {
 
 // The tiled DCT kernel with fewer shared-memory accesses per block (csrc/cuda/dct_kernel.cu,
 // dct_lean_kernel: the window kept in registers, 16-byte basis rows, the written rows from
-// one ballot); the same sums in the same order, bit for bit. Opt-in with
-// DIFFKFC_CUDA_DCT_LEAN=1 until measured.
+// one ballot); the same sums in the same order, bit for bit. The default where it applies
+// (windows of <= 12 rows, N <= 256) since it measured faster on an H200 (2026-12-17: 0.092
+// against 0.150 ms GPU at B 512; benchmarks/RESULTS.md); DIFFKFC_CUDA_DCT_LEAN=0 turns it off.
 bool dct_lean_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_DCT_LEAN");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return v == nullptr || std::strcmp(v, "0") != 0;
 }
 
 // The LOCAL dq kernel's overlapped first key tile (csrc/cuda/dma_kernel.cu, OVERLAP): opt-in

@@ -3,7 +3,8 @@
 window loads instead of after), the 4-coefficient kernel for ``n_basis <= 4``
 (``DIFFKFC_CUDA_DCT_FEW=1``) and the kernel with fewer shared-memory accesses
 (``DIFFKFC_CUDA_DCT_LEAN=1``, windows of at most 12 rows, N <= 256; other shapes fall back to
-the default kernel), opt-in until measured. Every value is computed in the same
+the default kernel; the default since 2026-12-17, ``DIFFKFC_CUDA_DCT_LEAN=0`` turns it off).
+The first two are compared with the tile kernel (``DIFFKFC_CUDA_DCT_LEAN=0``). Every value is computed in the same
 order, so loss and gradient must be bit-identical to the default kernel's, and match the reference.
 GPU only (the kernel is compile-checked everywhere by test_cuda_build.py).
 """
@@ -38,7 +39,7 @@ def _run(x, key_idx, key_val, lengths, hw, nb):
 
 
 def _variant_matches(monkeypatch, variable, dtype, seed, b, n, d, k, hw, nb):
-    """The kernel with ``variable=1`` gives the default kernel's (``variable=0``) loss and
+    """The kernel with ``variable=1`` gives the kernel's with ``variable=0`` loss and
     gradient bit for bit, and both match the reference."""
     gen = torch.Generator().manual_seed(seed)
     x, key_idx, key_val, lengths = _inputs(b, n, d, k, gen, dtype)
@@ -64,6 +65,7 @@ DTYPES = pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.
 @pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (3, 7, 31, 4, 5, 16),
                                            (6, 1, 5, 2, 0, 1), (3, 120, 64, 1, 10, 4)])
 def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k, hw, nb):
+    monkeypatch.setenv("DIFFKFC_CUDA_DCT_LEAN", "0")
     _variant_matches(monkeypatch, "DIFFKFC_CUDA_DCT_EARLY", dtype, b * 1000 + n + d, b, n, d, k, hw, nb)
 
 
@@ -71,6 +73,7 @@ def test_early_zero_rows_equal_the_default_kernel(monkeypatch, dtype, b, n, d, k
 @pytest.mark.parametrize("b,n,d,k,hw,nb", [(5, 196, 263, 10, 5, 4), (4, 40, 33, 3, 2, 3), (6, 1, 5, 2, 0, 1),
                                            (3, 120, 64, 1, 10, 4), (3, 50, 40, 4, 5, 7)])
 def test_few_basis_kernel_equals_the_general_one(monkeypatch, dtype, b, n, d, k, hw, nb):
+    monkeypatch.setenv("DIFFKFC_CUDA_DCT_LEAN", "0")
     _variant_matches(monkeypatch, "DIFFKFC_CUDA_DCT_FEW", dtype, b * 7 + n + d, b, n, d, k, hw, nb)
 
 
