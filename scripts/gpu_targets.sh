@@ -236,8 +236,10 @@ PYEOF
       --json "$WORK/train_graphs.json"
     ;;
   graphs_grouped)  # the CUDA-graph training step on length-grouped batches (diffkfc train --group-by-length 50:
-    # the timed batches evenly spaced over a run of 50 length-sorted ones), and the pure-PyTorch step on the same batches
-    step train_graphs_grouped 230 "$PY" $T --paths fast,reference --compile --compile-mode reduce-overhead \
+    # the timed batches evenly spaced over a run of 50 length-sorted ones), and the pure-PyTorch step on the same batches.
+    # A call of its own: the timed batches span 6 padded lengths (64 .. 196), each compiled and recorded once; at 230 s
+    # an H200 was still warming up (2026-12-17, fourteenth session)
+    step train_graphs_grouped 540 "$PY" $T --paths fast,reference --compile --compile-mode reduce-overhead \
       --length-bucket 32 --group-by-length 50 --json "$WORK/train_graphs_grouped.json"
     ;;
   graphs_cdt)  # the same with Inductor's coordinate-descent tuning of its generated kernels (reductions:

@@ -45,7 +45,7 @@ def test_grouped_batches_are_padded_less_and_resume_exactly():
         return np.mean([lengths[sb.indices(s)].max() for s in steps])
 
     assert padded(plain) > 190
-    assert padded(grouped) < 0.8 * padded(plain)  # mean length 118: padded ~124 against ~194
+    assert padded(grouped) < 0.8 * padded(plain)  # mean length 119: padded 121 against 194
     # a fresh sampler (a resumed run) gives every step the same batch, in any order of asking
     again = ShardedBatches(n, batch_size=batch, seed=0, lengths=lengths, group=50)
     for s in (150, 3, 77, 0, 191):
