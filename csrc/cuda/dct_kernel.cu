@@ -228,6 +228,38 @@ __global__ void __launch_bounds__(kDctThreads, 1) dct_kernel(const DctParams<T> 
   }
 }
 
+// dct_tile_kernel's and dct_lean_kernel's gradient rows: warp grp adds every window's
+// -2 coef R (residuals [K, lmax, kTileCols] in `sres`), in keyframe order, to the rows it owns
+// (rows grp, grp + 8, ...; `sacc` [n, kTileCols]).
+template <typename A>
+__device__ __forceinline__ void add_window_rows(A* sacc, const A* sres, const int32_t* skey, const int32_t* sstart,
+                                                int K, int L, int lmax, int grp, int lane, A coef) {
+  for (int kk = 0; kk < K; ++kk) {
+    const int ki = skey[kk];
+    if (ki < 0) continue;
+    const int start = sstart[kk];
+    const A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;
+    for (int r = ((grp - start) % kTileGroups + kTileGroups) % kTileGroups; r < L; r += kTileGroups) {
+      sacc[(start + r) * kTileCols + lane] += A(-2) * coef * rr[r * kTileCols];
+    }
+  }
+}
+
+// A block's share of loss[b]: coef times the sum of every thread's `sq` (warps, then the
+// warps' sums in order; `red` holds one entry per warp). Every thread of the block calls it.
+template <typename A>
+__device__ __forceinline__ void write_loss_share(A sq, A* red, A coef, A* out) {
+#pragma unroll
+  for (int o = 16; o > 0; o >>= 1) sq += __shfl_xor_sync(0xffffffffu, sq, o);
+  if ((threadIdx.x & 31) == 0) red[threadIdx.x >> 5] = sq;
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    A tot = A(0);
+    for (int w = 0; w < static_cast<int>(blockDim.x >> 5); ++w) tot += red[w];
+    *out = coef * tot;
+  }
+}
+
 // One block per (b, tile of 32 columns); see the top of the file. EARLY: the gradient rows no
 // window covers (and keyframe rows, padding) are written as zeros as soon as the keys are
 // known, before the window loads, so those stores overlap the loads' latency; at the end
@@ -365,15 +397,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>(
 
     if (col_ok) {
       // grad rows: each warp adds, to the rows it owns, every window's residual in keyframe order
-      for (int kk = 0; kk < K; ++kk) {
-        const int ki = skey[kk];
-        if (ki < 0) continue;
-        const int start = sstart[kk];
-        const A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;
-        for (int r = ((grp - start) % kTileGroups + kTileGroups) % kTileGroups; r < L; r += kTileGroups) {
-          sacc[(start + r) * kTileCols + lane] += A(-2) * coef * rr[r * kTileCols];
-        }
-      }
+      add_window_rows(sacc, sres, skey, sstart, K, L, lmax, grp, lane, coef);
       for (int i = grp; i < n; i += kTileGroups) {  // keyframe rows and padding: 0
         if (EARLY) {
           if (computed(i)) p.grad[(b * n + i) * D + c] = from_acc<T>(sacc[i * kTileCols + lane]);
@@ -385,15 +409,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>(
     }
 
     // This tile's share of loss[b].
-#pragma unroll
-    for (int o = 16; o > 0; o >>= 1) sq += __shfl_xor_sync(0xffffffffu, sq, o);
-    if ((tid & 31) == 0) red[tid >> 5] = sq;
-    __syncthreads();
-    if (tid == 0) {
-      A tot = A(0);
-      for (int w = 0; w < static_cast<int>(blockDim.x >> 5); ++w) tot += red[w];
-      p.partial[blk] = coef * tot;
-    }
+    write_loss_share(sq, red, coef, p.partial + blk);
   }
 }
 
@@ -544,15 +560,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, false, MB>(
     __syncthreads();  // every residual of the tile is in shared memory
 
     if (col_ok) {
-      for (int kk = 0; kk < K; ++kk) {
-        const int ki = skey[kk];
-        if (ki < 0) continue;
-        const int start = sstart[kk];
-        const A* rr = sres + static_cast<int64_t>(kk) * lmax * kTileCols + lane;
-        for (int r = ((grp - start) % kTileGroups + kTileGroups) % kTileGroups; r < L; r += kTileGroups) {
-          sacc[(start + r) * kTileCols + lane] += A(-2) * coef * rr[r * kTileCols];
-        }
-      }
+      add_window_rows(sacc, sres, skey, sstart, K, L, lmax, grp, lane, coef);
       T* gcol = p.grad + b * n * D + c;
       for (int j = 0; j < rows_w; ++j) {
         const int i = grp + kTileGroups * j;
@@ -561,15 +569,7 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, false, MB>(
       }
     }
 
-#pragma unroll
-    for (int o = 16; o > 0; o >>= 1) sq += __shfl_xor_sync(0xffffffffu, sq, o);
-    if ((tid & 31) == 0) red[tid >> 5] = sq;
-    __syncthreads();
-    if (tid == 0) {
-      A tot = A(0);
-      for (int w = 0; w < static_cast<int>(blockDim.x >> 5); ++w) tot += red[w];
-      p.partial[blk] = coef * tot;
-    }
+    write_loss_share(sq, red, coef, p.partial + blk);
   }
 }
 
