@@ -228,6 +228,26 @@ __global__ void __launch_bounds__(kDctThreads, 1) dct_kernel(const DctParams<T> 
   }
 }
 
+// The shared memory of dct_tile_kernel and dct_lean_kernel, carved as tile_smem_bytes() counts it.
+template <typename A>
+struct TileSmem {
+  A* res;           // [K, lmax, kTileCols] window residuals
+  A* acc;           // [n, kTileCols] gradient rows
+  A* basis;         // [lmax, mmax]
+  int32_t* start;   // [K] window starts
+  int32_t* key;     // [K] keyframe rows (-1: none)
+  uint8_t* rowmask; // [n] (dct_tile_kernel only)
+  __device__ TileSmem(unsigned char* smem, int n, int lmax, int mmax, int k) {
+    res = reinterpret_cast<A*>(smem);
+    acc = res + static_cast<size_t>(k) * lmax * kTileCols;
+    basis = reinterpret_cast<A*>(smem + tile_res_bytes(n, lmax, k, sizeof(A)));
+    start = reinterpret_cast<int32_t*>(reinterpret_cast<unsigned char*>(basis) +
+                                       align16(static_cast<size_t>(lmax) * mmax * sizeof(A)));
+    key = start + k;
+    rowmask = reinterpret_cast<uint8_t*>(start) + align16(2 * sizeof(int32_t) * static_cast<size_t>(k));
+  }
+};
+
 // dct_tile_kernel's and dct_lean_kernel's gradient rows: warp grp adds every window's
 // -2 coef R (residuals [K, lmax, kTileCols] in `sres`), in keyframe order, to the rows it owns
 // (rows grp, grp + 8, ...; `sacc` [n, kTileCols]).
@@ -269,13 +289,13 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, EARLY, MB>(
   using A = acc_t<T>;
   extern __shared__ __align__(16) unsigned char smem[];
   const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
-  A* sres = reinterpret_cast<A*>(smem);  // [K, lmax, kTileCols]
-  A* sacc = sres + static_cast<size_t>(K) * lmax * kTileCols;  // [n, kTileCols]
-  A* sbasis = reinterpret_cast<A*>(smem + tile_res_bytes(n, lmax, K, sizeof(A)));
-  int32_t* sstart = reinterpret_cast<int32_t*>(reinterpret_cast<unsigned char*>(sbasis) +
-                                               align16(static_cast<size_t>(lmax) * p.mmax * sizeof(A)));
-  int32_t* skey = sstart + K;
-  uint8_t* km = reinterpret_cast<uint8_t*>(sstart) + align16(2 * sizeof(int32_t) * static_cast<size_t>(K));
+  const TileSmem<A> sm(smem, n, lmax, p.mmax, K);
+  A* const sres = sm.res;
+  A* const sacc = sm.acc;
+  A* const sbasis = sm.basis;
+  int32_t* const sstart = sm.start;
+  int32_t* const skey = sm.key;
+  uint8_t* const km = sm.rowmask;
   __shared__ A red[kDctThreads / 32];
   __shared__ int s_count;
 
@@ -430,12 +450,12 @@ __global__ void __launch_bounds__(kDctThreads, tile_blocks_per_sm<T, false, MB>(
   using A = acc_t<T>;
   extern __shared__ __align__(16) unsigned char smem[];
   const int n = p.n, D = p.d, K = p.k, hw = p.hw, lmax = p.lmax;
-  A* sres = reinterpret_cast<A*>(smem);  // [K, lmax, kTileCols]
-  A* sacc = sres + static_cast<size_t>(K) * lmax * kTileCols;  // [n, kTileCols]
-  A* sbasis = reinterpret_cast<A*>(smem + tile_res_bytes(n, lmax, K, sizeof(A)));
-  int32_t* sstart = reinterpret_cast<int32_t*>(reinterpret_cast<unsigned char*>(sbasis) +
-                                               align16(static_cast<size_t>(lmax) * p.mmax * sizeof(A)));
-  int32_t* skey = sstart + K;
+  const TileSmem<A> sm(smem, n, lmax, p.mmax, K);
+  A* const sres = sm.res;
+  A* const sacc = sm.acc;
+  A* const sbasis = sm.basis;
+  int32_t* const sstart = sm.start;
+  int32_t* const skey = sm.key;
   __shared__ A red[kDctThreads / 32];
 
   const int tid = threadIdx.x;
