@@ -147,7 +147,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         model=model, net=net, optimizer=optimizer, ema=ema, schedule=NoiseSchedule().to(device), device=device,
         amp_dtype=amp, grad_clip=1.0,
         cuda_graphs=path == "fast" and args.compile and args.compile_mode in ("reduce-overhead", "max-autotune"),
-        loss_fn=loss_fn,
+        loss_fn=loss_fn, step_graphs=path == "fast" and args.step_graphs,
         loss_kwargs=dict(skeleton=skeleton, mean=torch.as_tensor(mean, device=device),
                          std=torch.as_tensor(std, device=device),
                          weights=LossWeights.simple_only() if args.loss == "simple" else LossWeights()),
@@ -184,7 +184,7 @@ def _run(args, path: str, device: torch.device) -> dict:
 
     from torch.utils.flop_counter import FlopCounterMode
 
-    count_step = dataclasses.replace(step, model=net, cuda_graphs=False, loss_fn=None)
+    count_step = dataclasses.replace(step, model=net, cuda_graphs=False, loss_fn=None, step_graphs=False)
     flops = []
     for i, (b, emb) in enumerate(prepared):
         counter = FlopCounterMode(display=False)
@@ -195,7 +195,7 @@ def _run(args, path: str, device: torch.device) -> dict:
     # Warm up on every prepared batch at least once: each padded length may need its own
     # JIT specialisation (Triton kernels, compiled graphs), which must not land in the timed steps.
     # CUDA graphs (cudagraph trees): a shape's first call warms up, its second records the graph
-    warmup = max(args.warmup, (3 if step.cuda_graphs else 1) * len(prepared))
+    warmup = max(args.warmup, (3 if step.cuda_graphs or step.step_graphs else 1) * len(prepared))
     for i in range(1, warmup):
         one(i)
     if device.type == "cuda":
@@ -236,6 +236,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "compile_failure": getattr(loss_fn, "fallback", None),
         "length_bucket": args.length_bucket,
         "group_by_length": args.group_by_length,
+        "step_graphs": _graph_report(step),
         "mean_padded_frames": sum(int(b.features.shape[1]) for b, _ in prepared) / len(prepared),
         "mean_frames": sum(float(b.lengths.float().mean()) for b, _ in prepared) / len(prepared),
         "weights": "random",
@@ -252,6 +253,15 @@ def _run(args, path: str, device: torch.device) -> dict:
         "peak_memory_kind": peak_kind,
         "last_loss": float(terms["loss"]),
     }
+
+
+def _graph_report(step) -> dict | None:
+    """With ``--step-graphs``: the shapes recorded, those left eager (a failed capture), replays."""
+    g = getattr(step, "_graphs", None)
+    if not step.step_graphs or g is None:
+        return None
+    return {"recorded": sum(e.graph is not None for e in g.graphs.values()),
+            "eager": sum(e.graph is None for e in g.graphs.values()), "replays": g.replays}
 
 
 def profile_steps(one, start: int, n: int, device: torch.device) -> None:
@@ -289,6 +299,10 @@ def print_table(row: dict) -> None:
     print(f"data: {row['data']}{grouping}; mean length {row['mean_frames']:.1f} frames, padded to "
           f"{row['mean_padded_frames']:.1f}; {row['steps']} timed steps after {row['warmup']} warm-up (every prepared "
           f"batch at least once); peak memory = {row['peak_memory_kind']}; weights random")
+    if row.get("step_graphs"):
+        g = row["step_graphs"]
+        print(f"step graphs: {g['recorded']} shapes recorded, {g['eager']} left eager (capture failed), "
+              f"{g['replays']} replays")
 
 
 def inductor_options(text: str) -> dict:
@@ -335,6 +349,9 @@ def main(argv=None) -> int:
                    help="with --compile: the whole loss (network + forward process + kinematic losses, as "
                         "diffkfc train --compile) or the network only (as under DDP)")
     p.add_argument("--compile-mode", default="", help="torch.compile mode with --compile (e.g. reduce-overhead)")
+    p.add_argument("--step-graphs", action="store_true",
+                   help="the fast path's whole step (loss, backward, clipping, Adam) as one CUDA graph per batch "
+                        "shape, as diffkfc train --step-graphs (with --compile: the default mode)")
     p.add_argument("--length-bucket", type=int, default=0, metavar="FRAMES",
                    help="pad batches to a multiple of this many frames (as diffkfc train --length-bucket)")
     p.add_argument("--group-by-length", type=int, default=0, metavar="G",
@@ -352,6 +369,9 @@ def main(argv=None) -> int:
         p.error("--profile must be >= 0")
     if args.group_by_length < 0:
         p.error("--group-by-length must be >= 0")
+    if args.step_graphs and args.compile_mode in ("reduce-overhead", "max-autotune"):
+        p.error(f"--step-graphs records the whole step as one CUDA graph; --compile-mode {args.compile_mode} "
+                "would record graphs inside it")
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_sample import matmul_rate
 

@@ -20,7 +20,8 @@
 #     bash scripts/gpu_targets.sh graphs     # the same with reduce-overhead (CUDA graphs); graphs_cdt: with
 #                                            # coordinate-descent tuning of the generated kernels;
 #                                            # graphs_triton: every DMA block on Triton;
-#                                            # graphs_grouped: on length-grouped batches
+#                                            # graphs_grouped: on length-grouped batches;
+#                                            # graphs_step: the whole step as one graph (--step-graphs)
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
@@ -242,6 +243,18 @@ PYEOF
     step train_graphs_grouped 540 "$PY" $T --paths fast,reference --compile --compile-mode reduce-overhead \
       --length-bucket 32 --group-by-length 50 --json "$WORK/train_graphs_grouped.json"
     ;;
+  graphs_step)  # the whole step (loss, backward, clipping, Adam) as one CUDA graph per batch shape (--step-graphs),
+    # the loss compiled in the default mode: its GPU tests; random batches with the pure-PyTorch step in the same run;
+    # length-grouped batches; the eager network recorded the same way
+    step step_graphs_tests 150 "$PY" -m pytest -q -p no:cacheprovider tests/train/test_step_graphs.py \
+      tests/train/test_step_sync.py
+    step train_step_graphs 240 "$PY" $T --paths fast,reference --compile --step-graphs --length-bucket 32 \
+      --json "$WORK/train_step_graphs.json"
+    step train_step_graphs_grouped 240 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
+      --group-by-length 50 --json "$WORK/train_step_graphs_grouped.json"
+    step train_step_graphs_eager 90 "$PY" $T --paths fast --step-graphs --length-bucket 32 --group-by-length 50 \
+      --json "$WORK/train_step_graphs_eager.json"
+    ;;
   graphs_cdt)  # the same with Inductor's coordinate-descent tuning of its generated kernels (reductions:
     # the LayerNorm / dropout backward), fast path only
     step train_graphs_cdt 260 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
@@ -283,7 +296,8 @@ for f in sorted(work.glob("*.json")):
         for r in d["results"]:
             print(f"{f.stem}: {r['path']:>9} {r['precision']} compiled={r['compiled']} {r.get('compile_mode') or ''} "
                   f"{r['ms_per_step']:.1f} ms/step {r['samples_per_s']:.0f} samples/s "
-                  f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul")
+                  f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul"
+                  + (f" step graphs {r['step_graphs']}" if r.get("step_graphs") else ""))
         if d.get("ratio_reference_over_fast"):
             print(f"{f.stem}: reference/fast = {d['ratio_reference_over_fast']:.2f}x")
     elif "matmul" in d:  # bench_sample

@@ -55,6 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape, use with "
                         "--length-bucket; paper preset, batch 64, one H200: 20.3 ms per step against 30.0 "
                         "without, benchmarks/RESULTS.md)")
+    g.add_argument("--step-graphs", action="store_true", default=False,
+                   help="record the whole step (loss, backward, clipping, Adam) as one CUDA graph per batch shape "
+                        "and replay it: the host costs a few launches per step (CUDA, one process; with "
+                        "--compile in its default mode and --length-bucket)")
     g.add_argument("--length-bucket", type=int, default=None, metavar="FRAMES",
                    help="pad each batch to a multiple of this many frames (few shapes for --compile; 0 = the "
                         "batch's longest motion, the default)")
@@ -124,7 +128,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         data=args.data, out=args.out, resume=args.resume, overwrite=args.overwrite, preset=args.preset,
         text_encoder=args.text_encoder, text_encoder_path=args.text_encoder_path, device=args.device,
         num_workers=args.num_workers, max_steps=args.max_steps, augment=args.augment, compile=args.compile,
-        compile_mode=args.compile_mode, **given,
+        compile_mode=args.compile_mode, step_graphs=args.step_graphs, **given,
     )
 
 

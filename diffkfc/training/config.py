@@ -78,6 +78,11 @@ class TrainConfig:
             holds motions of similar length and is padded less (``ShardedBatches``; the
             samples of an epoch and the exact resume are unchanged). Needs lengths known
             before a sample is drawn: not with ``augment="clips"`` (crops of random length).
+        step_graphs: record the whole step after the draws — loss, backward, clipping and
+            Adam — as one CUDA graph per batch shape and replay it (:mod:`.graphs`): the host
+            then costs a few launches per step. CUDA and one process only; with ``compile``
+            in its default mode (not ``reduce-overhead``). Use with ``length_bucket`` (a
+            graph per padded length).
     """
 
     data: str | None = None
@@ -113,6 +118,7 @@ class TrainConfig:
     compile_mode: str = ""
     length_bucket: int = 0
     group_by_length: int = 0
+    step_graphs: bool = False
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_steps", "save_every", "log_every"):
@@ -143,6 +149,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
         if self.compile_mode and not self.compile:
             raise ValueError("TrainConfig.compile_mode needs compile (a torch.compile backend, e.g. 'inductor')")
+        if not isinstance(self.step_graphs, bool):
+            raise ValueError(f"TrainConfig.step_graphs must be a bool, got {self.step_graphs!r}")
+        if self.step_graphs and self.compile_mode in ("reduce-overhead", "max-autotune"):
+            raise ValueError(f"TrainConfig.step_graphs records the whole step as one CUDA graph already; compile_mode "
+                             f"{self.compile_mode!r} would record graphs inside it (use compile's default mode)")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.text_encoder is not None and self.text_encoder not in TEXT_ENCODERS:

@@ -24,7 +24,7 @@ import re
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -88,7 +88,8 @@ class TrainStep:
     Shared by :func:`train` and ``benchmarks/bench_train.py``. Returns the loss terms as
     detached 0-d tensors on the device (nothing is read back here: the loop accumulates
     them on the device and reads them every ``log_every`` steps); terms the loss already
-    gives as Python floats stay floats.
+    gives as Python floats stay floats. ``step_graphs``: everything from the loss to
+    ``Adam.step`` replayed as one CUDA graph per batch shape (:mod:`.graphs`).
     """
 
     model: torch.nn.Module
@@ -102,16 +103,38 @@ class TrainStep:
     grad_clip: float = 1.0
     cuda_graphs: bool = False  # compiled with CUDA graphs (mode reduce-overhead / max-autotune)
     loss_fn: Any = None  # losses.loss_from_draws, or compile_loss()'s compiled version (None: eager)
+    step_graphs: bool = False  # the whole step as one CUDA graph per batch shape (graphs.StepGraphs)
+    _graphs: Any = field(default=None, init=False, repr=False, compare=False)
 
     def __call__(self, batch: Any, text_emb: torch.Tensor,
                  generator: torch.Generator | None) -> dict[str, "torch.Tensor | float"]:
-        from .losses import training_loss
+        from .losses import training_draws
 
         if self.cuda_graphs:  # a new iteration: the graphs may reuse the last step's outputs
             torch.compiler.cudagraph_mark_step_begin()
         self.model.train()
-        loss, terms = training_loss(self.model, batch, text_emb, self.schedule, generator=generator,
-                                    amp_dtype=self.amp_dtype, loss_fn=self.loss_fn, **self.loss_kwargs)
+        x0, pad, draws = training_draws(self.model, batch, text_emb, self.schedule, generator=generator,
+                                        **self.loss_kwargs)
+        inputs = (x0, pad, text_emb, draws)
+        if self.step_graphs:
+            if self._graphs is None:
+                from .graphs import StepGraphs
+
+                self._graphs = StepGraphs(self.optimizer)
+            out = self._graphs.run(self._update, inputs)
+        else:
+            out = self._update(*inputs)
+        if self.ema is not None:
+            self.ema.update(self.net)
+        return out
+
+    def _update(self, x0: torch.Tensor, pad: torch.Tensor, text_emb: torch.Tensor, draws: Any) -> dict[str, Any]:
+        """The loss, backward, clipping and Adam: the part a step graph records."""
+        from .losses import loss_from_draws
+
+        kw = {k: self.loss_kwargs[k] for k in ("skeleton", "mean", "std", "weights") if k in self.loss_kwargs}
+        loss, terms = (self.loss_fn or loss_from_draws)(self.model, x0, pad, text_emb, draws, self.schedule,
+                                                        amp_dtype=self.amp_dtype, **kw)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for p in self.net.parameters() if p.grad is not None]
@@ -120,8 +143,6 @@ class TrainStep:
         else:
             grad_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm([p.grad.detach() for p in params])))
         self.optimizer.step()
-        if self.ema is not None:
-            self.ema.update(self.net)
         # (a CUDA graph's outputs are overwritten by its next replay: the caller gets copies)
         keep = (lambda v: v.detach().float().clone()) if self.cuda_graphs else (lambda v: v.detach().float())
         out: dict[str, Any] = {"loss": keep(loss)}
@@ -262,6 +283,10 @@ class Trainer:
         cfg = self.cfg = cfg.resolved()
         self.ctx = ctx = ctx or DistContext(device=resolve_device(cfg.device))
         device = self.device = ctx.device
+        if cfg.step_graphs:  # before any data or model work: a clear error naming the setting
+            from .graphs import check_step_graphs
+
+            check_step_graphs(device, distributed=ctx.distributed, compile_mode=cfg.compile_mode)
         self.out = Path(cfg.out)
         resume_dir = self.resume_dir = find_latest_checkpoint(cfg.resume) if cfg.resume else None
         resume_cfg = read_config(resume_dir) if resume_dir is not None else None
@@ -319,7 +344,7 @@ class Trainer:
             model=self.model, net=net, optimizer=optimizer, ema=ema, schedule=schedule, device=device,
             amp_dtype=amp_dtype_for(cfg.precision, device), grad_clip=cfg.grad_clip,
             cuda_graphs=bool(cfg.compile) and cfg.compile_mode in ("reduce-overhead", "max-autotune"),
-            loss_fn=loss_fn,
+            loss_fn=loss_fn, step_graphs=cfg.step_graphs,
             loss_kwargs=dict(skeleton=dataset.skeleton, mean=mean, std=std, weights=LossWeights(**cfg.loss_weights),
                              keyframe_rate=cfg.keyframe_rate, keyframe_drop=cfg.keyframe_drop,
                              placement_drop=cfg.placement_drop,

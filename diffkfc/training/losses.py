@@ -52,7 +52,7 @@ import torch
 from ..model.keyframes import Keyframes
 from ..diffusion.schedule import NoiseSchedule
 
-__all__ = ["LossWeights", "TrainingDraws", "training_loss", "draw_training_inputs", "loss_from_draws", "compile_loss",
+__all__ = ["LossWeights", "TrainingDraws", "training_loss", "training_draws", "draw_training_inputs", "loss_from_draws", "compile_loss",
            "CompiledLoss",
            "masked_mse", "kinematic_losses"]
 
@@ -426,6 +426,36 @@ def training_loss(
     ``terms`` holds detached 0-d tensors on the loss's device (read them back only when
     logging: no host sync per step): ``loss``, ``simple`` and the enabled kinematic terms.
     """
+    x0, pad, draws = training_draws(model, batch, text_emb, schedule, skeleton=skeleton, mean=mean, std=std,
+                                    weights=weights, keyframe_rate=keyframe_rate, keyframe_drop=keyframe_drop,
+                                    text_drop=text_drop, generator=generator, keyframes=keyframes, t=t,
+                                    placement_drop=placement_drop)
+    return (loss_fn or loss_from_draws)(model, x0, pad, text_emb, draws, schedule, skeleton=skeleton, mean=mean,
+                                        std=std, weights=weights, amp_dtype=amp_dtype)
+
+
+def training_draws(
+    model,
+    batch,
+    text_emb: torch.Tensor,
+    schedule: NoiseSchedule,
+    *,
+    skeleton=None,
+    mean=None,
+    std=None,
+    weights: LossWeights = LossWeights(),
+    keyframe_rate: float = 0.05,
+    keyframe_drop: float = 0.1,
+    text_drop: float = 0.1,
+    generator: torch.Generator | None = None,
+    keyframes: Keyframes | None = None,
+    t: torch.Tensor | None = None,
+    placement_drop: float = 0.2,
+) -> tuple[torch.Tensor, torch.Tensor, TrainingDraws]:
+    """The first half of :func:`training_loss` (same arguments): its checks and draws.
+    Returns ``(x0, pad, draws)``, what :func:`loss_from_draws` takes besides the model, text
+    and schedule — the split a whole-step CUDA graph needs (the draws stay outside it,
+    :mod:`diffkfc.training.graphs`)."""
     _check_loss_args(batch, text_emb, weights, skeleton, mean, std,
                      {"keyframe_drop": keyframe_drop, "text_drop": text_drop, "keyframe_rate": keyframe_rate})
     x0 = batch.features
@@ -433,5 +463,4 @@ def training_loss(
     draws = draw_training_inputs(batch, schedule, placement=_placement_on(model, skeleton, mean, std),
                                  keyframe_rate=keyframe_rate, keyframe_drop=keyframe_drop, text_drop=text_drop,
                                  generator=generator, keyframes=keyframes, t=t, placement_drop=placement_drop)
-    return (loss_fn or loss_from_draws)(model, x0, pad, text_emb, draws, schedule, skeleton=skeleton, mean=mean,
-                                        std=std, weights=weights, amp_dtype=amp_dtype)
+    return x0, pad, draws

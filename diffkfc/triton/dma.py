@@ -121,6 +121,8 @@ def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
     if kind == "fwd":
         if small:
             return _Blocks(64, 32, 4, 2 if wide else 3)
+        if not wide and q.shape[2] <= 256:  # the model's lengths: benchmarks/tune_triton.py on an H100 (2026-12-22)
+            return _Blocks(64, 32, 4, 3)  # global window, B 128 N 196 Dh 64: 0.0749 ms against 0.0848 at 128 x 64
         return _Blocks(128, 64, 8 if wide else 4, 2 if wide else 3)
     if kind == "dq":
         return _Blocks(64, 16 if small else 32, 8 if wide else 4, 2)
