@@ -228,7 +228,8 @@ def attention_rows(cases, dtypes, device, min_run_time, with_flex, on_rows=None)
                 impls[b] = run
             notes = {}
             if device.type == "cuda":  # what a call without a forced backend gets (window and density)
-                chosen = ops.dma_backend(q, k, v, valid, window)
+                chosen, unmasked = ops.dma_plan(q, k, v, valid, window)
+                chosen = "unmasked SDPA (every token valid)" if unmasked else chosen
                 chosen_bwd = ops.dma_backend(q.detach().requires_grad_(), k, v, valid, window)
                 impls["auto"] = lambda q, k, v: ops.dilated_mask_attention(q, k, v, valid, window)
                 notes["auto"] = f"chose {chosen} (forward), {chosen_bwd} (with backward)"

@@ -25,7 +25,7 @@ from __future__ import annotations
 from . import extension as _extension
 from . import registration as _registration
 from .backends import BACKENDS
-from .choice import available_backends, backend, can_run, choose_backend, dma_backend
+from .choice import available_backends, backend, can_run, choose_backend, dma_backend, dma_plan
 from .extension import build_info, extension_status
 from .operators import dct_smoothness, dilate_mask, dilated_mask_attention
 
@@ -40,6 +40,7 @@ __all__ = [
     "build_info",
     "choose_backend",
     "dma_backend",
+    "dma_plan",
     "can_run",
     "op_backends",
 ]

@@ -129,9 +129,19 @@ def choose_backend(op: str, device: torch.device, window: int | None = None, den
 
 
 def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.Tensor, window: int) -> str:
-    """The backend :func:`~diffkfc.ops.dilated_mask_attention` uses for these inputs.
+    """The backend :func:`~diffkfc.ops.dilated_mask_attention` uses for these inputs (the
+    first part of :func:`dma_plan`)."""
+    return dma_plan(q, k, v, valid, window)[0]
 
-    :func:`choose_backend`, refined for a wide window by the inputs: the ``cuda`` kernel
+
+def dma_plan(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.Tensor,
+             window: int) -> tuple[str, bool]:
+    """``(backend, unmasked)``: how :func:`~diffkfc.ops.dilated_mask_attention` runs these inputs.
+
+    ``unmasked`` is True where the valid count was read (below) and shows a global window
+    over tokens that are all valid: that is plain attention, and the op runs unmasked SDPA
+    (Flash on a GPU) instead of the backend. Otherwise the backend is
+    :func:`choose_backend`'s, refined for a wide window by the inputs: the ``cuda`` kernel
     only visits valid keys (its cost grows with the valid fraction), the tensor-core
     ``triton`` kernel and dense SDPA visit all of them. So a wide window still goes to
     ``cuda`` when at most :func:`~diffkfc.ops.policy.cuda_max_density` of ``valid`` is set
@@ -142,7 +152,7 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
     forward-only default); a forced backend, ``torch.compile`` and the limits 0 and 1 (0:
     the default with a backward pass, so a training step reads nothing back) skip it.
     """
-    dense = True
+    dense, unmasked = True, False
     compiling = is_compiling()
     backward = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
     if window > policy.cuda_max_window() and (compiling or (
@@ -154,7 +164,9 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
         elif limit <= 0.0:  # nor at 0 (the default with a backward pass): always the wide-window backend
             dense = True
         elif not compiling:  # (under compile a forward-only wide window stays dense: no host read)
-            dense = int(valid.count_nonzero()) > limit * valid.numel()
+            count = int(valid.count_nonzero())
+            dense = count > limit * valid.numel()
+            unmasked = count == valid.numel() and window >= q.shape[2] - 1
     # Only "wider than the cuda limit" matters to the choice, and choose_backend, a constant-
     # result function under torch.compile, takes constants only: the global window N - 1 is
     # symbolic under dynamic shapes, and as an argument it broke the graph at every DMA block.
@@ -166,7 +178,7 @@ def dma_backend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.
         window = cap + 1 if window > cap else 0
         head_dim = _HEAD_DIM_LIMIT if head_dim <= _HEAD_DIM_LIMIT else _HEAD_DIM_LIMIT + 1
     return choose_backend("dilated_mask_attention", q.device, window, dense, dtype=q.dtype, head_dim=int(head_dim),
-                          wide=policy.wide_backend(backward))
+                          wide=policy.wide_backend(backward)), unmasked
 
 
 _HEAD_DIM_LIMIT = 256  # the largest head size of the cuda and triton DMA kernels (backends/cuda.py, triton/dma.py)

@@ -36,7 +36,9 @@ def dilated_mask_attention(
     n = q.shape[2]
     window = min(int(window), max(n - 1, 0))
     scale = float(q.shape[-1] ** -0.5 if scale is None else scale)
-    name = choice.dma_backend(q, k, v, valid, window)
+    name, unmasked = choice.dma_plan(q, k, v, valid, window)
+    if unmasked:  # a global window over all-valid tokens is plain attention: Flash SDPA, no mask
+        return torch.nn.functional.scaled_dot_product_attention(q, k, v, scale=scale)
     return get(name).forward("dilated_mask_attention", q, k, v, valid, window, scale)
 
 

@@ -179,6 +179,42 @@ def test_automatic_choice_skips_cuda_for_wide_windows(monkeypatch):
     assert choose("dct_smoothness", gpu) == "cuda"
 
 
+def test_global_window_over_all_valid_tokens_runs_unmasked_sdpa(monkeypatch):
+    """Where the valid count is read (a wide window, forward only, eager) and every token is
+    valid, a global window is plain attention: the op runs SDPA without a mask (Flash on a
+    GPU). One invalid token, a narrower window, a backward pass to come (no count read) or a
+    forced backend keep the backend. (can_run is patched; CPU tensors stand in.)"""
+    patch_can_run(monkeypatch, {"cuda", "triton", "reference"})
+    for var in ("DIFFKFC_BACKEND", "DIFFKFC_CUDA_MAX_WINDOW", "DIFFKFC_CUDA_MAX_DENSITY", "DIFFKFC_WIDE_BACKEND"):
+        monkeypatch.delenv(var, raising=False)
+    calls = []
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs.get("attn_mask"))
+        return sdpa(*args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
+    g = torch.Generator().manual_seed(3)
+    q, k, v = (torch.randn(2, 2, 40, 8, generator=g, dtype=torch.float64) for _ in range(3))
+    every = torch.ones(2, 40, dtype=torch.bool)
+    assert ops.dma_plan(q, k, v, every, 39)[1] is True
+    out = ops.dilated_mask_attention(q, k, v, every, 100)  # (clamped to N - 1: global)
+    assert calls == [None]  # one SDPA call, no mask
+    calls.clear()
+    torch.testing.assert_close(out, reference.dilated_mask_attention(q, k, v, every, 39), rtol=1e-12, atol=1e-12)
+    assert calls and calls[0] is not None  # (the reference masks)
+    one_off = every.clone()
+    one_off[1, 7] = False
+    assert ops.dma_plan(q, k, v, one_off, 39)[1] is False
+    assert ops.dma_plan(q, k, v, every, 38)[1] is False  # not global
+    with monkeypatch.context() as m:  # a backward pass to come: no count read, the backend runs
+        m.setattr(torch.Tensor, "count_nonzero", lambda *a, **kw: pytest.fail("read the valid count"))
+        assert ops.dma_plan(q.clone().requires_grad_(), k, v, every, 39)[1] is False
+    with ops.backend("reference"):
+        assert ops.dma_plan(q, k, v, every, 39) == ("reference", False)
+
+
 def test_automatic_choice_keeps_cuda_for_wide_windows_over_few_valid_tokens(monkeypatch):
     """A wide window over a sparse ``valid`` still goes to cuda (it visits valid keys
     only): up to DIFFKFC_CUDA_MAX_DENSITY of the tokens, 0.25 forward only and never with
