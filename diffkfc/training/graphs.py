@@ -23,7 +23,10 @@ How a step runs (:meth:`StepGraphs.run`):
   and returns clones of its outputs (the next replay overwrites them);
 * a capture that fails (an operation that syncs with the host, say) is reported once
   with a warning and that key runs eagerly from then on: nothing of the step is lost,
-  since a capture executes nothing.
+  since a capture executes nothing;
+* each graph keeps its own memory (the activations of its batch shape), so at most
+  ``max_graphs`` are recorded (default 16); keys past that run eagerly, with one warning.
+  Batches padded to a few lengths (``--length-bucket``) need only a few.
 
 The draws (keyframes, dropout, ``t``, ε from the step's own ``torch.Generator``) stay
 outside the graph, as does the EMA update (its weight changes every step during warm-up);
@@ -113,14 +116,20 @@ class StepGraphs:
 
     ``update`` must do all its work on the GPU without reading anything back; the optimiser
     whose ``step`` it calls is given so that it can be recorded with ``capturable=True``.
-    ``warmup``: eager steps of a key before it is recorded (>= 1).
+    ``warmup``: eager steps of a key before it is recorded (>= 1); ``max_graphs``: keys
+    recorded at most (the rest run eagerly).
     """
 
-    def __init__(self, optimizer: torch.optim.Optimizer | None = None, *, warmup: int = 1) -> None:
+    def __init__(self, optimizer: torch.optim.Optimizer | None = None, *, warmup: int = 1,
+                 max_graphs: int = 16) -> None:
         if int(warmup) < 1:
             raise ValueError(f"StepGraphs: warmup must be >= 1, got {warmup}")
+        if int(max_graphs) < 1:
+            raise ValueError(f"StepGraphs: max_graphs must be >= 1, got {max_graphs}")
         self.optimizer = optimizer
         self.warmup = int(warmup)
+        self.max_graphs = int(max_graphs)
+        self._capped = False
         self.graphs: dict[Any, _Graph] = {}
         self.eager_steps: dict[Any, int] = {}
         self.replays = 0
@@ -135,6 +144,13 @@ class StepGraphs:
         if entry is None:
             if self.eager_steps.get(key, 0) < self.warmup:
                 self.eager_steps[key] = self.eager_steps.get(key, 0) + 1
+                return self._eager_on_side_stream(update, inputs)
+            if sum(e.graph is not None for e in self.graphs.values()) >= self.max_graphs:
+                if not self._capped:
+                    self._capped = True
+                    warnings.warn(f"step_graphs: {self.max_graphs} batch shapes recorded already; steps of new "
+                                  "shapes run eagerly (pad batches to a few lengths: --length-bucket 32)",
+                                  RuntimeWarning, stacklevel=3)
                 return self._eager_on_side_stream(update, inputs)
             entry = self.graphs[key] = self._capture(update, inputs)
         if entry.graph is None:

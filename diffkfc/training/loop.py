@@ -287,6 +287,9 @@ class Trainer:
             from .graphs import check_step_graphs
 
             check_step_graphs(device, distributed=ctx.distributed, compile_mode=cfg.compile_mode)
+            if not cfg.length_bucket:
+                log.warning("--step-graphs without --length-bucket: every padded length is a graph of its own "
+                            "(16 at most, the rest eager); --length-bucket 32 keeps them few")
         self.out = Path(cfg.out)
         resume_dir = self.resume_dir = find_latest_checkpoint(cfg.resume) if cfg.resume else None
         resume_cfg = read_config(resume_dir) if resume_dir is not None else None

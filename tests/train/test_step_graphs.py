@@ -77,6 +77,22 @@ def test_settings_errors_name_the_setting():
         TrainConfig(step_graphs="yes")
     with pytest.raises(ValueError, match="warmup"):
         StepGraphs(warmup=0)
+    with pytest.raises(ValueError, match="max_graphs"):
+        StepGraphs(max_graphs=0)
+
+
+def test_cli_flag_reaches_the_config():
+    import argparse
+
+    from diffkfc.cli.train import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert config_from_args(parser.parse_args(["--data", "d", "--compile", "--step-graphs"])).step_graphs is True
+    assert config_from_args(parser.parse_args(["--data", "d"])).step_graphs is False
+    with pytest.raises(ValueError, match="step_graphs"):
+        config_from_args(parser.parse_args(["--data", "d", "--compile", "--compile-mode", "reduce-overhead",
+                                            "--step-graphs"]))
 
 
 def test_train_on_cpu_with_step_graphs_is_refused_before_any_work(tmp_path):
@@ -163,3 +179,19 @@ def test_replays_read_new_inputs_and_return_copies():
     outs = [graphs.run(update, (x + i, torch.ones(4, device="cuda"))) for i in range(4)]
     assert [float(o["s"]) for o in outs] == [6.0, 10.0, 14.0, 18.0]  # each its own step, kept after the next
     assert outs[-1]["k"] == 3.0 and graphs.replays == 3
+
+
+@pytest.mark.skipif(not HAS_CUDA, reason="needs a GPU")
+def test_shapes_past_the_cap_run_eagerly_with_one_warning():
+    graphs = StepGraphs(max_graphs=1)
+
+    def update(x):
+        return {"s": x.sum()}
+
+    for n in (3, 3):  # shape 3: eager, then recorded and replayed
+        assert float(graphs.run(update, (torch.ones(n, device="cuda"),))["s"]) == 3.0
+    graphs.run(update, (torch.ones(5, device="cuda"),))  # shape 5's warm-up step
+    with pytest.warns(RuntimeWarning, match="1 batch shapes recorded already"):
+        assert float(graphs.run(update, (torch.ones(5, device="cuda"),))["s"]) == 5.0
+    assert float(graphs.run(update, (torch.full((5,), 2.0, device="cuda"),))["s"]) == 10.0
+    assert len([e for e in graphs.graphs.values() if e.graph is not None]) == 1 and graphs.replays == 1
