@@ -143,7 +143,7 @@ std::tuple<at::Tensor, at::Tensor> dma_forward_cuda(const at::Tensor& q, const a
   a.heads = h;
   a.n = n;
   a.head_dim = dh;
-  a.window = window;
+  a.window = std::min<int64_t>(window, std::max<int64_t>(n - 1, 0));  // a wider window is global
   a.scale = scale;
   a.local = dma_local_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
@@ -191,7 +191,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tenso
   a.heads = h;
   a.n = n;
   a.head_dim = dh;
-  a.window = window;
+  a.window = std::min<int64_t>(window, std::max<int64_t>(n - 1, 0));  // a wider window is global
   a.scale = scale;
   a.local = dma_local_requested();
   a.dq_overlap = dq_overlap_requested();

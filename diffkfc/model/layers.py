@@ -180,11 +180,19 @@ class DMABlock(nn.Module):
     def resolved_window(self, n: int) -> int:
         return max(n - 1, 0) if self.window == GLOBAL_WINDOW else self.window
 
+    @property
+    def is_global(self) -> bool:
+        return self.window == GLOBAL_WINDOW
+
     def forward(self, z: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         b, n, d = z.shape
         h = self.num_heads
         q, k, v = self.qkv(z).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # each [B, H, N, Dh]
-        att = ops.dilated_mask_attention(q, k, v, valid, self.resolved_window(n))  # [B, H, N, Dh]
+        # a global block passes a constant span (the op clamps it to N - 1), not N - 1: under
+        # torch.compile with dynamic lengths N - 1 is symbolic, and as the window it made every
+        # padded length compile a graph of its own
+        window = ops.GLOBAL_SPAN if self.is_global else self.window
+        att = ops.dilated_mask_attention(q, k, v, valid, window)  # [B, H, N, Dh]
         # [att | z] in one copy: both as [B, N, H, Dh] heads, concatenated over the heads
         z_cat = torch.cat([att.transpose(1, 2), z.to(att.dtype).reshape(b, n, h, d // h)], dim=2).view(b, n, 2 * d)
         return self.mlp(self.fc(z_cat))
@@ -211,10 +219,15 @@ class KeyframeEncoder(nn.Module):
     def forward(self, z0: torch.Tensor, valid: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
         z = z0
         valid = valid & pad
-        n = z0.shape[1]
-        for block in self.blocks:
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
             z = block(z, valid)
-            valid = ops.dilate_mask(valid, block.resolved_window(n), pad)
+            if i == last:  # (the last block's dilation would feed nothing)
+                break
+            if block.is_global:  # dilation by N - 1: every real frame, once any token is valid
+                valid = valid.any(-1, keepdim=True) & pad
+            else:
+                valid = ops.dilate_mask(valid, block.window, pad)
         return z + z0.to(z.dtype)
 
 

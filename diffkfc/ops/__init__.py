@@ -27,12 +27,13 @@ from . import registration as _registration
 from .backends import BACKENDS
 from .choice import available_backends, backend, can_run, choose_backend, dma_backend, dma_plan
 from .extension import build_info, extension_status
-from .operators import dct_smoothness, dilate_mask, dilated_mask_attention
+from .operators import GLOBAL_SPAN, dct_smoothness, dilate_mask, dilated_mask_attention
 
 __all__ = [
     "dilated_mask_attention",
     "dilate_mask",
     "dct_smoothness",
+    "GLOBAL_SPAN",
     "available_backends",
     "backend",
     "BACKENDS",

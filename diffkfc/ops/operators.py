@@ -11,7 +11,12 @@ import torch
 from . import checks, choice, extension
 from .backends import get
 
-__all__ = ["dilated_mask_attention", "dilate_mask", "dct_smoothness"]
+__all__ = ["dilated_mask_attention", "dilate_mask", "dct_smoothness", "GLOBAL_SPAN"]
+
+#: A window at least this wide is global for any length the kernels take (N < 2^30): the
+#: window a global block passes, a constant, so that ``torch.compile`` with dynamic lengths
+#: does not specialise the graph on N (``window = N - 1`` did).
+GLOBAL_SPAN = 1 << 30
 
 
 def dilated_mask_attention(
@@ -34,7 +39,10 @@ def dilated_mask_attention(
     checks.check_dma(q, k, v, valid, window)
     extension.check_use(q.device)
     n = q.shape[2]
-    window = min(int(window), max(n - 1, 0))
+    if checks.is_compiling():  # the window stays a constant, the kernels clamp it to N - 1 at run
+        window = int(window)  # time: with dynamic shapes min(window, N - 1) would specialise the graph on N
+    else:
+        window = min(int(window), max(n - 1, 0))
     scale = float(q.shape[-1] ** -0.5 if scale is None else scale)
     name, unmasked = choice.dma_plan(q, k, v, valid, window)
     if unmasked:  # a global window over all-valid tokens is plain attention: Flash SDPA, no mask

@@ -219,6 +219,7 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
     lse = torch.empty((b, h, n), dtype=_acc_dtype(q.dtype), device=q.device)
     if not launch or out.numel() == 0:
         return out, lse
+    window = min(window, max(n - 1, 0))  # a wider window is global (ops.GLOBAL_SPAN under compile)
     block_d = _block_d(dh)
     cfg = _blocks("fwd", q, block_d, window)
     qk_hi, qk_lo = _split(scale * _LOG2E)
@@ -242,6 +243,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
     dv = torch.empty((b, h, n, dh), dtype=v.dtype, device=q.device)
     if not launch or dq.numel() == 0:
         return dq, dk, dv
+    window = min(window, max(n - 1, 0))  # as in _forward_body
     block_d = _block_d(dh)
     f64, prec, upcast = q.dtype == torch.float64, _precision(q.dtype), _upcast(q)
     valid8 = _mask_bytes(valid)

@@ -165,9 +165,18 @@ def test_dilation_schedule(monkeypatch):
     with torch.no_grad():
         model.encode_condition(torch.zeros(1, model.config.text_dim), kf, pad)
     expect = [{10, 24}, set(range(8, 13)) | {22, 23, 24}, set(range(6, 15)) | set(range(20, 25))]
-    assert [w for _, w, *_ in seen] == [2, 2, n - 1]
+    # the global block passes a constant span (the op clamps it to N - 1), not N - 1
+    assert [w for _, w, *_ in seen] == [2, 2, layers.ops.GLOBAL_SPAN]
     for (valid, *_), want in zip(seen, expect):
         assert set(valid[0].nonzero().flatten().tolist()) == want
+    # a global block before the last: every real frame is valid after it (dilation by N - 1)
+    model = tiny_model(encoder_layers=3, windows=(2, -1, 2))
+    seen.clear()
+    with torch.no_grad():
+        model.encode_condition(torch.zeros(1, model.config.text_dim), kf, pad)
+    assert [w for _, w, *_ in seen] == [2, layers.ops.GLOBAL_SPAN, 2]
+    assert set(seen[2][0][0].nonzero().flatten().tolist()) == set(range(25))
+    assert set(seen[1][0][0].nonzero().flatten().tolist()) == expect[1]
 
 
 def test_no_keyframes_gives_zero_attention():

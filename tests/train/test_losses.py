@@ -278,3 +278,38 @@ def test_index_constant_is_not_cached_from_inside_a_compiled_graph():
     assert key not in losses._INDEX_CACHE
     assert torch.equal(losses._index_on(values, x.device), torch.tensor(values))  # eager: cached
     assert key in losses._INDEX_CACHE
+
+
+def test_compiled_loss_takes_every_length_after_the_second_in_one_graph():
+    """With dynamic lengths (``dynamic=None``: automatic after the first recompile) the whole
+    loss compiles twice for four padded lengths, not four times: the global DMA block passes
+    a constant span (``ops.GLOBAL_SPAN``), which the kernels clamp at run time, where
+    ``window = N - 1`` made every length a graph of its own (kinematic terms and placed
+    keyframes included: the training step's full loss)."""
+    from torch._dynamo.utils import counters
+
+    from diffkfc.data import MotionBatch, get_skeleton
+    from diffkfc.training.losses import loss_from_draws, training_draws
+
+    torch._dynamo.reset()
+    counters.clear()
+    sk = get_skeleton("t2m")
+    model = DiffKFC(model_config("tiny", feature_dim=sk.feature_size, text_encoder="hash"))
+    mean, std = torch.zeros(sk.feature_size), torch.ones(sk.feature_size)
+    f = torch.compile(loss_from_draws, backend="aot_eager", dynamic=None)
+    eager_and_compiled = []
+    for n in (32, 48, 64, 96):
+        lengths = torch.tensor([n, n - 7])
+        batch = MotionBatch(torch.randn(2, n, sk.feature_size) * 0.1, lengths, torch.arange(n)[None] < lengths[:, None],
+                            ["a", "b"], ["", ""])
+        text = torch.randn(2, model.config.text_dim)
+        x0, pad, draws = training_draws(model, batch, text, SCHEDULE, skeleton=sk, mean=mean, std=std,
+                                        generator=torch.Generator().manual_seed(n))
+        kw = dict(skeleton=sk, mean=mean, std=std, weights=LossWeights())
+        got, _ = f(model, x0, pad, text, draws, SCHEDULE, **kw)
+        want, _ = loss_from_draws(model, x0, pad, text, draws, SCHEDULE, **kw)
+        eager_and_compiled.append((float(want), float(got)))
+    assert counters["stats"]["unique_graphs"] == 2, dict(counters["stats"])
+    for want, got in eager_and_compiled:
+        assert abs(got - want) <= 1e-5 * max(1.0, abs(want))
+    torch._dynamo.reset()
