@@ -50,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--compile", nargs="?", const="inductor", default="", metavar="BACKEND",
                    help="torch.compile the training loss: network, forward process and kinematic losses "
                         "(default backend: inductor); use with "
-                        "--length-bucket 32 (each padded length compiles its own graph, at most 8)")
+                        "--length-bucket 32 (the first padded length compiles its own graph, the others share one)")
     g.add_argument("--compile-mode", default=d.compile_mode, choices=[m for m in COMPILE_MODES if m],
                    help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape, use with "
                         "--length-bucket; paper preset, batch 64, one H200: 20.3 ms per step against 30.0 "

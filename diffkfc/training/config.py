@@ -63,9 +63,9 @@ class TrainConfig:
         compile: ``torch.compile`` the training loss — network, forward process and
             kinematic losses, forward and backward (``losses.compile_loss``; under DDP
             the DDP module) — (``""`` = eager; else the backend, e.g. ``"inductor"``). Use it with
-            ``length_bucket``: the global DMA window specialises the graph on the padded
-            length, and past dynamo's recompile limit (8 lengths) the network runs
-            eagerly. Checkpoints hold the bare network's weights either way.
+            ``length_bucket``: the first padded length compiles a graph of its own, the
+            second one graph with a dynamic length that every later length reuses (the
+            global DMA block passes the constant ``ops.GLOBAL_SPAN``). Checkpoints hold the bare network's weights either way.
         compile_mode: ``torch.compile``'s ``mode`` with ``compile`` (``""`` = its default;
             ``"reduce-overhead"`` records CUDA graphs per shape: use with
             ``length_bucket``).
