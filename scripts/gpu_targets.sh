@@ -23,6 +23,7 @@
 #                                            # graphs_grouped: on length-grouped batches;
 #                                            # graphs_step: the whole step as one graph (--step-graphs)
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
+#                                            # (train_cli_graphs: with --step-graphs on grouped batches)
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
@@ -273,6 +274,16 @@ PYEOF
     step train_cli_resume 120 "$PY" -m diffkfc train --resume /tmp/train_cli --compile --compile-mode reduce-overhead \
       --length-bucket 32 --batch-size 64 --max-steps 400 --save-every 100 --log-every 50
     cp /tmp/train_cli/log.jsonl "$WORK/train_cli_log.jsonl" 2>/dev/null || true
+    ;;
+  train_cli_graphs)  # the same loop with the whole step as one CUDA graph per batch shape (--step-graphs), on
+    # length-grouped batches, then resumed: steps/s in log.jsonl, and the resume exact
+    rm -rf /tmp/train_cli_graphs
+    step train_cli_graphs 240 "$PY" -m diffkfc train --data .carry/deepmimic --out /tmp/train_cli_graphs --preset paper \
+      --compile --step-graphs --length-bucket 32 --group-by-length 50 --batch-size 64 --max-steps 300 \
+      --save-every 150 --log-every 50
+    step train_cli_graphs_resume 150 "$PY" -m diffkfc train --resume /tmp/train_cli_graphs --compile --step-graphs \
+      --length-bucket 32 --max-steps 400 --save-every 100 --log-every 50
+    cp /tmp/train_cli_graphs/log.jsonl "$WORK/train_cli_graphs_log.jsonl" 2>/dev/null || true
     ;;
   combo)  # the whole loss compiled with Inductor's combo kernels (independent small kernels launched as one)
     step train_combo 170 "$PY" $T --paths fast --compile --inductor-options combo_kernels=true --length-bucket 32 \

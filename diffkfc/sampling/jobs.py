@@ -38,19 +38,16 @@ import dataclasses
 import collections
 import hashlib
 import json
-import math
 import os
 import re
 import sys
 import time
-import traceback
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
-import torch
 
 from .references import KeyframeSpec, frames_at_rate, keyframes_from_references, load_reference, parse_frames, parse_keyframe_spec
 from .settings import SampleSettings
