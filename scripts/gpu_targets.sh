@@ -34,6 +34,7 @@
 #     bash scripts/gpu_targets.sh dct_few    # the DCT target: the lean (default), tile and 4-coefficient kernels
 #     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
+#     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
 # path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
@@ -106,6 +107,14 @@ case "$P" in
     # the LOCAL dq kernel with its first key tile overlapped (opt-in until measured)
     step ops_dq_overlap 60 env DIFFKFC_CUDA_DQ_OVERLAP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dq_overlap.json"
+    ;;
+  dkdv_skip)  # the dk / dv kernel that skips the query rows with no key (DIFFKFC_CUDA_DKDV_SKIP=1, opt-in): its GPU
+    # tests (bit for bit against the default), then the DMA targets with and without it
+    step dkdv_skip_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dma_cuda_local.py -k dkdv
+    step ops_dkdv_default 60 "$PY" benchmarks/bench_ops.py --suite target --no-dct --dtypes bfloat16 --no-flex \
+      --min-run-time 0.05 --json "$WORK/ops_dkdv_default.json"
+    step ops_dkdv_skip 60 env DIFFKFC_CUDA_DKDV_SKIP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
+      --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dkdv_skip.json"
     ;;
   dct_few)  # the DCT target: the lean tile kernel (the default since 2026-12-17: 0.092 ms GPU at B 512 on an H200),
     # the tile kernel (DIFFKFC_CUDA_DCT_LEAN=0: 0.150) and its 4-coefficient form (DIFFKFC_CUDA_DCT_FEW=1: 0.101);

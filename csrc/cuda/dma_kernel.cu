@@ -104,9 +104,10 @@ struct RowSlice {
 
 // Block-cooperative copy of rows into shared memory: dst row r (stride dh) = src row
 // (rows ? rows[r0 + r] : r0 + r), r < nrows.
-template <typename T, bool VECTOR>
+template <typename T, bool VECTOR, typename L = float>
 __device__ __forceinline__ void copy_rows(T* __restrict__ dst, const T* __restrict__ src,
-                                          const int32_t* __restrict__ rows, int r0, int nrows, int dh) {
+                                          const int32_t* __restrict__ rows, int r0, int nrows, int dh,
+                                          const L* __restrict__ live = nullptr) {
   if constexpr (VECTOR) {
     constexpr int VEC = 16 / sizeof(T);
     const int cpr = dh / VEC;
@@ -114,6 +115,7 @@ __device__ __forceinline__ void copy_rows(T* __restrict__ dst, const T* __restri
     for (int idx = threadIdx.x; idx < total; idx += blockDim.x) {
       const int r = idx / cpr;
       const int c = idx - r * cpr;
+      if (live != nullptr && !(live[r] > neg_inf<L>())) continue;  // a row nobody reads
       const int64_t j = rows != nullptr ? rows[r0 + r] : r0 + r;
       *reinterpret_cast<uint4*>(dst + r * dh + c * VEC) = *reinterpret_cast<const uint4*>(src + j * dh + c * VEC);
     }
@@ -122,6 +124,7 @@ __device__ __forceinline__ void copy_rows(T* __restrict__ dst, const T* __restri
     for (int idx = threadIdx.x; idx < total; idx += blockDim.x) {
       const int r = idx / dh;
       const int d = idx - r * dh;
+      if (live != nullptr && !(live[r] > neg_inf<L>())) continue;
       const int64_t j = rows != nullptr ? rows[r0 + r] : r0 + r;
       dst[idx] = src[j * dh + d];
     }
@@ -442,7 +445,11 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_k
 __host__ __device__ constexpr size_t round16(size_t x) { return (x + 15) / 16 * 16; }
 
 // dk and dv, key-centric: key groups; query tiles (q, dO, lse, delta) in shared memory.
-template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
+// SKIP: a tile's lse is read first and only the rows of queries with a key (finite lse) are
+// copied and visited; a query without one adds exact zeros to dk and dv (its probability is
+// 0), so the results are bit-identical. At 5 % valid tokens and w = 2 about 3 in 4 queries
+// have no key in reach, so most of the q / dO tile reads go (opt-in: DIFFKFC_CUDA_DKDV_SKIP=1).
+template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL, bool SKIP = false>
 __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
@@ -496,17 +503,30 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv
       const int nq = uhi - t0 < p.bk ? uhi - t0 : p.bk;
       const bool need = active && qlo < t0 + nq && qhi > t0;
       if (!__syncthreads_or(need)) continue;  // also: the previous tile is consumed
-      copy_rows<T, S::kVector>(sq, p.q + head, nullptr, t0, nq, dh);
-      copy_rows<T, S::kVector>(sdo, p.dout + head, nullptr, t0, nq, dh);
-      for (int r = tid; r < nq; r += blockDim.x) {
-        sl[r] = static_cast<A>(p.lse[bh * n + t0 + r]) * A(kLog2e);
-        sd[r] = p.delta[bh * n + t0 + r];
+      if constexpr (SKIP) {
+        for (int r = tid; r < nq; r += blockDim.x) {
+          sl[r] = static_cast<A>(p.lse[bh * n + t0 + r]) * A(kLog2e);
+          sd[r] = p.delta[bh * n + t0 + r];
+        }
+        __syncthreads();
+        copy_rows<T, S::kVector, A>(sq, p.q + head, nullptr, t0, nq, dh, sl);
+        copy_rows<T, S::kVector, A>(sdo, p.dout + head, nullptr, t0, nq, dh, sl);
+      } else {
+        copy_rows<T, S::kVector>(sq, p.q + head, nullptr, t0, nq, dh);
+        copy_rows<T, S::kVector>(sdo, p.dout + head, nullptr, t0, nq, dh);
+        for (int r = tid; r < nq; r += blockDim.x) {
+          sl[r] = static_cast<A>(p.lse[bh * n + t0 + r]) * A(kLog2e);
+          sd[r] = p.delta[bh * n + t0 + r];
+        }
       }
       __syncthreads();
       if (active) {
         const int i_end = qhi < t0 + nq ? qhi : t0 + nq;
         for (int i = qlo > t0 ? qlo : t0; i < i_end; ++i) {
           const int r = i - t0;
+          if constexpr (SKIP) {
+            if (!(sl[r] > neg_inf<A>())) continue;  // no key: a zero contribution (the row was not copied)
+          }
           A qv[EPT], dov[EPT];
           S::load(sq + r * dh, t, dh, qv);
           S::load(sdo + r * dh, t, dh, dov);
@@ -570,9 +590,19 @@ cudaError_t launch_fwd(const FwdParams<T>& p, bool local, const uint8_t* valid, 
   return cudaGetLastError();
 }
 
+template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
+cudaError_t launch_dkdv(const BwdParams<T>& p, bool skip, int64_t blocks, size_t smem, cudaStream_t stream) {
+  if (skip) {
+    dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT, LOCAL, true><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+  } else {
+    dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT, LOCAL><<<grid_for(blocks), kThreads, smem, stream>>>(p);
+  }
+  return cudaGetLastError();
+}
+
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-cudaError_t launch_bwd(const BwdParams<T>& p, bool local, bool overlap, const uint8_t* valid, int64_t batch,
-                       cudaStream_t stream) {
+cudaError_t launch_bwd(const BwdParams<T>& p, bool local, bool overlap, bool skip, const uint8_t* valid,
+                       int64_t batch, cudaStream_t stream) {
   using A = acc_t<T>;
   constexpr int R = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + R - 1) / R);
@@ -587,16 +617,14 @@ cudaError_t launch_bwd(const BwdParams<T>& p, bool local, bool overlap, const ui
     }
     err = cudaGetLastError();
     if (err != cudaSuccess) return err;
-    dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, smem, stream>>>(p);
-    return cudaGetLastError();
+    return launch_dkdv<T, VEC, NCH, G, EXACT, true>(p, skip, blocks, smem, stream);
   }
   err = launch_compact(valid, const_cast<int32_t*>(p.cnt), const_cast<int32_t*>(p.pos), batch, p.n, stream);
   if (err != cudaSuccess) return err;
   dma_bwd_dq_kernel<T, VEC, NCH, G, EXACT, false><<<grid_for(blocks), kThreads, tiles, stream>>>(p);
   err = cudaGetLastError();
   if (err != cudaSuccess) return err;
-  dma_bwd_dkdv_kernel<T, VEC, NCH, G, EXACT, false><<<grid_for(blocks), kThreads, smem, stream>>>(p);
-  return cudaGetLastError();
+  return launch_dkdv<T, VEC, NCH, G, EXACT, false>(p, skip, blocks, smem, stream);
 }
 
 // Picks the fast path for Dh in {32, 64, 128} with 16-byte aligned buffers (not for
@@ -686,7 +714,7 @@ cudaError_t backward_typed(const DmaBackwardArgs& a, cudaStream_t stream) {
                        aligned16(a.out) && aligned16(a.grad_q) && aligned16(a.grad_k) && aligned16(a.grad_v);
   return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
     return launch_bwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
-        p, a.local, a.dq_overlap, a.valid, a.batch, stream);
+        p, a.local, a.dq_overlap, a.dkdv_skip, a.valid, a.batch, stream);
   });
 }
 

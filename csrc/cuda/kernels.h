@@ -71,6 +71,7 @@ struct DmaBackwardArgs {
   double scale;
   bool local = false;  // as DmaForwardArgs::local
   bool dq_overlap = false;  // LOCAL dq kernel: the first key tile's copy overlaps the row loads
+  bool dkdv_skip = false;   // dk / dv kernel: only the query rows with a key copied and visited
 };
 
 cudaError_t dma_forward(const DmaForwardArgs& args, DType dtype, cudaStream_t stream);

@@ -113,6 +113,13 @@ bool dq_overlap_requested() {
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
+// The dk / dv kernel's skipped rows of queries with no key (csrc/cuda/dma_kernel.cu, SKIP): opt-in
+// with DIFFKFC_CUDA_DKDV_SKIP=1 until measured on a GPU; same outputs, bit for bit.
+bool dkdv_skip_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_DKDV_SKIP");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
 at::Tensor dma_workspace(const at::Tensor& q) {
   const int64_t b = q.size(0), n = q.size(2);
@@ -195,6 +202,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tenso
   a.scale = scale;
   a.local = dma_local_requested();
   a.dq_overlap = dq_overlap_requested();
+  a.dkdv_skip = dkdv_skip_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dma_backward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_backward");
   return {dq, dk, dv};

@@ -77,3 +77,29 @@ def test_overlapped_dq_kernel_equals_the_default_one(monkeypatch, dh, windows, d
     g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
     monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", "1")
     _assert_switch_changes_no_bit(monkeypatch, "DIFFKFC_CUDA_DQ_OVERLAP", q, k, v, valid, windows, g)
+
+
+@pytest.mark.parametrize("local", ["1", "0"], ids=["local", "scan"])
+@pytest.mark.parametrize("dh,windows", [(64, (0, 2, 8, 32, 112, 195)), (16, (3, 124)), (128, (2, 120))])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("mode", ["sparse", "half", "none"])
+def test_dkdv_kernel_skipping_keyless_queries_equals_the_default_one(monkeypatch, local, dh, windows, dtype, mode):
+    """``DIFFKFC_CUDA_DKDV_SKIP=1``: the dk / dv kernel copies and visits only the query rows
+    that have a key (finite lse); the others add exact zeros, so bit-identical, on the LOCAL
+    and the scan-based kernels (a global window included)."""
+    gen = torch.Generator().manual_seed(11 * dh + len(mode))
+    shape = (3, 2, 196, dh)
+    q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
+    valid = make_valid([mode, "edges", "one"], 196, gen, "cuda")
+    g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
+    monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", local)
+    _assert_switch_changes_no_bit(monkeypatch, "DIFFKFC_CUDA_DKDV_SKIP", q, k, v, valid, windows, g)
+
+
+@pytest.mark.parametrize("window", [0, 2, 8, 30])
+def test_dkdv_kernel_skipping_keyless_queries_matches_the_reference(monkeypatch, window):
+    monkeypatch.setenv("DIFFKFC_CUDA_DKDV_SKIP", "1")
+    gen = torch.Generator().manual_seed(window + 5)
+    for n in (5, 200):
+        q, k, v = (make_qkv((2, 2, n, 64), "contiguous", gen, torch.float32, "cuda") for _ in range(3))
+        check_forward_backward("cuda", q, k, v, make_valid(["sparse", "half"], n, gen, "cuda"), window)
