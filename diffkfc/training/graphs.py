@@ -51,45 +51,36 @@ __all__ = ["StepGraphs", "tensor_leaves", "check_step_graphs"]
 log = logging.getLogger(__name__)
 
 
-def tensor_leaves(obj: Any, _seen: set[int] | None = None) -> list[torch.Tensor]:
+def _walk(obj: Any, leaves: list[torch.Tensor], seen: set[int]) -> Any:
+    """Append the tensors in ``obj`` to ``leaves`` (see :func:`tensor_leaves`) and return its
+    structure: what, besides the tensors' shapes, a graph depends on (which optional parts
+    are None, the plain values)."""
+    if isinstance(obj, torch.Tensor):
+        if id(obj) not in seen:
+            seen.add(id(obj))
+            leaves.append(obj)
+        return "T"
+    if isinstance(obj, (tuple, list)):
+        return tuple(_walk(x, leaves, seen) for x in obj)
+    if isinstance(obj, dict):
+        return tuple((k, _walk(obj[k], leaves, seen)) for k in sorted(obj, key=str))
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        items = [(f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj)]
+    elif hasattr(obj, "__dict__") and not isinstance(obj, (type, torch.nn.Module)):
+        items = sorted(vars(obj).items())
+    else:
+        return obj if obj is None or isinstance(obj, (bool, int, float, str)) else type(obj).__name__
+    return (type(obj).__name__,) + tuple((k, _walk(v, leaves, seen)) for k, v in items)
+
+
+def tensor_leaves(obj: Any) -> list[torch.Tensor]:
     """The tensors in ``obj`` (tensors, tuples / lists, dicts, dataclasses and objects with a
     ``__dict__``), depth first in a fixed order, each tensor object once (a tensor reached
     twice, e.g. the keyframe values that are the batch's features, is listed at its first
     place). Two objects of the same structure give leaves that pair up position by position."""
-    seen = set() if _seen is None else _seen
-    out: list[torch.Tensor] = []
-    if isinstance(obj, torch.Tensor):
-        if id(obj) not in seen:
-            seen.add(id(obj))
-            out.append(obj)
-    elif isinstance(obj, (tuple, list)):
-        for item in obj:
-            out.extend(tensor_leaves(item, seen))
-    elif isinstance(obj, dict):
-        for key in sorted(obj, key=str):
-            out.extend(tensor_leaves(obj[key], seen))
-    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        for f in dataclasses.fields(obj):
-            out.extend(tensor_leaves(getattr(obj, f.name), seen))
-    elif hasattr(obj, "__dict__") and not isinstance(obj, (type, torch.nn.Module)):
-        for key in sorted(vars(obj)):
-            out.extend(tensor_leaves(vars(obj)[key], seen))
-    return out
-
-
-def _structure(obj: Any) -> Any:
-    """What, besides the tensors' shapes, a graph depends on: which optional parts are None."""
-    if isinstance(obj, torch.Tensor):
-        return "T"
-    if isinstance(obj, (tuple, list)):
-        return tuple(_structure(x) for x in obj)
-    if isinstance(obj, dict):
-        return tuple((k, _structure(obj[k])) for k in sorted(obj, key=str))
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return (type(obj).__name__,) + tuple(_structure(getattr(obj, f.name)) for f in dataclasses.fields(obj))
-    if hasattr(obj, "__dict__") and not isinstance(obj, (type, torch.nn.Module)):
-        return (type(obj).__name__,) + tuple((k, _structure(v)) for k, v in sorted(vars(obj).items()))
-    return obj if obj is None or isinstance(obj, (bool, int, float, str)) else type(obj).__name__
+    leaves: list[torch.Tensor] = []
+    _walk(obj, leaves, set())
+    return leaves
 
 
 def check_step_graphs(device: torch.device, *, distributed: bool = False, compile_mode: str = "") -> None:
@@ -136,10 +127,17 @@ class StepGraphs:
         self._side: torch.cuda.Stream | None = None
 
     def key(self, inputs: tuple) -> Any:
-        return (_structure(inputs),) + tuple((tuple(t.shape), t.dtype, str(t.device)) for t in tensor_leaves(inputs))
+        return self._signature(inputs)[0]
+
+    @staticmethod
+    def _signature(inputs: tuple) -> tuple[Any, list[torch.Tensor]]:
+        """``(key, leaves)`` in one walk of the inputs."""
+        leaves: list[torch.Tensor] = []
+        structure = _walk(inputs, leaves, set())
+        return (structure,) + tuple((tuple(t.shape), t.dtype, str(t.device)) for t in leaves), leaves
 
     def run(self, update: Callable[..., dict[str, Any]], inputs: tuple) -> dict[str, Any]:
-        key = self.key(inputs)
+        key, leaves = self._signature(inputs)
         entry = self.graphs.get(key)
         if entry is None:
             if self.eager_steps.get(key, 0) < self.warmup:
@@ -155,7 +153,7 @@ class StepGraphs:
             entry = self.graphs[key] = self._capture(update, inputs)
         if entry.graph is None:
             return update(*inputs)
-        torch._foreach_copy_(entry.static, tensor_leaves(inputs))
+        torch._foreach_copy_(entry.static, leaves)
         entry.graph.replay()
         self.replays += 1
         return {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in entry.outputs.items()}
