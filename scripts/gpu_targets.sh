@@ -173,6 +173,12 @@ PYEOF
     step dct_tests 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct_cuda_early.py tests/ops/test_dct.py \
       -k "cuda or few or early or lean"
     ;;
+  profile_dkdv_skip)  # the same per-kernel times for cuda with the dk / dv kernel that skips keyless queries
+    for W in 2 8; do
+      step "profile_dkdv_skip_w$W" 60 env DIFFKFC_CUDA_DKDV_SKIP=1 "$PY" benchmarks/profile_ops.py \
+        --shape 128,8,196,64 --dtype bfloat16 --window $W --backend cuda --rows 8
+    done
+    ;;
   profile_dma)  # per-kernel GPU time of the DMA forward + backward at the target shape (compaction, forward,
     # dq + delta, dk / dv), windows 2 and 8, cuda and triton (benchmarks/profile_ops.py)
     for W in 2 8; do
@@ -265,6 +271,13 @@ PYEOF
     step train_step_graphs_eager 90 "$PY" $T --paths fast --step-graphs --length-bucket 32 --group-by-length 50 \
       --json "$WORK/train_step_graphs_eager.json"
     ;;
+  graphs_step_grouped)  # only the length-grouped run of graphs_step (compiled, then the eager network), with the
+    # step-graph tests first
+    step step_graphs_tests 150 "$PY" -m pytest -q -p no:cacheprovider tests/train/test_step_graphs.py \
+      tests/train/test_step_sync.py
+    step train_step_graphs_grouped 300 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
+      --group-by-length 50 --json "$WORK/train_step_graphs_grouped.json"
+    ;;
   graphs_cdt)  # the same with Inductor's coordinate-descent tuning of its generated kernels (reductions:
     # the LayerNorm / dropout backward), fast path only
     step train_graphs_cdt 260 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
@@ -299,7 +312,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_cdt graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped graphs_cdt train_cli_graphs dkdv_skip graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

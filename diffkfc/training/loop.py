@@ -47,7 +47,7 @@ from .config import TrainConfig
 from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_generator, step_seed
 from .ddp import DistContext, init_distributed, resolve_device
 from .ema import EMA
-from .losses import compile_loss
+from .losses import compile_loss, compile_options
 from .state import capture_rng, restore_rng, weights_digest
 from .text import ensure_text_cache
 
@@ -331,7 +331,7 @@ class Trainer:
             )
         loss_fn = None
         if cfg.compile:
-            kw = {"mode": cfg.compile_mode} if cfg.compile_mode else {}
+            kw = compile_options(cfg.compile, cfg.compile_mode)
             # with length buckets a few static shapes; without, dynamic shapes (the global DMA
             # window still specialises on N: past dynamo's recompile limit it runs eagerly)
             dynamic = None if cfg.length_bucket else True

@@ -322,8 +322,8 @@ def compile_loss(backend: str = "inductor", mode: str = "", dynamic: bool | None
     from then on compiles the network alone, the loss around it eager (:class:`CompiledLoss`).
 
     ``options``: Inductor settings (``torch.compile(options=...)``, e.g. ``{"combo_kernels":
-    True}``); with a ``mode`` too, the mode's own settings are added to them (torch.compile
-    takes one or the other)."""
+    True}``), over :func:`inductor_workarounds`; with a ``mode`` too, the mode's own settings
+    are added to them (torch.compile takes one or the other)."""
     return CompiledLoss(backend, mode, dynamic, options)
 
 
@@ -344,6 +344,39 @@ def _compiler_failures() -> tuple[type, ...]:
     return tuple(kinds)
 
 
+def inductor_workarounds(backend: str) -> dict:
+    """Inductor settings the training step needs on the installed torch: ``{}`` for another
+    backend or a torch without the setting.
+
+    - ``triton.mix_order_reduction`` off. torch 2.11's mix-order reductions (the LayerNorm
+      backward's row and column sums as one kernel) print their workspace slice without
+      brackets once the length is symbolic (``workspace_0[0 * 8 + 4*s40 * 512 : ...]``, for
+      ``(8 + 4*s40) * 512``), and the dynamic graph that takes every padded length after the
+      second fails at run time: "shape '[776, 512]' is invalid for input of size 8" (H100,
+      2026-12-22; pytorch/pytorch#168117 notes the printing of such expressions as unfinished).
+    """
+    if backend != "inductor":
+        return {}
+    try:
+        from torch._inductor import config as inductor_config
+    except ImportError:  # pragma: no cover - every supported torch has Inductor
+        return {}
+    return {"triton.mix_order_reduction": False} if hasattr(inductor_config.triton, "mix_order_reduction") else {}
+
+
+def compile_options(backend: str, mode: str = "", options: dict | None = None) -> dict:
+    """``torch.compile`` keywords for ``mode`` and Inductor ``options`` with
+    :func:`inductor_workarounds` under them (``options`` win): ``{"mode": mode}`` alone where
+    there is nothing to set, else ``{"options": ...}`` with the mode's own settings included
+    (torch.compile takes one or the other)."""
+    merged = {**inductor_workarounds(backend), **(options or {})}
+    if not merged:
+        return {"mode": mode} if mode else {}
+    from torch._inductor import list_mode_options
+
+    return {"options": {**(list_mode_options(mode) if mode else {}), **merged}}
+
+
 class CompiledLoss:
     """:func:`loss_from_draws`, compiled whole; after a compiler failure on it, the network
     alone compiled (the measured configuration of ``benchmarks/RESULTS.md``'s 40.8 ms H200
@@ -351,13 +384,7 @@ class CompiledLoss:
 
     def __init__(self, backend: str = "inductor", mode: str = "", dynamic: bool | None = None,
                  options: dict | None = None) -> None:
-        self._kw = {"backend": backend, "dynamic": dynamic}
-        if options:
-            from torch._inductor import list_mode_options
-
-            self._kw["options"] = {**(list_mode_options(mode) if mode else {}), **options}
-        elif mode:
-            self._kw["mode"] = mode
+        self._kw = {"backend": backend, "dynamic": dynamic, **compile_options(backend, mode, options)}
         self._whole = torch.compile(loss_from_draws, **self._kw)
         self._nets: dict[int, tuple[torch.nn.Module, torch.nn.Module]] = {}
         self.fallback: str | None = None

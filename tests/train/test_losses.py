@@ -313,3 +313,20 @@ def test_compiled_loss_takes_every_length_after_the_second_in_one_graph():
     for want, got in eager_and_compiled:
         assert abs(got - want) <= 1e-5 * max(1.0, abs(want))
     torch._dynamo.reset()
+
+
+def test_compile_options_turn_off_mix_order_reductions_under_the_callers_settings():
+    from torch._inductor import config as inductor_config
+
+    from diffkfc.training.losses import CompiledLoss, compile_options
+
+    has = hasattr(inductor_config.triton, "mix_order_reduction")
+    off = {"triton.mix_order_reduction": False} if has else {}
+    assert compile_options("aot_eager", "reduce-overhead") == {"mode": "reduce-overhead"}
+    assert compile_options("aot_eager") == {}
+    got = compile_options("inductor", "reduce-overhead")
+    assert got == ({"options": {"triton.cudagraphs": True, **off}} if has else {"mode": "reduce-overhead"})
+    if has:  # the caller's settings win
+        assert compile_options("inductor", "", {"triton.mix_order_reduction": True}) == {
+            "options": {"triton.mix_order_reduction": True}}
+        assert CompiledLoss("inductor")._kw["options"] == off
