@@ -41,7 +41,7 @@ import numpy as np
 from .captions import CAPTIONS, mirror_caption
 from .features import mirror_positions, positions_to_features
 from .humanml3d import replacing_dir, write_motion_dir
-from .rotations import quat_slerp, quat_to_matrix, rotate_y, wrap_angle
+from .rotations import quat_slerp, quat_to_matrix, rotate_y
 from .skeleton import SKELETONS
 
 FORMAT_VERSION = 2  # 2: the extra clips join the train split

@@ -23,7 +23,7 @@ sequence of ``N`` frames.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["ModelConfig", "PRESETS", "model_config", "GLOBAL_WINDOW", "TEXT_DIMS"]

@@ -68,7 +68,6 @@ class DistContext:
 def init_distributed(device: str | None = None) -> DistContext:
     """Read the ``torchrun`` environment and create the process group if needed."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     dev = resolve_device(device, local_rank)
     if world <= 1:
