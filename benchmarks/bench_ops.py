@@ -85,7 +85,10 @@ def suites(device: torch.device) -> dict[str, list[AttnCase]]:
     # issue 16's kernel targets: B 128, bf16, 5 % valid at windows 2 and 8; the global window
     # over all-valid tokens (against unmasked Flash SDPA, timed in the same rows)
     target = [AttnCase(128, 8, 196, 2, 0.05), AttnCase(128, 8, 196, 8, 0.05), AttnCase(128, 8, 196, -1, 1.0)]
-    return {"gpu": gpu, "cpu": cpu, "target": target}
+    # the narrow windows of the target shape at three densities (a kernel variant's cost off the
+    # sparse inputs it is made for)
+    narrow = [AttnCase(128, 8, 196, w, d) for w in (2, 8) for d in (0.05, 0.5, 1.0)]
+    return {"gpu": gpu, "cpu": cpu, "target": target, "narrow": narrow}
 
 
 def timeit(fn, device: torch.device, min_run_time: float) -> float:
@@ -353,8 +356,9 @@ def print_table(rows: list[Row], dev_name: str, rates: dict | None = None) -> No
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--suite", choices=["cpu", "gpu", "target"], default=None,
-                   help="shape set (default: by device; target: issue 16's B 128 cases)")
+    p.add_argument("--suite", choices=["cpu", "gpu", "target", "narrow"], default=None,
+                   help="shape set (default: by device; target: issue 16's B 128 cases; narrow: windows 2 "
+                        "and 8 of that shape at 5, 50 and 100 %% valid)")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--min-run-time", type=float, default=None, help="seconds of timing per measurement")
     p.add_argument("--no-flex", action="store_true", help="skip flex_attention")

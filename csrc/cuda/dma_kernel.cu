@@ -553,6 +553,178 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv
   }
 }
 
+// ----------------------------------------------------------------------------- SPARSE backward
+// Opt-in (DIFFKFC_CUDA_BWD_SPARSE=1), rows of N <= kThreads frames, Dh 32 / 64 / 128. At the model's inputs (5 %
+// of the tokens valid, w = 2) about 1 key in 20 and 1 query in 4 have anything to compute, yet
+// the tile kernels above give every (b, h, tile) block the same chain of dependent loads. Here
+// a block compacts its whole row from the mask bytes (one load and a ballot), and then
+//   * zero-fills its own tile of frames that have nothing to compute (a stream of stores), and
+//   * computes the work items c * R .. c * R + R - 1 of the compacted list (valid keys for
+//     dk / dv, queries with a key in reach for dq), each group loading its rows straight
+//     from global memory (they are few, and neighbours share them through L1 / L2).
+// So at 5 % valid one block in seven per (b, h) computes and the rest only write zeros. Each
+// item visits the same keys / queries in the same order with the same operations as the
+// kernels above: bit-identical results.
+
+// Block-wide compaction of the threads' flags (every thread of the block calls it): writes the
+// indices tid with flag set to out[0 .. count), ascending, and returns count to every thread.
+template <int THREADS>
+__device__ __forceinline__ int block_compact(bool flag, int* __restrict__ warp, int* __restrict__ out) {
+  const int tid = threadIdx.x;
+  const int lane = tid & 31;
+  const int wid = tid >> 5;
+  const unsigned bal = __ballot_sync(0xffffffffu, flag);
+  __syncthreads();  // the previous use of warp / out is over
+  if (lane == 0) warp[wid] = __popc(bal);
+  __syncthreads();
+  int off = 0, total = 0;
+#pragma unroll
+  for (int k = 0; k < THREADS / 32; ++k) {
+    off += k < wid ? warp[k] : 0;
+    total += warp[k];
+  }
+  if (flag) out[off + __popc(bal & ((1u << lane) - 1u))] = tid;
+  __syncthreads();
+  return total;
+}
+
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+__global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_sparse_kernel(const BwdParams<T> p) {
+  using A = acc_t<T>;
+  using S = RowSlice<T, VEC, NCH, G, EXACT>;
+  constexpr int EPT = S::EPT;
+  constexpr int R = kThreads / G;
+  __shared__ BandShared<kThreads> row;  // the row's valid keys: cnt[f], pos[c]
+  __shared__ int qpos[kThreads];        // the row's queries with a key in reach, ascending
+  __shared__ int qwarp[kThreads / 32];
+
+  const int tid = threadIdx.x;
+  const int g = tid / G;
+  const int t = tid % G;
+  const unsigned gmask = group_mask<G>();
+  const int n = p.n, w = p.window, dh = p.dh;
+  const int64_t ntiles = (n + R - 1) / R;
+  const int64_t total = p.bh_total * ntiles;
+
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t bh = blk / ntiles;
+    const int c0 = static_cast<int>(blk - bh * ntiles) * R;
+    const int64_t b = bh / p.heads;
+    const int64_t head = bh * n * dh;
+    band_compact<kThreads>(p.valid + b * n, 0, n, row);
+    const bool keyed = tid < n && row.cnt[band_hi(tid, w, n)] > row.cnt[band_lo(tid, w)];
+    const int count = block_compact<kThreads>(keyed, qwarp, qpos);
+
+    // this tile's frames with no key: zero gradient, delta 0 (as the tile kernel writes them)
+    const int f = c0 + g;
+    if (f < n && !(row.cnt[band_hi(f, w, n)] > row.cnt[band_lo(f, w)])) {
+      A zero[EPT];
+      S::zero(zero);
+      S::store(p.dq + head + static_cast<int64_t>(f) * dh, t, dh, zero);
+      if (t == 0) p.delta[bh * n + f] = A(0);
+    }
+    const int ci = c0 + g;
+    if (ci < count) {
+      const int i = qpos[ci];
+      const int64_t r = head + static_cast<int64_t>(i) * dh;
+      const A lse2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+      A qr[EPT], dor[EPT], orow[EPT], dq[EPT];
+      S::load(p.q + r, t, dh, qr);
+      S::load(p.dout + r, t, dh, dor);
+      S::load(p.out + r, t, dh, orow);
+      S::zero(dq);
+      const A delta = group_sum<G>(S::dot(dor, orow), gmask);
+      if (t == 0) p.delta[bh * n + i] = delta;
+      const int c_lo = row.cnt[band_lo(i, w)];
+      const int c_hi = row.cnt[band_hi(i, w, n)];
+      for (int c = c_lo; c < c_hi; ++c) {
+        const int64_t kj = head + static_cast<int64_t>(row.pos[c]) * dh;
+        A kv[EPT], vv[EPT];
+        S::load(p.k + kj, t, dh, kv);
+        S::load(p.v + kj, t, dh, vv);
+        A s = S::dot(qr, kv);
+        A dp = S::dot(dor, vv);
+        group_sum2<G>(s, dp, gmask);
+        const A pr = fexp2(s * p.scale_log2 - lse2);
+        const A ds = pr * (dp - delta);
+#pragma unroll
+        for (int e = 0; e < EPT; ++e) dq[e] += ds * kv[e];
+      }
+#pragma unroll
+      for (int e = 0; e < EPT; ++e) dq[e] *= p.scale;
+      S::store(p.dq + r, t, dh, dq);
+    }
+  }
+}
+
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+__global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv_sparse_kernel(const BwdParams<T> p) {
+  using A = acc_t<T>;
+  using S = RowSlice<T, VEC, NCH, G, EXACT>;
+  constexpr int EPT = S::EPT;
+  constexpr int R = kThreads / G;
+  __shared__ BandShared<kThreads> row;
+
+  const int tid = threadIdx.x;
+  const int g = tid / G;
+  const int t = tid % G;
+  const unsigned gmask = group_mask<G>();
+  const int n = p.n, w = p.window, dh = p.dh;
+  const int64_t ntiles = (n + R - 1) / R;
+  const int64_t total = p.bh_total * ntiles;
+
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t bh = blk / ntiles;
+    const int c0 = static_cast<int>(blk - bh * ntiles) * R;
+    const int64_t b = bh / p.heads;
+    const int64_t head = bh * n * dh;
+    band_compact<kThreads>(p.valid + b * n, 0, n, row);
+    const int count = row.cnt[n];
+
+    const int f = c0 + g;  // this tile's invalid keys: zero gradients
+    if (f < n && !(row.cnt[f + 1] > row.cnt[f])) {
+      A zero[EPT];
+      S::zero(zero);
+      const int64_t r = head + static_cast<int64_t>(f) * dh;
+      S::store(p.dk + r, t, dh, zero);
+      S::store(p.dv + r, t, dh, zero);
+    }
+    const int ci = c0 + g;
+    if (ci < count) {
+      const int j = row.pos[ci];
+      const int64_t r = head + static_cast<int64_t>(j) * dh;
+      A kr[EPT], vr[EPT], dk[EPT], dv[EPT];
+      S::load(p.k + r, t, dh, kr);
+      S::load(p.v + r, t, dh, vr);
+      S::zero(dk);
+      S::zero(dv);
+      const int qhi = band_hi(j, w, n);
+      for (int i = band_lo(j, w); i < qhi; ++i) {
+        const int64_t qi = head + static_cast<int64_t>(i) * dh;
+        const A l2 = static_cast<A>(p.lse[bh * n + i]) * A(kLog2e);
+        const A di = p.delta[bh * n + i];
+        A qv[EPT], dov[EPT];
+        S::load(p.q + qi, t, dh, qv);
+        S::load(p.dout + qi, t, dh, dov);
+        A s = S::dot(qv, kr);
+        A dp = S::dot(dov, vr);
+        group_sum2<G>(s, dp, gmask);
+        const A pr = l2 > neg_inf<A>() ? fexp2(s * p.scale_log2 - l2) : A(0);
+        const A ds = pr * (dp - di);
+#pragma unroll
+        for (int e = 0; e < EPT; ++e) {
+          dv[e] += pr * dov[e];
+          dk[e] += ds * qv[e];
+        }
+      }
+#pragma unroll
+      for (int e = 0; e < EPT; ++e) dk[e] *= p.scale;
+      S::store(p.dk + r, t, dh, dk);
+      S::store(p.dv + r, t, dh, dv);
+    }
+  }
+}
+
 // ----------------------------------------------------------------------------- launch
 
 // Rows per shared-memory tile: two [rows, Dh] tiles of T within 32 KiB, at most 64.
@@ -601,11 +773,22 @@ cudaError_t launch_dkdv(const BwdParams<T>& p, bool skip, int64_t blocks, size_t
 }
 
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-cudaError_t launch_bwd(const BwdParams<T>& p, bool local, bool overlap, bool skip, const uint8_t* valid,
+cudaError_t launch_bwd(const BwdParams<T>& p, bool local, bool overlap, bool skip, bool sparse, const uint8_t* valid,
                        int64_t batch, cudaStream_t stream) {
   using A = acc_t<T>;
   constexpr int R = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + R - 1) / R);
+  // SPARSE: a whole row's mask fits one block's ballot; the fast paths only (Dh 32 / 64 / 128:
+  // the generic path's dk / dv kernel spilled 32-36 bytes)
+  if constexpr (EXACT) {
+    if (sparse && p.n <= kThreads) {
+      dma_bwd_dq_sparse_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, 0, stream>>>(p);
+      cudaError_t err = cudaGetLastError();
+      if (err != cudaSuccess) return err;
+      dma_bwd_dkdv_sparse_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, 0, stream>>>(p);
+      return cudaGetLastError();
+    }
+  }
   const size_t tiles = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
   const size_t smem = round16(2 * sizeof(A) * p.bk) + tiles;
   cudaError_t err;
@@ -714,7 +897,7 @@ cudaError_t backward_typed(const DmaBackwardArgs& a, cudaStream_t stream) {
                        aligned16(a.out) && aligned16(a.grad_q) && aligned16(a.grad_k) && aligned16(a.grad_v);
   return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
     return launch_bwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
-        p, a.local, a.dq_overlap, a.dkdv_skip, a.valid, a.batch, stream);
+        p, a.local, a.dq_overlap, a.dkdv_skip, a.bwd_sparse, a.valid, a.batch, stream);
   });
 }
 

@@ -120,6 +120,13 @@ bool dkdv_skip_requested() {
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
+// The SPARSE backward kernels (csrc/cuda/dma_kernel.cu; rows of N <= 256): opt-in with
+// DIFFKFC_CUDA_BWD_SPARSE=1 until measured on a GPU; same outputs, bit for bit.
+bool bwd_sparse_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_BWD_SPARSE");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
 at::Tensor dma_workspace(const at::Tensor& q) {
   const int64_t b = q.size(0), n = q.size(2);
@@ -203,6 +210,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> dma_backward_cuda(const at::Tenso
   a.local = dma_local_requested();
   a.dq_overlap = dq_overlap_requested();
   a.dkdv_skip = dkdv_skip_requested();
+  a.bwd_sparse = bwd_sparse_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dma_backward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_backward");
   return {dq, dk, dv};

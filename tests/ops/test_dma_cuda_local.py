@@ -103,3 +103,33 @@ def test_dkdv_kernel_skipping_keyless_queries_matches_the_reference(monkeypatch,
     for n in (5, 200):
         q, k, v = (make_qkv((2, 2, n, 64), "contiguous", gen, torch.float32, "cuda") for _ in range(3))
         check_forward_backward("cuda", q, k, v, make_valid(["sparse", "half"], n, gen, "cuda"), window)
+
+
+@pytest.mark.parametrize("local", ["1", "0"], ids=["local", "scan"])
+@pytest.mark.parametrize("dh,n,windows", [(64, 196, (0, 2, 8, 32, 112, 195)), (64, 256, (1, 8, 255)),
+                                          (64, 257, (2,)), (32, 100, (3, 40)), (128, 196, (2, 120)),
+                                          (16, 196, (3,))])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("mode", ["sparse", "half", "all", "none"])
+def test_sparse_backward_kernels_equal_the_default_ones(monkeypatch, local, dh, n, windows, dtype, mode):
+    """``DIFFKFC_CUDA_BWD_SPARSE=1``: the dq and dk / dv kernels that compact the whole row
+    (N <= 256, Dh 32 / 64 / 128; N 257 and Dh 16 take the tile kernels) visit the same keys and
+    queries in the same order with the same operations, so bit-identical, on the LOCAL and the
+    scan-based default kernels; rows with no valid token and all-valid rows included."""
+    gen = torch.Generator().manual_seed(13 * dh + n + len(mode))
+    shape = (3, 2, n, dh)
+    q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
+    valid = make_valid([mode, "edges", "one"], n, gen, "cuda")
+    g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
+    monkeypatch.setenv("DIFFKFC_CUDA_DMA_LOCAL", local)
+    _assert_switch_changes_no_bit(monkeypatch, "DIFFKFC_CUDA_BWD_SPARSE", q, k, v, valid, windows, g)
+
+
+@pytest.mark.parametrize("window", [0, 2, 8, 30])
+@pytest.mark.parametrize("dh", [32, 64, 128])
+def test_sparse_backward_kernels_match_the_reference(monkeypatch, window, dh):
+    monkeypatch.setenv("DIFFKFC_CUDA_BWD_SPARSE", "1")
+    gen = torch.Generator().manual_seed(window + dh)
+    for n in (1, 5, 200, 256):
+        q, k, v = (make_qkv((2, 2, n, dh), "contiguous", gen, torch.float32, "cuda") for _ in range(3))
+        check_forward_backward("cuda", q, k, v, make_valid(["sparse", "half"], n, gen, "cuda"), window)
