@@ -120,11 +120,14 @@ bool dkdv_skip_requested() {
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
-// The SPARSE backward kernels (csrc/cuda/dma_kernel.cu; rows of N <= 256): opt-in with
-// DIFFKFC_CUDA_BWD_SPARSE=1 until measured on a GPU; same outputs, bit for bit.
+// The SPARSE backward kernels (csrc/cuda/dma_kernel.cu; rows of N <= 256, Dh 32 / 64 / 128):
+// same outputs, bit for bit. The default since they measured faster on an H100 at every narrow
+// case timed (2026-12-22, B 128 H 8 N 196 bf16, forward + backward GPU ms: w 2 at 5 / 50 / 100 %
+// valid 0.117 / 0.196 / 0.235 against 0.181 / 0.256 / 0.281; w 8 0.150 / 0.287 / 0.425 against
+// 0.222 / 0.352 / 0.423; benchmarks/RESULTS.md); DIFFKFC_CUDA_BWD_SPARSE=0 turns them off.
 bool bwd_sparse_requested() {
   const char* v = std::getenv("DIFFKFC_CUDA_BWD_SPARSE");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return v == nullptr || std::strcmp(v, "0") != 0;
 }
 
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
