@@ -35,6 +35,8 @@
 #     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
+#     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
+#     bash scripts/gpu_targets.sh fwd_sparse # the opt-in SPARSE forward kernel: tests, timings, a profile
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
 # path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
@@ -116,9 +118,9 @@ case "$P" in
     step ops_dkdv_skip 60 env DIFFKFC_CUDA_DKDV_SKIP=1 "$PY" benchmarks/bench_ops.py --suite target --no-dct \
       --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_dkdv_skip.json"
     ;;
-  bwd_sparse)  # the SPARSE backward kernels (DIFFKFC_CUDA_BWD_SPARSE=1, opt-in): whole-row compaction, blocks without
-    # work only zero-fill; their GPU tests (bit for bit against the default), then the DMA targets and the narrow
-    # windows at 5 / 50 / 100 % valid with and without them, and a kernel profile
+  bwd_sparse)  # the SPARSE backward kernels (the default since 2026-12-22; DIFFKFC_CUDA_BWD_SPARSE=0 turns them off):
+    # whole-row compaction, blocks without work only zero-fill; their GPU tests (bit for bit against the tile kernels),
+    # then the narrow windows at 5 / 50 / 100 % valid with and without them, and a kernel profile
     step bwd_sparse_tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dma_cuda_local.py -k sparse
     for V in 0 1; do
       step "ops_sparse$V" 90 env DIFFKFC_CUDA_BWD_SPARSE=$V "$PY" benchmarks/bench_ops.py --suite narrow --no-dct \
@@ -126,6 +128,16 @@ case "$P" in
     done
     step profile_sparse_w2 60 env DIFFKFC_CUDA_BWD_SPARSE=1 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 \
       --dtype bfloat16 --window 2 --backend cuda --rows 8
+    ;;
+  fwd_sparse)  # the SPARSE forward kernel (DIFFKFC_CUDA_FWD_SPARSE=1, opt-in): its GPU tests (bit for bit against
+    # the default), then the DMA targets and the narrow windows with and without it, and a kernel profile
+    step fwd_sparse_tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dma_cuda_local.py -k sparse_forward
+    for V in 0 1; do
+      step "ops_fwd_sparse$V" 90 env DIFFKFC_CUDA_FWD_SPARSE=$V "$PY" benchmarks/bench_ops.py --suite narrow --no-dct \
+        --dtypes bfloat16 --no-flex --min-run-time 0.05 --json "$WORK/ops_fwd_sparse$V.json"
+    done
+    step profile_fwd_sparse_w8 60 env DIFFKFC_CUDA_FWD_SPARSE=1 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 \
+      --dtype bfloat16 --window 8 --backend cuda --rows 8
     ;;
   dct_few)  # the DCT target: the lean tile kernel (the default since 2026-12-17: 0.092 ms GPU at B 512 on an H200),
     # the tile kernel (DIFFKFC_CUDA_DCT_LEAN=0: 0.150) and its 4-coefficient form (DIFFKFC_CUDA_DCT_FEW=1: 0.101);
@@ -323,7 +335,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped graphs_cdt train_cli_graphs dkdv_skip bwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

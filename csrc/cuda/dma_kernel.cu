@@ -589,6 +589,77 @@ __device__ __forceinline__ int block_compact(bool flag, int* __restrict__ warp, 
   return total;
 }
 
+// The forward in the same way (opt-in: DIFFKFC_CUDA_FWD_SPARSE=1; not yet timed on a GPU): a
+// block zero-fills its tile's queries with no key in reach (out = 0, lse = -inf, as the tile
+// kernel writes them) and computes items c * R .. c * R + R - 1 of the row's queries with a key,
+// visiting their keys in the tile kernel's order with its online softmax: bit-identical.
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+__global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_sparse_kernel(const FwdParams<T> p) {
+  using A = acc_t<T>;
+  using S = RowSlice<T, VEC, NCH, G, EXACT>;
+  constexpr int EPT = S::EPT;
+  constexpr int R = kThreads / G;
+  __shared__ BandShared<kThreads> row;
+  __shared__ int qpos[kThreads];
+  __shared__ int qwarp[kThreads / 32];
+
+  const int tid = threadIdx.x;
+  const int g = tid / G;
+  const int t = tid % G;
+  const unsigned gmask = group_mask<G>();
+  const int n = p.n, w = p.window, dh = p.dh;
+  const int64_t ntiles = (n + R - 1) / R;
+  const int64_t total = p.bh_total * ntiles;
+
+  for (int64_t blk = blockIdx.x; blk < total; blk += gridDim.x) {
+    const int64_t bh = blk / ntiles;
+    const int c0 = static_cast<int>(blk - bh * ntiles) * R;
+    const int64_t b = bh / p.heads;
+    const int64_t head = bh * n * dh;
+    band_compact<kThreads>(p.valid + b * n, 0, n, row);
+    const bool keyed = tid < n && row.cnt[band_hi(tid, w, n)] > row.cnt[band_lo(tid, w)];
+    const int count = block_compact<kThreads>(keyed, qwarp, qpos);
+
+    const int f = c0 + g;
+    if (f < n && !(row.cnt[band_hi(f, w, n)] > row.cnt[band_lo(f, w)])) {
+      A zero[EPT];
+      S::zero(zero);
+      S::store(p.out + head + static_cast<int64_t>(f) * dh, t, dh, zero);
+      if (t == 0) p.lse[bh * n + f] = -INFINITY;
+    }
+    const int ci = c0 + g;
+    if (ci < count) {
+      const int i = qpos[ci];
+      const int64_t r = head + static_cast<int64_t>(i) * dh;
+      A qr[EPT], acc[EPT];
+      S::load(p.q + r, t, dh, qr);
+      S::zero(acc);
+      A m = neg_inf<A>(), l = A(0);
+      const int c_hi = row.cnt[band_hi(i, w, n)];
+      for (int c = row.cnt[band_lo(i, w)]; c < c_hi; ++c) {
+        const int64_t kj = head + static_cast<int64_t>(row.pos[c]) * dh;
+        A kv[EPT];
+        S::load(p.k + kj, t, dh, kv);
+        const A s = group_sum<G>(S::dot(qr, kv), gmask) * p.scale_log2;
+        const A m_new = fmaxa(m, s);
+        const A corr = fexp2(m - m_new);
+        const A pr = fexp2(s - m_new);
+        l = l * corr + pr;
+        A vv[EPT];
+        S::load(p.v + kj, t, dh, vv);
+#pragma unroll
+        for (int e = 0; e < EPT; ++e) acc[e] = acc[e] * corr + pr * vv[e];
+        m = m_new;
+      }
+      const A inv = l > A(0) ? A(1) / l : A(0);
+#pragma unroll
+      for (int e = 0; e < EPT; ++e) acc[e] *= inv;
+      S::store(p.out + r, t, dh, acc);
+      if (t == 0) p.lse[bh * n + i] = l > A(0) ? static_cast<float>((m + flog2(l)) * A(kLn2)) : -INFINITY;
+    }
+  }
+}
+
 template <typename T, int VEC, int NCH, int G, bool EXACT>
 __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dq_sparse_kernel(const BwdParams<T> p) {
   using A = acc_t<T>;
@@ -749,9 +820,16 @@ inline bool use_local(bool asked, int rows_per_block, int window) {
 }
 
 template <typename T, int VEC, int NCH, int G, bool EXACT>
-cudaError_t launch_fwd(const FwdParams<T>& p, bool local, const uint8_t* valid, int64_t batch, cudaStream_t stream) {
+cudaError_t launch_fwd(const FwdParams<T>& p, bool local, bool sparse, const uint8_t* valid, int64_t batch,
+                       cudaStream_t stream) {
   constexpr int BQ = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + BQ - 1) / BQ);
+  if constexpr (EXACT) {  // as launch_bwd's SPARSE kernels
+    if (sparse && p.n <= kThreads) {
+      dma_fwd_sparse_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, 0, stream>>>(p);
+      return cudaGetLastError();
+    }
+  }
   const size_t smem = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
   if (use_local(local, BQ, p.window)) {
     dma_fwd_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, smem, stream>>>(p);
@@ -863,7 +941,7 @@ cudaError_t forward_typed(const DmaForwardArgs& a, cudaStream_t stream) {
   const bool aligned = aligned16(a.q) && aligned16(a.k) && aligned16(a.v) && aligned16(a.out);
   return pick<T>(p, aligned, [&](auto vec, auto nch, auto g, auto exact) {
     return launch_fwd<T, decltype(vec)::value, decltype(nch)::value, decltype(g)::value, decltype(exact)::value>(
-        p, a.local, a.valid, a.batch, stream);
+        p, a.local, a.fwd_sparse, a.valid, a.batch, stream);
   });
 }
 

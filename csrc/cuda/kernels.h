@@ -47,6 +47,7 @@ struct DmaForwardArgs {
   // The LOCAL kernels where they apply (narrow windows): each block compacts its band's
   // valid keys from `valid` itself; cnt / pos are then not written.
   bool local = false;
+  bool fwd_sparse = false;  // N <= 256, Dh 32/64/128: the SPARSE forward kernel (whole-row compaction)
 };
 
 struct DmaBackwardArgs {

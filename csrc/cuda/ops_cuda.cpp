@@ -130,6 +130,13 @@ bool bwd_sparse_requested() {
   return v == nullptr || std::strcmp(v, "0") != 0;
 }
 
+// The SPARSE forward kernel (csrc/cuda/dma_kernel.cu, dma_fwd_sparse_kernel; the backward's
+// layout): opt-in with DIFFKFC_CUDA_FWD_SPARSE=1 until timed on a GPU; same outputs, bit for bit.
+bool fwd_sparse_requested() {
+  const char* v = std::getenv("DIFFKFC_CUDA_FWD_SPARSE");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
 at::Tensor dma_workspace(const at::Tensor& q) {
   const int64_t b = q.size(0), n = q.size(2);
@@ -163,6 +170,7 @@ std::tuple<at::Tensor, at::Tensor> dma_forward_cuda(const at::Tensor& q, const a
   a.window = std::min<int64_t>(window, std::max<int64_t>(n - 1, 0));  // a wider window is global
   a.scale = scale;
   a.local = dma_local_requested();
+  a.fwd_sparse = fwd_sparse_requested();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   check_launch(kc::dma_forward(a, kernel_dtype(q.scalar_type(), "dilated_mask_attention"), stream), "dma_forward");
   return {out, lse};

@@ -133,3 +133,29 @@ def test_sparse_backward_kernels_match_the_reference(monkeypatch, window, dh):
     for n in (1, 5, 200, 256):
         q, k, v = (make_qkv((2, 2, n, dh), "contiguous", gen, torch.float32, "cuda") for _ in range(3))
         check_forward_backward("cuda", q, k, v, make_valid(["sparse", "half"], n, gen, "cuda"), window)
+
+
+@pytest.mark.parametrize("dh,n,windows", [(64, 196, (0, 2, 8, 32, 112, 195)), (64, 256, (1, 8, 255)),
+                                          (64, 257, (2,)), (32, 100, (3, 40)), (128, 196, (2, 120)),
+                                          (16, 196, (3,))])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("mode", ["sparse", "half", "all", "none"])
+def test_sparse_forward_kernel_equals_the_default_one(monkeypatch, dh, n, windows, dtype, mode):
+    """``DIFFKFC_CUDA_FWD_SPARSE=1`` (opt-in): the forward that compacts the whole row visits each
+    query's keys in the tile kernel's order with its online softmax, so outputs (and the lse the
+    backward reads, hence the gradients) are bit-identical; N 257 and Dh 16 take the tile kernel."""
+    gen = torch.Generator().manual_seed(17 * dh + n + len(mode))
+    shape = (3, 2, n, dh)
+    q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
+    valid = make_valid([mode, "edges", "one"], n, gen, "cuda")
+    g = torch.randn(shape, generator=gen).to(device="cuda", dtype=dtype)
+    _assert_switch_changes_no_bit(monkeypatch, "DIFFKFC_CUDA_FWD_SPARSE", q, k, v, valid, windows, g)
+
+
+@pytest.mark.parametrize("window", [0, 2, 8, 30])
+def test_sparse_forward_kernel_matches_the_reference(monkeypatch, window):
+    monkeypatch.setenv("DIFFKFC_CUDA_FWD_SPARSE", "1")
+    gen = torch.Generator().manual_seed(window + 23)
+    for n in (1, 5, 200, 256):
+        q, k, v = (make_qkv((2, 2, n, 64), "contiguous", gen, torch.float32, "cuda") for _ in range(3))
+        check_forward_backward("cuda", q, k, v, make_valid(["sparse", "half"], n, gen, "cuda"), window)
