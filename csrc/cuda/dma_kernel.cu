@@ -554,8 +554,8 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv
 }
 
 // ----------------------------------------------------------------------------- SPARSE backward
-// The default (DIFFKFC_CUDA_BWD_SPARSE=0 turns it off) for rows of N <= kThreads frames and
-// Dh 32 / 64 / 128 (timings: ops_cuda.cpp, bwd_sparse_requested). At the model's inputs (5 % of
+// The default (DIFFKFC_CUDA_BWD_SPARSE=0 turns it off) for rows of N <= kThreads frames,
+// Dh 32 / 64 / 128 and windows <= kSparseMaxWindow (timings: ops_cuda.cpp, bwd_sparse_requested). At the model's inputs (5 % of
 // the tokens valid, w = 2) about 1 key in 20 and 1 query in 4 have anything to compute, yet
 // the tile kernels above give every (b, h, tile) block the same chain of dependent loads. Here
 // a block compacts its whole row from the mask bytes (one load and a ballot), and then
@@ -566,6 +566,12 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv
 // So at 5 % valid one block in seven per (b, h) computes and the rest only write zeros. Each
 // item visits the same keys / queries in the same order with the same operations as the
 // kernels above: bit-identical results.
+
+// The widest window the SPARSE kernels take: their items read their rows straight from global
+// memory (2w + 1 rows per key or query), where the tile kernels share each staged tile across
+// a block's bands. Timed up to w = 8 (faster or equal at 5-100 % valid); 32, the cuda backend's
+// own limit over dense tokens (diffkfc/ops/policy.py), bounds the untimed range.
+constexpr int kSparseMaxWindow = 32;
 
 // Block-wide compaction of the threads' flags (every thread of the block calls it): writes the
 // indices tid with flag set to out[0 .. count), ascending, and returns count to every thread.
@@ -825,7 +831,7 @@ cudaError_t launch_fwd(const FwdParams<T>& p, bool local, bool sparse, const uin
   constexpr int BQ = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + BQ - 1) / BQ);
   if constexpr (EXACT) {  // as launch_bwd's SPARSE kernels
-    if (sparse && p.n <= kThreads) {
+    if (sparse && p.n <= kThreads && p.window <= kSparseMaxWindow) {
       dma_fwd_sparse_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, 0, stream>>>(p);
       return cudaGetLastError();
     }
@@ -860,7 +866,7 @@ cudaError_t launch_bwd(const BwdParams<T>& p, bool local, bool overlap, bool ski
   // SPARSE: a whole row's mask fits one block's ballot; the fast paths only (Dh 32 / 64 / 128:
   // the generic path's dk / dv kernel spilled 32-36 bytes)
   if constexpr (EXACT) {
-    if (sparse && p.n <= kThreads) {
+    if (sparse && p.n <= kThreads && p.window <= kSparseMaxWindow) {
       dma_bwd_dq_sparse_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, 0, stream>>>(p);
       cudaError_t err = cudaGetLastError();
       if (err != cudaSuccess) return err;

@@ -47,7 +47,7 @@ struct DmaForwardArgs {
   // The LOCAL kernels where they apply (narrow windows): each block compacts its band's
   // valid keys from `valid` itself; cnt / pos are then not written.
   bool local = false;
-  bool fwd_sparse = false;  // N <= 256, Dh 32/64/128: the SPARSE forward kernel (whole-row compaction)
+  bool fwd_sparse = false;  // N <= 256, Dh 32/64/128, w <= 32: the SPARSE forward kernel (whole-row compaction)
 };
 
 struct DmaBackwardArgs {
@@ -73,7 +73,7 @@ struct DmaBackwardArgs {
   bool local = false;  // as DmaForwardArgs::local
   bool dq_overlap = false;  // LOCAL dq kernel: the first key tile's copy overlaps the row loads
   bool dkdv_skip = false;   // dk / dv kernel: only the query rows with a key copied and visited
-  bool bwd_sparse = false;  // N <= 256, Dh 32/64/128: the SPARSE dq and dk / dv kernels (whole-row compaction)
+  bool bwd_sparse = false;  // N <= 256, Dh 32/64/128, w <= 32: the SPARSE dq and dk / dv kernels (whole-row compaction)
 };
 
 cudaError_t dma_forward(const DmaForwardArgs& args, DType dtype, cudaStream_t stream);

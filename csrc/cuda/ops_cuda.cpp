@@ -120,7 +120,7 @@ bool dkdv_skip_requested() {
   return v != nullptr && std::strcmp(v, "1") == 0;
 }
 
-// The SPARSE backward kernels (csrc/cuda/dma_kernel.cu; rows of N <= 256, Dh 32 / 64 / 128):
+// The SPARSE backward kernels (csrc/cuda/dma_kernel.cu; N <= 256, Dh 32 / 64 / 128, w <= 32):
 // same outputs, bit for bit. The default since they measured faster on an H100 at every narrow
 // case timed (2026-12-22, B 128 H 8 N 196 bf16, forward + backward GPU ms: w 2 at 5 / 50 / 100 %
 // valid 0.117 / 0.196 / 0.235 against 0.181 / 0.256 / 0.281; w 8 0.150 / 0.287 / 0.425 against

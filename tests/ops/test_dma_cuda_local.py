@@ -113,7 +113,7 @@ def test_dkdv_kernel_skipping_keyless_queries_matches_the_reference(monkeypatch,
 @pytest.mark.parametrize("mode", ["sparse", "half", "all", "none"])
 def test_sparse_backward_kernels_equal_the_default_ones(monkeypatch, local, dh, n, windows, dtype, mode):
     """``DIFFKFC_CUDA_BWD_SPARSE=1``: the dq and dk / dv kernels that compact the whole row
-    (N <= 256, Dh 32 / 64 / 128; N 257 and Dh 16 take the tile kernels) visit the same keys and
+    (N <= 256, Dh 32 / 64 / 128, w <= 32; N 257, Dh 16 and wider windows take the tile kernels) visit the same keys and
     queries in the same order with the same operations, so bit-identical, on the LOCAL and the
     scan-based default kernels; rows with no valid token and all-valid rows included."""
     gen = torch.Generator().manual_seed(13 * dh + n + len(mode))
@@ -143,7 +143,7 @@ def test_sparse_backward_kernels_match_the_reference(monkeypatch, window, dh):
 def test_sparse_forward_kernel_equals_the_default_one(monkeypatch, dh, n, windows, dtype, mode):
     """``DIFFKFC_CUDA_FWD_SPARSE=1`` (opt-in): the forward that compacts the whole row visits each
     query's keys in the tile kernel's order with its online softmax, so outputs (and the lse the
-    backward reads, hence the gradients) are bit-identical; N 257 and Dh 16 take the tile kernel."""
+    backward reads, hence the gradients) are bit-identical; N 257, Dh 16 and w > 32 take the tile kernel."""
     gen = torch.Generator().manual_seed(17 * dh + n + len(mode))
     shape = (3, 2, n, dh)
     q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
