@@ -555,8 +555,9 @@ __global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<T>()) dma_bwd_dkdv
 
 // ----------------------------------------------------------------------------- SPARSE backward
 // The default (DIFFKFC_CUDA_BWD_SPARSE=0 turns it off) for rows of N <= kThreads frames,
-// Dh 32 / 64 / 128 and windows <= kSparseMaxWindow (timings: ops_cuda.cpp, bwd_sparse_requested). At the model's inputs (5 % of
-// the tokens valid, w = 2) about 1 key in 20 and 1 query in 4 have anything to compute, yet
+// Dh 32 / 64 / 128 and windows <= kSparseMaxWindow (timings: ops_cuda.cpp, bwd_sparse_requested).
+// At the model's inputs (5 % of the tokens valid, w = 2) about 1 key in 20 and 1 query in 4 have
+// anything to compute, yet
 // the tile kernels above give every (b, h, tile) block the same chain of dependent loads. Here
 // a block compacts its whole row from the mask bytes (one load and a ballot), and then
 //   * zero-fills its own tile of frames that have nothing to compute (a stream of stores), and
