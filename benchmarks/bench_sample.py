@@ -137,6 +137,19 @@ def path_context(path: str):
         yield
 
 
+def set_block_backends(model, first: int | None) -> list[int]:
+    """Force the encoder's narrow DMA blocks ``first, first + 1, ...`` onto ``triton``
+    (``DMABlock.backend``), the others back to the automatic choice; ``None`` = all automatic.
+    Returns the forced blocks' indices."""
+    forced = []
+    for i, block in enumerate(model.encoder.blocks):
+        on = first is not None and i >= first and not block.is_global
+        block.backend = "triton" if on else None
+        if on:
+            forced.append(i)
+    return forced
+
+
 def path_precision(path: str, device, wanted: str = "bf16") -> str:
     return "fp32" if path == "reference" or device.type != "cuda" else wanted
 
@@ -253,6 +266,9 @@ def main(argv=None) -> int:
     p.add_argument("--budget-s", type=float, default=0.0, help="skip the remaining cases past this many seconds")
     p.add_argument("--jobs", type=int, default=0, metavar="N", help="also time run_jobs on N text-only jobs")
     p.add_argument("--quick", action="store_true", help="tiny model, batch 1,4, length 40, ddim50, CPU-friendly")
+    p.add_argument("--triton-from-block", type=int, default=None, metavar="K",
+                   help="fast paths: force the encoder's narrow DMA blocks K, K+1, ... onto triton (the later "
+                        "blocks see dense tokens once the keyframes are dilated; default: the automatic choice)")
     p.add_argument("--json", help="write results here")
     a = p.parse_args(argv)
     if a.quick:
@@ -292,6 +308,7 @@ def main(argv=None) -> int:
                             continue
                         prec = path_precision(path, device, want)
                         m = model if path == "reference" else fast_model
+                        forced = set_block_backends(m, None if path == "reference" else a.triton_from_block)
                         recorded = path in ("graph", "compiled")
                         world = {"skeleton": "t2m", "mean": torch.zeros(263), "std": torch.ones(263)} \
                             if cname in PLACED else {}
@@ -321,7 +338,8 @@ def main(argv=None) -> int:
                         achieved = flops[key] * bs * steps / dt / 1e12
                         row = dict(preset=preset, parameters=params, batch=bs, length=n, sampler=sname,
                                    steps=steps, config=cname, passes=PASSES[cname], path=path, precision=prec,
-                                   backend="reference" if path == "reference" else "auto", seconds=dt,
+                                   backend="reference" if path == "reference" else "auto",
+                                   triton_blocks=forced, seconds=dt,
                                    ms_per_motion=1e3 * dt / bs, motions_per_s=bs / dt,
                                    denoiser_gflop_per_motion_step=flops[key] / 1e9,
                                    loop_tflops=achieved, loop_fraction_of_matmul=achieved / rate["tflops"],

@@ -7,6 +7,7 @@
 #                                            # (bench_ops --suite target) and a kernel profile
 #     bash scripts/gpu_targets.sh sample     # sampling, paper preset, B 512 and 1: the default
 #                                            # path, CUDA graphs, DIFFKFC_FUSED_NORM=0, reference
+#     bash scripts/gpu_targets.sh sample_triton_blocks  # B 512 with the later DMA blocks forced onto triton
 #     bash scripts/gpu_targets.sh sample1    # batch 1: recorded and compiled loops (paper guidance, with
 #                                            # placed keyframes (world guidance), text CFG), a kernel profile,
 #                                            # the recorded loop with the fused add + LayerNorm
@@ -221,6 +222,15 @@ PYEOF
     step sample_unfused 80 env DIFFKFC_FUSED_NORM=0 "$PY" $S --batch 512,1 --configs paper,paper+text \
       --paths fast,graph --budget-s 60 --json "$WORK/sample_unfused.json"
     ;;
+  sample_triton_blocks)  # B 512, paper guidance, recorded: the encoder's later narrow DMA blocks (dense once the
+    # keyframes are dilated) forced onto triton from block K (bench_sample --triton-from-block), against the automatic
+    # choice (cuda for every narrow block), all in one call
+    step sample_auto 90 "$PY" $S --batch 512 --configs paper,paper+text --paths graph --json "$WORK/sample_auto.json"
+    for K in 2 3 4; do
+      step "sample_triton_from_$K" 90 "$PY" $S --batch 512 --configs paper,paper+text --paths graph \
+        --triton-from-block $K --json "$WORK/sample_triton_from_$K.json"
+    done
+    ;;
   sample1)  # batch 1: recorded and compiled loops, and the kernels of one 2-row denoiser call
     step sample1 200 "$PY" $S --batch 1 --configs paper,paper+world,paper+text --paths graph,compiled --profile \
       --profile-batch 1 --budget-s 150 --json "$WORK/sample1.json"
@@ -335,7 +345,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample_triton_blocks sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -164,6 +164,12 @@ class DMABlock(nn.Module):
     DMA is multi-head attention whose keys are restricted to the ``valid`` tokens within
     ``window`` frames of the query (Eq. 6–7); a query with no such key gets 0, so the FC
     still sees the token itself through the concatenation.
+
+    ``backend``: ``None`` (the automatic choice), or the name of a backend this block's
+    attention is forced to (:func:`diffkfc.ops.backend`), e.g. ``"triton"`` for the later
+    blocks, which see dense tokens once the keyframes are dilated
+    (``benchmarks/bench_sample.py --triton-from-block``). For eager calls and the sampler's
+    recorded CUDA graphs; not for ``torch.compile`` (it does not trace the forcing context).
     """
 
     def __init__(self, *, d_model: int, num_heads: int, ffn_dim: int, window: int, dropout: float = 0.0,
@@ -171,6 +177,7 @@ class DMABlock(nn.Module):
         super().__init__()
         self.num_heads = num_heads
         self.window = int(window)
+        self.backend: str | None = None
         self.qkv = nn.Linear(d_model, 3 * d_model)
         self.fc = nn.Linear(2 * d_model, d_model)
         self.mlp = nn.Sequential(
@@ -192,7 +199,11 @@ class DMABlock(nn.Module):
         # torch.compile with dynamic lengths N - 1 is symbolic, and as the window it made every
         # padded length compile a graph of its own
         window = ops.GLOBAL_SPAN if self.is_global else self.window
-        att = ops.dilated_mask_attention(q, k, v, valid, window)  # [B, H, N, Dh]
+        if self.backend is None:
+            att = ops.dilated_mask_attention(q, k, v, valid, window)  # [B, H, N, Dh]
+        else:
+            with ops.backend(self.backend):
+                att = ops.dilated_mask_attention(q, k, v, valid, window)
         # [att | z] in one copy: both as [B, N, H, Dh] heads, concatenated over the heads
         z_cat = torch.cat([att.transpose(1, 2), z.to(att.dtype).reshape(b, n, h, d // h)], dim=2).view(b, n, 2 * d)
         return self.mlp(self.fc(z_cat))

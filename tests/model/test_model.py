@@ -7,6 +7,7 @@ import torch
 
 import diffkfc.model.layers as layers
 import diffkfc.ops as ops
+from diffkfc.ops.choice import forced_backend
 from diffkfc.testing import backends_for
 from diffkfc.model import PRESETS, Condition, DiffKFC, Keyframes, ModelConfig, model_config
 
@@ -177,6 +178,31 @@ def test_dilation_schedule(monkeypatch):
     assert [w for _, w, *_ in seen] == [2, layers.ops.GLOBAL_SPAN, 2]
     assert set(seen[2][0][0].nonzero().flatten().tolist()) == set(range(25))
     assert set(seen[1][0][0].nonzero().flatten().tolist()) == expect[1]
+
+
+def test_a_block_can_force_its_attention_backend(monkeypatch):
+    """``DMABlock.backend``: that block's attention runs under ``ops.backend(name)``; the other
+    blocks keep the automatic choice; the output is the same."""
+    model = tiny_model(encoder_layers=3, windows=(2, 2, -1))
+    x, t, text, kf, pad = inputs(model, b=2, n=12, lengths=[12, 7])
+    with torch.no_grad():
+        auto = model(x, t, text, kf, pad)
+    seen = []
+    real = layers.ops.dilated_mask_attention
+
+    def spy(q, k, v, valid, window, scale=None):
+        seen.append(forced_backend())
+        return real(q, k, v, valid, window, scale)
+
+    monkeypatch.setattr(layers.ops, "dilated_mask_attention", spy)
+    model.encoder.blocks[1].backend = "reference"
+    with torch.no_grad():
+        forced = model(x, t, text, kf, pad)
+    assert seen == [None, "reference", None]
+    torch.testing.assert_close(forced, auto, rtol=1e-4, atol=1e-4)
+    model.encoder.blocks[1].backend = "no-such-backend"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        model(x, t, text, kf, pad)
 
 
 def test_no_keyframes_gives_zero_attention():
