@@ -66,21 +66,27 @@ void check_dma_cuda(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
               "dilated_mask_attention (cuda): sequence length N must be < 2^31 - 1, got ", q.size(2));
 }
 
+// A kernel variant's environment switch: on by default (`default_on`) unless set to "0", or
+// off by default unless set to "1".
+bool env_switch(const char* name, bool default_on) {
+  const char* v = std::getenv(name);
+  if (v == nullptr) return default_on;
+  return default_on ? std::strcmp(v, "0") != 0 : std::strcmp(v, "1") == 0;
+}
+
 // The LOCAL DMA kernels for narrow windows (each block compacts its band's valid keys itself;
 // csrc/cuda/dma_kernel.cu), on by default: on an H200 (2026-12-17, B 128 H 8 N 196 Dh 64 bf16,
 // 5 % valid) 2-4 % faster than the scan-based kernels at windows 2 and 8, forward and backward,
 // with bit-identical outputs. DIFFKFC_CUDA_DMA_LOCAL=0 runs the scan-based kernels.
 bool dma_local_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_DMA_LOCAL");
-  return v == nullptr || std::strcmp(v, "0") != 0;
+  return env_switch("DIFFKFC_CUDA_DMA_LOCAL", true);
 }
 
 // The tiled DCT kernel's early zero rows (csrc/cuda/dct_kernel.cu, EARLY): opt-in with
 // DIFFKFC_CUDA_DCT_EARLY=1; same outputs, bit for bit. Measured slower on an H200 (2026-12-17:
 // 0.183 against 0.149 ms GPU at B 512; benchmarks/RESULTS.md), so off by default.
 bool dct_early_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_DCT_EARLY");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return env_switch("DIFFKFC_CUDA_DCT_EARLY", false);
 }
 
 // The tiled DCT kernel with 4 coefficient registers where m <= 4 (csrc/cuda/dct_kernel.cu,
@@ -91,8 +97,7 @@ bool dct_early_requested() {
 // and the lean kernel, the default, 0.092; benchmarks/RESULTS.md). Only with
 // DIFFKFC_CUDA_DCT_LEAN=0 (the lean kernel has its own 4-coefficient form).
 bool dct_few_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_DCT_FEW");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return env_switch("DIFFKFC_CUDA_DCT_FEW", false);
 }
 
 // The tiled DCT kernel with fewer shared-memory accesses per block (csrc/cuda/dct_kernel.cu,
@@ -101,23 +106,20 @@ bool dct_few_requested() {
 // (windows of <= 12 rows, N <= 256) since it measured faster on an H200 (2026-12-17: 0.092
 // against 0.150 ms GPU at B 512; benchmarks/RESULTS.md); DIFFKFC_CUDA_DCT_LEAN=0 turns it off.
 bool dct_lean_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_DCT_LEAN");
-  return v == nullptr || std::strcmp(v, "0") != 0;
+  return env_switch("DIFFKFC_CUDA_DCT_LEAN", true);
 }
 
 // The LOCAL dq kernel's overlapped first key tile (csrc/cuda/dma_kernel.cu, OVERLAP): opt-in
 // with DIFFKFC_CUDA_DQ_OVERLAP=1; same outputs, bit for bit. No faster on an H200 (2026-12-17:
 // 0.174 / 0.218 ms forward + backward at windows 2 / 8, as without), so off by default.
 bool dq_overlap_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_DQ_OVERLAP");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return env_switch("DIFFKFC_CUDA_DQ_OVERLAP", false);
 }
 
 // The dk / dv kernel's skipped rows of queries with no key (csrc/cuda/dma_kernel.cu, SKIP): opt-in
 // with DIFFKFC_CUDA_DKDV_SKIP=1 until measured on a GPU; same outputs, bit for bit.
 bool dkdv_skip_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_DKDV_SKIP");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return env_switch("DIFFKFC_CUDA_DKDV_SKIP", false);
 }
 
 // The SPARSE backward kernels (csrc/cuda/dma_kernel.cu; N <= 256, Dh 32 / 64 / 128, w <= 32):
@@ -126,15 +128,13 @@ bool dkdv_skip_requested() {
 // valid 0.117 / 0.196 / 0.235 against 0.181 / 0.256 / 0.281; w 8 0.150 / 0.287 / 0.425 against
 // 0.222 / 0.352 / 0.423; benchmarks/RESULTS.md); DIFFKFC_CUDA_BWD_SPARSE=0 turns them off.
 bool bwd_sparse_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_BWD_SPARSE");
-  return v == nullptr || std::strcmp(v, "0") != 0;
+  return env_switch("DIFFKFC_CUDA_BWD_SPARSE", true);
 }
 
 // The SPARSE forward kernel (csrc/cuda/dma_kernel.cu, dma_fwd_sparse_kernel; the backward's
 // layout): opt-in with DIFFKFC_CUDA_FWD_SPARSE=1 until timed on a GPU; same outputs, bit for bit.
 bool fwd_sparse_requested() {
-  const char* v = std::getenv("DIFFKFC_CUDA_FWD_SPARSE");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return env_switch("DIFFKFC_CUDA_FWD_SPARSE", false);
 }
 
 // int32 workspace: cnt [B, N + 1] then pos [B, N].
