@@ -37,7 +37,7 @@
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
-#     bash scripts/gpu_targets.sh fwd_sparse # the opt-in SPARSE forward kernel: tests, timings, a profile
+#     bash scripts/gpu_targets.sh fwd_sparse # the SPARSE forward kernel (the default): tests, timings, a profile
 #
 # Random (untrained) weights, N = 196, per-row seeds; every benchmark runs its pure-PyTorch
 # path in the same run where it reports a ratio. Logs go to $OUT: targets_<part>.log (all
@@ -130,7 +130,7 @@ case "$P" in
     step profile_sparse_w2 60 env DIFFKFC_CUDA_BWD_SPARSE=1 "$PY" benchmarks/profile_ops.py --shape 128,8,196,64 \
       --dtype bfloat16 --window 2 --backend cuda --rows 8
     ;;
-  fwd_sparse)  # the SPARSE forward kernel (DIFFKFC_CUDA_FWD_SPARSE=1, opt-in): its GPU tests (bit for bit against
+  fwd_sparse)  # the SPARSE forward kernel (the default since 2026-12-23; DIFFKFC_CUDA_FWD_SPARSE=0 off): its GPU tests (bit for bit against
     # the default), then the DMA targets and the narrow windows with and without it, and a kernel profile
     step fwd_sparse_tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dma_cuda_local.py -k sparse_forward
     for V in 0 1; do
@@ -231,6 +231,13 @@ PYEOF
         --triton-from-block $K --json "$WORK/sample_triton_from_$K.json"
     done
     ;;
+  sample_fwd_sparse)  # B 512, paper guidance, recorded, with the SPARSE forward kernel (DIFFKFC_CUDA_FWD_SPARSE=1):
+    # the automatic choice, and the encoder's later blocks on triton from block 3
+    step sample_fwd_sparse_auto 90 env DIFFKFC_CUDA_FWD_SPARSE=1 "$PY" $S --batch 512 --configs paper,paper+text \
+      --paths graph --json "$WORK/sample_fwd_sparse_auto.json"
+    step sample_fwd_sparse_triton_from_3 90 env DIFFKFC_CUDA_FWD_SPARSE=1 "$PY" $S --batch 512 \
+      --configs paper,paper+text --paths graph --triton-from-block 3 --json "$WORK/sample_fwd_sparse_triton_from_3.json"
+    ;;
   sample1)  # batch 1: recorded and compiled loops, and the kernels of one 2-row denoiser call
     step sample1 200 "$PY" $S --batch 1 --configs paper,paper+world,paper+text --paths graph,compiled --profile \
       --profile-batch 1 --budget-s 150 --json "$WORK/sample1.json"
@@ -311,6 +318,13 @@ PYEOF
     step train_step_graphs_grouped 300 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
       --group-by-length 50 --json "$WORK/train_step_graphs_grouped.json"
     ;;
+  train_fwd_sparse)  # the length-grouped step-graph training step (as graphs_step_grouped, no tests) with the
+    # tile forward kernel (DIFFKFC_CUDA_FWD_SPARSE=0), then with the SPARSE one (1)
+    for V in 0 1; do
+      step "train_grouped_fwd_sparse$V" 285 env DIFFKFC_CUDA_FWD_SPARSE=$V "$PY" $T --paths fast --compile \
+        --step-graphs --length-bucket 32 --group-by-length 50 --json "$WORK/train_grouped_fwd_sparse$V.json"
+    done
+    ;;
   graphs_cdt)  # the same with Inductor's coordinate-descent tuning of its generated kernels (reductions:
     # the LayerNorm / dropout backward), fast path only
     step train_graphs_cdt 260 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
@@ -345,7 +359,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample_triton_blocks sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
