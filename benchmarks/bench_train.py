@@ -59,10 +59,10 @@ def _group_picks(group: int, take: int) -> list[int]:
 
 
 def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: int, max_len: int, seed: int = 0,
-                      bucket: int = 0, group: int = 0, take: int = 0):
+                      bucket: int = 0, group: int = 0, take: int = 0, offset: int = 0):
     """An endless stream of ``(MotionBatch, text_emb)`` with random lengths (CPU tensors),
-    padded to the longest (``bucket``: to a multiple of it, at most ``max_len``, as
-    ``diffkfc train --length-bucket``). ``group``: lengths drawn ``group`` batches at a time,
+    padded to the longest (``bucket``: so that it plus ``offset`` is a multiple of it, at most
+    ``max_len``, as ``diffkfc train --length-bucket``; the random draws do not depend on it). ``group``: lengths drawn ``group`` batches at a time,
     sorted (longest first) and cut into ``group`` batches, as ``diffkfc train
     --group-by-length``; of each such run ``take`` evenly spaced batches are yielded."""
     g = torch.Generator().manual_seed(seed)
@@ -81,15 +81,16 @@ def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: i
     for lengths in lengths_stream():
         n = int(lengths.max())
         if bucket:
-            n = max(n, min(-(-n // bucket) * bucket, max_len))
+            off = offset % bucket
+            n = max(n, min(-(-(n + off) // bucket) * bucket - off, max_len))
         mask = torch.arange(n)[None] < lengths[:, None]
-        feats = torch.randn(batch, n, feature_dim, generator=g) * mask[..., None]
+        feats = torch.randn(batch, max_len, feature_dim, generator=g)[:, :n] * mask[..., None]
         texts = [captions[int(i)] for i in torch.randint(len(captions), (batch,), generator=g)]
         yield MotionBatch(feats, lengths, mask, texts, [""] * batch), enc.encode(texts)
 
 
 def dataset_batches(root: str, batch: int, text_dim: int, seed: int = 0, bucket: int = 0, group: int = 0,
-                    take: int = 0):
+                    take: int = 0, offset: int = 0):
     from diffkfc.data import MotionDataset, collate_motions
     from diffkfc.training.text import ensure_text_cache
 
@@ -97,7 +98,8 @@ def dataset_batches(root: str, batch: int, text_dim: int, seed: int = 0, bucket:
     cache = ensure_text_cache(root, "hash", ds.all_captions(), dim=text_dim)
     batches = ShardedBatches(len(ds), batch_size=batch, seed=seed, group=group,
                              lengths=ds.nominal_lengths() if group else None)
-    collate = (functools.partial(collate_motions, pad_multiple=bucket, max_frames=ds.max_length) if bucket
+    collate = (functools.partial(collate_motions, pad_multiple=bucket, max_frames=ds.max_length, pad_offset=offset)
+               if bucket
                else collate_motions)
     steps = StepBatches(ds, batches, collate, start=0, stop=10**9)
     picks = _group_picks(group, take) if group else [0]
@@ -155,11 +157,11 @@ def _run(args, path: str, device: torch.device) -> dict:
     n_prepared = min(args.steps, 16)
     if args.data:
         stream = dataset_batches(args.data, args.batch_size, cfg.text_dim, bucket=args.length_bucket,
-                                 group=args.group_by_length, take=n_prepared)
+                                 group=args.group_by_length, take=n_prepared, offset=args.pad_offset)
     else:
         stream = synthetic_batches(args.batch_size, cfg.feature_dim, cfg.text_dim, min_len=args.min_frames,
                                    max_len=args.max_frames, bucket=args.length_bucket, group=args.group_by_length,
-                                   take=n_prepared)
+                                   take=n_prepared, offset=args.pad_offset)
     prepared = [next(stream) for _ in range(n_prepared)]  # data time is not measured
     if device.type == "cuda":  # as diffkfc train's DataLoader(pin_memory=True): asynchronous copies
         prepared = [(b.pin_memory(), emb.pin_memory()) for b, emb in prepared]
@@ -235,6 +237,7 @@ def _run(args, path: str, device: torch.device) -> dict:
                            else args.compile_scope) if path == "fast" and args.compile else ""),
         "compile_failure": getattr(loss_fn, "fallback", None),
         "length_bucket": args.length_bucket,
+        "pad_offset": args.pad_offset,
         "group_by_length": args.group_by_length,
         "step_graphs": _graph_report(step),
         "mean_padded_frames": sum(int(b.features.shape[1]) for b, _ in prepared) / len(prepared),
@@ -353,7 +356,11 @@ def main(argv=None) -> int:
                    help="the fast path's whole step (loss, backward, clipping, Adam) as one CUDA graph per batch "
                         "shape, as diffkfc train --step-graphs (with --compile: the default mode)")
     p.add_argument("--length-bucket", type=int, default=0, metavar="FRAMES",
-                   help="pad batches to a multiple of this many frames (as diffkfc train --length-bucket)")
+                   help="pad batches so that frames + --pad-offset are a multiple of this (as diffkfc train "
+                        "--length-bucket)")
+    p.add_argument("--pad-offset", type=int, default=None, metavar="TOKENS",
+                   help="tokens before the frames that --length-bucket aligns (default: the decoder's "
+                        "DiffKFC.CONDITION_TOKENS, as diffkfc train; 0 = align the frames themselves)")
     p.add_argument("--group-by-length", type=int, default=0, metavar="G",
                    help="batches of similar length, as diffkfc train --group-by-length G: the timed batches are "
                         "evenly spaced over a run of G length-sorted batches (default 0: random batches)")
@@ -363,6 +370,10 @@ def main(argv=None) -> int:
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after timing, profile N more steps and print the top ops/kernels")
     args = p.parse_args(argv)
+    if args.pad_offset is None:
+        args.pad_offset = DiffKFC.CONDITION_TOKENS
+    if args.pad_offset < 0:
+        p.error("--pad-offset must be >= 0")
     if args.steps < 1 or args.warmup < 1:
         p.error("--steps and --warmup must be >= 1")
     if args.profile < 0:

@@ -156,16 +156,23 @@ class MotionBatch:
 
 
 def collate_motions(items: list[dict], n_frames: "int | None" = None, *, pad_multiple: int = 0,
-                    max_frames: "int | None" = None) -> MotionBatch:
+                    max_frames: "int | None" = None, pad_offset: int = 0) -> MotionBatch:
     """Stack ``MotionDataset`` items into a zero-padded :class:`MotionBatch`
-    (``N = n_frames`` or the longest item; ``pad_multiple``: that rounded up to a multiple
-    of it, but not past ``max_frames`` nor below the longest item)."""
+    (``N = n_frames`` or the longest item; ``pad_multiple``: that rounded up so that
+    ``N + pad_offset`` is a multiple of it, but not past ``max_frames`` nor below the longest
+    item). ``pad_offset`` counts the tokens a model puts before the frames: with the
+    decoder's two condition tokens (``DiffKFC.CONDITION_TOKENS``) a bucket of 32 pads to
+    126 frames, 128 tokens, one attention tile, where 128 frames would give 130 tokens)."""
     if not items:
         raise ValueError("collate_motions needs at least one item")
+    if pad_offset < 0:
+        raise ValueError(f"collate_motions: pad_offset must be >= 0, got {pad_offset}")
     lengths = torch.tensor([int(it["length"]) for it in items], dtype=torch.int64)
     n = int(n_frames) if n_frames is not None else int(lengths.max())
     if pad_multiple and n_frames is None:
-        n = -(-n // int(pad_multiple)) * int(pad_multiple)
+        m = int(pad_multiple)
+        off = int(pad_offset) % m
+        n = -(-(n + off) // m) * m - off
         if max_frames is not None:
             n = max(int(lengths.max()), min(n, int(max_frames)))
     if int(lengths.max()) > n:

@@ -106,6 +106,9 @@ class DiffKFC(nn.Module):
         config: the architecture (:class:`~diffkfc.model.config.ModelConfig`).
     """
 
+    #: tokens the decoder puts before the frames (the diffusion step's and the text's)
+    CONDITION_TOKENS = 2
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         if not isinstance(config, ModelConfig):
@@ -241,9 +244,10 @@ class DiffKFC(nn.Module):
         frames = frames + self._positions(n, device)
         tokens = torch.cat([y_t[:, None].to(frames.dtype), cond.text[:, None].to(frames.dtype), frames], dim=1)
         tokens = self.input_dropout(tokens)
-        key_mask = None if pad is None else torch.cat([torch.ones(b, 2, dtype=torch.bool, device=device), pad], dim=1)
+        lead = self.CONDITION_TOKENS
+        key_mask = None if pad is None else torch.cat([torch.ones(b, lead, dtype=torch.bool, device=device), pad], dim=1)
         h = self.decoder(tokens, key_mask, cond.memory, cond.memory_mask, cond.kv)
-        out = aligned_linear(h[:, 2:], self.head)
+        out = aligned_linear(h[:, lead:], self.head)
         return out if pad is None else out.masked_fill(~pad[..., None], 0.0)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, text_emb: torch.Tensor, keyframes: Keyframes,

@@ -69,9 +69,12 @@ class TrainConfig:
         compile_mode: ``torch.compile``'s ``mode`` with ``compile`` (``""`` = its default;
             ``"reduce-overhead"`` records CUDA graphs per shape: use with
             ``length_bucket``).
-        length_bucket: pad every batch to a multiple of this many frames (at most the
-            data's ``max_length``), so that batches share a few shapes (compiled kernels
-            and CUDA graphs are per shape); ``0`` = pad to the longest motion of the batch.
+        length_bucket: pad every batch so that its frames plus the decoder's two condition
+            tokens are a multiple of this many (at most the data's ``max_length`` frames):
+            batches share a few shapes (compiled kernels and CUDA graphs are per shape), and
+            with 32 a batch of 97-126 frames gives the decoder 128 tokens, one attention tile
+            (cuDNN's forward + backward with the key mask and dropout: 0.128 ms at 128 tokens,
+            0.233 at 130 on an H100); ``0`` = pad to the longest motion of the batch.
             Padding frames are masked out of the model and the loss.
         group_by_length: ``0`` = batches drawn at random (the default); ``G > 0`` = each run
             of ``G`` global batches of the epoch's shuffled order sorted by length, so a batch

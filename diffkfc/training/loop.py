@@ -363,7 +363,8 @@ class Trainer:
         self.batches = ShardedBatches(len(dataset), batch_size=cfg.batch_size, world_size=ctx.world_size,
                                       rank=ctx.rank, seed=cfg.seed, lengths=lengths, group=cfg.group_by_length)
         self._collate = (functools.partial(collate_motions, pad_multiple=cfg.length_bucket,
-                                           max_frames=getattr(dataset, "max_length", None))
+                                           max_frames=getattr(dataset, "max_length", None),
+                                           pad_offset=DiffKFC.CONDITION_TOKENS)
                          if cfg.length_bucket else collate_motions)
         self.extra_config = {
             "preset": cfg.preset,

@@ -91,6 +91,12 @@ def test_collate(tmp_path):
     capped = collate_motions(items, pad_multiple=1000, max_frames=longest + 1)
     assert capped.features.shape[1] == longest + 1
     assert collate_motions(items, pad_multiple=1000, max_frames=longest - 1).features.shape[1] == longest
+    # pad_offset: frames + offset (the decoder's condition tokens) land on the multiple
+    for offset in (2, 34):
+        shifted = collate_motions(items, pad_multiple=32, pad_offset=offset).features.shape[1]
+        assert shifted >= longest and (shifted + offset) % 32 == 0 and shifted - 32 < longest
+    with pytest.raises(ValueError, match="pad_offset"):
+        collate_motions(items, pad_multiple=32, pad_offset=-1)
     pinned = batch.pin_memory() if torch.cuda.is_available() else None  # pinning needs a CUDA runtime
     if pinned is not None:
         assert pinned.features.is_pinned() and torch.equal(pinned.features, batch.features)
