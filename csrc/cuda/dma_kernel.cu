@@ -233,22 +233,84 @@ struct FwdParams {
   acc_t<T> scale_log2;
 };
 
-template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
-__global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kernel(const FwdParams<T> p) {
+// One key of the forward's online softmax (base 2): score s (already scaled by log2 e) moves
+// the running max m and sum l, and returns the old output's factor and the key's weight for
+// acc = acc * corr + pr * v. Both forward loops call it (the value row loaded after it, as
+// before: loaded earlier, it spilled in six kernels), so they round alike.
+template <typename A>
+struct SoftmaxStep {
+  A corr, pr;
+};
+
+template <typename A>
+__device__ __forceinline__ SoftmaxStep<A> online_softmax_step(A s, A& m, A& l) {
+  const A m_new = fmaxa(m, s);
+  const SoftmaxStep<A> st{fexp2(m - m_new), fexp2(s - m_new)};
+  l = l * st.corr + st.pr;
+  m = m_new;
+  return st;
+}
+
+// One query tile of the forward (the tile kernel's, and the SPARSE kernel's over a dense row):
+// query i's keys are rows[c_lo .. c_hi) of the block's compacted keys rows[blo .. bhi), staged in
+// shared memory bk rows at a time (sk, sv). Every thread of the block calls it (barriers).
+template <typename T, int VEC, int NCH, int G, bool EXACT>
+__device__ __forceinline__ void fwd_tile(const FwdParams<T>& p, T* sk, T* sv, int64_t bh, int i, bool active,
+                                         int blo, int bhi, int c_lo, int c_hi, const int32_t* rows) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;
+  const int t = threadIdx.x % G;
+  const unsigned gmask = group_mask<G>();
+  const int n = p.n, dh = p.dh;
+  const int64_t head = bh * n * dh;
+  A qr[EPT], acc[EPT];
+  S::zero(acc);
+  if (c_hi > c_lo) {  // a query without keys reads nothing (at 5 % valid, w = 2: ~77 % of them)
+    S::load(p.q + head + static_cast<int64_t>(i) * dh, t, dh, qr);
+  } else {
+    S::zero(qr);
+  }
+  A m = neg_inf<A>(), l = A(0);
+
+  for (int ct = blo; ct < bhi; ct += p.bk) {
+    const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
+    __syncthreads();  // the previous tile is consumed
+    copy_rows<T, S::kVector>(sk, p.k + head, rows, ct, nk, dh);
+    copy_rows<T, S::kVector>(sv, p.v + head, rows, ct, nk, dh);
+    __syncthreads();
+    const int c_end = c_hi < ct + nk ? c_hi : ct + nk;
+    for (int c = c_lo > ct ? c_lo : ct; c < c_end; ++c) {
+      A kv[EPT];
+      S::load(sk + (c - ct) * dh, t, dh, kv);
+      const SoftmaxStep<A> st = online_softmax_step(group_sum<G>(S::dot(qr, kv), gmask) * p.scale_log2, m, l);
+      A vv[EPT];
+      S::load(sv + (c - ct) * dh, t, dh, vv);
+#pragma unroll
+      for (int e = 0; e < EPT; ++e) acc[e] = acc[e] * st.corr + st.pr * vv[e];
+    }
+  }
+  if (active) {
+    const A inv = l > A(0) ? A(1) / l : A(0);
+#pragma unroll
+    for (int e = 0; e < EPT; ++e) acc[e] *= inv;
+    S::store(p.out + head + static_cast<int64_t>(i) * dh, t, dh, acc);
+    if (t == 0) {
+      p.lse[bh * n + i] = l > A(0) ? static_cast<float>((m + flog2(l)) * A(kLn2)) : -INFINITY;
+    }
+  }
+}
+
+template <typename T, int VEC, int NCH, int G, bool EXACT, bool LOCAL>
+__global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kernel(const FwdParams<T> p) {
   constexpr int BQ = kThreads / G;
   extern __shared__ __align__(16) unsigned char smem[];
   T* sk = reinterpret_cast<T*>(smem);
   T* sv = sk + static_cast<size_t>(p.bk) * p.dh;
   __shared__ BandShared<LOCAL ? kThreads : 32> band;
 
-  const int tid = threadIdx.x;
-  const int g = tid / G;
-  const int t = tid % G;
-  const unsigned gmask = group_mask<G>();
-  const int n = p.n, w = p.window, dh = p.dh;
+  const int g = threadIdx.x / G;
+  const int n = p.n, w = p.window;
   const int64_t nqt = (n + BQ - 1) / BQ;
   const int64_t total = p.bh_total * nqt;
 
@@ -256,56 +318,12 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_kern
     const int64_t bh = blk / nqt;
     const int q0 = static_cast<int>(blk - bh * nqt) * BQ;
     const int64_t b = bh / p.heads;
-    const int32_t* cnt = p.cnt + b * (n + 1);
-    const int32_t* pos = p.pos + b * n;
-    const int64_t head = bh * n * dh;
     const int i = q0 + g;
     const bool active = i < n;
-
     const int qlast = (q0 + BQ < n ? q0 + BQ : n) - 1;
-    const KeyRange kr = key_range<LOCAL>(cnt, pos, p.valid + b * n, q0, qlast, i, active, w, n, band);
-    const int blo = kr.blo, bhi = kr.bhi, c_lo = kr.c_lo, c_hi = kr.c_hi;
-    const int32_t* rows = kr.rows;
-    A qr[EPT], acc[EPT];
-    S::zero(acc);
-    if (c_hi > c_lo) {  // a query without keys reads nothing (at 5 % valid, w = 2: ~77 % of them)
-      S::load(p.q + head + static_cast<int64_t>(i) * dh, t, dh, qr);
-    } else {
-      S::zero(qr);
-    }
-    A m = neg_inf<A>(), l = A(0);
-
-    for (int ct = blo; ct < bhi; ct += p.bk) {
-      const int nk = bhi - ct < p.bk ? bhi - ct : p.bk;
-      __syncthreads();  // the previous tile is consumed
-      copy_rows<T, S::kVector>(sk, p.k + head, rows, ct, nk, dh);
-      copy_rows<T, S::kVector>(sv, p.v + head, rows, ct, nk, dh);
-      __syncthreads();
-      const int c_end = c_hi < ct + nk ? c_hi : ct + nk;
-      for (int c = c_lo > ct ? c_lo : ct; c < c_end; ++c) {
-        A kv[EPT];
-        S::load(sk + (c - ct) * dh, t, dh, kv);
-        const A s = group_sum<G>(S::dot(qr, kv), gmask) * p.scale_log2;
-        const A m_new = fmaxa(m, s);
-        const A corr = fexp2(m - m_new);
-        const A pr = fexp2(s - m_new);
-        l = l * corr + pr;
-        A vv[EPT];
-        S::load(sv + (c - ct) * dh, t, dh, vv);
-#pragma unroll
-        for (int e = 0; e < EPT; ++e) acc[e] = acc[e] * corr + pr * vv[e];
-        m = m_new;
-      }
-    }
-    if (active) {
-      const A inv = l > A(0) ? A(1) / l : A(0);
-#pragma unroll
-      for (int e = 0; e < EPT; ++e) acc[e] *= inv;
-      S::store(p.out + head + static_cast<int64_t>(i) * dh, t, dh, acc);
-      if (t == 0) {
-        p.lse[bh * n + i] = l > A(0) ? static_cast<float>((m + flog2(l)) * A(kLn2)) : -INFINITY;
-      }
-    }
+    const KeyRange kr = key_range<LOCAL>(p.cnt + b * (n + 1), p.pos + b * n, p.valid + b * n, q0, qlast, i, active,
+                                         w, n, band);
+    fwd_tile<T, VEC, NCH, G, EXACT>(p, sk, sv, bh, i, active, kr.blo, kr.bhi, kr.c_lo, kr.c_hi, kr.rows);
   }
 }
 
@@ -596,16 +614,26 @@ __device__ __forceinline__ int block_compact(bool flag, int* __restrict__ warp, 
   return total;
 }
 
-// The forward in the same way (opt-in: DIFFKFC_CUDA_FWD_SPARSE=1; not yet timed on a GPU): a
-// block zero-fills its tile's queries with no key in reach (out = 0, lse = -inf, as the tile
-// kernel writes them) and computes items c * R .. c * R + R - 1 of the row's queries with a key,
-// visiting their keys in the tile kernel's order with its online softmax: bit-identical.
+// The forward in the same way (the default; DIFFKFC_CUDA_FWD_SPARSE=0 turns it off): a block zero-fills its tile's
+// queries with no key in reach (out = 0, lse = -inf, as the tile kernel writes them) and computes
+// items c * R .. c * R + R - 1 of the row's queries with a key, visiting their keys in the tile
+// kernel's order with its online softmax: bit-identical. Over a dense row (more than
+// 1 / kSparseFwdDense of its frames valid) the items' direct row loads lose to shared-memory
+// tiles (its first form, H200, B 128 H 8 N 196 Dh 64 bf16, w = 8: 0.038 against 0.044 ms at 5 %
+// valid, 0.097 against 0.083 at 50 %), so there every block of the row runs the tile kernel's loop over its
+// own tile (fwd_tile) on the row's compaction it already holds (bf16 / fp16). The choice is per
+// row (every block of a row makes the same one), and both ways give the same bits.
+constexpr int kSparseFwdDense = 4;
+
 template <typename T, int VEC, int NCH, int G, bool EXACT>
 __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_sparse_kernel(const FwdParams<T> p) {
   using A = acc_t<T>;
   using S = RowSlice<T, VEC, NCH, G, EXACT>;
   constexpr int EPT = S::EPT;
   constexpr int R = kThreads / G;
+  extern __shared__ __align__(16) unsigned char smem[];
+  T* sk = reinterpret_cast<T*>(smem);
+  T* sv = sk + static_cast<size_t>(p.bk) * p.dh;
   __shared__ BandShared<kThreads> row;
   __shared__ int qpos[kThreads];
   __shared__ int qwarp[kThreads / 32];
@@ -624,6 +652,18 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_spar
     const int64_t b = bh / p.heads;
     const int64_t head = bh * n * dh;
     band_compact<kThreads>(p.valid + b * n, 0, n, row);
+    // a dense row: the tile kernel's loop (block-uniform). 16-bit types only: in fp32 the two
+    // loops in one kernel spilled 20 bytes at Dh 32 (fp32 keeps the item loop on every row).
+    if (sizeof(T) == 2 && kSparseFwdDense * row.cnt[n] > n) {
+      const int i = c0 + g;
+      const bool active = i < n;
+      const int qlast = (c0 + R < n ? c0 + R : n) - 1;
+      const int c_lo = active ? row.cnt[band_lo(i, w)] : 0;
+      const int c_hi = active ? row.cnt[band_hi(i, w, n)] : 0;
+      fwd_tile<T, VEC, NCH, G, EXACT>(p, sk, sv, bh, i, active, row.cnt[band_lo(c0, w)],
+                                      row.cnt[band_hi(qlast, w, n)], c_lo, c_hi, row.pos);
+      continue;
+    }
     const bool keyed = tid < n && row.cnt[band_hi(tid, w, n)] > row.cnt[band_lo(tid, w)];
     const int count = block_compact<kThreads>(keyed, qwarp, qpos);
 
@@ -647,16 +687,11 @@ __global__ void __launch_bounds__(kThreads, fwd_blocks_per_sm<T>()) dma_fwd_spar
         const int64_t kj = head + static_cast<int64_t>(row.pos[c]) * dh;
         A kv[EPT];
         S::load(p.k + kj, t, dh, kv);
-        const A s = group_sum<G>(S::dot(qr, kv), gmask) * p.scale_log2;
-        const A m_new = fmaxa(m, s);
-        const A corr = fexp2(m - m_new);
-        const A pr = fexp2(s - m_new);
-        l = l * corr + pr;
+        const SoftmaxStep<A> st = online_softmax_step(group_sum<G>(S::dot(qr, kv), gmask) * p.scale_log2, m, l);
         A vv[EPT];
         S::load(p.v + kj, t, dh, vv);
 #pragma unroll
-        for (int e = 0; e < EPT; ++e) acc[e] = acc[e] * corr + pr * vv[e];
-        m = m_new;
+        for (int e = 0; e < EPT; ++e) acc[e] = acc[e] * st.corr + st.pr * vv[e];
       }
       const A inv = l > A(0) ? A(1) / l : A(0);
 #pragma unroll
@@ -831,13 +866,13 @@ cudaError_t launch_fwd(const FwdParams<T>& p, bool local, bool sparse, const uin
                        cudaStream_t stream) {
   constexpr int BQ = kThreads / G;
   const int64_t blocks = p.bh_total * ((p.n + BQ - 1) / BQ);
+  const size_t smem = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
   if constexpr (EXACT) {  // as launch_bwd's SPARSE kernels
     if (sparse && p.n <= kThreads && p.window <= kSparseMaxWindow) {
-      dma_fwd_sparse_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, 0, stream>>>(p);
+      dma_fwd_sparse_kernel<T, VEC, NCH, G, EXACT><<<grid_for(blocks), kThreads, smem, stream>>>(p);
       return cudaGetLastError();
     }
   }
-  const size_t smem = 2 * static_cast<size_t>(p.bk) * p.dh * sizeof(T);
   if (use_local(local, BQ, p.window)) {
     dma_fwd_kernel<T, VEC, NCH, G, EXACT, true><<<grid_for(blocks), kThreads, smem, stream>>>(p);
     return cudaGetLastError();

@@ -132,9 +132,13 @@ bool bwd_sparse_requested() {
 }
 
 // The SPARSE forward kernel (csrc/cuda/dma_kernel.cu, dma_fwd_sparse_kernel; the backward's
-// layout): opt-in with DIFFKFC_CUDA_FWD_SPARSE=1 until timed on a GPU; same outputs, bit for bit.
+// layout, with the tile kernel's loop over dense rows in bf16 / fp16): same outputs, bit for bit.
+// The default since it measured faster on an H100 where the keyframe tokens are sparse and within
+// 2-3 % over dense rows (2026-12-23, B 128 H 8 N 196 bf16, forward GPU ms: w 2 at 5 / 50 / 100 %
+// valid 0.0315 / 0.0659 / 0.0755 against 0.0381 / 0.0641 / 0.0739; w 8 0.0425 / 0.0872 / 0.1197
+// against 0.0466 / 0.0846 / 0.1167; benchmarks/RESULTS.md); DIFFKFC_CUDA_FWD_SPARSE=0 turns it off.
 bool fwd_sparse_requested() {
-  return env_switch("DIFFKFC_CUDA_FWD_SPARSE", false);
+  return env_switch("DIFFKFC_CUDA_FWD_SPARSE", true);
 }
 
 // int32 workspace: cnt [B, N + 1] then pos [B, N].

@@ -141,9 +141,11 @@ def test_sparse_backward_kernels_match_the_reference(monkeypatch, window, dh):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("mode", ["sparse", "half", "all", "none"])
 def test_sparse_forward_kernel_equals_the_default_one(monkeypatch, dh, n, windows, dtype, mode):
-    """``DIFFKFC_CUDA_FWD_SPARSE=1`` (opt-in): the forward that compacts the whole row visits each
+    """``DIFFKFC_CUDA_FWD_SPARSE`` (the default; ``0`` = the tile kernel): the forward that compacts the whole row visits each
     query's keys in the tile kernel's order with its online softmax, so outputs (and the lse the
-    backward reads, hence the gradients) are bit-identical; N 257, Dh 16 and w > 32 take the tile kernel."""
+    backward reads, hence the gradients) are bit-identical; N 257, Dh 16 and w > 32 take the tile kernel.
+    In bf16 its rows with more than a quarter of their frames valid ("half", "all") run the tile
+    kernel's loop inside it, the others ("sparse", "none", "edges", "one") its item loop."""
     gen = torch.Generator().manual_seed(17 * dh + n + len(mode))
     shape = (3, 2, n, dh)
     q, k, v = (make_qkv(shape, "contiguous", gen, dtype, "cuda") for _ in range(3))
