@@ -498,12 +498,15 @@ def _sample_batch(sampler, batch: list[Job], st: SampleSettings, by_id, progress
     return out
 
 
-GRAPH_FRAME_BUCKET = 32  # with recorded loops, batches are padded to a multiple of this many frames
+GRAPH_FRAME_BUCKET = 32  # with recorded loops, a batch's decoder tokens are padded to a multiple of this
 
 
 def _graph_padding(sampler, n: int) -> int | None:
     """Frames to pad a batch to when the sampler records its loops (so that batches of
-    similar lengths replay one graph), else ``None``."""
+    similar lengths replay one graph), else ``None``. As ``diffkfc train --length-bucket``,
+    the frames plus the decoder's condition tokens fill whole buckets (126 frames, 128 tokens:
+    one tile of the attention kernels, where 128 frames would take two)."""
+    from ..model import DiffKFC
     from .sampler import resolve_graph
 
     try:
@@ -512,7 +515,8 @@ def _graph_padding(sampler, n: int) -> int | None:
         return None
     if not on:
         return None
-    padded = -(-n // GRAPH_FRAME_BUCKET) * GRAPH_FRAME_BUCKET
+    lead = DiffKFC.CONDITION_TOKENS
+    padded = -(-(n + lead) // GRAPH_FRAME_BUCKET) * GRAPH_FRAME_BUCKET - lead
     limit = getattr(sampler, "max_length", None)
     return padded if limit is None else max(n, min(padded, limit))
 

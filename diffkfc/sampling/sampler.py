@@ -283,7 +283,8 @@ class Sampler:
             CUDA, a signature (batch, length, settings) is recorded the second time it is
             sampled and replayed from then on — a one-off call runs eagerly (recording
             costs about one more eager run), repeated calls and ``--jobs`` batches (padded
-            to :data:`~diffkfc.sampling.jobs.GRAPH_FRAME_BUCKET` frames) replay at the GPU's
+            so that frames + the 2 condition tokens are a multiple of
+            :data:`~diffkfc.sampling.jobs.GRAPH_FRAME_BUCKET`) replay at the GPU's
             rate (measured 5x faster at batch 1); off on the CPU (:func:`resolve_graph`).
             Calls with a ``generator``, exact transition guidance or ``return_history`` run
             eagerly. Outputs equal the eager loop's (same kernels, same order).

@@ -246,3 +246,18 @@ def test_keyframe_sources(tmp_path, sampler):
     assert ok.length == 40
     with pytest.raises(ValueError, match="unknown clip"):
         load_reference(parse_keyframe_spec("dataset:clip_b:0"), skeleton="deepmimic", data_root=root)
+
+
+def test_graph_padding_aligns_the_decoder_tokens(monkeypatch):
+    """With recorded loops a batch is padded so that its frames plus the decoder's two
+    condition tokens fill whole 32-token buckets, never past the model's maximum length."""
+    import types
+
+    from diffkfc.sampling import sampler as S
+
+    monkeypatch.setattr(S, "resolve_graph", lambda graph, device: True)
+    fake = types.SimpleNamespace(graph=True, device="cuda", max_length=196)
+    padded = {n: J._graph_padding(fake, n) for n in (1, 30, 31, 100, 126, 127, 190, 191, 196)}
+    assert padded == {1: 30, 30: 30, 31: 62, 100: 126, 126: 126, 127: 158, 190: 190, 191: 196, 196: 196}
+    monkeypatch.setattr(S, "resolve_graph", lambda graph, device: False)
+    assert J._graph_padding(fake, 100) is None
