@@ -60,8 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "and replay it: the host costs a few launches per step (CUDA, one process; with "
                         "--compile in its default mode and --length-bucket)")
     g.add_argument("--length-bucket", type=int, default=None, metavar="FRAMES",
-                   help="pad each batch to a multiple of this many frames (few shapes for --compile; 0 = the "
-                        "batch's longest motion, the default)")
+                   help="pad each batch so that its frames + the decoder's 2 condition tokens are a multiple of "
+                        "this (32: 126 frames, 128 tokens; few shapes for --compile; 0 = the batch's longest "
+                        "motion, the default)")
     g.add_argument("--group-by-length", type=int, default=None, metavar="G",
                    help="batches of similar length: each run of G batches of the shuffled epoch sorted by length, "
                         "so batches are padded less (e.g. 50; 0 = random batches, the default; not with --augment "
