@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from diffkfc import ops
-from diffkfc.data import MotionBatch, get_skeleton
+from diffkfc.data import MotionBatch, bucket_length, get_skeleton
 from diffkfc.diffusion import NoiseSchedule
 from diffkfc.training.losses import LossWeights, compile_loss
 from diffkfc.model import DiffKFC, HashEncoder, model_config
@@ -81,8 +81,7 @@ def synthetic_batches(batch: int, feature_dim: int, text_dim: int, *, min_len: i
     for lengths in lengths_stream():
         n = int(lengths.max())
         if bucket:
-            off = offset % bucket
-            n = max(n, min(-(-(n + off) // bucket) * bucket - off, max_len))
+            n = bucket_length(n, bucket, offset, max_len)
         mask = torch.arange(n)[None] < lengths[:, None]
         feats = torch.randn(batch, max_len, feature_dim, generator=g)[:, :n] * mask[..., None]
         texts = [captions[int(i)] for i in torch.randint(len(captions), (batch,), generator=g)]

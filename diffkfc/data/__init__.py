@@ -17,7 +17,8 @@ from .features import (
     PLACEMENT_CHANNELS,
     PLACEMENT_DIM,
 )
-from .humanml3d import MotionBatch, MotionDataset, collate_motions, group_std, read_captions, write_motion_dir
+from .humanml3d import (MotionBatch, MotionDataset, bucket_length, collate_motions, group_std, read_captions,
+                        write_motion_dir)
 from .keyframe_masks import body_part_mask, keyframe_count, sample_keyframes
 from .deepmimic import (
     MissingDependencyError,
@@ -32,7 +33,7 @@ __all__ = [
     "features_to_positions", "joint_feature_index", "mirror_positions",
     "positions_to_features", "rotations_to_positions",
     "features_to_placement", "placed_positions", "PLACEMENT_CHANNELS", "PLACEMENT_DIM",
-    "MotionBatch", "MotionDataset", "collate_motions", "group_std", "read_captions",
+    "MotionBatch", "MotionDataset", "bucket_length", "collate_motions", "group_std", "read_captions",
     "write_motion_dir",
     "body_part_mask", "keyframe_count", "sample_keyframes",
     "MissingDependencyError", "convert_deepmimic", "default_data_dir", "ensure_deepmimic",

@@ -155,6 +155,17 @@ class MotionBatch:
         return int(self.lengths.shape[0])
 
 
+def bucket_length(n: int, multiple: int, offset: int = 0, max_frames: "int | None" = None) -> int:
+    """``n`` frames padded up so that ``frames + offset`` is a multiple of ``multiple`` (the
+    tokens a model puts before the frames: ``DiffKFC.CONDITION_TOKENS``), but not past
+    ``max_frames`` nor below ``n``."""
+    if multiple < 1 or offset < 0:
+        raise ValueError(f"bucket_length: multiple must be >= 1 and offset >= 0, got {multiple}, {offset}")
+    off = offset % multiple
+    padded = -(-(n + off) // multiple) * multiple - off
+    return padded if max_frames is None else max(n, min(padded, int(max_frames)))
+
+
 def collate_motions(items: list[dict], n_frames: "int | None" = None, *, pad_multiple: int = 0,
                     max_frames: "int | None" = None, pad_offset: int = 0) -> MotionBatch:
     """Stack ``MotionDataset`` items into a zero-padded :class:`MotionBatch`
@@ -170,11 +181,7 @@ def collate_motions(items: list[dict], n_frames: "int | None" = None, *, pad_mul
     lengths = torch.tensor([int(it["length"]) for it in items], dtype=torch.int64)
     n = int(n_frames) if n_frames is not None else int(lengths.max())
     if pad_multiple and n_frames is None:
-        m = int(pad_multiple)
-        off = int(pad_offset) % m
-        n = -(-(n + off) // m) * m - off
-        if max_frames is not None:
-            n = max(int(lengths.max()), min(n, int(max_frames)))
+        n = bucket_length(n, int(pad_multiple), int(pad_offset), max_frames)
     if int(lengths.max()) > n:
         raise ValueError(f"n_frames={n} is shorter than the longest item ({int(lengths.max())})")
     f = items[0]["features"].shape[-1]

@@ -506,6 +506,7 @@ def _graph_padding(sampler, n: int) -> int | None:
     similar lengths replay one graph), else ``None``. As ``diffkfc train --length-bucket``,
     the frames plus the decoder's condition tokens fill whole buckets (126 frames, 128 tokens:
     one tile of the attention kernels, where 128 frames would take two)."""
+    from ..data import bucket_length
     from ..model import DiffKFC
     from .sampler import resolve_graph
 
@@ -515,10 +516,7 @@ def _graph_padding(sampler, n: int) -> int | None:
         return None
     if not on:
         return None
-    lead = DiffKFC.CONDITION_TOKENS
-    padded = -(-(n + lead) // GRAPH_FRAME_BUCKET) * GRAPH_FRAME_BUCKET - lead
-    limit = getattr(sampler, "max_length", None)
-    return padded if limit is None else max(n, min(padded, limit))
+    return bucket_length(n, GRAPH_FRAME_BUCKET, DiffKFC.CONDITION_TOKENS, getattr(sampler, "max_length", None))
 
 
 def _write_outputs(sampler, job: Job, st: SampleSettings, res: dict, out_dir: Path, formats, render_kw) -> list[Path]:

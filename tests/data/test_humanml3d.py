@@ -97,6 +97,12 @@ def test_collate(tmp_path):
         assert shifted >= longest and (shifted + offset) % 32 == 0 and shifted - 32 < longest
     with pytest.raises(ValueError, match="pad_offset"):
         collate_motions(items, pad_multiple=32, pad_offset=-1)
+    from diffkfc.data import bucket_length
+
+    assert [bucket_length(n, 32, 2) for n in (1, 30, 31, 126, 127)] == [30, 30, 62, 126, 158]
+    assert bucket_length(191, 32, 2, max_frames=196) == 196 and bucket_length(197, 32, 2, max_frames=196) == 197
+    with pytest.raises(ValueError, match="multiple"):
+        bucket_length(10, 0)
     pinned = batch.pin_memory() if torch.cuda.is_available() else None  # pinning needs a CUDA runtime
     if pinned is not None:
         assert pinned.features.is_pinned() and torch.equal(pinned.features, batch.features)
