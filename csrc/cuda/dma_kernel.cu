@@ -614,15 +614,15 @@ __device__ __forceinline__ int block_compact(bool flag, int* __restrict__ warp, 
   return total;
 }
 
-// The forward in the same way (the default; DIFFKFC_CUDA_FWD_SPARSE=0 turns it off): a block zero-fills its tile's
-// queries with no key in reach (out = 0, lse = -inf, as the tile kernel writes them) and computes
-// items c * R .. c * R + R - 1 of the row's queries with a key, visiting their keys in the tile
-// kernel's order with its online softmax: bit-identical. Over a dense row (more than
-// 1 / kSparseFwdDense of its frames valid) the items' direct row loads lose to shared-memory
+// The forward in the same way (the default; DIFFKFC_CUDA_FWD_SPARSE=0 turns it off): a block
+// zero-fills its tile's queries with no key in reach (out = 0, lse = -inf, as the tile kernel writes
+// them) and computes items c * R .. c * R + R - 1 of the row's queries with a key, visiting their
+// keys in the tile kernel's order with its online softmax: bit-identical. Over a dense row (more
+// than 1 / kSparseFwdDense of its frames valid) the items' direct row loads lose to shared-memory
 // tiles (its first form, H200, B 128 H 8 N 196 Dh 64 bf16, w = 8: 0.038 against 0.044 ms at 5 %
-// valid, 0.097 against 0.083 at 50 %), so there every block of the row runs the tile kernel's loop over its
-// own tile (fwd_tile) on the row's compaction it already holds (bf16 / fp16). The choice is per
-// row (every block of a row makes the same one), and both ways give the same bits.
+// valid, 0.097 against 0.083 at 50 %), so there every block of the row runs the tile kernel's loop
+// over its own tile (fwd_tile) on the row's compaction it already holds (bf16 / fp16). The choice
+// is per row (every block of a row makes the same one), and both ways give the same bits.
 constexpr int kSparseFwdDense = 4;
 
 template <typename T, int VEC, int NCH, int G, bool EXACT>
