@@ -23,6 +23,7 @@
 #                                            # graphs_triton: every DMA block on Triton;
 #                                            # graphs_grouped: on length-grouped batches;
 #                                            # graphs_step: the whole step as one graph (--step-graphs)
+#     bash scripts/gpu_targets.sh train_knobs  # the grouped step-graph training step: default, float-bias masks, CDT
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #                                            # (train_cli_graphs: with --step-graphs on grouped batches)
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
@@ -325,6 +326,15 @@ PYEOF
         --step-graphs --length-bucket 32 --group-by-length 50 --json "$WORK/train_grouped_fwd_sparse$V.json"
     done
     ;;
+  train_knobs)  # the length-grouped step-graph training step (as graphs_step_grouped, no tests): the default, then
+    # the decoder's key masks as float biases (DIFFKFC_SDPA_MASK=bias), then Inductor's coordinate-descent tuning
+    step train_knobs_default 200 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 --group-by-length 50 \
+      --json "$WORK/train_knobs_default.json"
+    step train_knobs_bias 200 env DIFFKFC_SDPA_MASK=bias "$PY" $T --paths fast --compile --step-graphs \
+      --length-bucket 32 --group-by-length 50 --json "$WORK/train_knobs_bias.json"
+    step train_knobs_cdt 170 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 --group-by-length 50 \
+      --inductor-options coordinate_descent_tuning=true --json "$WORK/train_knobs_cdt.json"
+    ;;
   graphs_cdt)  # the same with Inductor's coordinate-descent tuning of its generated kernels (reductions:
     # the LayerNorm / dropout backward), fast path only
     step train_graphs_cdt 260 "$PY" $T --paths fast --compile --compile-mode reduce-overhead --length-bucket 32 \
@@ -359,7 +369,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

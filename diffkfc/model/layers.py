@@ -18,8 +18,8 @@ from .. import ops
 from ..ops.choice import forced_backend as _forced_backend
 from .config import GLOBAL_WINDOW
 
-__all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS",
-           "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
+__all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
+           "sdpa_mask_kind", "SDPA_MASKS", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -245,16 +245,42 @@ class KeyframeEncoder(nn.Module):
 # ----------------------------------------------------------------------------- decoder
 
 
-def sdpa_key_mask(key_mask: torch.Tensor | None) -> torch.Tensor | None:
-    """A key mask ``[B, S]`` (True = attend) as SDPA's boolean ``attn_mask`` ``[B, 1, 1, S]``;
-    ``None`` (no padding) stays ``None``, so SDPA may take its Flash / efficient kernels.
+SDPA_MASKS = ("bool", "bias")
+
+
+def sdpa_mask_kind() -> str:
+    """How the decoder hands its key mask to SDPA (``DIFFKFC_SDPA_MASK``): ``bool`` (the
+    default, a boolean ``attn_mask``) or ``bias`` (an additive ``0 / -inf`` float mask in the
+    attention's dtype; the same scores, since ``s + 0`` is exact and ``s - inf`` is what the
+    boolean mask gives). A knob for measuring the two, not a default (``benchmarks/RESULTS.md``)."""
+    kind = os.environ.get("DIFFKFC_SDPA_MASK") or "bool"
+    if kind not in SDPA_MASKS:
+        raise ValueError(f"DIFFKFC_SDPA_MASK must be one of {SDPA_MASKS}, got {kind!r}")
+    return kind
+
+
+def sdpa_key_mask(key_mask: torch.Tensor | None, dtype: torch.dtype | None = None) -> torch.Tensor | None:
+    """A key mask ``[B, S]`` (True = attend) as SDPA's ``attn_mask`` ``[B, 1, 1, S]``: boolean,
+    or with ``dtype`` given and :func:`sdpa_mask_kind` ``bias``, additive (0 / -inf) in that
+    dtype. ``None`` (no padding) stays ``None``, so SDPA may take its Flash / efficient kernels.
 
     Rows whose keys are all masked (cross-attention to an all-padding memory) would be
     NaN; such rows attend everything instead (no host sync; real inputs never hit it).
     """
     if key_mask is None:
         return None
-    return key_mask[:, None, None, :] | ~key_mask.any(-1)[:, None, None, None]
+    mask = key_mask[:, None, None, :] | ~key_mask.any(-1)[:, None, None, None]
+    if dtype is None or not dtype.is_floating_point or sdpa_mask_kind() == "bool":
+        return mask
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, float("-inf"))
+
+
+def _attention_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype the decoder's attention computes in: autocast's where it is on, else ``x``'s."""
+    kind = x.device.type
+    if kind in ("cuda", "cpu") and torch.is_autocast_enabled(kind):
+        return torch.get_autocast_dtype(kind)
+    return x.dtype
 
 
 SDPA_BACKENDS = ("flash", "efficient", "cudnn", "math")
@@ -325,6 +351,8 @@ class _Attention(nn.Module):
                 k, v = k.to(q.dtype), v.to(q.dtype)
         else:
             q, k, v = self.qkv(x).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+        if attn_mask is not None and attn_mask.dtype != torch.bool and attn_mask.dtype != q.dtype:
+            attn_mask = attn_mask.to(q.dtype)  # a float mask built for another dtype (SDPA takes q's only)
         out = _sdpa(q, k, v, attn_mask, self.dropout if self.training else 0.0)
         return self.out(out.transpose(1, 2).reshape(b, n, d))
 
@@ -385,7 +413,8 @@ class Decoder(nn.Module):
                 kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None) -> torch.Tensor:
         """``key_mask`` ``[B, S]`` / ``memory_mask`` ``[B, M]`` bool (True = attend), ``None`` =
         no padding (SDPA without a mask: the Flash path); ``kv``: :meth:`project_memory`."""
-        self_mask, cross_mask = sdpa_key_mask(key_mask), sdpa_key_mask(memory_mask)
+        dtype = _attention_dtype(x)
+        self_mask, cross_mask = sdpa_key_mask(key_mask, dtype), sdpa_key_mask(memory_mask, dtype)
         if self.layers and all(layer.norm_first for layer in self.layers) and fused_norm_enabled(x, self.training):
             return self._forward_fused(x, self_mask, memory, cross_mask, kv)
         for i, layer in enumerate(self.layers):

@@ -414,6 +414,43 @@ def test_padded_weights_and_positions_are_kept_until_they_change():
     assert model._positions(9, "cpu").dtype == torch.float64
 
 
+def test_sdpa_mask_as_float_bias_gives_the_same_output(monkeypatch):
+    """DIFFKFC_SDPA_MASK=bias hands the decoder's key masks to SDPA as additive 0 / -inf
+    masks: the same outputs as the boolean masks over padded batches (fp32, and under CPU
+    bf16 autocast, where the bias must be built in the attention's dtype); padding frames
+    still never reach real ones; a bad value is refused naming the variable."""
+    model, b, x, _ = _decoder_case(3, 12, seed=4)
+    g = torch.Generator().manual_seed(5)
+    emb = torch.randn(b, model.config.text_dim, generator=g)
+    kf = Keyframes(torch.rand(b, 12, generator=g) < 0.3, torch.randn(b, 12, 12, generator=g))
+    pad = torch.arange(12)[None, :] < torch.tensor([12, 7, 3])[:, None]
+    t = torch.tensor([5, 400, 900])
+
+    def run():
+        with torch.no_grad():
+            return model(x, t, emb, kf, pad)
+
+    plain = run()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        plain_bf16 = run()
+    monkeypatch.setenv("DIFFKFC_SDPA_MASK", "bias")
+    assert layers.sdpa_mask_kind() == "bias"
+    bias = layers.sdpa_key_mask(pad, torch.bfloat16)
+    assert bias.dtype == torch.bfloat16 and bias.shape == (b, 1, 1, 12)
+    assert torch.equal(bias == 0, pad[:, None, None, :]) and bool(torch.isinf(bias[~pad[:, None, None, :]]).all())
+    assert layers.sdpa_key_mask(pad).dtype == torch.bool  # no dtype: boolean either way
+    torch.testing.assert_close(run(), plain, rtol=1e-5, atol=1e-6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        torch.testing.assert_close(run(), plain_bf16, rtol=2e-2, atol=2e-2)
+    moved = x.clone()
+    moved[1, 7:] += 10.0  # padding frames of row 1
+    with torch.no_grad():
+        torch.testing.assert_close(model(moved, t, emb, kf, pad)[:, :7], plain[:, :7], rtol=1e-5, atol=1e-6)
+    monkeypatch.setenv("DIFFKFC_SDPA_MASK", "float")
+    with pytest.raises(ValueError, match="DIFFKFC_SDPA_MASK"):
+        run()
+
+
 def test_sdpa_backend_knob(monkeypatch):
     """DIFFKFC_SDPA restricts the decoder's attention kernels (a measuring knob): the
     same output with the math kernel on the CPU; a bad name is refused naming the variable;
