@@ -23,6 +23,7 @@
 #                                            # graphs_triton: every DMA block on Triton;
 #                                            # graphs_grouped: on length-grouped batches;
 #                                            # graphs_step: the whole step as one graph (--step-graphs)
+#     bash scripts/gpu_targets.sh report     # sampling GPU tests; B 512 paper / small with the reference and run_jobs; DDPM-1000
 #     bash scripts/gpu_targets.sh train_knobs  # the grouped step-graph training step: default, float-bias masks, CDT
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #                                            # (train_cli_graphs: with --step-graphs on grouped batches)
@@ -189,6 +190,17 @@ PYEOF
   world_b8)  # the same at batch 8, the normal matrix itself (past NORMAL_MATRIX_MAX) against factored
     step world_b8_dense 60 "$PY" benchmarks/profile_world.py --batch 8 --dense on --rows 10
     step world_b8_factored 60 "$PY" benchmarks/profile_world.py --batch 8 --dense off --rows 10
+    ;;
+  report)  # what a user's report needs: the graph sampler's GPU tests (the fast path against the pure-PyTorch one),
+    # then sampling at B 512 (per-row seeds, recorded, the reference in the same run, run_jobs) for paper and small,
+    # and DDPM-1000 at B 512
+    step sampling_tests 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
+      tests/sampling/test_world_linear.py tests/sampling/test_world_guidance.py
+    step report_ddim50 200 "$PY" benchmarks/bench_sample.py --presets paper,small --length 196 --samplers ddim50 \
+      --precisions bf16-true --batch 512 --configs paper --paths graph,reference --jobs 512 --budget-s 150 \
+      --json "$WORK/report_ddim50.json"
+    step report_ddpm1000 150 "$PY" benchmarks/bench_sample.py --presets paper --length 196 --samplers ddpm1000 \
+      --precisions bf16-true --batch 512 --configs paper --paths graph --json "$WORK/report_ddpm1000.json"
     ;;
   sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
@@ -369,7 +381,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
