@@ -230,17 +230,20 @@ def time_jobs(sampler, cfg, n_jobs: int, settings, device, min_len: int, max_len
             for i, length in enumerate(lengths):
                 f.write(json.dumps({"id": f"j{i}", "text": f"a person does motion {i % 37}", "length": length,
                                     "seed": i}) + "\n")
-        # warm-up on a copy of the first batch's worth (different out dir: nothing skipped)
-        J.run_jobs(sampler, path, f"{tmp}/warm", settings=settings.replace(steps=3), batch_size=64,
-                   rank=0, world=1, progress=False)
-        _sync(device)
-        t0 = time.perf_counter()
-        counts = J.run_jobs(sampler, path, f"{tmp}/out", settings=settings, batch_size=512, rank=0, world=1,
-                            progress=False)
-        _sync(device)
-        dt = time.perf_counter() - t0
-    return {"jobs": n_jobs, "seconds": dt, "motions_per_s": n_jobs / dt, "counts": counts,
-            "lengths": f"{min_len}..{max_len}"}
+        # The warm-up is the same run into another directory (nothing skipped): with recorded
+        # loops each batch shape (rows, padded length) records its graph there, once per process,
+        # as a long job list does in its first batches; its time is reported too.
+        times, counts = [], None
+        for out in ("warm", "out"):
+            t0 = time.perf_counter()
+            counts = J.run_jobs(sampler, path, f"{tmp}/{out}", settings=settings, batch_size=512, rank=0, world=1,
+                                progress=False)
+            _sync(device)
+            times.append(time.perf_counter() - t0)
+        batches = len(J._batches(J.read_jobs(path), 512, 1.25))
+    first, dt = times
+    return {"jobs": n_jobs, "seconds": dt, "motions_per_s": n_jobs / dt, "first_run_seconds": first,
+            "batches": batches, "counts": counts, "lengths": f"{min_len}..{max_len}"}
 
 
 def main(argv=None) -> int:
@@ -362,10 +365,12 @@ def main(argv=None) -> int:
             try:
                 r = time_jobs(sampler, cfg, a.jobs, st, device, min(40, n), n)
                 r.update(preset=preset, sampler=sname, config="paper+text (text-only jobs: text CFG only)",
-                         precision=prec, warmup="one 3-step run_jobs of the same jobs")
+                         precision=prec, warmup="one full run_jobs of the same jobs (first_run_seconds: it "
+                                                "records each batch shape's loop), then 1 timed run")
                 jobs_rows.append(r)
                 print(f"{preset:>6} jobs={a.jobs} {sname} run_jobs (npz) {r['seconds']:8.3f} s "
-                      f"{r['motions_per_s']:9.1f} motions/s", flush=True)
+                      f"{r['motions_per_s']:9.1f} motions/s ({r['batches']} batches; first run, recording: "
+                      f"{r['first_run_seconds']:.3f} s)", flush=True)
             except Exception as exc:  # report, do not lose the table
                 print(f"{preset:>6} jobs: failed: {type(exc).__name__}: {exc}", flush=True)
         variants = [(q_, False) for q_ in a.precisions.split(",")]
