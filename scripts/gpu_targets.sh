@@ -24,6 +24,7 @@
 #                                            # graphs_grouped: on length-grouped batches;
 #                                            # graphs_step: the whole step as one graph (--step-graphs)
 #     bash scripts/gpu_targets.sh report     # sampling GPU tests; B 512 paper / small with the reference and run_jobs; DDPM-1000
+#     bash scripts/gpu_targets.sh jobs       # run_jobs on 512 text-only jobs under cProfile
 #     bash scripts/gpu_targets.sh train_knobs  # the grouped step-graph training step: default, float-bias masks, CDT
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #                                            # (train_cli_graphs: with --step-graphs on grouped batches)
@@ -201,6 +202,12 @@ PYEOF
       --json "$WORK/report_ddim50.json"
     step report_ddpm1000 150 "$PY" benchmarks/bench_sample.py --presets paper --length 196 --samplers ddpm1000 \
       --precisions bf16-true --batch 512 --configs paper --paths graph --json "$WORK/report_ddpm1000.json"
+    ;;
+  jobs)  # run_jobs at B 512 on 512 text-only jobs of 40-196 frames (7 batch shapes): the bench under cProfile, to see
+    # where a batch's ~2.5 s goes (2026-12-23: the same eagerly, first sight of each shape, and recording, second)
+    step jobs_profile 200 "$PY" -m cProfile -s cumulative benchmarks/bench_sample.py --presets paper --length 196 \
+      --samplers ddim50 --precisions bf16-true --batch 512 --configs paper --paths graph --jobs 512 \
+      --json "$WORK/jobs.json"
     ;;
   sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
@@ -381,7 +388,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
