@@ -28,6 +28,7 @@
 #     bash scripts/gpu_targets.sh train_knobs  # the grouped step-graph training step: default, float-bias masks, CDT
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #                                            # (train_cli_graphs: with --step-graphs on grouped batches)
+#     bash scripts/gpu_targets.sh train_cli_workers  # the same with --num-workers 0 and 2
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
@@ -383,12 +384,22 @@ PYEOF
       --length-bucket 32 --max-steps 400 --save-every 100 --log-every 50
     cp /tmp/train_cli_graphs/log.jsonl "$WORK/train_cli_graphs_log.jsonl" 2>/dev/null || true
     ;;
+  train_cli_workers)  # the train_cli_graphs loop with the batches collated in the main process (--num-workers 0, the
+    # default) and in 2 data-loader workers: whether the ~3-6 ms of host collation per batch costs step time
+    for W in 0 2; do
+      rm -rf "/tmp/train_cli_workers$W"
+      step "train_cli_workers$W" 240 "$PY" -m diffkfc train --data .carry/deepmimic --out "/tmp/train_cli_workers$W" \
+        --preset paper --compile --step-graphs --length-bucket 32 --group-by-length 50 --batch-size 64 \
+        --max-steps 300 --save-every 300 --log-every 50 --num-workers $W
+      cp "/tmp/train_cli_workers$W/log.jsonl" "$WORK/train_cli_workers${W}_log.jsonl" 2>/dev/null || true
+    done
+    ;;
   combo)  # the whole loss compiled with Inductor's combo kernels (independent small kernels launched as one)
     step train_combo 170 "$PY" $T --paths fast --compile --inductor-options combo_kernels=true --length-bucket 32 \
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
