@@ -33,6 +33,25 @@ def test_round_trip(tmp_path):
         assert all(z[k].dtype != object for k in z.files)
 
 
+def test_written_uncompressed_and_compressed_files_still_read(tmp_path):
+    """Members are stored, not deflated (zlib cost ~50x the write time for ~10 % of the
+    bytes); a file with the same members compressed, as older versions wrote, reads the same."""
+    import zipfile
+
+    path = save_motion_npz(tmp_path / "m.npz", **_kwargs())
+    with zipfile.ZipFile(path) as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
+        members = {i.filename: z.read(i.filename) for i in z.infolist()}
+    old = tmp_path / "old.npz"
+    with zipfile.ZipFile(old, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    a, b = load_motion_npz(path), load_motion_npz(old)
+    np.testing.assert_array_equal(a.features, b.features)
+    np.testing.assert_array_equal(a.joints, b.joints)
+    assert (a.text, a.settings, a.seed, a.length) == (b.text, b.settings, b.seed, b.length)
+
+
 def test_features_none_and_t_minus_one(tmp_path):
     rec = load_motion_npz(save_motion_npz(tmp_path / "a.npz", **_kwargs(features=None)))
     assert rec.features.shape == (30, 0)
