@@ -10,6 +10,8 @@ vector is ``(sin theta, 0, cos theta)``.  Quaternions are ``(w, x, y, z)``.  The
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -247,18 +249,68 @@ def swing_rotations(rest: np.ndarray, target: np.ndarray, *, safe_deg: float = 1
     """
     rot = minimal_rotation(rest, target, opposite_tol=1e-8)
     theta = np.degrees(np.arccos(np.clip(target @ rest, -1.0, 1.0)))
-    max_step = np.radians(max_step_deg)
+    max_step = math.radians(max_step_deg)
+    # The carried frames depend on each other, so they run one by one, on Python floats:
+    # numpy's per-call overhead on 3-vectors made this loop ~70 % of writing a BVH.
+    r0 = [float(x) for x in np.asarray(rest, np.float64)]
+    targets, thetas, rows = target.tolist(), theta.tolist(), rot.tolist()
     carrying = False
-    for t in range(1, len(target)):
-        if not carrying and theta[t] <= safe_deg:
+    for t in range(1, len(targets)):
+        if not carrying and thetas[t] <= safe_deg:
             continue
-        prev = rot[t - 1]
-        carried = minimal_rotation(prev @ rest, target[t], opposite_tol=1e-8) @ prev
-        q = rot[t] @ carried.T  # a rotation about target[t]
-        sin = 0.5 * target[t] @ np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]])
-        delta = np.arctan2(sin, 0.5 * (np.trace(q) - 1.0))
-        weight = np.clip((limit_deg - theta[t]) / (limit_deg - safe_deg), 0.0, 1.0)
-        step = np.clip(weight * delta, -max_step, max_step)
-        rot[t] = axis_angle(target[t], step) @ carried
-        carrying = not (theta[t] <= safe_deg and abs(step - delta) < 1e-9)
-    return rot
+        prev, tgt = rows[t - 1], targets[t]
+        carried = _matmul3(_minimal_rotation3(_matvec3(prev, r0), tgt, 1e-8), prev)
+        q = _matmul3(rows[t], _transpose3(carried))  # a rotation about target[t]
+        sin = 0.5 * (tgt[0] * (q[2][1] - q[1][2]) + tgt[1] * (q[0][2] - q[2][0]) + tgt[2] * (q[1][0] - q[0][1]))
+        delta = math.atan2(sin, 0.5 * (q[0][0] + q[1][1] + q[2][2] - 1.0))
+        weight = min(max((limit_deg - thetas[t]) / (limit_deg - safe_deg), 0.0), 1.0)
+        step = min(max(weight * delta, -max_step), max_step)
+        rows[t] = _matmul3(_axis_angle3(tgt, step), carried)
+        carrying = not (thetas[t] <= safe_deg and abs(step - delta) < 1e-9)
+    return np.asarray(rows, dtype=np.float64).reshape(rot.shape)
+
+
+# 3-vector / 3x3 helpers on Python floats (lists), for the sequential loop above; the same
+# formulas as minimal_rotation and axis_angle.
+def _matmul3(a, b):
+    return [[a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)] for i in range(3)]
+
+
+def _matvec3(a, v):
+    return [a[i][0] * v[0] + a[i][1] * v[1] + a[i][2] * v[2] for i in range(3)]
+
+
+def _transpose3(a):
+    return [[a[0][i], a[1][i], a[2][i]] for i in range(3)]
+
+
+def _skew3(v):
+    return [[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]]
+
+
+def _minimal_rotation3(a, b, opposite_tol: float, eps: float = 1e-9):
+    """:func:`minimal_rotation` of one pair of 3-vectors."""
+    na, nb = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]), math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+    eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    if not (na > eps and nb > eps):
+        return eye
+    a, b = [x / na for x in a], [x / nb for x in b]
+    c = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    if c < -1.0 + opposite_tol:  # half turn about an axis perpendicular to a: R = 2 n n^T - I
+        helper = [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0]
+        n = [a[1] * helper[2] - a[2] * helper[1], a[2] * helper[0] - a[0] * helper[2],
+             a[0] * helper[1] - a[1] * helper[0]]
+        nn = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        n = [x / nn for x in n]
+        return [[2 * n[i] * n[j] - eye[i][j] for j in range(3)] for i in range(3)]
+    k = _skew3([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    kk = _matmul3(k, k)
+    return [[eye[i][j] + k[i][j] + kk[i][j] / (1.0 + c) for j in range(3)] for i in range(3)]
+
+
+def _axis_angle3(axis, angle: float):
+    """:func:`axis_angle` of one unit axis."""
+    k = _skew3(axis)
+    kk = _matmul3(k, k)
+    s, c = math.sin(angle), math.cos(angle)
+    return [[(1.0 if i == j else 0.0) + s * k[i][j] + (1 - c) * kk[i][j] for j in range(3)] for i in range(3)]
