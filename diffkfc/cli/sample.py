@@ -97,8 +97,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--batch-size", type=int, default=64, help="jobs per batch (default 64)")
     o.add_argument("--data-root", metavar="DIR", help="dataset directory for dataset:<name> keyframes")
     o.add_argument("--overwrite", action="store_true", help="re-sample jobs whose outputs exist")
+    o.add_argument("--writers", default="auto", metavar="N|auto",
+                   help="with --jobs: 1 = one writer thread, N > 1 = N writer processes (a gif takes seconds of CPU, "
+                        "a BVH tens of ms); auto (default): processes (up to 8, a core left) for 16+ jobs with "
+                        "bvh/gif/mp4 files, else one thread")
     o.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true",
                    help="no progress bars (they show only on a terminal anyway)")
+
+
+def _writers(value: str, jobs_path, formats) -> int:
+    """``--writers``: an int >= 1, or ``auto`` (:func:`~diffkfc.sampling.jobs.default_writers`
+    for the number of lines of the jobs file)."""
+    from diffkfc.sampling import jobs as J
+
+    if str(value).strip().lower() == "auto":
+        with open(jobs_path, encoding="utf-8", errors="replace") as f:
+            n = sum(1 for line in f if line.strip())
+        return J.default_writers(n, formats)
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"--writers must be an int >= 1 or auto, got {value!r}")
+    return n
 
 
 def settings_from_args(args: argparse.Namespace) -> SampleSettings:
@@ -167,10 +189,11 @@ def run_from_args(args: argparse.Namespace) -> int:
             raise ValueError("--jobs cannot be combined with --text / --keyframes (put them in the jobs file)")
         if not Path(args.jobs).is_file():
             raise FileNotFoundError(f"--jobs: file not found: {args.jobs}")
+        writers = _writers(args.writers, args.jobs, formats)
         sampler = _load_sampler(args)
         counts = J.run_jobs(sampler, args.jobs, args.out, settings=settings, formats=formats,
                             batch_size=args.batch_size, data_root=args.data_root, progress=not args.quiet,
-                            overwrite=args.overwrite)
+                            overwrite=args.overwrite, writers=writers)
         print(f"diffkfc sample: {counts['ok']} ok, {counts['skipped']} skipped, {counts['error']} error(s) -> {args.out}")
         _print_page(args.out, formats)
         return 1 if counts["error"] else 0

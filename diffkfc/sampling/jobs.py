@@ -53,7 +53,7 @@ from .references import KeyframeSpec, frames_at_rate, keyframes_from_references,
 from .settings import SampleSettings
 
 __all__ = ["Job", "JobError", "validate_job_id", "parse_job", "read_jobs", "shard", "dist_env", "run_jobs",
-           "read_manifest", "MANIFEST", "output_paths", "job_seed"]
+           "read_manifest", "MANIFEST", "output_paths", "job_seed", "default_writers", "WriterInfo"]
 
 MANIFEST = "manifest.jsonl"
 MERGED = "manifest.merged"  # rank 0 writes the run token here once manifest.jsonl is complete
@@ -330,7 +330,10 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
     Returns counts by status. ``overwrite=True`` re-samples jobs whose outputs exist.
     ``writers=1`` writes each batch's files in a background thread while the next batch
     samples (at most ``2 × batch_size`` finished motions wait to be written); ``0`` writes
-    them in the calling thread. The outputs are the same.
+    them in the calling thread; ``N > 1`` in ``N`` worker processes (started with
+    ``spawn``, ~2 s each, in parallel): a gif takes seconds and a BVH tens of ms of CPU
+    (``benchmarks/bench_write.py``), which one thread cannot keep up with at the GPU's
+    sampling rate. The outputs are the same. :func:`default_writers` picks one.
 
     ``sampler`` is a :class:`~diffkfc.sampling.Sampler` (with text encoder, statistics and
     skeleton). ``on_output(job)`` is called after each job's files are written (a hook for
@@ -339,6 +342,8 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
     from tqdm.auto import tqdm
 
     formats = _check_formats(formats)
+    if not isinstance(writers, int) or isinstance(writers, bool) or writers < 0:
+        raise ValueError(f"writers must be an int >= 0, got {writers!r}")
     if rank is None or world is None:
         rank, world = dist_env()
     out_dir = Path(out_dir)
@@ -411,9 +416,10 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                         on_output(job)
                 bar.update(1)
 
-        # one writer thread: npz / BVH / gif writing overlaps the sampling of the next batch
-        # (one thread, so matplotlib never renders from two threads at once)
-        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffkfc-writer") if writers else None
+        # npz / BVH / gif writing overlaps the sampling of the next batch: one writer thread (one,
+        # so matplotlib never renders from two threads at once), or worker processes
+        pool = _writer_pool(writers)
+        info = WriterInfo(sampler.skeleton, sampler.model_id)
         try:
             for batch in batches:
                 st = by_id[batch[0].id][0]
@@ -428,7 +434,7 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                     bar.update(len(batch))
                     continue
                 for job, res in zip(batch, results):
-                    args = (sampler, job, st, res, out_dir, formats, render_kw or {})
+                    args = (info, job, st, res, out_dir, formats, render_kw or {})
                     if pool is None:
                         fut: Future = Future()
                         try:
@@ -493,7 +499,7 @@ def _sample_batch(sampler, batch: list[Job], st: SampleSettings, by_id, progress
     feats = res.features_raw if res.features_raw is not None else res.features
     out = []
     for i, job in enumerate(batch):
-        out.append({"features": feats[i, : job.length].detach().float().cpu(),
+        out.append({"features": feats[i, : job.length].detach().float().cpu().numpy(),
                     "keyframe_idx": list(frames[i] or ())})
     return out
 
@@ -519,13 +525,48 @@ def _graph_padding(sampler, n: int) -> int | None:
     return bucket_length(n, GRAPH_FRAME_BUCKET, DiffKFC.CONDITION_TOKENS, getattr(sampler, "max_length", None))
 
 
-def _write_outputs(sampler, job: Job, st: SampleSettings, res: dict, out_dir: Path, formats, render_kw) -> list[Path]:
+@dataclass(frozen=True)
+class WriterInfo:
+    """What the writer needs of the sampler (picklable, for writer processes)."""
+
+    skeleton: str
+    model_id: str
+
+
+def default_writers(n_jobs: int, formats: Sequence[str], cpus: int | None = None) -> int:
+    """The writers :func:`run_jobs` should use: worker processes (up to 8, one core left to
+    the sampling loop) when at least 16 jobs write BVH, gif or mp4 files, else one thread
+    (``.npz`` alone: ~2.5 ms a motion, ~400 motions/s on one thread)."""
+    if cpus is None:
+        cpus = os.cpu_count() or 1
+    slow = set(formats) & {"bvh", "gif", "mp4"}
+    if not slow or n_jobs < 16 or cpus < 3:
+        return 1
+    return min(8, cpus - 1, n_jobs)
+
+
+def _writer_pool(writers: int):
+    if writers == 0:
+        return None
+    if writers == 1:
+        return ThreadPoolExecutor(max_workers=1, thread_name_prefix="diffkfc-writer")
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn: the sampling process holds a CUDA context and threads, which a forked child must not inherit
+    return ProcessPoolExecutor(max_workers=writers, mp_context=multiprocessing.get_context("spawn"))
+
+
+def _write_outputs(info: WriterInfo, job: Job, st: SampleSettings, res: dict, out_dir: Path, formats,
+                   render_kw) -> list[Path]:
+    import torch
+
     from diffkfc.data.features import features_to_positions
     from diffkfc.data.skeleton import get_skeleton
     from diffkfc.io import positions_to_bvh, render_motion, save_motion_npz
 
-    sk = get_skeleton(sampler.skeleton)
-    feats = res["features"]
+    sk = get_skeleton(info.skeleton)
+    feats = torch.as_tensor(res["features"])
     joints = features_to_positions(feats, sk).numpy()
     paths = output_paths(out_dir, job.id, formats)
     settings = st.to_dict()
@@ -543,5 +584,5 @@ def _write_outputs(sampler, job: Job, st: SampleSettings, res: dict, out_dir: Pa
         written.append(path)
     save_motion_npz(paths["npz"], features=feats.numpy(), joints=joints, text=job.text,
                     keyframe_idx=np.asarray(res["keyframe_idx"], np.int64), settings=settings, seed=job.seed,
-                    model_id=sampler.model_id, skeleton=sk.name, fps=sk.fps, length=job.length)
+                    model_id=info.model_id, skeleton=sk.name, fps=sk.fps, length=job.length)
     return [paths["npz"], *written]

@@ -106,23 +106,41 @@ def test_output_independent_of_batch(tmp_path, sampler, world):
         np.testing.assert_allclose(fa, fb, rtol=1e-4, atol=1e-5)
 
 
-def test_writer_thread_gives_the_same_outputs(tmp_path, sampler):
-    """Files written in the background thread equal those written in line, and every job is
-    recorded once."""
+def test_writer_thread_and_processes_give_the_same_outputs(tmp_path, sampler):
+    """Files written in the background thread, or in two writer processes, equal those
+    written in line, and every job is recorded once; a bad ``writers`` is refused by name."""
     jobs = _jobs_file(tmp_path, 5)
-    a, b = tmp_path / "a", tmp_path / "b"
-    seen = []
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    seen, seen_c = [], []
     ca = J.run_jobs(sampler, jobs, a, settings=FAST, formats=["npz", "bvh"], batch_size=2, rank=0, world=1,
                     progress=False, writers=0)
     cb = J.run_jobs(sampler, jobs, b, settings=FAST, formats=["npz", "bvh"], batch_size=2, rank=0, world=1,
                     progress=False, writers=1, on_output=lambda j: seen.append(j.id))
-    assert ca == cb == {"ok": 5, "skipped": 0, "error": 0} and sorted(seen) == [f"job{i}" for i in range(5)]
-    for i in range(5):
-        np.testing.assert_array_equal(load_motion_npz(a / f"job{i}.npz").features,
-                                      load_motion_npz(b / f"job{i}.npz").features)
-        assert (a / f"job{i}.bvh").read_text() == (b / f"job{i}.bvh").read_text()
-    man = [json.loads(line) for line in (b / J.MANIFEST).read_text().splitlines()]
-    assert sorted(m["id"] for m in man) == [f"job{i}" for i in range(5)]
+    cc = J.run_jobs(sampler, jobs, c, settings=FAST, formats=["npz", "bvh"], batch_size=2, rank=0, world=1,
+                    progress=False, writers=2, on_output=lambda j: seen_c.append(j.id))
+    assert ca == cb == cc == {"ok": 5, "skipped": 0, "error": 0}
+    assert sorted(seen) == sorted(seen_c) == [f"job{i}" for i in range(5)]
+    for out in (b, c):
+        for i in range(5):
+            ra, ro = load_motion_npz(a / f"job{i}.npz"), load_motion_npz(out / f"job{i}.npz")
+            np.testing.assert_array_equal(ra.features, ro.features)
+            np.testing.assert_array_equal(ra.joints, ro.joints)
+            assert (a / f"job{i}.bvh").read_text() == (out / f"job{i}.bvh").read_text()
+        man = [json.loads(line) for line in (out / J.MANIFEST).read_text().splitlines()]
+        assert sorted(m["id"] for m in man) == [f"job{i}" for i in range(5)]
+    with pytest.raises(ValueError, match="writers"):
+        J.run_jobs(sampler, jobs, tmp_path / "d", settings=FAST, rank=0, world=1, progress=False, writers=-1)
+    assert not (tmp_path / "d").exists()  # refused before any work
+
+
+def test_default_writers():
+    """Worker processes only where they pay: BVH / gif / mp4 files for at least 16 jobs, and
+    cores to spare (one left to the sampling loop, 8 at most)."""
+    assert J.default_writers(100, ("npz",), cpus=16) == 1
+    assert J.default_writers(100, ("npz", "bvh", "gif"), cpus=16) == 8
+    assert J.default_writers(100, ("npz", "gif"), cpus=4) == 3
+    assert J.default_writers(15, ("npz", "gif"), cpus=16) == 1
+    assert J.default_writers(100, ("npz", "gif"), cpus=2) == 1
 
 
 def test_writer_errors_are_recorded(tmp_path, sampler, monkeypatch):
@@ -200,6 +218,16 @@ def test_cli_bad_input(tmp_path, ckpt, argv, exc, match):
     with pytest.raises(exc, match=match):
         run_from_args(_args(*argv, "--checkpoint", str(ckpt), "--out", str(tmp_path / "o")))
     assert not list((tmp_path).glob("o/*.npz"))
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-3"])
+def test_cli_bad_writers(tmp_path, ckpt, value):
+    """``--writers`` takes an int >= 1 or auto; anything else is refused by name before any work."""
+    jobs = _jobs_file(tmp_path, 2)
+    with pytest.raises(ValueError, match="--writers"):
+        run_from_args(_args("--jobs", str(jobs), "--writers", value, "--checkpoint", str(ckpt),
+                            "--out", str(tmp_path / "o")))
+    assert not (tmp_path / "o").exists()
 
 
 def test_missing_default_checkpoint(tmp_path, monkeypatch):
