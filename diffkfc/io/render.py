@@ -8,9 +8,10 @@ the motion travels far (``follow=None`` decides: trajectory span > 2 x the pose 
 follows the root with a window of one pose size; things outside the window are hidden.
 
 matplotlib (extra ``viz``) is imported on first use, without pyplot and without touching
-the global backend (an Agg canvas is attached to a bare ``Figure``). gif goes through
-matplotlib's ``PillowWriter``; mp4 through ``FFMpegWriter`` with the ffmpeg of
-``imageio-ffmpeg`` or the one on ``PATH``. Files are written atomically.
+the global backend (an Agg canvas is attached to a bare ``Figure``). gif frames are drawn
+on that canvas and saved by Pillow with one palette for the whole motion (:func:`_gif_palette`);
+mp4 goes through ``FFMpegWriter`` with the ffmpeg of ``imageio-ffmpeg`` or the one on
+``PATH``. Files are written atomically.
 """
 from __future__ import annotations
 
@@ -64,6 +65,29 @@ def _clip(points: np.ndarray, cx, cz, r) -> np.ndarray:
     return out
 
 
+def _gif_palette(samples):
+    """One 255-colour palette (median cut) for every frame of a gif, from a strip of
+    ``samples`` (PIL RGB frames: a few spread over the motion and its keyframe frames, so
+    the keyframe colour is in it). Quantising each frame to its own palette, as matplotlib's
+    ``PillowWriter`` leaves PIL to do, took 40 % of a gif's time (8.6 ms of ~22 a frame)."""
+    from PIL import Image
+
+    w, h = samples[0].size
+    strip = Image.new("RGB", (w * len(samples), h))
+    for i, im in enumerate(samples):
+        strip.paste(im, (i * w, 0))
+    return strip.quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+
+
+def _save_gif(images, palette, path, fps: float) -> None:
+    """``images`` (PIL RGB) mapped onto ``palette`` (nearest colour, no dithering) and saved as
+    one looping gif of ``int(1000 / fps)`` ms frames (as ``PillowWriter``)."""
+    from PIL import Image
+
+    frames = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in images]
+    frames[0].save(path, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+
+
 def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(), title: str = "",
                   size: tuple[float, float] = (4.0, 4.0), dpi: int = 80, stride: int = 1,
                   max_frames: int | None = None, follow: bool | None = None,
@@ -92,6 +116,7 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
     from matplotlib import animation, rc_context
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from PIL import Image
 
     pairs = np.array([(p, j) for j, p in enumerate(skeleton.parents) if p >= 0], dtype=np.int64).reshape(-1, 2)
     floor = pos[..., 1].min()
@@ -154,9 +179,16 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
 
     def write(tmp: Path) -> None:
         if fmt == ".gif":
-            writer = animation.PillowWriter(fps=fps / stride)
-        else:
-            writer = animation.FFMpegWriter(fps=fps / stride, codec="h264")
+            images = []
+            for f in frames:
+                draw(int(f))
+                fig.canvas.draw()
+                images.append(Image.fromarray(np.ascontiguousarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])))
+            sample = [int(i) for i in np.linspace(0, len(frames) - 1, min(8, len(frames)))]
+            sample += [i for i, f in enumerate(frames) if np.any((keys >= f) & (keys < f + stride))][:8]
+            _save_gif(images, _gif_palette([images[i] for i in dict.fromkeys(sample)]), tmp, fps / stride)
+            return
+        writer = animation.FFMpegWriter(fps=fps / stride, codec="h264")
         with rc_context({"animation.ffmpeg_path": ffmpeg} if ffmpeg else {}):
             with writer.saving(fig, str(tmp), dpi):
                 for f in frames:
