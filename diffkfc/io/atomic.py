@@ -30,6 +30,8 @@ def atomic_write(path: str | os.PathLike, writer_fn: Callable[[Path], T], *, fsy
     ``.<name>.<random>.tmp<suffix>``; it may write it, or replace it, by any means. If it
     raises, the temporary file is removed, ``path`` is untouched and the error propagates.
     Parent directories are created. The file gets the usual ``0o666 & ~umask`` mode.
+    ``fsync`` (default) syncs the file to disk before the rename, so that it survives a power
+    loss too; without it the rename still never exposes a partial file to other processes.
     Returns what ``writer_fn`` returns.
     """
     path = Path(path)
@@ -57,6 +59,6 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     atomic_write(path, lambda tmp: tmp.write_bytes(data))
 
 
-def atomic_write_text(path: str | os.PathLike, text: str, *, encoding: str = "utf-8") -> None:
-    """Atomically write ``text`` to ``path``."""
-    atomic_write(path, lambda tmp: tmp.write_text(text, encoding=encoding))
+def atomic_write_text(path: str | os.PathLike, text: str, *, encoding: str = "utf-8", fsync: bool = True) -> None:
+    """Atomically write ``text`` to ``path`` (``fsync``: as :func:`atomic_write`)."""
+    atomic_write(path, lambda tmp: tmp.write_text(text, encoding=encoding), fsync=fsync)

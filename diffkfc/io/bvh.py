@@ -175,13 +175,13 @@ def _euler(local: np.ndarray, order: str) -> tuple[list[str], np.ndarray]:
 
 
 def positions_to_bvh(joints, skeleton, path, *, fps: float, scale: float = 100.0,
-                     order: str = "auto") -> Path:
+                     order: str = "auto", fsync: bool = True) -> Path:
     """Write joint positions ``[T, J, 3]`` (metres, y up) on ``skeleton`` as a BVH file.
 
     ``scale`` converts metres to file units (100: centimetres); ``order`` is the Euler
     order of the rotation channels (``"auto"``: chosen per joint, or one of ``"ZYX"``,
     ``"ZXY"``, ...). See the module docstring for the rest-pose and rotation choices.
-    The file is written atomically. Returns the path.
+    The file is written atomically (``fsync``: as :func:`~diffkfc.io.atomic_write`). Returns the path.
     """
     pos = check_joints(joints, skeleton)
     fps = check_fps(fps)
@@ -226,7 +226,7 @@ def positions_to_bvh(joints, skeleton, path, *, fps: float, scale: float = 100.0
     values = np.concatenate([pos[:, 0] * scale, euler[:, dfs].reshape(pos.shape[0], -1)], axis=1)
     buf = _io.StringIO()
     np.savetxt(buf, values, fmt="%.6f", delimiter=" ")
-    atomic_write_text(path, "\n".join(lines) + "\n" + buf.getvalue())
+    atomic_write_text(path, "\n".join(lines) + "\n" + buf.getvalue(), fsync=fsync)
     return Path(path)
 
 

@@ -82,8 +82,9 @@ def _json_default(o: Any):
 
 def save_motion_npz(path, *, features, joints, text: str, keyframe_idx, settings: Mapping[str, Any],
                     seed: int, model_id: str, skeleton: str, fps: float, length: int,
-                    extra: Mapping[str, Any] | None = None) -> Path:
-    """Check the arguments and write them atomically to ``path`` (see the module docstring).
+                    extra: Mapping[str, Any] | None = None, fsync: bool = True) -> Path:
+    """Check the arguments and write them atomically to ``path`` (see the module docstring;
+    ``fsync``: as :func:`~diffkfc.io.atomic_write`).
 
     ``features=None`` stores an empty ``[T, 0]`` array. Raises ``ValueError``/``TypeError``
     naming the bad argument; nothing is written then. Returns the path.
@@ -126,7 +127,7 @@ def save_motion_npz(path, *, features, joints, text: str, keyframe_idx, settings
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
 
-    atomic_write(path, write)
+    atomic_write(path, write, fsync=fsync)
     return Path(path)
 
 

@@ -91,12 +91,13 @@ def _save_gif(images, palette, path, fps: float) -> None:
 def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(), title: str = "",
                   size: tuple[float, float] = (4.0, 4.0), dpi: int = 80, stride: int = 1,
                   max_frames: int | None = None, follow: bool | None = None,
-                  elev: float = 15.0, azim: float = -60.0) -> Path:
+                  elev: float = 15.0, azim: float = -60.0, fsync: bool = True) -> Path:
     """Render ``joints [T, J, 3]`` (metres, y up) on ``skeleton`` to ``path`` (``.gif``/``.mp4``).
 
     Every ``stride``-th frame is drawn (raised so that at most ``max_frames`` are drawn);
     playback runs at ``fps / stride`` so the duration stays real. A drawn frame is a
-    keyframe frame when a keyframe lies in its stride window. Returns the path.
+    keyframe frame when a keyframe lies in its stride window. Written atomically (``fsync``:
+    as :func:`~diffkfc.io.atomic_write`). Returns the path.
     """
     path = Path(path)
     fmt = path.suffix.lower()
@@ -195,5 +196,5 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
                     draw(int(f))
                     writer.grab_frame()
 
-    atomic_write(path, write)
+    atomic_write(path, write, fsync=fsync)
     return path

@@ -19,10 +19,14 @@ Rules:
   own generator seeded by its job's seed, so a job's output does not depend on its batch.
 * Under ``torchrun`` rank ``r`` of ``W`` (env ``RANK`` / ``WORLD_SIZE``) takes the lines
   ``i`` with ``i % W == r`` (malformed lines included, so each is reported once).
-* Every output (``<id>.npz``, ``.bvh``, ``.gif``) is written atomically; a job whose
-  outputs all exist (and whose npz reads back) is skipped, so a killed run resumes.
-* Each rank appends one record per job to ``manifest.rank<r>.jsonl`` (flushed and fsynced
-  per line): ``{"id", "line", "status": "ok"|"skipped"|"error", "message", "files", "rank"}``.
+* Every output (``<id>.npz``, ``.bvh``, ``.gif``) is written atomically (a temporary file
+  renamed: no partial file is ever visible), without an fsync each (one ``os.sync`` when the
+  rank's jobs are done: a sync per file cost the writer its time on slow disks); a job whose
+  outputs all exist and whose npz reads back (its zip CRCs checked) is skipped, so a killed
+  run resumes, and a file torn by a power loss is sampled again.
+* Each rank appends one record per job to ``manifest.rank<r>.jsonl`` (flushed per line,
+  fsynced at most once a second and at the end):
+  ``{"id", "line", "status": "ok"|"skipped"|"error", "message", "files", "rank"}``.
   At the end each rank drops ``manifest.rank<r>.done``; rank 0 waits for all of them (up to
   ``merge_timeout`` s) and writes ``manifest.jsonl``: the latest record of every line, in line
   order. :func:`read_manifest` reads the merged file or the parts together. A run of one
@@ -57,6 +61,7 @@ __all__ = ["Job", "JobError", "validate_job_id", "parse_job", "read_jobs", "shar
 
 MANIFEST = "manifest.jsonl"
 MERGED = "manifest.merged"  # rank 0 writes the run token here once manifest.jsonl is complete
+SYNC_EVERY_S = 1.0  # a rank's manifest part is fsynced at most this often (and when the run ends)
 _ID = re.compile(r"[A-Za-z0-9._-]+")
 _JOB_KEYS = {"id", "text", "length", "keyframes", "seed", "rate"}
 _SETTING_KEYS = {f.name for f in dataclasses.fields(SampleSettings)} - {"return_history"}
@@ -221,6 +226,7 @@ class _Manifest:
         self.path = out_dir / f"manifest.rank{rank}.jsonl"
         self.rank = rank
         self._f = open(self.path, "a", encoding="utf-8")
+        self._synced = float("-inf")
 
     def write(self, line: int, job_id: str | None, status: str, message: str = "", files: Iterable[Path] = (),
               seed: int | None = None) -> None:
@@ -229,10 +235,15 @@ class _Manifest:
         if seed is not None:
             rec["seed"] = int(seed)
         self._f.write(json.dumps(rec, sort_keys=True) + "\n")
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        self._f.flush()  # other processes (and a killed run's resume) see the line now
+        now = time.monotonic()
+        if now - self._synced >= SYNC_EVERY_S:  # on disk at most a second later (a sync per line took
+            os.fsync(self._f.fileno())           # the sampling thread's time on slow disks)
+            self._synced = now
 
     def close(self) -> None:
+        self._f.flush()
+        os.fsync(self._f.fileno())
         self._f.close()
 
 
@@ -454,6 +465,8 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
             if pool is not None:
                 pool.shutdown(wait=True)
         bar.close()
+        if hasattr(os, "sync"):  # the outputs, written without a sync each, on disk before the run is done
+            os.sync()
     finally:
         manifest.close()
     (out_dir / f"manifest.rank{rank}.done").write_text(_run_token())
@@ -576,13 +589,14 @@ def _write_outputs(info: WriterInfo, job: Job, st: SampleSettings, res: dict, ou
     # the npz goes last: its presence (with the others) marks the job complete
     for fmt, path in paths.items():
         if fmt == "bvh":
-            positions_to_bvh(joints, sk, path, fps=sk.fps)
+            positions_to_bvh(joints, sk, path, fps=sk.fps, fsync=False)
         elif fmt in ("gif", "mp4"):
-            render_motion(joints, sk, path, fps=sk.fps, keyframe_idx=res["keyframe_idx"], title=job.text, **render_kw)
+            render_motion(joints, sk, path, fps=sk.fps, keyframe_idx=res["keyframe_idx"], title=job.text,
+                          fsync=False, **render_kw)
         else:
             continue
         written.append(path)
     save_motion_npz(paths["npz"], features=feats.numpy(), joints=joints, text=job.text,
                     keyframe_idx=np.asarray(res["keyframe_idx"], np.int64), settings=settings, seed=job.seed,
-                    model_id=info.model_id, skeleton=sk.name, fps=sk.fps, length=job.length)
+                    model_id=info.model_id, skeleton=sk.name, fps=sk.fps, length=job.length, fsync=False)
     return [paths["npz"], *written]

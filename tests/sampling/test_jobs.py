@@ -143,6 +143,25 @@ def test_default_writers():
     assert J.default_writers(100, ("npz", "gif"), cpus=2) == 1
 
 
+def test_torn_outputs_are_sampled_again(tmp_path, sampler, monkeypatch):
+    """Outputs are written without an fsync each (one ``os.sync`` at the end), so a power
+    loss may leave a torn file: its npz fails its zip CRC check, and a resumed run samples
+    that job again; the intact ones are skipped."""
+    synced = []
+    monkeypatch.setattr(J.os, "sync", lambda: synced.append(1), raising=False)
+    jobs = _jobs_file(tmp_path, 3)
+    out = tmp_path / "out"
+    J.run_jobs(sampler, jobs, out, settings=FAST, batch_size=2, rank=0, world=1, progress=False)
+    assert synced == [1]
+    torn = out / "job1.npz"
+    data = bytearray(torn.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte in the middle of an array
+    torn.write_bytes(bytes(data))
+    counts = J.run_jobs(sampler, jobs, out, settings=FAST, batch_size=2, rank=0, world=1, progress=False)
+    assert counts == {"ok": 1, "skipped": 2, "error": 0}
+    assert load_motion_npz(torn).length == 23
+
+
 def test_writer_errors_are_recorded(tmp_path, sampler, monkeypatch):
     jobs = _jobs_file(tmp_path, 3)
 
