@@ -510,9 +510,10 @@ def _sample_batch(sampler, batch: list[Job], st: SampleSettings, by_id, progress
     res = sampler.sample([j.text for j in batch], lengths, keyframes=kf, settings=st, seeds=[j.seed for j in batch],
                          progress=progress, pad_to=_graph_padding(sampler, max(lengths)))
     feats = res.features_raw if res.features_raw is not None else res.features
+    feats = feats.detach().float().cpu().numpy()  # one copy for the batch, not one per row
     out = []
     for i, job in enumerate(batch):
-        out.append({"features": feats[i, : job.length].detach().float().cpu().numpy(),
+        out.append({"features": feats[i, : job.length].copy(),
                     "keyframe_idx": list(frames[i] or ())})
     return out
 
