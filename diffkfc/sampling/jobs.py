@@ -550,9 +550,15 @@ class WriterInfo:
 def default_writers(n_jobs: int, formats: Sequence[str], cpus: int | None = None) -> int:
     """The writers :func:`run_jobs` should use: worker processes (up to 8, one core left to
     the sampling loop) when at least 16 jobs write BVH, gif or mp4 files, else one thread
-    (``.npz`` alone: ~2.5 ms a motion, ~400 motions/s on one thread)."""
+    (``.npz`` alone: ~1.7 ms a motion, ~600 motions/s on one thread). ``cpus``: this
+    process's share of the cores (default: ``os.cpu_count()`` over torchrun's
+    ``LOCAL_WORLD_SIZE``, the ranks on this machine)."""
     if cpus is None:
-        cpus = os.cpu_count() or 1
+        try:
+            local = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+        except ValueError:
+            local = 1
+        cpus = (os.cpu_count() or 1) // local
     slow = set(formats) & {"bvh", "gif", "mp4"}
     if not slow or n_jobs < 16 or cpus < 3:
         return 1

@@ -143,6 +143,14 @@ def test_default_writers():
     assert J.default_writers(100, ("npz", "gif"), cpus=2) == 1
 
 
+def test_default_writers_share_the_cores_among_local_ranks(monkeypatch):
+    monkeypatch.setattr(J.os, "cpu_count", lambda: 32)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "8")  # 8 ranks on this machine: 4 cores each
+    assert J.default_writers(100, ("npz", "gif")) == 3
+    monkeypatch.delenv("LOCAL_WORLD_SIZE")
+    assert J.default_writers(100, ("npz", "gif")) == 8
+
+
 def test_torn_outputs_are_sampled_again(tmp_path, sampler, monkeypatch):
     """Outputs are written without an fsync each (one ``os.sync`` at the end), so a power
     loss may leave a torn file: its npz fails its zip CRC check, and a resumed run samples
