@@ -8,7 +8,9 @@ it; also as an additive float bias), the attention dropout (``dropout_p``), and 
 (a length bucket of 32 frames plus the decoder's two condition tokens gives 130, 162, …).
 
 GPU time is the sum of the CUDA kernels' times under ``torch.profiler`` over ``--iters``
-calls (launch overhead left out), so the rows compare kernels, not Python.
+calls (launch overhead left out), so the rows compare kernels, not Python. A diagnostic of
+one PyTorch op's kernels, not a benchmark of ours: the op is the pure-PyTorch path itself,
+so there is no fast / reference ratio to print (``bench_train.py`` times the step it sits in).
 
     python benchmarks/bench_attention.py                        # B 64, H 8, Dh 64, bf16
     python benchmarks/bench_attention.py --tokens 128,130,136 --json out.json
