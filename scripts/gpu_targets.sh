@@ -25,7 +25,8 @@
 #                                            # graphs_step: the whole step as one graph (--step-graphs)
 #     bash scripts/gpu_targets.sh report     # sampling GPU tests; B 512 paper / small with the reference and run_jobs; DDPM-1000
 #     bash scripts/gpu_targets.sh jobs       # run_jobs on 512 text-only jobs under cProfile
-#     bash scripts/gpu_targets.sh train_knobs  # the grouped step-graph training step: default, float-bias masks, CDT
+#     bash scripts/gpu_targets.sh train_knobs  # the grouped step-graph training step: default, then CDT
+#                                              # (train_knobs_combo: then Inductor's combo kernels)
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #                                            # (train_cli_graphs: with --step-graphs on grouped batches)
 #     bash scripts/gpu_targets.sh train_cli_workers  # the same with --num-workers 0 and 2
@@ -346,14 +347,15 @@ PYEOF
         --step-graphs --length-bucket 32 --group-by-length 50 --json "$WORK/train_grouped_fwd_sparse$V.json"
     done
     ;;
-  train_knobs)  # the length-grouped step-graph training step (as graphs_step_grouped, no tests): the default, then
-    # the decoder's key masks as float biases (DIFFKFC_SDPA_MASK=bias), then Inductor's coordinate-descent tuning
-    step train_knobs_default 200 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 --group-by-length 50 \
+  train_knobs|train_knobs_combo)  # the length-grouped step-graph training step (as graphs_step_grouped, no tests):
+    # the default, then with Inductor's coordinate-descent tuning of its generated kernels (train_knobs) or its combo
+    # kernels (train_knobs_combo). A fresh machine's first compile took over 200 s (2026-12-23), so one variant a call;
+    # the float-bias masks (DIFFKFC_SDPA_MASK=bias) were measured then: 15.8 against 15.7 ms
+    if [ "$P" = train_knobs ]; then KNOB=coordinate_descent_tuning=true; else KNOB=combo_kernels=true; fi
+    step train_knobs_default 270 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 --group-by-length 50 \
       --json "$WORK/train_knobs_default.json"
-    step train_knobs_bias 200 env DIFFKFC_SDPA_MASK=bias "$PY" $T --paths fast --compile --step-graphs \
-      --length-bucket 32 --group-by-length 50 --json "$WORK/train_knobs_bias.json"
-    step train_knobs_cdt 170 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 --group-by-length 50 \
-      --inductor-options coordinate_descent_tuning=true --json "$WORK/train_knobs_cdt.json"
+    step "train_knobs_${KNOB%%=*}" 300 "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
+      --group-by-length 50 --inductor-options "$KNOB" --json "$WORK/train_knobs_${KNOB%%=*}.json"
     ;;
   graphs_cdt)  # the same with Inductor's coordinate-descent tuning of its generated kernels (reductions:
     # the LayerNorm / dropout backward), fast path only
@@ -399,7 +401,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
