@@ -344,7 +344,9 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
     them in the calling thread; ``N > 1`` in ``N`` worker processes (started with
     ``spawn``, ~2 s each, in parallel): a gif takes seconds and a BVH tens of ms of CPU
     (``benchmarks/bench_write.py``), which one thread cannot keep up with at the GPU's
-    sampling rate. The outputs are the same. :func:`default_writers` picks one.
+    sampling rate (a script that calls this with ``N > 1`` needs the usual ``if __name__ ==
+    "__main__":`` guard, as for any ``spawn``). The outputs are the same.
+    :func:`default_writers` picks one.
 
     ``sampler`` is a :class:`~diffkfc.sampling.Sampler` (with text encoder, statistics and
     skeleton). ``on_output(job)`` is called after each job's files are written (a hook for
