@@ -36,7 +36,8 @@ the denoiser's achieved rate over the whole sampling call (``loop TF/s``) and, f
 ``--denoiser-rows``, the denoiser alone (``net TF/s``), both as a fraction of the matmul
 rate. ``--budget-s`` skips the remaining cases once the run has taken that long (cases
 run in the order given: most important first). ``--jobs N`` also times
-``diffkfc.sampling.jobs.run_jobs`` on N text-only jobs (npz output) with the fast path.
+``diffkfc.sampling.jobs.run_jobs`` on N text-only jobs with the fast path (``--jobs-formats``,
+``--jobs-writers``).
 """
 from __future__ import annotations
 
@@ -218,32 +219,39 @@ def time_denoiser(model, cfg, rows: int, n: int, device, precision: str, reps: i
     return statistics.median(times)
 
 
-def time_jobs(sampler, cfg, n_jobs: int, settings, device, min_len: int, max_len: int) -> dict:
-    """``run_jobs`` on ``n_jobs`` text-only jobs (random lengths), npz output, fast path."""
+def time_jobs(sampler, cfg, n_jobs: int, settings, device, min_len: int, max_len: int, formats=("npz",),
+              writers: int | None = None) -> dict:
+    """``run_jobs`` on ``n_jobs`` text-only jobs (random lengths) into ``formats``, fast path,
+    ``writers`` as ``diffkfc sample --writers`` (None: auto), batch size 512.
+
+    Run twice on the same sampler, into two directories (nothing skipped): the first run is
+    what a user's file gets in a fresh process (each batch shape sampled eagerly the first
+    time it comes), the second records each shape's loop as a CUDA graph (the automatic
+    choice records a shape the second time it comes). Both times are reported."""
     from diffkfc.sampling import jobs as J
 
     g = torch.Generator().manual_seed(0)
     lengths = torch.randint(min_len, max_len + 1, (n_jobs,), generator=g).tolist()
+    formats = J._check_formats(formats)
+    writers = J.default_writers(n_jobs, formats) if writers is None else writers
     with tempfile.TemporaryDirectory() as tmp:
         path = f"{tmp}/jobs.jsonl"
         with open(path, "w") as f:
             for i, length in enumerate(lengths):
                 f.write(json.dumps({"id": f"j{i}", "text": f"a person does motion {i % 37}", "length": length,
                                     "seed": i}) + "\n")
-        # The warm-up is the same run into another directory (nothing skipped): with recorded
-        # loops each batch shape (rows, padded length) records its graph there, once per process,
-        # as a long job list does in its first batches; its time is reported too.
         times, counts = [], None
-        for out in ("warm", "out"):
+        for out in ("first", "second"):
             t0 = time.perf_counter()
-            counts = J.run_jobs(sampler, path, f"{tmp}/{out}", settings=settings, batch_size=512, rank=0, world=1,
-                                progress=False)
+            counts = J.run_jobs(sampler, path, f"{tmp}/{out}", settings=settings, formats=formats, batch_size=512,
+                                rank=0, world=1, progress=False, writers=writers)
             _sync(device)
             times.append(time.perf_counter() - t0)
         batches = len(J._batches(J.read_jobs(path), 512, 1.25))
-    first, dt = times
-    return {"jobs": n_jobs, "seconds": dt, "motions_per_s": n_jobs / dt, "first_run_seconds": first,
-            "batches": batches, "counts": counts, "lengths": f"{min_len}..{max_len}"}
+    first, second = times
+    return {"jobs": n_jobs, "seconds": first, "motions_per_s": n_jobs / first, "second_run_seconds": second,
+            "batches": batches, "counts": counts, "lengths": f"{min_len}..{max_len}", "formats": list(formats),
+            "writers": writers}
 
 
 def main(argv=None) -> int:
@@ -268,6 +276,9 @@ def main(argv=None) -> int:
                    help="weights dtype of the fast path's model (default float32 + autocast)")
     p.add_argument("--budget-s", type=float, default=0.0, help="skip the remaining cases past this many seconds")
     p.add_argument("--jobs", type=int, default=0, metavar="N", help="also time run_jobs on N text-only jobs")
+    p.add_argument("--jobs-formats", default="npz", help="with --jobs: the files each job writes (default npz)")
+    p.add_argument("--jobs-writers", type=int, default=None, metavar="N",
+                   help="with --jobs: writers as diffkfc sample --writers (default: auto)")
     p.add_argument("--quick", action="store_true", help="tiny model, batch 1,4, length 40, ddim50, CPU-friendly")
     p.add_argument("--triton-from-block", type=int, default=None, metavar="K",
                    help="fast paths: force the encoder's narrow DMA blocks K, K+1, ... onto triton (the later "
@@ -363,14 +374,16 @@ def main(argv=None) -> int:
             sname = a.samplers.split(",")[0]
             st = SampleSettings(**SAMPLERS[sname], **CONFIGS["paper+text"])
             try:
-                r = time_jobs(sampler, cfg, a.jobs, st, device, min(40, n), n)
+                r = time_jobs(sampler, cfg, a.jobs, st, device, min(40, n), n, formats=a.jobs_formats.split(","),
+                              writers=a.jobs_writers)
                 r.update(preset=preset, sampler=sname, config="paper+text (text-only jobs: text CFG only)",
-                         precision=prec, warmup="one full run_jobs of the same jobs (first_run_seconds: it "
-                                                "records each batch shape's loop), then 1 timed run")
+                         precision=prec, warmup="none: the first run_jobs of the file in this process (each new "
+                                                "batch shape eager); second_run_seconds: the same again (each "
+                                                "shape recorded)")
                 jobs_rows.append(r)
-                print(f"{preset:>6} jobs={a.jobs} {sname} run_jobs (npz) {r['seconds']:8.3f} s "
-                      f"{r['motions_per_s']:9.1f} motions/s ({r['batches']} batches; first run, recording: "
-                      f"{r['first_run_seconds']:.3f} s)", flush=True)
+                print(f"{preset:>6} jobs={a.jobs} {sname} run_jobs ({a.jobs_formats}, writers {r['writers']}) "
+                      f"{r['seconds']:8.3f} s {r['motions_per_s']:9.1f} motions/s ({r['batches']} batches; "
+                      f"second run, recording: {r['second_run_seconds']:.3f} s)", flush=True)
             except Exception as exc:  # report, do not lose the table
                 print(f"{preset:>6} jobs: failed: {type(exc).__name__}: {exc}", flush=True)
         variants = [(q_, False) for q_ in a.precisions.split(",")]

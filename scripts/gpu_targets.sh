@@ -205,11 +205,17 @@ PYEOF
     step report_ddpm1000 150 "$PY" benchmarks/bench_sample.py --presets paper --length 196 --samplers ddpm1000 \
       --precisions bf16-true --batch 512 --configs paper --paths graph --json "$WORK/report_ddpm1000.json"
     ;;
-  jobs)  # run_jobs at B 512 on 512 text-only jobs of 40-196 frames (7 batch shapes): the bench under cProfile, to see
-    # where a batch's ~2.5 s goes (2026-12-23: the same eagerly, first sight of each shape, and recording, second)
+  jobs)  # run_jobs at B 512 on 512 text-only jobs of 40-196 frames (7 batch shapes), npz: the bench under cProfile, to
+    # see where a batch's ~2.5 s went (2026-12-23, before the writer's zlib and fsyncs were dropped); then npz + BVH
+    # with the automatic writers (processes on this machine's cores)
     step jobs_profile 200 "$PY" -m cProfile -s cumulative benchmarks/bench_sample.py --presets paper --length 196 \
       --samplers ddim50 --precisions bf16-true --batch 512 --configs paper --paths graph --jobs 512 \
       --json "$WORK/jobs.json"
+    step jobs_bvh 200 "$PY" benchmarks/bench_sample.py --presets paper --length 196 --samplers ddim50 \
+      --precisions bf16-true --batch 1 --configs paper --paths graph --jobs 512 --jobs-formats npz,bvh \
+      --json "$WORK/jobs_bvh.json"
+    step write_bench 120 "$PY" benchmarks/bench_write.py --motions 256 --formats npz,bvh --writers 1,8 \
+      --json "$WORK/write_bench.json"
     ;;
   sampling_tests)  # the graph sampler's and the world guidance's GPU tests (~1 min)
     step sampling_tests 120 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/sampling/test_graph.py \
