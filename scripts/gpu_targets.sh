@@ -442,6 +442,9 @@ for f in sorted(work.glob("*.json")):
         for r in d["best"]:
             print(f"tune {r['case']:<38} {r['kernel']:<5} best {tuple(r['tile'])} {r['gpu_ms']:.4f} ms "
                   f"(default {r['default_ms']})")
+    elif d.get("rows") and "writers" in d["rows"][0]:  # bench_write
+        for r in d["rows"]:
+            print(f"write {','.join(r['formats'])} writers={r['writers']}: {r['motions_per_s']:.1f} motions/s")
     elif "rows" in d:  # bench_ops
         for r in d["rows"]:
             x = r.get("extra") or {}
