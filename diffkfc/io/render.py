@@ -181,10 +181,23 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
     def write(tmp: Path) -> None:
         if fmt == ".gif":
             images = []
+            canvas = fig.canvas
+            if not follow:  # a fixed camera: the grid, trail and ghosts drawn once, each frame blits the rest
+                body_line.set_visible(False)
+                label.set_visible(False)
+                canvas.draw()
+                background = canvas.copy_from_bbox(fig.bbox)
+                body_line.set_visible(True)
+                label.set_visible(True)
             for f in frames:
                 draw(int(f))
-                fig.canvas.draw()
-                images.append(Image.fromarray(np.ascontiguousarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])))
+                if follow:
+                    canvas.draw()
+                else:
+                    canvas.restore_region(background)
+                    ax.draw_artist(body_line)
+                    fig.draw_artist(label)
+                images.append(Image.fromarray(np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])))
             sample = [int(i) for i in np.linspace(0, len(frames) - 1, min(8, len(frames)))]
             sample += [i for i, f in enumerate(frames) if np.any((keys >= f) & (keys < f + stride))][:8]
             _save_gif(images, _gif_palette([images[i] for i in dict.fromkeys(sample)]), tmp, fps / stride)
