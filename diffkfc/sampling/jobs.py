@@ -46,7 +46,7 @@ import os
 import re
 import sys
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import BrokenExecutor, CancelledError, Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -410,15 +410,19 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
         batches = _batches([j for j, *_ in ready], batch_size, max_pad)
         bar = tqdm(total=len(ready), disable=None if progress else True, desc=f"sample[rank {rank}/{world}]",
                    unit="motion", file=sys.stderr, smoothing=0.1)
-        pending: collections.deque = collections.deque()  # (job, st, future) in submission order
+        pending: collections.deque = collections.deque()  # (job, writer args, future) in submission order
 
         def finish(limit: int) -> None:
             """Record written jobs: every finished one at the front, and wait while more than
             ``limit`` are in flight (bounds the finished samples held in memory)."""
             while pending and (len(pending) > limit or pending[0][2].done()):
-                job, _, fut = pending.popleft()
+                job, args, fut = pending.popleft()
                 try:
-                    files = fut.result()
+                    try:
+                        files = fut.result()
+                    except (BrokenExecutor, CancelledError):  # its writer process died (e.g. killed for memory)
+                        # or the pool went with it: write it here
+                        files = _write_outputs(*args)
                 except (KeyboardInterrupt, SystemExit):
                     raise
                 except Exception as e:  # noqa: BLE001
@@ -448,17 +452,15 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                     continue
                 for job, res in zip(batch, results):
                     args = (info, job, st, res, out_dir, formats, render_kw or {})
-                    if pool is None:
-                        fut: Future = Future()
+                    fut = None
+                    if pool is not None:
                         try:
-                            fut.set_result(_write_outputs(*args))
-                        except (KeyboardInterrupt, SystemExit):
-                            raise
-                        except Exception as e:  # noqa: BLE001
-                            fut.set_exception(e)
-                    else:
-                        fut = pool.submit(_write_outputs, *args)
-                    pending.append((job, st, fut))
+                            fut = pool.submit(_write_outputs, *args)
+                        except BrokenExecutor as e:  # a writer process died: write here from now on
+                            pool = _writer_lost(pool, e)
+                    if fut is None:
+                        fut = _write_now(args)
+                    pending.append((job, args, fut))
                     if pool is None:
                         finish(0)
                 finish(2 * batch_size)
@@ -565,6 +567,27 @@ def default_writers(n_jobs: int, formats: Sequence[str], cpus: int | None = None
     if not slow or n_jobs < 16 or cpus < 3:
         return 1
     return min(8, cpus - 1, n_jobs)
+
+
+def _write_now(args) -> Future:
+    """``_write_outputs(*args)`` in this thread, as a finished future."""
+    fut: Future = Future()
+    try:
+        fut.set_result(_write_outputs(*args))
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except Exception as e:  # noqa: BLE001 — recorded by the caller
+        fut.set_exception(e)
+    return fut
+
+
+def _writer_lost(pool, exc: BaseException) -> None:
+    """A writer process died: say so once, drop the pool (its unfinished jobs are written again
+    in this thread as they come up), and write the rest in this thread."""
+    print(f"diffkfc sample: a writer process died ({type(exc).__name__}: {exc}); the remaining files are "
+          "written by the sampling process", file=sys.stderr)
+    pool.shutdown(wait=False)  # (its unfinished futures fail with the same error)
+    return None
 
 
 def _writer_pool(writers: int):

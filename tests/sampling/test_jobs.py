@@ -133,6 +133,36 @@ def test_writer_thread_and_processes_give_the_same_outputs(tmp_path, sampler):
     assert not (tmp_path / "d").exists()  # refused before any work
 
 
+def test_a_dead_writer_process_loses_no_job(tmp_path, sampler, monkeypatch, capsys):
+    """A writer process that dies (e.g. killed for memory) breaks its pool: the jobs it held
+    and every later one are written by the sampling process, said once; none is lost."""
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+
+    class DyingPool:  # takes 2 jobs, then "dies": those fail, later submits are refused
+        def __init__(self):
+            self.taken = 0
+
+        def submit(self, fn, *args):
+            self.taken += 1
+            if self.taken > 2:
+                raise BrokenProcessPool("a child process terminated abruptly")
+            fut = Future()
+            fut.set_exception(BrokenProcessPool("a child process terminated abruptly"))
+            return fut
+
+        def shutdown(self, wait=True, **kw):
+            pass
+
+    monkeypatch.setattr(J, "_writer_pool", lambda writers: DyingPool())
+    jobs = _jobs_file(tmp_path, 5)
+    counts = J.run_jobs(sampler, jobs, tmp_path / "o", settings=FAST, formats=["npz", "bvh"], batch_size=2,
+                        rank=0, world=1, progress=False, writers=4)
+    assert counts == {"ok": 5, "skipped": 0, "error": 0}
+    assert _outputs(tmp_path / "o") == {f"job{i}.npz" for i in range(5)}
+    assert capsys.readouterr().err.count("a writer process died") == 1
+
+
 def test_default_writers():
     """Worker processes only where they pay: BVH / gif / mp4 files for at least 16 jobs, and
     cores to spare (one left to the sampling loop, 8 at most)."""
