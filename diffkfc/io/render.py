@@ -166,8 +166,11 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
     frames = np.arange(0, t, stride)
     heading = (title + "\n") if title else ""
 
+    def is_key_frame(f: int) -> bool:  # a keyframe lies in the frame's stride window
+        return bool(np.any((keys >= f) & (keys < f + stride)))
+
     def draw(f: int) -> None:
-        is_key = bool(np.any((keys >= f) & (keys < f + stride)))
+        is_key = is_key_frame(f)
         if follow:
             cx, cz = root[f, 0], root[f, 2]
             set_window(cx, cz, radius)
@@ -199,7 +202,7 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
                     fig.draw_artist(label)
                 images.append(Image.fromarray(np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[..., :3])))
             sample = [int(i) for i in np.linspace(0, len(frames) - 1, min(8, len(frames)))]
-            sample += [i for i, f in enumerate(frames) if np.any((keys >= f) & (keys < f + stride))][:8]
+            sample += [i for i, f in enumerate(frames) if is_key_frame(int(f))][:8]
             _save_gif(images, _gif_palette([images[i] for i in dict.fromkeys(sample)]), tmp, fps / stride)
             return
         writer = animation.FFMpegWriter(fps=fps / stride, codec="h264")

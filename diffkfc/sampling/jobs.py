@@ -457,7 +457,8 @@ def run_jobs(sampler, jobs: "str | os.PathLike | Sequence[Job | JobError]", out_
                         try:
                             fut = pool.submit(_write_outputs, *args)
                         except BrokenExecutor as e:  # a writer process died: write here from now on
-                            pool = _writer_lost(pool, e)
+                            _writer_lost(pool, e)
+                            pool = None
                     if fut is None:
                         fut = _write_now(args)
                     pending.append((job, args, fut))
@@ -582,12 +583,11 @@ def _write_now(args) -> Future:
 
 
 def _writer_lost(pool, exc: BaseException) -> None:
-    """A writer process died: say so once, drop the pool (its unfinished jobs are written again
-    in this thread as they come up), and write the rest in this thread."""
+    """A writer process died: say so, and let the broken pool go (its unfinished jobs are
+    written again in the sampling thread as they come up, and so is the rest)."""
     print(f"diffkfc sample: a writer process died ({type(exc).__name__}: {exc}); the remaining files are "
           "written by the sampling process", file=sys.stderr)
     pool.shutdown(wait=False)  # (its unfinished futures fail with the same error)
-    return None
 
 
 def _writer_pool(writers: int):
