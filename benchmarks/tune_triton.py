@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -28,11 +27,11 @@ from bench_ops import AttnCase, device_name, graph_ms, make_inputs  # noqa: E402
 CASES = [AttnCase(128, 8, 196, -1, 1.0), AttnCase(128, 8, 196, 2, 0.05), AttnCase(128, 8, 196, 8, 0.05)]
 # (block_m, block_n, num_warps, num_stages)
 WIDE = {
+    # (64, 256, ...): N <= 256 in one key tile, one softmax pass (2026-12-23: a second launch of 16-row
+    # tiles for the partial last query tile measured 0.083 ms against 0.074 in one launch, H100: removed)
     "fwd": [(64, 32, 4, 3), (128, 64, 4, 3), (128, 32, 4, 3), (64, 64, 4, 3), (64, 32, 4, 4), (64, 16, 4, 3),
-            (32, 32, 2, 3), (32, 64, 4, 3), (32, 32, 4, 3), (64, 32, 8, 3)],
-    # the launch over the partial last query tile (N = 196: 4 rows after 3 tiles of 64), main tiles the default
-    "fwd_tail": [(16, 32, 2, 2), (16, 64, 2, 2), (16, 64, 4, 2), (16, 32, 1, 2), (16, 32, 2, 3), (16, 128, 4, 2),
-                 (16, 16, 1, 2)],
+            (32, 32, 2, 3), (64, 32, 8, 3), (64, 256, 8, 1), (64, 256, 4, 1), (64, 128, 4, 3), (64, 32, 4, 2),
+            (64, 32, 2, 3), (64, 16, 2, 3)],
     "dq": [(64, 32, 4, 2), (64, 64, 4, 2), (128, 64, 8, 2), (64, 128, 4, 2), (128, 32, 8, 2), (32, 64, 4, 2),
            (128, 64, 4, 2), (64, 64, 4, 3)],
     "dkdv": [(32, 64, 4, 2), (64, 64, 4, 2), (32, 128, 4, 2), (64, 128, 8, 2), (16, 64, 4, 2), (64, 32, 4, 2),
@@ -85,7 +84,7 @@ def main(argv=None) -> int:
             for tile in tiles:
                 try:
                     with T.tile_override(**{kind: tile}):
-                        if kind.startswith("fwd"):
+                        if kind == "fwd":
                             o, _ = T._forward_body(q, k, v, valid, window, scale)
                             err = (o.float() - ref_fwd).abs().max().item()
                             ms = graph_ms(lambda: T._forward_body(q, k, v, valid, window, scale), device)
@@ -99,19 +98,11 @@ def main(argv=None) -> int:
                     rows.append(dict(case=case.name, kernel=kind, tile=list(tile), error=str(exc)[:300]))
                     continue
                 ok = err < (0.05 if dtype != torch.float32 else 1e-3)
-                tag = "forward" if kind.startswith("fwd") else "backward"
-                print(f"  {kind:8s} {str(tile):18s} {tag} {ms:.4f} ms  max|diff| {err:.2e}{'' if ok else '  WRONG'}")
+                tag = "forward" if kind == "fwd" else "backward"
+                print(f"  {kind:5s} {str(tile):18s} {tag} {ms:.4f} ms  max|diff| {err:.2e}{'' if ok else '  WRONG'}")
                 rows.append(dict(case=case.name, kernel=kind, tile=list(tile), gpu_ms=ms, max_abs_diff=err, ok=ok))
                 if ok and ms is not None:
                     timed.append((ms, tile))
-            if kind == "fwd" and T._tail_blocks(q, T._block_d(case.dh), window, T._blocks("fwd", q, T._block_d(case.dh), window)):
-                os.environ["DIFFKFC_TRITON_FWD_TAIL"] = "0"  # the default tiles in one launch
-                try:
-                    ms = graph_ms(lambda: T._forward_body(q, k, v, valid, window, scale), device)
-                finally:
-                    del os.environ["DIFFKFC_TRITON_FWD_TAIL"]
-                print(f"  {kind:8s} {str(tiles[0]):18s} forward {ms:.4f} ms  in one launch (no tail launch)")
-                rows.append(dict(case=case.name, kernel="fwd_one_launch", tile=list(tiles[0]), gpu_ms=ms))
             if timed:
                 ms, tile = min(timed)
                 default = [r for r in rows if r["case"] == case.name and r["kernel"] == kind
@@ -121,7 +112,7 @@ def main(argv=None) -> int:
     print("\nbest tile per case and kernel (first candidate = the current default):")
     for b in best:
         gain = f" ({b['default_ms'] / b['gpu_ms']:.2f}x the default)" if b["default_ms"] else ""
-        print(f"  {b['case']:38s} {b['kernel']:8s} {str(tuple(b['tile'])):18s} {b['gpu_ms']:.4f} ms{gain}")
+        print(f"  {b['case']:38s} {b['kernel']:5s} {str(tuple(b['tile'])):18s} {b['gpu_ms']:.4f} ms{gain}")
     if a.json:
         Path(a.json).write_text(json.dumps(dict(device=device_name(device), torch=torch.__version__,
                                                 dtype=a.dtype, rows=rows, best=best), indent=1))

@@ -32,7 +32,6 @@ KERNELS = {
     "dkdv": _k._dma_bwd_dkdv_kernel,
     "pre": _k._dma_bwd_preprocess_kernel,
 }
-TAIL = "fwd_tail"  # the forward kernel with the tiles of its partial-last-tile launch (N = 196); opt-in
 
 
 @dataclass
@@ -93,19 +92,15 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
                    scale_ty: str = "fp32") -> Report:
     """Compile one kernel with the production block sizes for ``arch`` and report."""
     block_d = max(16, triton.next_power_of_2(dh))
-    fake_q = torch.empty(1, 1, 196, dh, dtype=dtype)
+    fake_q = torch.empty(1, 1, 1, dh, dtype=dtype)
     interpreting = dma._interpreting
     dma._interpreting = lambda t: False  # block sizes of a GPU run (fake_q lives on the CPU)
     try:
-        cfg = dma._blocks({"pre": "dq", TAIL: "fwd"}.get(kind, kind), fake_q, block_d, window)
-        if kind == TAIL:
-            cfg = dma._tail_blocks(fake_q, block_d, window, cfg)
-            if cfg is None:
-                raise ValueError(f"no tail launch for {dtype}, Dh {dh}, window {window}")
+        cfg = dma._blocks("dq" if kind == "pre" else kind, fake_q, block_d, window)
         prec = dma._precision(dtype)
     finally:
         dma._interpreting = interpreting
-    fn = KERNELS.get(kind, KERNELS["fwd"])
+    fn = KERNELS[kind]
     if kind == "pre":
         consts = dict(BLOCK_M=16 if block_d > 128 else 32, BLOCK_D=block_d, DH=dh)
         cfg = dma._Blocks(consts["BLOCK_M"], 0, 4, 1)
@@ -126,7 +121,7 @@ def main(argv=None) -> None:
     p.add_argument("--dtype", nargs="+", default=["float16", "bfloat16", "float32", "float64"])
     p.add_argument("--dh", nargs="+", type=int, default=[16, 32, 64, 80, 128, 256])
     p.add_argument("--window", nargs="+", type=int, default=[2, 64])
-    p.add_argument("--kind", nargs="+", default=list(KERNELS), choices=[*KERNELS, TAIL])
+    p.add_argument("--kind", nargs="+", default=list(KERNELS))
     p.add_argument("--scale-type", default="fp32", choices=["fp32", "fp64"],
                    help="type of the float scale arguments (fp64: as torch.compile / Inductor launches)")
     args = p.parse_args(argv)

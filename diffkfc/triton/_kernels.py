@@ -89,14 +89,12 @@ def _dma_fwd_kernel(
     s_kb, s_kh, s_kn, s_kd,
     s_vb, s_vh, s_vn, s_vd,
     s_ob, s_oh, s_on, s_od,
-    H, N, DH: tl.constexpr, WINDOW, M_START, M_END,
+    H, N, DH: tl.constexpr, WINDOW,
     qk_scale_hi, qk_scale_lo,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
 ):
-    """Queries ``[M_START, M_END)`` of every head (``0, N`` in one launch; the host may
-    split off a partial last tile to a launch with shorter tiles, see ``dma._forward_body``)."""
-    n_tiles = tl.cdiv(M_END - M_START, BLOCK_M)
+    n_tiles = tl.cdiv(N, BLOCK_M)
     pid = tl.program_id(0)
     pid_m = pid % n_tiles
     pid_bh = pid // n_tiles
@@ -104,10 +102,10 @@ def _dma_fwd_kernel(
     h = (pid_bh % H).to(tl.int64)
     acc_t = LSE.dtype.element_ty
 
-    start_m = M_START + pid_m * BLOCK_M
+    start_m = pid_m * BLOCK_M
     offs_m = start_m + tl.arange(0, BLOCK_M)
     offs_d = tl.arange(0, BLOCK_D)
-    m_ok = offs_m < M_END
+    m_ok = offs_m < N
     d_ok = offs_d < DH
     q = tl.load(_tile_ptrs(Q + b * s_qb + h * s_qh, offs_m, offs_d, s_qn, s_qd),
                 mask=m_ok[:, None] & d_ok[None, :], other=0.0)

@@ -60,15 +60,14 @@ class _Blocks(NamedTuple):
     num_stages: int
 
 
-_KINDS = ("fwd", "fwd_tail", "dq", "dkdv")
+_KINDS = ("fwd", "dq", "dkdv")
 _OVERRIDE: dict[str, _Blocks] = {}
 
 
 @contextlib.contextmanager
 def tile_override(**blocks):
     """Use these tiles instead of :func:`_blocks`' for the kernels named (``fwd``, ``dq``,
-    ``dkdv``, and ``fwd_tail``, see :func:`_tail_blocks`; each a ``(block_m, block_n,
-    num_warps, num_stages)`` tuple) inside the block:
+    ``dkdv``; each a ``(block_m, block_n, num_warps, num_stages)`` tuple) inside the block:
     how ``benchmarks/tune_triton.py`` measures candidate tiles. Not thread-safe; a function
     already traced by ``torch.compile`` keeps the tiles it was traced with."""
     bad = sorted(set(blocks) - set(_KINDS))
@@ -128,29 +127,6 @@ def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
     if kind == "dq":
         return _Blocks(64, 16 if small else 32, 8 if wide else 4, 2)
     return _Blocks(16 if small else 32, 64, 8 if wide else 4, 2)
-
-
-def _tail_blocks(q: torch.Tensor, block_d: int, window: int, main: _Blocks) -> _Blocks | None:
-    """Tiles of a second forward launch over the partial last query tile, or ``None`` (one
-    launch). With the main tiles the last tile of N = 196 at 64 rows holds 4 queries but
-    streams every key like a full one (a quarter of the programs for 2 % of the rows); a
-    launch of 16-row tiles over those rows does the same work ~4× cheaper. Used for 2-byte
-    dtypes and wide windows (``2·window + 1 > 32``, where every tile streams many keys);
-    ``DIFFKFC_TRITON_FWD_TAIL=0`` turns it off, ``tile_override(fwd_tail=...)`` sets the
-    largest tail tile (the tail tile is the next power of two >= 16 of the partial rows)."""
-    n = q.shape[2]
-    rem = n % main.block_m
-    if rem == 0 or n < main.block_m:
-        return None
-    if "fwd_tail" in _OVERRIDE:
-        cfg = _OVERRIDE["fwd_tail"]
-    elif (os.environ.get("DIFFKFC_TRITON_FWD_TAIL", "1") == "0" or _interpreting(q) or q.element_size() != 2
-          or block_d > 128 or 2 * window + 1 <= 32):
-        return None
-    else:
-        cfg = _Blocks(16, 32, 2, 2)  # 80 registers (16 × 64 on one warp spills); benchmarks/tune_triton.py
-    block_m = min(cfg.block_m, max(16, triton.next_power_of_2(rem)))
-    return cfg._replace(block_m=block_m) if block_m < main.block_m else None
 
 
 def _precision(dtype: torch.dtype) -> str | None:
@@ -246,21 +222,17 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
     window = min(window, max(n - 1, 0))  # a wider window is global (ops.GLOBAL_SPAN under compile)
     block_d = _block_d(dh)
     cfg = _blocks("fwd", q, block_d, window)
-    tail = _tail_blocks(q, block_d, window, cfg)
-    split = n - n % cfg.block_m if tail is not None else n
     qk_hi, qk_lo = _split(scale * _LOG2E)
-    mask = _mask_bytes(valid)
-    launches = [(cfg, 0, split)] + ([(tail, split, n)] if tail is not None else [])
+    grid = (triton.cdiv(n, cfg.block_m) * b * h,)
     with _device(q):
-        for c, m0, m1 in launches:
-            wrap_triton(_k._dma_fwd_kernel)[(triton.cdiv(m1 - m0, c.block_m) * b * h,)](
-                q, k, v, mask, out, lse,
-                *_strides(q), *_strides(k), *_strides(v), *_strides(out),
-                h, n, dh, window, m0, m1, qk_hi, qk_lo,
-                BLOCK_M=c.block_m, BLOCK_N=c.block_n, BLOCK_D=block_d,
-                F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q), BAND=window < n - 1,
-                num_warps=c.num_warps, num_stages=c.num_stages,
-            )
+        wrap_triton(_k._dma_fwd_kernel)[grid](
+            q, k, v, _mask_bytes(valid), out, lse,
+            *_strides(q), *_strides(k), *_strides(v), *_strides(out),
+            h, n, dh, window, qk_hi, qk_lo,
+            BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
+            F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q), BAND=window < n - 1,
+            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        )
     return out, lse
 
 

@@ -109,39 +109,6 @@ def test_tile_override_is_used_and_matches_reference(tiles):
             pass
 
 
-@pytest.mark.parametrize("n,window", [(45, 44), (45, 20), (64, 63), (40, 39)])
-def test_forward_tail_launch_matches_reference(n, window):
-    """The partial last query tile in a second launch of shorter tiles (``_tail_blocks``):
-    every row of both launches, their LSE and the gradients match the reference; N a multiple
-    of the main tile, or shorter than one, keeps one launch."""
-    q, k, v, valid = _inputs(2, 2, n, 16, seed=n + window)
-    main, tail = dma._Blocks(32, 16, 4, 1), dma._Blocks(16, 16, 4, 1)
-    with dma.tile_override(fwd=main, fwd_tail=tail):
-        got = dma._tail_blocks(q, 16, window, main)
-        assert (got is None) == (n % 32 == 0 or n < 32), got
-        _check(q, k, v, valid, window)
-        out, lse = dma._forward_body(q, k, v, valid, window, 0.25)
-    want = reference.dilated_mask_attention(q.double(), k.double(), v.double(), valid, window, 0.25)
-    assert (out.double() - want).abs().max() < 2e-5
-    assert torch.isfinite(lse[valid.any(1)]).all() and torch.isneginf(lse[~valid.any(1)]).all()
-
-
-def test_forward_tail_default_and_switch(monkeypatch):
-    """Without an override the tail launch is chosen for 2-byte dtypes and wide windows on
-    the GPU only (the interpreter's 16-row tiles need none) and ``DIFFKFC_TRITON_FWD_TAIL=0``
-    turns it off."""
-    q = torch.empty(1, 1, 196, 64, dtype=torch.bfloat16)
-    main = dma._Blocks(64, 32, 4, 3)
-    assert dma._tail_blocks(q, 64, 195, main) is None  # interpreting (a CPU tensor)
-    monkeypatch.setattr(dma, "_interpreting", lambda t: False)
-    assert dma._tail_blocks(q, 64, 195, main) == dma._Blocks(16, 32, 2, 2)
-    assert dma._tail_blocks(q, 64, 2, main) is None  # narrow band
-    assert dma._tail_blocks(q.float(), 64, 195, main) is None
-    assert dma._tail_blocks(q[:, :, :192], 64, 191, main) is None  # no partial tile
-    monkeypatch.setenv("DIFFKFC_TRITON_FWD_TAIL", "0")
-    assert dma._tail_blocks(q, 64, 195, main) is None
-
-
 @pytest.mark.parametrize("window", [1, 15, 16, 17, 31, 32])
 def test_band_edge_keys_are_visited(window):
     """Only the two keys at distance exactly ``window`` are valid for most queries: they sit
@@ -352,10 +319,6 @@ def test_kernels_compile_for_sm90_with_wgmma_and_no_spills():
         if not line.startswith("pre"):
             assert "HGMMA" in line, line
         assert "spill=0" in line, line
-    # the global forward's partial-last-tile launch: 16-row tiles (mma.sync: wgmma needs 64 rows)
-    lines = _aot(["--arch", "90", "--dtype", "bfloat16", "float16", "--dh", "64", "--window", "195", "--kind", "fwd_tail"])
-    assert len(lines) == 2 and all("blocks=(16," in line and "HMMA" in line and "spill=0" in line
-                                   for line in lines), lines
     # torch.compile (Inductor) launches the kernels with the float scales typed fp64: the
     # kernels must still compile (the softmax state stays in the accumulator dtype).
     lines = _aot(["--arch", "90", "--dtype", "float16", "float32", "--dh", "64", "--window", "8",
@@ -386,24 +349,6 @@ def test_gpu_large_shapes(dtype, dh):
             assert torch.isfinite(a).all(), name
             scale_ = w.abs().max().item() + 1e-6
             assert _err(a, w) / scale_ <= tol, (name, window)
-
-
-@requires_gpu
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-def test_gpu_forward_tail_launch(dtype, monkeypatch):
-    """The model's global block (N = 196, 3 tiles of 64 + 4 rows): with the tail launch the
-    rows of full tiles are bit-equal to one launch's, the tail rows and LSE agree within the
-    dtype's rounding, and both match the float32 reference."""
-    q, k, v, valid = _inputs(16, 8, 196, 64, dtype=dtype, seed=5, p_valid=1.0, empty_rows=())
-    assert dma._tail_blocks(q, 64, 195, dma._blocks("fwd", q, 64, 195)) is not None
-    out, lse = dma._forward_body(q, k, v, valid, 195, 0.125)
-    monkeypatch.setenv("DIFFKFC_TRITON_FWD_TAIL", "0")
-    out1, lse1 = dma._forward_body(q, k, v, valid, 195, 0.125)
-    assert torch.equal(out[:, :, :192], out1[:, :, :192]) and torch.equal(lse[:, :, :192], lse1[:, :, :192])
-    assert (lse - lse1).abs().max() < 1e-3
-    want = reference.dilated_mask_attention(q.float(), k.float(), v.float(), valid, 195, 0.125)
-    tol = 1e-2 if dtype == torch.float16 else 3e-2
-    assert _err(out, want) <= tol and _err(out1, want) <= tol
 
 
 @requires_gpu
