@@ -88,7 +88,7 @@ class _Recorded:
                     warmup(state)
             torch.cuda.current_stream(device).wait_stream(side)
             self.graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(self.graph):
+            with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):  # other threads' CUDA calls allowed
                 self.out = loop(state)
 
     def refresh(self, state: Any) -> None:

@@ -180,13 +180,19 @@ class StepGraphs:
         saved = [g.get("capturable", False) for g in groups]
         graph = torch.cuda.CUDAGraph()
         torch.cuda.synchronize(device)
+        rng = torch.cuda.default_generators[device.index if device.index is not None else torch.cuda.current_device()]
+        rng_saved = rng.clone_state() if hasattr(rng, "clone_state") else None
         try:
             for g in groups:
                 g["capturable"] = True
-            with torch.cuda.graph(graph, stream=self._stream(device)):
+            # thread_local: CUDA calls of other threads (the data loader's pin-memory thread allocating
+            # pinned buffers) do not invalidate the capture, as they would in the default global mode
+            with torch.cuda.graph(graph, stream=self._stream(device), capture_error_mode="thread_local"):
                 outputs = update(*static_inputs)
         except Exception as exc:  # noqa: BLE001 — any capture failure leaves this key eager
             torch.cuda.synchronize(device)
+            if rng_saved is not None:  # a failed capture leaves the generator in capture mode (dropout
+                rng.graphsafe_set_state(rng_saved)  # would then fail eagerly): back to its state before
             warnings.warn(f"step_graphs: the training step could not be recorded as a CUDA graph for inputs of "
                           f"shapes {[tuple(t.shape) for t in static][:3]}...; it runs eagerly for them "
                           f"({type(exc).__name__}: {str(exc)[:200]})", RuntimeWarning, stacklevel=3)

@@ -195,3 +195,65 @@ def test_shapes_past_the_cap_run_eagerly_with_one_warning():
         assert float(graphs.run(update, (torch.ones(5, device="cuda"),))["s"]) == 5.0
     assert float(graphs.run(update, (torch.full((5,), 2.0, device="cuda"),))["s"]) == 10.0
     assert len([e for e in graphs.graphs.values() if e.graph is not None]) == 1 and graphs.replays == 1
+
+
+@pytest.mark.skipif(not HAS_CUDA, reason="needs a GPU")
+def test_a_failed_capture_after_random_draws_leaves_the_generator_as_eager():
+    """A capture that fails after dropout drew numbers (here a host read) must not leave the
+    default CUDA generator in capture mode (the eager step would fail: "Offset increment outside
+    graph capture"); the steps then draw exactly what eager steps from the same seed draw."""
+    def update(x):
+        s = torch.nn.functional.dropout(x, 0.5, training=True).sum()
+        if float(s) > -1e30:  # a host read after the draw: not capturable
+            return {"s": s}
+        return {"s": -s}
+
+    x = torch.ones(4096, device="cuda")
+    torch.manual_seed(3)
+    eager = [update(x)["s"] for _ in range(3)]
+    torch.manual_seed(3)
+    graphs = StepGraphs()
+    got = [graphs.run(update, (x,))["s"]]  # the warm-up step
+    with pytest.warns(RuntimeWarning, match="could not be recorded"):
+        got.append(graphs.run(update, (x,))["s"])
+    got.append(graphs.run(update, (x,))["s"])
+    assert graphs.replays == 0 and len({float(s) for s in eager}) == 3
+    torch.testing.assert_close(torch.stack(got), torch.stack(eager), rtol=0, atol=0)
+
+
+@pytest.mark.skipif(not HAS_CUDA, reason="needs a GPU")
+def test_capture_survives_pinned_memory_work_of_another_thread():
+    """A data loader's pin-memory thread allocates and fills pinned buffers while the step is
+    recorded (``--num-workers`` with ``--step-graphs``): the recording must not be invalidated."""
+    import threading
+
+    ready, done = threading.Event(), threading.Event()
+    errors = []
+
+    def pin():
+        ready.wait(30)
+        try:
+            getattr(torch._C, "_host_emptyCache", lambda: None)()  # fresh cudaHostAlloc calls (new batch sizes)
+            for k in range(4):
+                torch.randn(3 << (18 + k)).pin_memory()
+        except Exception as exc:  # noqa: BLE001 — reported by the test
+            errors.append(exc)
+        done.set()
+
+    def update(x, w):
+        y = torch.nn.functional.dropout(x * w, 0.1, training=True)
+        if torch.cuda.is_current_stream_capturing():
+            ready.set()
+            done.wait(30)  # the other thread's CUDA host work happens during the capture
+        return {"s": y.sum()}
+
+    thread = threading.Thread(target=pin)
+    thread.start()
+    graphs = StepGraphs()
+    x, w = torch.ones(256, device="cuda"), torch.full((256,), 2.0, device="cuda")
+    graphs.run(update, (x, w))  # warm-up, eager
+    graphs.run(update, (x, w))  # recorded while the thread pins
+    thread.join(30)
+    assert not errors and done.is_set()
+    assert all(e.graph is not None for e in graphs.graphs.values()) and len(graphs.graphs) == 1
+    assert torch.isfinite(graphs.run(update, (x, w))["s"]) and graphs.replays == 2
