@@ -150,7 +150,12 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
     trail_line, = ax.plot([], [], [], color="0.5", lw=1.0, ls="--")
     ghost_line, = ax.plot([], [], [], color=KEY_COLOUR, lw=1.2, alpha=0.3)
     body_line, = ax.plot([], [], [], color=BODY_COLOUR, lw=2.0, marker="o", ms=2.5)
-    label = fig.text(0.5, 0.97, "", ha="center", va="top", fontsize=8)
+    # the title (constant: drawn once into a fixed camera's background) and, on the line below
+    # it, the frame counter (the only text drawn per frame: text is most of a frame's cost)
+    fig.text(0.5, 0.97, title, ha="center", va="top", fontsize=8)
+    line = 1.2 * 8 / 72 / height  # one line of 8-point text, in figure units
+    label = fig.text(0.5, 0.97 - (title.count("\n") + 1) * line if title else 0.97, "", ha="center", va="top",
+                     fontsize=8)
 
     def set_window(cx, cz, r):
         ax.set_xlim(cx - r, cx + r)
@@ -164,7 +169,6 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
         trail_line.set_data_3d(*swap(trail))
         ghost_line.set_data_3d(*swap(ghosts))
     frames = np.arange(0, t, stride)
-    heading = (title + "\n") if title else ""
 
     def is_key_frame(f: int) -> bool:  # a keyframe lies in the frame's stride window
         return bool(np.any((keys >= f) & (keys < f + stride)))
@@ -179,7 +183,7 @@ def render_motion(joints, skeleton, path, *, fps: float = 20.0, keyframe_idx=(),
             ghost_line.set_data_3d(*swap(_clip(ghosts, cx, cz, radius)))
         body_line.set_data_3d(*swap(bones[f]))
         body_line.set_color(KEY_COLOUR if is_key else BODY_COLOUR)
-        label.set_text(f"{heading}frame {f + 1}/{t}" + ("  [keyframe]" if is_key else ""))
+        label.set_text(f"frame {f + 1}/{t}" + ("  [keyframe]" if is_key else ""))
 
     def write(tmp: Path) -> None:
         if fmt == ".gif":
