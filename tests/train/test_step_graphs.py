@@ -2,8 +2,10 @@
 
 On the CPU: the input walk that pairs a step's tensors with their recorded copies, the
 keys, and the settings' errors. On a GPU: recorded steps give the eager steps' losses and
-weights (two batch shapes, dropout on, several replays of each), and a step that cannot
-be recorded runs eagerly with a warning.
+weights (two batch shapes, dropout on, several replays of each); a step that cannot be
+recorded runs eagerly with a warning, drawing what eager steps draw even after dropout ran in
+the failed capture; another thread's pinned-memory work (a data loader's) does not invalidate
+a recording.
 """
 from __future__ import annotations
 
