@@ -7,6 +7,9 @@ the boolean key mask (``[B, 1, 1, N]``, as :func:`diffkfc.model.layers.sdpa_key_
 it; also as an additive float bias), the attention dropout (``dropout_p``), and the token count against the kernels' tiles
 (a length bucket of 32 frames plus the decoder's two condition tokens gives 130, 162, …).
 
+``triton`` is :func:`diffkfc.triton.attention.key_masked_attention` (the boolean key mask;
+dropout drawn in its kernels), the candidate replacement of cuDNN's attention in training.
+
 GPU time is the sum of the CUDA kernels' times under ``torch.profiler`` over ``--iters``
 calls (launch overhead left out), so the rows compare kernels, not Python. A diagnostic of
 one PyTorch op's kernels, not a benchmark of ours: the op is the pure-PyTorch path itself,
@@ -14,6 +17,7 @@ so there is no fast / reference ratio to print (``bench_train.py`` times the ste
 
     python benchmarks/bench_attention.py                        # B 64, H 8, Dh 64, bf16
     python benchmarks/bench_attention.py --tokens 128,130,136 --json out.json
+    python benchmarks/bench_attention.py --tokens 128,160,192 --masks bool --kernels default,triton --key-delta -2
 """
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ import torch.nn.functional as F
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 KERNELS = {"default": None, "cudnn": SDPBackend.CUDNN_ATTENTION, "efficient": SDPBackend.EFFICIENT_ATTENTION,
-           "flash": SDPBackend.FLASH_ATTENTION}
+           "flash": SDPBackend.FLASH_ATTENTION, "triton": "triton"}
 
 
 def gpu_ms(fn, iters: int) -> float:
@@ -47,25 +51,39 @@ def gpu_ms(fn, iters: int) -> float:
 
 
 def case(b: int, h: int, n: int, dh: int, *, masked: str, dropout: float, kernel: str, backward: bool,
-         iters: int, dtype: torch.dtype) -> float | None:
+         iters: int, dtype: torch.dtype, keys: int | None = None) -> float | None:
+    """``n`` queries against ``keys`` keys (default ``n``; the decoder's cross-attention has
+    ``n - 2``)."""
+    if kernel == "triton" and masked == "float":
+        return None  # the triton op takes the boolean key mask only
+    nk = n if keys is None else keys
     g = torch.Generator(device="cuda").manual_seed(0)
-    q, k, v = (torch.randn(b, h, n, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
-               for _ in range(3))
-    mask = None
+    q = torch.randn(b, h, n, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
+    k, v = (torch.randn(b, h, nk, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
+            for _ in range(2))
+    mask = key_valid = None
     if masked != "none":  # a few padded keys in every row, as in a length-grouped batch
-        lengths = n - torch.randint(0, 8, (b,), device="cuda", generator=g)
-        mask = (torch.arange(n, device="cuda")[None, :] < lengths[:, None])[:, None, None, :]
+        lengths = nk - torch.randint(0, 8, (b,), device="cuda", generator=g)
+        key_valid = torch.arange(nk, device="cuda")[None, :] < lengths[:, None]
+        mask = key_valid[:, None, None, :]
         if masked == "float":  # the same mask as an additive bias (0 / -inf)
             mask = torch.zeros(mask.shape, device="cuda", dtype=dtype).masked_fill(~mask, float("-inf"))
     grad = torch.randn_like(q) if backward else None
 
     def call():
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
+        if kernel == "triton":
+            from diffkfc.triton.attention import key_masked_attention
+
+            out = key_masked_attention(q, k, v, key_valid, dropout_p=dropout)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
         if backward:
             out.backward(grad)
 
     def run():
-        if KERNELS[kernel] is None:
+        if kernel == "triton":
+            call()
+        elif KERNELS[kernel] is None:
             call()
         else:
             with sdpa_kernel([KERNELS[kernel]]):
@@ -87,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kernels", default="default,cudnn,efficient,flash")
     p.add_argument("--dropout", type=float, default=0.1, help="the training dropout (default 0.1)")
     p.add_argument("--iters", type=int, default=20)
+    p.add_argument("--masks", default="none,bool,float", help="comma list of none, bool, float")
+    p.add_argument("--key-delta", type=int, default=0,
+                   help="keys = tokens + this (-2: the decoder's cross-attention to the N-frame memory)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if not torch.cuda.is_available():
@@ -95,23 +116,25 @@ def main(argv: list[str] | None = None) -> int:
         tokens = [int(t) for t in a.tokens.split(",")]
     except ValueError:
         p.error(f"--tokens must be a comma list of integers, got {a.tokens!r}")
+    if not set(a.masks.split(",")) <= {"none", "bool", "float"}:
+        p.error(f"--masks must be a comma list of none, bool, float, got {a.masks!r}")
     kernels = a.kernels.split(",")
     bad = [k for k in kernels if k not in KERNELS]
     if bad:
         p.error(f"--kernels: unknown {bad}; choose from {sorted(KERNELS)}")
     print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}  B {a.batch} H {a.heads} "
-          f"Dh {a.head_dim} bf16; GPU ms per call (kernels only)")
+          f"Dh {a.head_dim} bf16, keys = tokens {a.key_delta:+d}; GPU ms per call (kernels only)")
     print(f"{'tokens':>6} {'mask':>5} {'dropout':>7} {'kernel':>9} {'fwd':>8} {'fwd+bwd':>8}")
     rows = []
     for n in tokens:
-        for masked in ("none", "bool", "float"):
+        for masked in a.masks.split(","):
             for dropout in (0.0, a.dropout):
                 for kern in kernels:
                     r = {"tokens": n, "masked": masked, "dropout": dropout, "kernel": kern}
                     for bwd in (False, True):
                         r["fwdbwd_ms" if bwd else "fwd_ms"] = case(
                             a.batch, a.heads, n, a.head_dim, masked=masked, dropout=dropout, kernel=kern,
-                            backward=bwd, iters=a.iters, dtype=torch.bfloat16)
+                            backward=bwd, iters=a.iters, dtype=torch.bfloat16, keys=n + a.key_delta)
                     rows.append(r)
                     f = lambda x: "-" if x is None else f"{x:.4f}"  # noqa: E731
                     print(f"{n:>6} {masked:>5} {dropout:>7} {kern:>9} {f(r['fwd_ms']):>8} "

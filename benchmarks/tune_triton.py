@@ -7,14 +7,18 @@ candidate tile runs with :func:`diffkfc.triton.dma.tile_override`; GPU time per 
 20 calls recorded as one CUDA graph (``bench_ops.graph_ms``). Each candidate's output is
 compared with the default tiles' (max abs difference); unmasked Flash SDPA is the
 yardstick of the global case. The fastest correct tile per (case, kernel) is printed
-last: what ``diffkfc.triton.dma._blocks`` should return there.
+last: what ``diffkfc.triton.dma._blocks`` should return there. The forward and dq kernels'
+default tile runs once more with ``DIFFKFC_TRITON_AHEAD=0`` (the key bias loaded in its own
+loop iteration instead of one ahead).
 
     python benchmarks/tune_triton.py --json tune.json
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -43,6 +47,21 @@ NARROW = {
     "dq": [(64, 16, 4, 2), (32, 16, 4, 2), (32, 16, 2, 2), (64, 32, 4, 2), (16, 16, 1, 1), (128, 16, 4, 2)],
     "dkdv": [(16, 64, 4, 2), (16, 32, 2, 2), (16, 32, 4, 2), (32, 64, 4, 2), (16, 16, 1, 1), (16, 128, 4, 2)],
 }
+
+
+@contextlib.contextmanager
+def _ahead_off():
+    """``DIFFKFC_TRITON_AHEAD=0`` inside the block (each key tile's bias loaded in its own
+    loop iteration): the A / B of the default."""
+    old = os.environ.get("DIFFKFC_TRITON_AHEAD")
+    os.environ["DIFFKFC_TRITON_AHEAD"] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["DIFFKFC_TRITON_AHEAD"]
+        else:
+            os.environ["DIFFKFC_TRITON_AHEAD"] = old
 
 
 def main(argv=None) -> int:
@@ -103,6 +122,13 @@ def main(argv=None) -> int:
                 rows.append(dict(case=case.name, kernel=kind, tile=list(tile), gpu_ms=ms, max_abs_diff=err, ok=ok))
                 if ok and ms is not None:
                     timed.append((ms, tile))
+            if kind in ("fwd", "dq"):  # the default tile with the key bias loaded in its own iteration
+                with T.tile_override(**{kind: tiles[0]}), _ahead_off():
+                    body = ((lambda: T._forward_body(q, k, v, valid, window, scale)) if kind == "fwd" else
+                            (lambda: T._backward_body(go, q, k, v, valid, out, lse, window, scale)))
+                    ms = graph_ms(body, device)
+                print(f"  {kind:5s} {str(tiles[0]):18s} DIFFKFC_TRITON_AHEAD=0: {ms:.4f} ms")
+                rows.append(dict(case=case.name, kernel=kind, tile=list(tiles[0]), ahead=False, gpu_ms=ms))
             if timed:
                 ms, tile = min(timed)
                 default = [r for r in rows if r["case"] == case.name and r["kernel"] == kind

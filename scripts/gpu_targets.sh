@@ -40,6 +40,7 @@
 #     bash scripts/gpu_targets.sh dct_few    # the DCT target: the lean (default), tile and 4-coefficient kernels
 #     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
+#     bash scripts/gpu_targets.sh attention  # Triton GPU tests, tiles with / without keys ahead, training attention
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
 #     bash scripts/gpu_targets.sh fwd_sparse # the SPARSE forward kernel (the default): tests, timings, a profile
@@ -313,6 +314,16 @@ PYEOF
     step tests 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       -k "cuda and not triton"
     ;;
+  attention)  # the Triton kernels' GPU tests (the key bias loaded ahead; key-masked attention with dropout), the tiles
+    # with DIFFKFC_TRITON_AHEAD 1 / 0, and the decoder's training attention: cuDNN against the triton op (self / cross)
+    step tests_attention 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton.py \
+      tests/ops/test_triton_attention.py tests/ops/test_dma.py -k "triton or attention or ahead"
+    step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
+    step attn_self 100 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
+      --kernels default,triton --json "$WORK/attn_self.json"
+    step attn_cross 100 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
+      --kernels default,triton --key-delta -2 --json "$WORK/attn_cross.json"
+    ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
     step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
     ;;
@@ -407,7 +418,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (attention changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

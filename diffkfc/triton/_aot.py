@@ -59,8 +59,8 @@ def _source(fn, dtype: torch.dtype, consts: dict, scale_ty: str = "fp32") -> AST
     for i, name in enumerate(fn.arg_names):
         if name in consts:
             sig[name], cx[name] = "constexpr", consts[name]
-        elif name in _DATA or name in ("VALID", "LSE", "DELTA"):
-            sig[name] = "*" + (_TY[dtype] if name in _DATA else "i8" if name == "VALID" else acc)
+        elif name in _DATA or name in ("VALID", "LSE", "DELTA", "SEED"):
+            sig[name] = "*" + (_TY[dtype] if name in _DATA else "i8" if name == "VALID" else "i64" if name == "SEED" else acc)
             attrs[(i,)] = [["tt.divisibility", 16]]
         elif name.startswith("s_") and name.endswith("d"):  # unit stride: specialised to 1
             sig[name], cx[name] = "constexpr", 1
@@ -68,7 +68,7 @@ def _source(fn, dtype: torch.dtype, consts: dict, scale_ty: str = "fp32") -> AST
             sig[name] = "i32"
             attrs[(i,)] = [["tt.divisibility", 16]]
         else:
-            sig[name] = scale_ty if "scale" in name else "i32"
+            sig[name] = scale_ty if "scale" in name else "fp32" if name in ("DROP_P", "INV_KEEP") else "i32"
     return ASTSource(fn, sig, constexprs=cx, attrs=attrs)
 
 
@@ -89,8 +89,9 @@ def _resources(cubin: bytes) -> tuple[int, int, str]:
 
 
 def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: int = 90,
-                   scale_ty: str = "fp32") -> Report:
-    """Compile one kernel with the production block sizes for ``arch`` and report."""
+                   scale_ty: str = "fp32", dropout: bool = False) -> Report:
+    """Compile one kernel with the production block sizes for ``arch`` and report
+    (``dropout``: the attention-dropout variant of :mod:`diffkfc.triton.attention`)."""
     block_d = max(16, triton.next_power_of_2(dh))
     fake_q = torch.empty(1, 1, 1, dh, dtype=dtype)
     interpreting = dma._interpreting
@@ -107,12 +108,14 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
     else:
         consts = dict(BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
                       F64=dtype == torch.float64, PREC=prec, UPCAST=False, DH=dh,
-                      BAND=window < 195)  # as for N = 196 frames: no band test for a global window
+                      BAND=window < 195,  # as for N = 196 frames: no band test for a global window
+                      DROPOUT=dropout, **({} if kind == "dkdv" else dict(AHEAD=dma._ahead())))
     ck = triton.compile(_source(fn, dtype, consts, scale_ty), target=GPUTarget("cuda", arch, 32),
                         options=dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages))
     regs, spill, sass = _resources(ck.asm["cubin"])
     mma = next((m for m in ("HGMMA", "HMMA", "DMMA") if m in sass), "FMA")
-    return Report(kind, _TY[dtype], dh, window, tuple(cfg), regs, spill, ck.metadata.shared, mma)
+    return Report(kind + ("+drop" if dropout else ""), _TY[dtype], dh, window, tuple(cfg), regs, spill,
+                  ck.metadata.shared, mma)
 
 
 def main(argv=None) -> None:
@@ -124,12 +127,16 @@ def main(argv=None) -> None:
     p.add_argument("--kind", nargs="+", default=list(KERNELS))
     p.add_argument("--scale-type", default="fp32", choices=["fp32", "fp64"],
                    help="type of the float scale arguments (fp64: as torch.compile / Inductor launches)")
+    p.add_argument("--dropout", action="store_true", help="also the attention-dropout variants (fwd, dq, dkdv)")
     args = p.parse_args(argv)
     for dt in args.dtype:
         for dh in args.dh:
             for w in args.window:
                 for kind in args.kind:
                     print(compile_kernel(kind, getattr(torch, dt), dh, w, args.arch, args.scale_type), flush=True)
+                    if args.dropout and kind != "pre" and dt != "float64":
+                        print(compile_kernel(kind, getattr(torch, dt), dh, w, args.arch, args.scale_type, True),
+                              flush=True)
 
 
 if __name__ == "__main__":

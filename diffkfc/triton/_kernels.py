@@ -26,6 +26,12 @@ Conventions shared by all kernels:
 * ``PREC`` is ``tl.dot``'s ``input_precision`` for float32 inputs (``"tf32x3"``,
   ``"tf32"`` or ``"ieee"``; ``None``, the default, otherwise). Probabilities and ``dS`` are cast to the
   input dtype before their products, as in FlashAttention-2; accumulation is in float32.
+* ``AHEAD`` (constexpr, default on; forward and dq kernels) loads each loop iteration's key
+  bias (from the mask bytes, one byte a key) one iteration ahead. The software pipeliner
+  stages the K / V tiles and, in the dk / dv kernel, the float32 ``lse2`` / ``delta``
+  vectors through shared memory, but not byte loads, which otherwise stall every
+  iteration for a round trip to memory. ``DIFFKFC_TRITON_AHEAD=0``
+  turns it off (to measure it); the results are the same either way.
 """
 from __future__ import annotations
 
@@ -83,16 +89,25 @@ def _tile_ptrs(base, offs_row, offs_d, s_row, s_d):
 
 
 @triton.jit
+def _keep(seed, offsets, DROP_P):
+    """Attention dropout's keep mask at score ``offsets = i · NK + j`` of one batch·head:
+    uniform Philox draws keyed by ``seed`` (the call's seed + batch·head), so every kernel and
+    tile shape draws the same number for the same score."""
+    return tl.rand(seed, offsets) >= DROP_P
+
+
+@triton.jit
 def _dma_fwd_kernel(
     Q, K, V, VALID, OUT, LSE,
     s_qb, s_qh, s_qn, s_qd,
     s_kb, s_kh, s_kn, s_kd,
     s_vb, s_vh, s_vn, s_vd,
     s_ob, s_oh, s_on, s_od,
-    H, N, DH: tl.constexpr, WINDOW,
-    qk_scale_hi, qk_scale_lo,
+    H, N, NK, DH: tl.constexpr, WINDOW,
+    qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
+    AHEAD: tl.constexpr = True, DROPOUT: tl.constexpr = False,
 ):
     n_tiles = tl.cdiv(N, BLOCK_M)
     pid = tl.program_id(0)
@@ -111,7 +126,9 @@ def _dma_fwd_kernel(
                 mask=m_ok[:, None] & d_ok[None, :], other=0.0)
     k_base = K + b * s_kb + h * s_kh
     v_base = V + b * s_vb + h * s_vh
-    valid_base = VALID + b * N
+    valid_base = VALID + b * NK
+    if DROPOUT:
+        seed = tl.load(SEED) + pid_bh
 
     m_i = tl.full([BLOCK_M], float("-inf"), dtype=acc_t)
     l_i = tl.zeros([BLOCK_M], dtype=acc_t)
@@ -119,14 +136,20 @@ def _dma_fwd_kernel(
 
     # Key tiles intersecting [start_m - WINDOW, start_m + BLOCK_M - 1 + WINDOW].
     lo = (tl.maximum(start_m - WINDOW, 0) // BLOCK_N) * BLOCK_N
-    hi = tl.minimum(start_m + BLOCK_M + WINDOW, N)
+    hi = tl.minimum(start_m + BLOCK_M + WINDOW, NK)
+    if AHEAD:
+        kbias_next = _key_bias(valid_base, lo + tl.arange(0, BLOCK_N), lo + tl.arange(0, BLOCK_N) < NK, acc_t)
     for start_n in range(lo, hi, BLOCK_N):
         offs_n = start_n + tl.arange(0, BLOCK_N)
-        n_ok = offs_n < N
+        n_ok = offs_n < NK
         kv_mask = n_ok[:, None] & d_ok[None, :]
         k = tl.load(_tile_ptrs(k_base, offs_n, offs_d, s_kn, s_kd), mask=kv_mask, other=0.0)
         v = tl.load(_tile_ptrs(v_base, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
-        kbias = _key_bias(valid_base, offs_n, n_ok, acc_t)
+        if AHEAD:  # this tile's key bias was loaded one iteration ahead; load the next one's
+            kbias = kbias_next
+            kbias_next = _key_bias(valid_base, offs_n + BLOCK_N, offs_n + BLOCK_N < NK, acc_t)
+        else:
+            kbias = _key_bias(valid_base, offs_n, n_ok, acc_t)
 
         qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         s = _scaled(qk, qk_scale_hi, qk_scale_lo, F64) + kbias[None, :]
@@ -137,13 +160,17 @@ def _dma_fwd_kernel(
         shift = tl.where(m_new == float("-inf"), 0.0, m_new)  # no -inf - -inf
         p = tl.exp2(s - shift[:, None])
         alpha = tl.exp2(m_i - shift)
-        l_i = l_i * alpha + tl.sum(p, 1)
+        l_i = l_i * alpha + tl.sum(p, 1)  # the softmax's sum is over all its terms, dropped or not
+        if DROPOUT:
+            p = tl.where(_keep(seed, offs_m[:, None] * NK + offs_n[None, :], DROP_P), p, 0.0)
         acc = _mm(p.to(v.dtype), v, acc * alpha[:, None], PREC, UPCAST, F64)
         m_i = m_new
 
     has_key = l_i > 0.0
     l_safe = tl.where(has_key, l_i, 1.0)
     out = acc / l_safe[:, None]  # rows without keys: acc == 0, so out == 0
+    if DROPOUT:
+        out = out * INV_KEEP
     lse2 = tl.where(has_key, m_i + tl.log2(l_safe), float("-inf"))
     tl.store(_tile_ptrs(OUT + b * s_ob + h * s_oh, offs_m, offs_d, s_on, s_od),
              out.to(OUT.dtype.element_ty), mask=m_ok[:, None] & d_ok[None, :])
@@ -191,10 +218,11 @@ def _dma_bwd_dq_kernel(
     s_vb, s_vh, s_vn, s_vd,
     s_gb, s_gh, s_gn, s_gd,
     s_dqb, s_dqh, s_dqn, s_dqd,
-    H, N, DH: tl.constexpr, WINDOW,
-    scale_hi, scale_lo, qk_scale_hi, qk_scale_lo,
+    H, N, NK, DH: tl.constexpr, WINDOW,
+    scale_hi, scale_lo, qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
+    AHEAD: tl.constexpr = True, DROPOUT: tl.constexpr = False,
 ):
     """``dQ = scale · dS @ K`` for one query tile, over the key tiles of its band."""
     n_tiles = tl.cdiv(N, BLOCK_M)
@@ -218,18 +246,26 @@ def _dma_bwd_dq_kernel(
     delta = tl.load(DELTA + row + offs_m, mask=m_ok, other=0.0)
     k_base = K + b * s_kb + h * s_kh
     v_base = V + b * s_vb + h * s_vh
-    valid_base = VALID + b * N
+    valid_base = VALID + b * NK
+    if DROPOUT:
+        seed = tl.load(SEED) + pid_bh
 
     dq = tl.zeros([BLOCK_M, BLOCK_D], dtype=acc_t)
     lo = (tl.maximum(start_m - WINDOW, 0) // BLOCK_N) * BLOCK_N
-    hi = tl.minimum(start_m + BLOCK_M + WINDOW, N)
+    hi = tl.minimum(start_m + BLOCK_M + WINDOW, NK)
+    if AHEAD:
+        kbias_next = _key_bias(valid_base, lo + tl.arange(0, BLOCK_N), lo + tl.arange(0, BLOCK_N) < NK, acc_t)
     for start_n in range(lo, hi, BLOCK_N):
         offs_n = start_n + tl.arange(0, BLOCK_N)
-        n_ok = offs_n < N
+        n_ok = offs_n < NK
         kv_mask = n_ok[:, None] & d_ok[None, :]
         k = tl.load(_tile_ptrs(k_base, offs_n, offs_d, s_kn, s_kd), mask=kv_mask, other=0.0)
         v = tl.load(_tile_ptrs(v_base, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
-        kbias = _key_bias(valid_base, offs_n, n_ok, acc_t)
+        if AHEAD:  # this tile's key bias was loaded one iteration ahead; load the next one's
+            kbias = kbias_next
+            kbias_next = _key_bias(valid_base, offs_n + BLOCK_N, offs_n + BLOCK_N < NK, acc_t)
+        else:
+            kbias = _key_bias(valid_base, offs_n, n_ok, acc_t)
 
         qk = _mm(q, tl.trans(k), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         s = _scaled(qk, qk_scale_hi, qk_scale_lo, F64) + kbias[None, :]
@@ -237,6 +273,8 @@ def _dma_bwd_dq_kernel(
             s = tl.where(_band(offs_m, offs_n, WINDOW), s, float("-inf"))
         p = tl.exp2(s - lse2[:, None])  # masked: 2^-inf = 0 (lse2 is finite or +inf)
         dp = _mm(do, tl.trans(v), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
+        if DROPOUT:  # d(P·Z / keep) = dP · Z / keep; delta = rowsum(dO · O) already holds the dropout
+            dp = tl.where(_keep(seed, offs_m[:, None] * NK + offs_n[None, :], DROP_P), dp * INV_KEEP, 0.0)
         ds = p * (dp - delta[:, None])
         dq = _mm(ds.to(k.dtype), k, dq, PREC, UPCAST, F64)
 
@@ -254,15 +292,16 @@ def _dma_bwd_dkdv_kernel(
     s_gb, s_gh, s_gn, s_gd,
     s_dkb, s_dkh, s_dkn, s_dkd,
     s_dvb, s_dvh, s_dvn, s_dvd,
-    H, N, DH: tl.constexpr, WINDOW,
-    scale_hi, scale_lo, qk_scale_hi, qk_scale_lo,
+    H, N, NK, DH: tl.constexpr, WINDOW,
+    scale_hi, scale_lo, qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
+    DROPOUT: tl.constexpr = False,
 ):
     """``dV = Pᵀ @ dO``, ``dK = scale · dSᵀ @ Q`` for one key tile (``BLOCK_N`` keys), over
     the query tiles (``BLOCK_M``) of its band. The band is symmetric, so every key tile owns
     its rows of dK and dV: no atomics."""
-    n_tiles = tl.cdiv(N, BLOCK_N)
+    n_tiles = tl.cdiv(NK, BLOCK_N)
     pid = tl.program_id(0)
     pid_n = pid % n_tiles
     pid_bh = pid // n_tiles
@@ -274,12 +313,14 @@ def _dma_bwd_dkdv_kernel(
     start_n = pid_n * BLOCK_N
     offs_n = start_n + tl.arange(0, BLOCK_N)
     offs_d = tl.arange(0, BLOCK_D)
-    n_ok = offs_n < N
+    n_ok = offs_n < NK
     d_ok = offs_d < DH
     kv_mask = n_ok[:, None] & d_ok[None, :]
     k = tl.load(_tile_ptrs(K + b * s_kb + h * s_kh, offs_n, offs_d, s_kn, s_kd), mask=kv_mask, other=0.0)
     v = tl.load(_tile_ptrs(V + b * s_vb + h * s_vh, offs_n, offs_d, s_vn, s_vd), mask=kv_mask, other=0.0)
-    kbias = _key_bias(VALID + b * N, offs_n, n_ok, acc_t)
+    kbias = _key_bias(VALID + b * NK, offs_n, n_ok, acc_t)
+    if DROPOUT:
+        seed = tl.load(SEED) + pid_bh
     q_base = Q + b * s_qb + h * s_qh
     do_base = DO + b * s_gb + h * s_gh
 
@@ -303,8 +344,14 @@ def _dma_bwd_dkdv_kernel(
         if BAND:
             s_t = tl.where(_band(offs_n, offs_m, WINDOW), s_t, float("-inf"))
         p_t = tl.exp2(s_t - lse2[None, :])
-        dv = _mm(p_t.to(do.dtype), do, dv, PREC, UPCAST, F64)
-        dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
+        if DROPOUT:  # dV = (P·Z / keep)ᵀ dO; d(P·Z / keep) = dP · Z / keep
+            keep_t = _keep(seed, offs_m[None, :] * NK + offs_n[:, None], DROP_P)
+            dv = _mm(tl.where(keep_t, p_t * INV_KEEP, 0.0).to(do.dtype), do, dv, PREC, UPCAST, F64)
+            dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
+            dp_t = tl.where(keep_t, dp_t * INV_KEEP, 0.0)
+        else:
+            dv = _mm(p_t.to(do.dtype), do, dv, PREC, UPCAST, F64)
+            dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
         ds_t = p_t * (dp_t - delta[None, :])
         dk = _mm(ds_t.to(q.dtype), q, dk, PREC, UPCAST, F64)
 

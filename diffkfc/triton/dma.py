@@ -144,6 +144,15 @@ def _precision(dtype: torch.dtype) -> str | None:
     return "tf32" if torch.backends.cuda.matmul.allow_tf32 else "tf32x3"
 
 
+def _ahead() -> bool:
+    """Whether the kernels load their per-row vectors one loop iteration ahead (``AHEAD`` in
+    :mod:`diffkfc.triton._kernels`; ``DIFFKFC_TRITON_AHEAD=0`` turns it off, to measure it)."""
+    setting = os.environ.get("DIFFKFC_TRITON_AHEAD", "1")
+    if setting not in ("0", "1"):
+        raise ValueError(f"DIFFKFC_TRITON_AHEAD must be 0 or 1, got {setting!r}")
+    return setting == "1"
+
+
 def _upcast(q: torch.Tensor) -> bool:
     """Whether ``tl.dot`` must get float32 operands: bfloat16 under the interpreter."""
     return q.dtype == torch.bfloat16 and _interpreting(q)
@@ -213,43 +222,73 @@ def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
     return valid.to(torch.int8).contiguous()
 
 
-def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True):
+def _dropout_args(q: torch.Tensor, dropout_p: float, seed: torch.Tensor | None) -> tuple:
+    """``SEED, DROP_P, INV_KEEP`` of a launch (the mask bytes stand in for an unused seed)."""
+    if dropout_p <= 0.0:
+        return None, 0.0, 1.0
+    return seed, _to_f32(dropout_p), _to_f32(1.0 / (1.0 - dropout_p))
+
+
+def _span(n: int, nk: int) -> int:
+    """The widest ``|i - j|`` of ``n`` queries against ``nk`` keys: a window at least this
+    wide is global (no band test)."""
+    return max(n, nk, 1) - 1
+
+
+def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True, dropout_p: float = 0.0,
+                  seed: torch.Tensor | None = None):
+    """``(out, lse2)`` of ``n = q.shape[2]`` queries against ``nk = k.shape[2]`` keys (the
+    dilated mask attention has ``nk == n``); ``dropout_p > 0`` drops probabilities with the
+    Philox stream of ``seed`` (an int64 ``[1]`` device tensor), as :mod:`.attention` does."""
     b, h, n, dh = q.shape
+    nk = k.shape[2]
     out = torch.empty((b, h, n, dh), dtype=q.dtype, device=q.device)
     lse = torch.empty((b, h, n), dtype=_acc_dtype(q.dtype), device=q.device)
     if not launch or out.numel() == 0:
         return out, lse
-    window = min(window, max(n - 1, 0))  # a wider window is global (ops.GLOBAL_SPAN under compile)
+    span = _span(n, nk)
+    window = min(window, span)  # a wider window is global (ops.GLOBAL_SPAN under compile)
     block_d = _block_d(dh)
     cfg = _blocks("fwd", q, block_d, window)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     grid = (triton.cdiv(n, cfg.block_m) * b * h,)
+    valid8 = _mask_bytes(valid)
+    seed, drop_p, inv_keep = _dropout_args(q, dropout_p, seed)
     with _device(q):
         wrap_triton(_k._dma_fwd_kernel)[grid](
-            q, k, v, _mask_bytes(valid), out, lse,
+            q, k, v, valid8, out, lse,
             *_strides(q), *_strides(k), *_strides(v), *_strides(out),
-            h, n, dh, window, qk_hi, qk_lo,
+            h, n, nk, dh, window, qk_hi, qk_lo, valid8 if seed is None else seed, drop_p, inv_keep,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
-            F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q), BAND=window < n - 1,
-            num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q), BAND=window < span,
+            AHEAD=_ahead(), DROPOUT=seed is not None, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
     return out, lse
 
 
-def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float, launch: bool = True):
+def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float, launch: bool = True,
+                   dropout_p: float = 0.0, seed: torch.Tensor | None = None):
     b, h, n, dh = q.shape
+    nk = k.shape[2]
     dq = torch.empty((b, h, n, dh), dtype=q.dtype, device=q.device)
-    dk = torch.empty((b, h, n, dh), dtype=k.dtype, device=q.device)
-    dv = torch.empty((b, h, n, dh), dtype=v.dtype, device=q.device)
-    if not launch or dq.numel() == 0:
+    dk = torch.empty((b, h, nk, dh), dtype=k.dtype, device=q.device)
+    dv = torch.empty((b, h, nk, dh), dtype=v.dtype, device=q.device)
+    if not launch or dq.numel() == 0 or dk.numel() == 0:
+        if launch:  # no queries or no keys: no gradient flows
+            for t in (dq, dk, dv):
+                t.zero_()
         return dq, dk, dv
-    window = min(window, max(n - 1, 0))  # as in _forward_body
+    span = _span(n, nk)
+    window = min(window, span)  # as in _forward_body
     block_d = _block_d(dh)
-    f64, prec, upcast = q.dtype == torch.float64, _precision(q.dtype), _upcast(q)
+    f64, prec, upcast, ahead = q.dtype == torch.float64, _precision(q.dtype), _upcast(q), _ahead()
     valid8 = _mask_bytes(valid)
     s_hi, s_lo = _split(scale)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
+    seed, drop_p, inv_keep = _dropout_args(q, dropout_p, seed)
+    drop = dict(DROPOUT=seed is not None)
+    seed = valid8 if seed is None else seed
 
     with _device(q):
         pre_m = 16 if _interpreting(q) or block_d > 128 else 32  # rows per program
@@ -261,17 +300,17 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
         wrap_triton(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
             q, k, v, valid8, grad_out, lse, delta, dq,
             *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),
-            h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
+            h, n, nk, dh, window, s_hi, s_lo, qk_hi, qk_lo, seed, drop_p, inv_keep,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
-            BAND=window < n - 1, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            BAND=window < span, AHEAD=ahead, **drop, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
         cfg = _blocks("dkdv", q, block_d, window)
-        wrap_triton(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(n, cfg.block_n) * b * h,)](
+        wrap_triton(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(nk, cfg.block_n) * b * h,)](
             q, k, v, valid8, grad_out, lse, delta, dk, dv,
             *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dk), *_strides(dv),
-            h, n, dh, window, s_hi, s_lo, qk_hi, qk_lo,
+            h, n, nk, dh, window, s_hi, s_lo, qk_hi, qk_lo, seed, drop_p, inv_keep,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
-            BAND=window < n - 1, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            BAND=window < span, **drop, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
     return dq, dk, dv
 

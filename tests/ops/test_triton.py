@@ -122,6 +122,25 @@ def test_band_edge_keys_are_visited(window):
         assert out[0, 0, i0].abs().sum() > 0  # query i0 sees exactly those keys
 
 
+@pytest.mark.parametrize("window", [2, 17, 44])
+def test_keys_ahead_gives_the_same_result(window, monkeypatch):
+    """The key bias loaded one iteration ahead (``AHEAD``, the default) and in its own
+    iteration (``DIFFKFC_TRITON_AHEAD=0``) give bit-identical outputs and gradients: band
+    loops that start past the first tile, a partial last tile, and rows without keys."""
+    q, k, v, valid = _inputs(2, 2, 45, 16, seed=window, p_valid=0.3)
+    scale = 16 ** -0.5
+    grad = torch.randn(q.shape, generator=torch.Generator().manual_seed(9)).to(q.device)
+    monkeypatch.setenv("DIFFKFC_TRITON_AHEAD", "1")
+    ahead = _triton(q, k, v, valid, window, scale, grad)
+    monkeypatch.setenv("DIFFKFC_TRITON_AHEAD", "0")
+    inline = _triton(q, k, v, valid, window, scale, grad)
+    for name, a, b in zip(("out", "dq", "dk", "dv"), ahead, inline):
+        assert torch.equal(a, b), name
+    monkeypatch.setenv("DIFFKFC_TRITON_AHEAD", "2")
+    with pytest.raises(ValueError, match="DIFFKFC_TRITON_AHEAD"):
+        _triton(q, k, v, valid, window, scale, grad)
+
+
 def test_random_masks_with_empty_rows():
     """Random masks per batch (sparse, dense, empty): empty rows give exactly zero and zero grad."""
     b, h, n, dh = 4, 2, 45, 32

@@ -1,0 +1,111 @@
+"""The decoder's training attention on the Triton kernels (diffkfc/triton/attention.py):
+key mask, ``NK != N`` keys, and attention dropout drawn in the kernels.
+
+Without dropout the op must equal masked SDPA (float64 reference). With dropout its keep
+mask is read back from the forward itself (``v`` = the identity, so ``out`` holds ``P · Z /
+keep``) and the outputs and gradients of a second call with the same seed must equal the
+float64 reference with that mask, i.e. the backward kernels redraw exactly the forward's
+numbers. On the CPU the kernels run under ``TRITON_INTERPRET=1`` (16 × 16 tiles).
+"""
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+pytest.importorskip("triton", reason="triton is not installed (pip install 'diffkfc[triton]')")
+from diffkfc.triton import attention  # noqa: E402
+
+HAS_CUDA = torch.cuda.is_available()
+DEVICE = "cuda" if HAS_CUDA else "cpu"
+if not HAS_CUDA and os.environ.get("TRITON_INTERPRET") != "1":
+    pytest.skip("triton on CPU needs TRITON_INTERPRET=1 (set by tests/conftest.py)", allow_module_level=True)
+
+
+def _inputs(b, h, n, nk, dh, seed, dtype=torch.float32, p_valid=0.7):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(b, h, n, dh, generator=g)
+    k, v = torch.randn(b, h, nk, dh, generator=g), torch.randn(b, h, nk, dh, generator=g)
+    valid = torch.rand(b, nk, generator=g) < p_valid
+    valid[:, 0] = True
+    return [t.to(DEVICE, dtype) for t in (q, k, v)] + [valid.to(DEVICE)]
+
+
+def _reference(q, k, v, valid, scale, grad, keep=None, dropout_p=0.0):
+    """float64: masked softmax, then ``P · keep / (1 - p)`` when a keep mask is given."""
+    q, k, v = (t.detach().double().requires_grad_(True) for t in (q, k, v))
+    s = (q @ k.transpose(-1, -2)) * scale
+    s = s.masked_fill(~valid[:, None, None, :], float("-inf"))
+    p = torch.softmax(s, -1)
+    if keep is not None:
+        p = p * keep.double() / (1.0 - dropout_p)
+    out = p @ v
+    return (out, *torch.autograd.grad(out, (q, k, v), grad.double()))
+
+
+def _op(q, k, v, valid, grad, **kw):
+    q, k, v = (t.detach().requires_grad_(True) for t in (q, k, v))
+    out = attention.key_masked_attention(q, k, v, valid, **kw)
+    return (out, *torch.autograd.grad(out, (q, k, v), grad))
+
+
+@pytest.mark.parametrize("n,nk", [(37, 37), (39, 37), (20, 45), (1, 5)])
+def test_without_dropout_matches_masked_softmax(n, nk):
+    q, k, v, valid = _inputs(2, 2, n, nk, 16, seed=n + nk)
+    grad = torch.randn(q.shape, generator=torch.Generator().manual_seed(1)).to(DEVICE)
+    got = _op(q, k, v, valid, grad)
+    want = _reference(q, k, v, valid, 16 ** -0.5, grad)
+    for name, a, w in zip(("out", "dq", "dk", "dv"), got, want):
+        assert a.shape == w.shape, name
+        assert (a.double() - w).abs().max().item() < 2e-5, name
+
+
+def _keep_mask(b, h, n, nk, valid, seed, dropout_p):
+    """The keep mask the kernels draw for ``seed``: a forward with ``v`` = the identity
+    (``Dh = NK``) and ``q = k = 0`` (uniform probabilities over the valid keys)."""
+    z = torch.zeros(b, h, n, nk, device=DEVICE)
+    eye = torch.eye(nk, device=DEVICE).expand(b, h, nk, nk).contiguous()
+    out = attention.key_masked_attention(z, torch.zeros(b, h, nk, nk, device=DEVICE), eye, valid,
+                                         dropout_p=dropout_p, seed=seed)
+    return out != 0
+
+
+@pytest.mark.parametrize("n,nk", [(30, 30), (32, 30), (17, 25)])
+def test_dropout_backward_redraws_the_forward_mask(n, nk):
+    b, h, p = 2, 2, 0.3
+    seed = torch.tensor([12345], dtype=torch.int64, device=DEVICE)
+    q, k, v, valid = _inputs(b, h, n, nk, 32, seed=n * nk)
+    keep = _keep_mask(b, h, n, nk, valid, seed, p)
+    # dropped: about p of the valid scores; invalid keys never carry probability
+    frac = 1.0 - keep[valid[:, None, None, :].expand(b, h, n, nk)].float().mean().item()
+    assert 0.2 < frac < 0.4, frac
+    assert not keep[~valid[:, None, None, :].expand(b, h, n, nk)].any()
+    grad = torch.randn(q.shape, generator=torch.Generator().manual_seed(2)).to(DEVICE)
+    got = _op(q, k, v, valid, grad, dropout_p=p, seed=seed)
+    want = _reference(q, k, v, valid, 32 ** -0.5, grad, keep=keep, dropout_p=p)
+    for name, a, w in zip(("out", "dq", "dk", "dv"), got, want):
+        assert (a.double() - w).abs().max().item() < 5e-5, name
+
+
+def test_dropout_seeds_and_heads_draw_different_masks():
+    b, h, n, p = 1, 2, 24, 0.5
+    valid = torch.ones(b, n, dtype=torch.bool, device=DEVICE)
+    one = _keep_mask(b, h, n, n, valid, torch.tensor([7], device=DEVICE), p)
+    again = _keep_mask(b, h, n, n, valid, torch.tensor([7], device=DEVICE), p)
+    other = _keep_mask(b, h, n, n, valid, torch.tensor([8], device=DEVICE), p)
+    assert torch.equal(one, again)
+    assert not torch.equal(one, other)
+    assert not torch.equal(one[0, 0], one[0, 1])  # each head its own stream
+
+
+def test_bad_arguments_name_the_argument():
+    q, k, v, valid = _inputs(1, 1, 8, 8, 16, seed=0)
+    with pytest.raises(ValueError, match="dropout_p"):
+        attention.key_masked_attention(q, k, v, valid, dropout_p=1.0)
+    with pytest.raises(ValueError, match="key_valid"):
+        attention.key_masked_attention(q, k, v, valid[:, :4])
+    with pytest.raises(ValueError, match="k and v"):
+        attention.key_masked_attention(q, k[..., :8], v, valid)
+    with pytest.raises(ValueError, match="seed"):
+        attention.key_masked_attention(q, k, v, valid, dropout_p=0.1, seed=torch.zeros(2, dtype=torch.int64))
