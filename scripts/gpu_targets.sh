@@ -41,6 +41,7 @@
 #     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #     bash scripts/gpu_targets.sh attention  # Triton GPU tests, tiles with / without keys ahead, training attention
+#     bash scripts/gpu_targets.sh train_attention  # the training step with the decoder's attention on SDPA / triton
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
 #     bash scripts/gpu_targets.sh fwd_sparse # the SPARSE forward kernel (the default): tests, timings, a profile
@@ -324,6 +325,18 @@ PYEOF
     step attn_cross 100 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
       --kernels default,triton --key-delta -2 --json "$WORK/attn_cross.json"
     ;;
+  train_attention)  # the decoder's training attention on the triton op: its model tests, then the compiled step-graph
+    # training step at a fixed 158 frames (160 tokens) with SDPA (cuDNN) and with the triton op, same call
+    step tests_train_attention 150 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_train_attention.py
+    step train_attn_sdpa 150 "$PY" $T --paths fast --compile --step-graphs --min-frames 158 --max-frames 158 \
+      --json "$WORK/train_attn_sdpa.json"
+    step train_attn_triton 150 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
+      --min-frames 158 --max-frames 158 --json "$WORK/train_attn_triton.json"
+    ;;
+  train_attention_grouped)  # the same on length-grouped 40-196-frame batches (the target's), triton op only
+    step train_attn_grouped 280 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
+      --length-bucket 32 --group-by-length 50 --json "$WORK/train_attn_grouped.json"
+    ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
     step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
     ;;
@@ -418,7 +431,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (attention changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (attention train_attention train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac

@@ -19,7 +19,7 @@ from ..ops.choice import forced_backend as _forced_backend
 from .config import GLOBAL_WINDOW
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
-           "sdpa_mask_kind", "SDPA_MASKS", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder",
+           "sdpa_mask_kind", "SDPA_MASKS", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder",
            "DecoderLayer", "Decoder"]
 
 
@@ -302,7 +302,37 @@ def sdpa_backends() -> tuple[str, ...] | None:
     return names
 
 
+TRAIN_ATTENTIONS = ("sdpa", "triton")
+
+
+def train_attention() -> str:
+    """Which kernels run the decoder's attention while training with dropout on a GPU
+    (``DIFFKFC_TRAIN_ATTENTION``): ``sdpa`` (the default: PyTorch's choice, cuDNN's attention
+    on Hopper) or ``triton`` (:func:`diffkfc.triton.attention.key_masked_attention`: the
+    boolean key mask and the attention dropout drawn in its kernels; the same mathematics,
+    another random stream). Sampling and evaluation (no dropout) always take SDPA."""
+    kind = os.environ.get("DIFFKFC_TRAIN_ATTENTION") or "sdpa"
+    if kind not in TRAIN_ATTENTIONS:
+        raise ValueError(f"DIFFKFC_TRAIN_ATTENTION must be one of {TRAIN_ATTENTIONS}, got {kind!r}")
+    return kind
+
+
+def _triton_attention(q, k, v, attn_mask, dropout_p):
+    """The decoder's attention on :mod:`diffkfc.triton.attention`: ``attn_mask`` is what
+    :func:`sdpa_key_mask` built (``[B, 1, 1, S]`` bool or 0 / -inf bias, or ``None``)."""
+    from ..triton.attention import key_masked_attention
+
+    valid = None
+    if attn_mask is not None:
+        valid = attn_mask[:, 0, 0, :]
+        if valid.dtype != torch.bool:
+            valid = valid == 0
+    return key_masked_attention(q, k, v, valid, dropout_p=dropout_p)
+
+
 def _sdpa(q, k, v, attn_mask, dropout_p):
+    if dropout_p > 0.0 and q.is_cuda and train_attention() == "triton":
+        return _triton_attention(q, k, v, attn_mask, dropout_p)
     names = sdpa_backends()
     if names is None:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
