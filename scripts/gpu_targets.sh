@@ -315,23 +315,23 @@ PYEOF
     step tests 90 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_dct.py tests/ops/test_dma.py \
       -k "cuda and not triton"
     ;;
-  attention)  # the Triton kernels' GPU tests (the key bias loaded ahead; key-masked attention with dropout), the tiles
-    # with DIFFKFC_TRITON_AHEAD 1 / 0, and the decoder's training attention: cuDNN against the triton op (self / cross)
+  attention)  # the decoder's training attention, cuDNN against the triton op (self / cross); the Triton tiles with
+    # DIFFKFC_TRITON_AHEAD 1 / 0; the Triton kernels' GPU tests (key bias ahead; key-masked attention with dropout)
+    step attn_self 90 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
+      --kernels default,triton --json "$WORK/attn_self.json"
+    step attn_cross 90 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
+      --kernels default,triton --key-delta -2 --json "$WORK/attn_cross.json"
+    step tune 120 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
     step tests_attention 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton.py \
       tests/ops/test_triton_attention.py tests/ops/test_dma.py -k "triton or attention or ahead"
-    step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
-    step attn_self 100 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
-      --kernels default,triton --json "$WORK/attn_self.json"
-    step attn_cross 100 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
-      --kernels default,triton --key-delta -2 --json "$WORK/attn_cross.json"
     ;;
-  train_attention)  # the decoder's training attention on the triton op: its model tests, then the compiled step-graph
-    # training step at a fixed 158 frames (160 tokens) with SDPA (cuDNN) and with the triton op, same call
-    step tests_train_attention 150 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_train_attention.py
+  train_attention)  # the compiled step-graph training step at a fixed 158 frames (160 tokens) with the decoder's
+    # attention on SDPA (cuDNN) and on the triton op, same call; then the triton op's model tests
     step train_attn_sdpa 150 "$PY" $T --paths fast --compile --step-graphs --min-frames 158 --max-frames 158 \
       --json "$WORK/train_attn_sdpa.json"
     step train_attn_triton 150 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
       --min-frames 158 --max-frames 158 --json "$WORK/train_attn_triton.json"
+    step tests_train_attention 150 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_train_attention.py
     ;;
   train_attention_grouped)  # the same on length-grouped 40-196-frame batches (the target's), triton op only
     step train_attn_grouped 280 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
