@@ -8,8 +8,8 @@ candidate tile runs with :func:`diffkfc.triton.dma.tile_override`; GPU time per 
 compared with the default tiles' (max abs difference); unmasked Flash SDPA is the
 yardstick of the global case. The fastest correct tile per (case, kernel) is printed
 last: what ``diffkfc.triton.dma._blocks`` should return there. The forward and dq kernels'
-default tile runs once more with ``DIFFKFC_TRITON_AHEAD=0`` (the key bias loaded in its own
-loop iteration instead of one ahead).
+default tile runs once more with ``DIFFKFC_TRITON_AHEAD`` against its default (the key bias
+loaded one loop iteration ahead, or in its own).
 
     python benchmarks/tune_triton.py --json tune.json
 """
@@ -33,7 +33,7 @@ CASES = [AttnCase(128, 8, 196, -1, 1.0), AttnCase(128, 8, 196, 2, 0.05), AttnCas
 WIDE = {
     # (64, 256, ...): N <= 256 in one key tile, one softmax pass (2026-12-23: a second launch of 16-row
     # tiles for the partial last query tile measured 0.083 ms against 0.074 in one launch, H100: removed)
-    "fwd": [(64, 32, 4, 3), (128, 64, 4, 3), (128, 32, 4, 3), (64, 64, 4, 3), (64, 32, 4, 4), (64, 16, 4, 3),
+    "fwd": [(128, 32, 4, 3), (64, 32, 4, 3), (128, 64, 4, 3), (64, 64, 4, 3), (64, 32, 4, 4), (64, 16, 4, 3),
             (32, 32, 2, 3), (64, 32, 8, 3), (64, 256, 8, 1), (64, 256, 4, 1), (64, 128, 4, 3), (64, 32, 4, 2),
             (64, 32, 2, 3), (64, 16, 2, 3)],
     "dq": [(64, 32, 4, 2), (64, 64, 4, 2), (128, 64, 8, 2), (64, 128, 4, 2), (128, 32, 8, 2), (32, 64, 4, 2),
@@ -50,11 +50,14 @@ NARROW = {
 
 
 @contextlib.contextmanager
-def _ahead_off():
-    """``DIFFKFC_TRITON_AHEAD=0`` inside the block (each key tile's bias loaded in its own
-    loop iteration): the A / B of the default."""
+def _ahead_flipped(kind: str, tile: tuple):
+    """``DIFFKFC_TRITON_AHEAD`` set against the default for this kernel and tile inside the
+    block (the key bias loaded one loop iteration ahead or in its own): the A / B."""
+    from diffkfc.triton import dma as T
+
+    setting = "0" if T._ahead(kind, T._Blocks(*tile)) else "1"
     old = os.environ.get("DIFFKFC_TRITON_AHEAD")
-    os.environ["DIFFKFC_TRITON_AHEAD"] = "0"
+    os.environ["DIFFKFC_TRITON_AHEAD"] = setting
     try:
         yield
     finally:
@@ -122,13 +125,14 @@ def main(argv=None) -> int:
                 rows.append(dict(case=case.name, kernel=kind, tile=list(tile), gpu_ms=ms, max_abs_diff=err, ok=ok))
                 if ok and ms is not None:
                     timed.append((ms, tile))
-            if kind in ("fwd", "dq"):  # the default tile with the key bias loaded in its own iteration
-                with T.tile_override(**{kind: tiles[0]}), _ahead_off():
+            if kind in ("fwd", "dq"):  # the default tile with the key bias loaded the other way
+                with T.tile_override(**{kind: tiles[0]}), _ahead_flipped(kind, tiles[0]):
                     body = ((lambda: T._forward_body(q, k, v, valid, window, scale)) if kind == "fwd" else
                             (lambda: T._backward_body(go, q, k, v, valid, out, lse, window, scale)))
                     ms = graph_ms(body, device)
-                print(f"  {kind:5s} {str(tiles[0]):18s} DIFFKFC_TRITON_AHEAD=0: {ms:.4f} ms")
-                rows.append(dict(case=case.name, kernel=kind, tile=list(tiles[0]), ahead=False, gpu_ms=ms))
+                    flag = os.environ["DIFFKFC_TRITON_AHEAD"]
+                print(f"  {kind:5s} {str(tiles[0]):18s} DIFFKFC_TRITON_AHEAD={flag}: {ms:.4f} ms")
+                rows.append(dict(case=case.name, kernel=kind, tile=list(tiles[0]), ahead=flag == "1", gpu_ms=ms))
             if timed:
                 ms, tile = min(timed)
                 default = [r for r in rows if r["case"] == case.name and r["kernel"] == kind

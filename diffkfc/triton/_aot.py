@@ -93,7 +93,7 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
     """Compile one kernel with the production block sizes for ``arch`` and report
     (``dropout``: the attention-dropout variant of :mod:`diffkfc.triton.attention`)."""
     block_d = max(16, triton.next_power_of_2(dh))
-    fake_q = torch.empty(1, 1, 1, dh, dtype=dtype)
+    fake_q = torch.empty(128, 8, 1, dh, dtype=dtype)  # as many heads as the benchmarks' B 128, H 8
     interpreting = dma._interpreting
     dma._interpreting = lambda t: False  # block sizes of a GPU run (fake_q lives on the CPU)
     try:
@@ -109,7 +109,7 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
         consts = dict(BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
                       F64=dtype == torch.float64, PREC=prec, UPCAST=False, DH=dh,
                       BAND=window < 195,  # as for N = 196 frames: no band test for a global window
-                      DROPOUT=dropout, **({} if kind == "dkdv" else dict(AHEAD=dma._ahead())))
+                      DROPOUT=dropout, **({} if kind == "dkdv" else dict(AHEAD=dma._ahead(kind, cfg))))
     ck = triton.compile(_source(fn, dtype, consts, scale_ty), target=GPUTarget("cuda", arch, 32),
                         options=dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages))
     regs, spill, sass = _resources(ck.asm["cubin"])

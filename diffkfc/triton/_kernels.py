@@ -26,12 +26,17 @@ Conventions shared by all kernels:
 * ``PREC`` is ``tl.dot``'s ``input_precision`` for float32 inputs (``"tf32x3"``,
   ``"tf32"`` or ``"ieee"``; ``None``, the default, otherwise). Probabilities and ``dS`` are cast to the
   input dtype before their products, as in FlashAttention-2; accumulation is in float32.
-* ``AHEAD`` (constexpr, default on; forward and dq kernels) loads each loop iteration's key
-  bias (from the mask bytes, one byte a key) one iteration ahead. The software pipeliner
-  stages the K / V tiles and, in the dk / dv kernel, the float32 ``lse2`` / ``delta``
-  vectors through shared memory, but not byte loads, which otherwise stall every
-  iteration for a round trip to memory. ``DIFFKFC_TRITON_AHEAD=0``
-  turns it off (to measure it); the results are the same either way.
+* ``AHEAD`` (constexpr; forward and dq kernels) loads each loop iteration's key bias (from
+  the mask bytes, one byte a key) one iteration ahead, in registers. The software pipeliner
+  stages the K / V tiles (and, in the dk / dv kernel, the float32 ``lse2`` / ``delta``
+  vectors) through shared memory, but not byte loads. The host turns it on where it
+  measured faster (:func:`diffkfc.triton.dma._ahead`); the results are the same either way.
+* ``NK`` is the number of keys (``N`` that of queries; the dilated mask attention has
+  ``NK == N``, the decoder's cross-attention of :mod:`diffkfc.triton.attention` ``N - 2``).
+  ``DROPOUT`` (constexpr) drops probabilities where a Philox uniform keyed by
+  ``(seed + batch·head, i · NK + j)`` is below ``DROP_P`` and scales the rest by ``INV_KEEP``:
+  forward, dq and dk / dv kernels draw the same number for the same score, so no mask is
+  stored. ``SEED`` points to the call's int64 seed (any pointer when off).
 """
 from __future__ import annotations
 
@@ -107,7 +112,7 @@ def _dma_fwd_kernel(
     qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
-    AHEAD: tl.constexpr = True, DROPOUT: tl.constexpr = False,
+    AHEAD: tl.constexpr = False, DROPOUT: tl.constexpr = False,
 ):
     n_tiles = tl.cdiv(N, BLOCK_M)
     pid = tl.program_id(0)
@@ -222,7 +227,7 @@ def _dma_bwd_dq_kernel(
     scale_hi, scale_lo, qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
-    AHEAD: tl.constexpr = True, DROPOUT: tl.constexpr = False,
+    AHEAD: tl.constexpr = False, DROPOUT: tl.constexpr = False,
 ):
     """``dQ = scale · dS @ K`` for one query tile, over the key tiles of its band."""
     n_tiles = tl.cdiv(N, BLOCK_M)

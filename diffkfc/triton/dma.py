@@ -121,8 +121,13 @@ def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
     if kind == "fwd":
         if small:
             return _Blocks(64, 32, 4, 2 if wide else 3)
-        if not wide and q.shape[2] <= 256:  # the model's lengths: benchmarks/tune_triton.py on an H100 (2026-12-22)
-            return _Blocks(64, 32, 4, 3)  # global window, B 128 N 196 Dh 64: 0.0749 ms against 0.0848 at 128 x 64
+        if not wide and q.shape[2] <= 256:  # the model's lengths: benchmarks/tune_triton.py on an H100
+            # 128-row tiles with the key bias loaded ahead (see _ahead): B 128 H 8 N 196 Dh 64, global window,
+            # 0.068 ms against 0.075 for (64, 32, 4, 3) and Flash's 0.059 (2026-12-23); kept for many heads
+            # only, as half the programs of 64-row tiles may leave SMs idle at small batches (not measured)
+            if q.shape[0] * q.shape[1] >= 512:
+                return _Blocks(128, 32, 4, 3)
+            return _Blocks(64, 32, 4, 3)
         return _Blocks(128, 64, 8 if wide else 4, 2 if wide else 3)
     if kind == "dq":
         return _Blocks(64, 16 if small else 32, 8 if wide else 4, 2)
@@ -144,13 +149,19 @@ def _precision(dtype: torch.dtype) -> str | None:
     return "tf32" if torch.backends.cuda.matmul.allow_tf32 else "tf32x3"
 
 
-def _ahead() -> bool:
-    """Whether the kernels load their per-row vectors one loop iteration ahead (``AHEAD`` in
-    :mod:`diffkfc.triton._kernels`; ``DIFFKFC_TRITON_AHEAD=0`` turns it off, to measure it)."""
-    setting = os.environ.get("DIFFKFC_TRITON_AHEAD", "1")
-    if setting not in ("0", "1"):
+def _ahead(kind: str, cfg: _Blocks) -> bool:
+    """Whether a kernel loads each key tile's bias one loop iteration ahead (``AHEAD`` in
+    :mod:`diffkfc.triton._kernels`): the forward on 128-row tiles only. On an H100
+    (2026-12-23, B 128 H 8 N 196 Dh 64 bf16, global window) it took the (128, 32, 4, 3)
+    forward from 0.0773–0.0779 to 0.0679–0.0681 ms, but slowed the (64, 32, 4, 3) forward
+    (0.0777–0.0785 against 0.0751–0.0754) and the dq kernel (0.243 against 0.238 ms for the
+    whole backward). ``DIFFKFC_TRITON_AHEAD=0`` / ``1`` forces it off / on (to measure it)."""
+    setting = os.environ.get("DIFFKFC_TRITON_AHEAD", "")
+    if setting not in ("", "0", "1"):
         raise ValueError(f"DIFFKFC_TRITON_AHEAD must be 0 or 1, got {setting!r}")
-    return setting == "1"
+    if setting:
+        return setting == "1"
+    return kind == "fwd" and cfg.block_m >= 128
 
 
 def _upcast(q: torch.Tensor) -> bool:
@@ -261,7 +272,7 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
             h, n, nk, dh, window, qk_hi, qk_lo, valid8 if seed is None else seed, drop_p, inv_keep,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
             F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q), BAND=window < span,
-            AHEAD=_ahead(), DROPOUT=seed is not None, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            AHEAD=_ahead("fwd", cfg), DROPOUT=seed is not None, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
     return out, lse
 
@@ -281,7 +292,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
     span = _span(n, nk)
     window = min(window, span)  # as in _forward_body
     block_d = _block_d(dh)
-    f64, prec, upcast, ahead = q.dtype == torch.float64, _precision(q.dtype), _upcast(q), _ahead()
+    f64, prec, upcast = q.dtype == torch.float64, _precision(q.dtype), _upcast(q)
     valid8 = _mask_bytes(valid)
     s_hi, s_lo = _split(scale)
     qk_hi, qk_lo = _split(scale * _LOG2E)
@@ -302,7 +313,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
             *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),
             h, n, nk, dh, window, s_hi, s_lo, qk_hi, qk_lo, seed, drop_p, inv_keep,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d, F64=f64, PREC=prec, UPCAST=upcast,
-            BAND=window < span, AHEAD=ahead, **drop, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            BAND=window < span, AHEAD=_ahead("dq", cfg), **drop, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )
         cfg = _blocks("dkdv", q, block_d, window)
         wrap_triton(_k._dma_bwd_dkdv_kernel)[(triton.cdiv(nk, cfg.block_n) * b * h,)](

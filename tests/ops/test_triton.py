@@ -398,3 +398,22 @@ def test_gpu_torch_compile_fullgraph():
     want = reference.dilated_mask_attention(q.float(), k.float(), v.float(), valid, 8, 0.125)
     assert _err(out, want) <= 2e-2
     assert q.grad is not None and torch.isfinite(q.grad).all()
+
+
+@requires_gpu
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("n", [130, 196, 256])
+def test_gpu_many_heads_global_forward_tile(dtype, n):
+    """At 512 or more batch·heads the global-window forward takes 128-row tiles with the key
+    bias loaded ahead (dma._blocks / dma._ahead): it must match the reference, padding rows
+    of the last query tile and invalid keys included."""
+    b, h, dh = 64, 8, 64
+    q, k, v, valid = _inputs(b, h, n, dh, dtype=dtype, seed=n, p_valid=0.6)
+    cfg = dma._blocks("fwd", q, dh, n - 1)
+    assert tuple(cfg) == (128, 32, 4, 3) and dma._ahead("fwd", cfg)
+    out = dma.dilated_mask_attention(q, k, v, valid, n - 1, dh ** -0.5)
+    want = reference.dilated_mask_attention(q.float(), k.float(), v.float(), valid, n - 1, dh ** -0.5)
+    tol = {torch.float16: 2e-2, torch.bfloat16: 6e-2}[dtype]
+    assert _err(out, want) / (want.abs().max().item() + 1e-6) <= tol
+    small = dma._blocks("fwd", q[:8], dh, n - 1)  # 64 batch·heads: the 64-row tiles, nothing ahead
+    assert tuple(small) == (64, 32, 4, 3) and not dma._ahead("fwd", small)
