@@ -1,6 +1,6 @@
 """A / B of the Triton global-window forward: candidate tiles with the key bias loaded one
 loop iteration ahead (``DIFFKFC_TRITON_AHEAD=1``) and in its own (``0``), against unmasked
-Flash SDPA, at issue 16's shape (B 128, H 8, N 196, Dh 64, bf16, all tokens valid). GPU ms
+Flash SDPA and the defaults (``dma.dilated_mask_attention``), at issue 16's shape (B 128, H 8, N 196, Dh 64, bf16, all tokens valid). GPU ms
 per call from 20 calls recorded as one CUDA graph (``bench_ops.graph_ms``); two rounds, to
 show the spread. CUDA only.
 
@@ -36,6 +36,9 @@ def main() -> int:
     try:
         for _ in range(2):
             print("flash", round(graph_ms(lambda: F.scaled_dot_product_attention(q, k, v, scale=scale), device), 4))
+            os.environ.pop("DIFFKFC_TRITON_AHEAD", None)  # the defaults of dma._blocks / dma._ahead
+            ms = graph_ms(lambda: T.dilated_mask_attention(q, k, v, valid, case.n - 1, scale), device)
+            print("default", tuple(T._blocks("fwd", q, case.dh, case.n - 1)), round(ms, 4), flush=True)
             for tile in TILES:
                 for ahead in "01":
                     os.environ["DIFFKFC_TRITON_AHEAD"] = ahead
