@@ -33,10 +33,10 @@ Conventions shared by all kernels:
   measured faster (:func:`diffkfc.triton.dma._ahead`); the results are the same either way.
 * ``NK`` is the number of keys (``N`` that of queries; the dilated mask attention has
   ``NK == N``, the decoder's cross-attention of :mod:`diffkfc.triton.attention` ``N - 2``).
-  ``DROPOUT`` (constexpr) drops probabilities where a Philox uniform keyed by
-  ``(seed + batch·head, i · NK + j)`` is below ``DROP_P`` and scales the rest by ``INV_KEEP``:
-  forward, dq and dk / dv kernels draw the same number for the same score, so no mask is
-  stored. ``SEED`` points to the call's int64 seed (any pointer when off).
+  ``DROPOUT`` (constexpr) drops probabilities where a Philox uniform (:func:`_keep`: one
+  Philox call for four consecutive keys of a query) is below ``DROP_P`` and scales the rest
+  by ``INV_KEEP``: forward, dq and dk / dv kernels draw the same number for the same score,
+  so no mask is stored. ``SEED`` points to the call's int64 seed (any pointer when off).
 """
 from __future__ import annotations
 
@@ -94,11 +94,16 @@ def _tile_ptrs(base, offs_row, offs_d, s_row, s_d):
 
 
 @triton.jit
-def _keep(seed, offsets, DROP_P):
-    """Attention dropout's keep mask at score ``offsets = i · NK + j`` of one batch·head:
-    uniform Philox draws keyed by ``seed`` (the call's seed + batch·head), so every kernel and
-    tile shape draws the same number for the same score."""
-    return tl.rand(seed, offsets) >= DROP_P
+def _keep(seed, offs_q, start_k, NK, DROP_P, BLOCK_Q: tl.constexpr, BLOCK_K: tl.constexpr):
+    """Attention dropout's keep mask ``[BLOCK_Q, BLOCK_K]`` of queries ``offs_q`` against the
+    keys ``start_k ..`` (a multiple of 4) of one batch·head. One Philox call keyed by ``seed``
+    (the call's seed + batch·head) at counter ``i · ceil(NK / 4) + j // 4`` gives the four
+    uniforms of keys ``j .. j + 3``, so every kernel and tile shape draws the same number for
+    the same score, with a quarter of the Philox rounds of one draw per score."""
+    groups = start_k // 4 + tl.arange(0, BLOCK_K // 4)
+    u0, u1, u2, u3 = tl.rand4x(seed, offs_q[:, None] * ((NK + 3) // 4) + groups[None, :])
+    u = tl.reshape(tl.join(tl.join(u0, u1), tl.join(u2, u3)), [BLOCK_Q, BLOCK_K])
+    return u >= DROP_P
 
 
 @triton.jit
@@ -167,7 +172,7 @@ def _dma_fwd_kernel(
         alpha = tl.exp2(m_i - shift)
         l_i = l_i * alpha + tl.sum(p, 1)  # the softmax's sum is over all its terms, dropped or not
         if DROPOUT:
-            p = tl.where(_keep(seed, offs_m[:, None] * NK + offs_n[None, :], DROP_P), p, 0.0)
+            p = tl.where(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N), p, 0.0)
         acc = _mm(p.to(v.dtype), v, acc * alpha[:, None], PREC, UPCAST, F64)
         m_i = m_new
 
@@ -279,7 +284,7 @@ def _dma_bwd_dq_kernel(
         p = tl.exp2(s - lse2[:, None])  # masked: 2^-inf = 0 (lse2 is finite or +inf)
         dp = _mm(do, tl.trans(v), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         if DROPOUT:  # d(P·Z / keep) = dP · Z / keep; delta = rowsum(dO · O) already holds the dropout
-            dp = tl.where(_keep(seed, offs_m[:, None] * NK + offs_n[None, :], DROP_P), dp * INV_KEEP, 0.0)
+            dp = tl.where(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N), dp * INV_KEEP, 0.0)
         ds = p * (dp - delta[:, None])
         dq = _mm(ds.to(k.dtype), k, dq, PREC, UPCAST, F64)
 
@@ -350,7 +355,7 @@ def _dma_bwd_dkdv_kernel(
             s_t = tl.where(_band(offs_n, offs_m, WINDOW), s_t, float("-inf"))
         p_t = tl.exp2(s_t - lse2[None, :])
         if DROPOUT:  # dV = (P·Z / keep)ᵀ dO; d(P·Z / keep) = dP · Z / keep
-            keep_t = _keep(seed, offs_m[None, :] * NK + offs_n[:, None], DROP_P)
+            keep_t = tl.trans(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N))
             dv = _mm(tl.where(keep_t, p_t * INV_KEEP, 0.0).to(do.dtype), do, dv, PREC, UPCAST, F64)
             dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
             dp_t = tl.where(keep_t, dp_t * INV_KEEP, 0.0)
