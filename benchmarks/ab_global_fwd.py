@@ -1,8 +1,8 @@
 """A / B of the Triton global-window forward: candidate tiles with the key bias loaded one
 loop iteration ahead (``DIFFKFC_TRITON_AHEAD=1``) and in its own (``0``), against unmasked
-Flash SDPA and the defaults (``dma.dilated_mask_attention``), at issue 16's shape (B 128, H 8, N 196, Dh 64, bf16, all tokens valid). GPU ms
-per call from 20 calls recorded as one CUDA graph (``bench_ops.graph_ms``); two rounds, to
-show the spread. CUDA only.
+Flash SDPA and the defaults (``dma.dilated_mask_attention``), at issue 16's shape (B 128,
+H 8, N 196, Dh 64, bf16, all tokens valid). GPU ms per call from 20 calls recorded as one
+CUDA graph (``bench_ops.graph_ms``); two rounds, to show the spread. CUDA only.
 
     python benchmarks/ab_global_fwd.py
 """

@@ -19,8 +19,8 @@ from ..ops.choice import forced_backend as _forced_backend
 from .config import GLOBAL_WINDOW
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
-           "sdpa_mask_kind", "SDPA_MASKS", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder",
-           "DecoderLayer", "Decoder"]
+           "sdpa_mask_kind", "SDPA_MASKS", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding",
+           "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:

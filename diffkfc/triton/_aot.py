@@ -60,7 +60,8 @@ def _source(fn, dtype: torch.dtype, consts: dict, scale_ty: str = "fp32") -> AST
         if name in consts:
             sig[name], cx[name] = "constexpr", consts[name]
         elif name in _DATA or name in ("VALID", "LSE", "DELTA", "SEED"):
-            sig[name] = "*" + (_TY[dtype] if name in _DATA else "i8" if name == "VALID" else "i64" if name == "SEED" else acc)
+            kinds = {"VALID": "i8", "SEED": "i64", "LSE": acc, "DELTA": acc}
+            sig[name] = "*" + (_TY[dtype] if name in _DATA else kinds[name])
             attrs[(i,)] = [["tt.divisibility", 16]]
         elif name.startswith("s_") and name.endswith("d"):  # unit stride: specialised to 1
             sig[name], cx[name] = "constexpr", 1

@@ -233,7 +233,7 @@ def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
     return valid.to(torch.int8).contiguous()
 
 
-def _dropout_args(q: torch.Tensor, dropout_p: float, seed: torch.Tensor | None) -> tuple:
+def _dropout_args(dropout_p: float, seed: torch.Tensor | None) -> tuple:
     """``SEED, DROP_P, INV_KEEP`` of a launch (the mask bytes stand in for an unused seed)."""
     if dropout_p <= 0.0:
         return None, 0.0, 1.0
@@ -264,7 +264,7 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
     qk_hi, qk_lo = _split(scale * _LOG2E)
     grid = (triton.cdiv(n, cfg.block_m) * b * h,)
     valid8 = _mask_bytes(valid)
-    seed, drop_p, inv_keep = _dropout_args(q, dropout_p, seed)
+    seed, drop_p, inv_keep = _dropout_args(dropout_p, seed)
     with _device(q):
         wrap_triton(_k._dma_fwd_kernel)[grid](
             q, k, v, valid8, out, lse,
@@ -297,7 +297,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
     s_hi, s_lo = _split(scale)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
-    seed, drop_p, inv_keep = _dropout_args(q, dropout_p, seed)
+    seed, drop_p, inv_keep = _dropout_args(dropout_p, seed)
     drop = dict(DROPOUT=seed is not None)
     seed = valid8 if seed is None else seed
 
