@@ -41,7 +41,8 @@
 #     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #     bash scripts/gpu_targets.sh attention  # Triton GPU tests, tiles with / without keys ahead, training attention
-#     bash scripts/gpu_targets.sh train_attention  # the training step with the decoder's attention on SDPA / triton
+#     bash scripts/gpu_targets.sh train_attention  # the triton attention op's model tests and op timings
+#     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
 #     bash scripts/gpu_targets.sh fwd_sparse # the SPARSE forward kernel (the default): tests, timings, a profile
@@ -325,16 +326,22 @@ PYEOF
     step tests_attention 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton.py \
       tests/ops/test_triton_attention.py tests/ops/test_dma.py -k "triton or attention or ahead"
     ;;
-  train_attention)  # the compiled step-graph training step at a fixed 158 frames (160 tokens) with the decoder's
-    # attention on SDPA (cuDNN) and on the triton op, same call; then the triton op's model tests
-    step train_attn_sdpa 150 "$PY" $T --paths fast --compile --step-graphs --min-frames 158 --max-frames 158 \
-      --json "$WORK/train_attn_sdpa.json"
-    step train_attn_triton 150 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
-      --min-frames 158 --max-frames 158 --json "$WORK/train_attn_triton.json"
-    step tests_train_attention 150 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_train_attention.py
+  train_attention)  # the triton op's model tests (training forward / backward, compiled), then the decoder's attention
+    # at the op level again (after the four-uniforms-per-Philox-call change)
+    step tests_train_attention 150 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_train_attention.py \
+      tests/ops/test_triton_attention.py
+    step attn_self 90 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
+      --kernels default,triton --json "$WORK/attn_self.json"
+    ;;
+  train_attn_sdpa|train_attn_triton)  # the compiled step-graph training step at a fixed 158 frames (160 tokens), the
+    # decoder's attention on SDPA (cuDNN) or on the triton op: one a call (the compile took over 150 s on an H100,
+    # 2026-12-23), the two calls back to back on one warm machine
+    if [ "$P" = train_attn_sdpa ]; then A=sdpa; else A=triton; fi
+    step "train_attn_$A" 420 env DIFFKFC_TRAIN_ATTENTION=$A "$PY" $T --paths fast --compile --step-graphs \
+      --min-frames 158 --max-frames 158 --json "$WORK/train_attn_$A.json"
     ;;
   train_attention_grouped)  # the same on length-grouped 40-196-frame batches (the target's), triton op only
-    step train_attn_grouped 280 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
+    step train_attn_grouped 560 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
       --length-bucket 32 --group-by-length 50 --json "$WORK/train_attn_grouped.json"
     ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
@@ -431,7 +438,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (attention train_attention train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
     exit 2
     ;;
 esac
