@@ -50,12 +50,9 @@ def _attention_triton_backward(
                                dropout_p=dropout_p, seed=seed)
 
 
-if _dma._USE_TRITON_OP:
-    _forward_op = torch.library.triton_op(_FORWARD, _attention_triton_forward, mutates_args=())
-    _backward_op = torch.library.triton_op(_BACKWARD, _attention_triton_backward, mutates_args=())
-else:
-    _forward_op = torch.library.custom_op(_FORWARD, _attention_triton_forward, mutates_args=())
-    _backward_op = torch.library.custom_op(_BACKWARD, _attention_triton_backward, mutates_args=())
+_forward_op, _backward_op = _dma.define_ops(_FORWARD, _attention_triton_forward, _BACKWARD,
+                                            _attention_triton_backward)
+if not _dma._USE_TRITON_OP:
 
     @_forward_op.register_fake
     def _(q, k, v, key_valid, scale, dropout_p, seed):

@@ -351,12 +351,16 @@ def _dma_triton_backward(
     return _backward_body(grad_out, q, k, v, valid, out, lse, window, scale)
 
 
-if _USE_TRITON_OP:
-    _forward_op = torch.library.triton_op(_FORWARD, _dma_triton_forward, mutates_args=())
-    _backward_op = torch.library.triton_op(_BACKWARD, _dma_triton_backward, mutates_args=())
-else:
-    _forward_op = torch.library.custom_op(_FORWARD, _dma_triton_forward, mutates_args=())
-    _backward_op = torch.library.custom_op(_BACKWARD, _dma_triton_backward, mutates_args=())
+def define_ops(forward_name: str, forward, backward_name: str, backward):
+    """The forward and backward operators of two op bodies: ``torch.library.triton_op`` where
+    it exists and the kernels are compiled, else ``custom_op`` (then the caller registers
+    shape-only fakes)."""
+    make = torch.library.triton_op if _USE_TRITON_OP else torch.library.custom_op
+    return make(forward_name, forward, mutates_args=()), make(backward_name, backward, mutates_args=())
+
+
+_forward_op, _backward_op = define_ops(_FORWARD, _dma_triton_forward, _BACKWARD, _dma_triton_backward)
+if not _USE_TRITON_OP:
 
     @_forward_op.register_fake
     def _(q, k, v, valid, window, scale):

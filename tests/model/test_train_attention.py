@@ -13,6 +13,8 @@ import torch
 
 from diffkfc.model import layers
 
+from .test_gpu import _setup
+
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
@@ -34,17 +36,8 @@ def test_cpu_training_keeps_sdpa(monkeypatch):
 
 
 def _batch(b=6, n=100):
-    from diffkfc.model import DiffKFC, Keyframes, model_config
-
-    torch.manual_seed(0)
-    model = DiffKFC(model_config("small")).cuda()
-    d, e = model.config.feature_dim, model.config.text_dim
-    lengths = torch.randint(40, n + 1, (b,), device="cuda")
-    lengths[0] = n
-    pad = torch.arange(n, device="cuda")[None] < lengths[:, None]
-    x = torch.randn(b, n, d, device="cuda")
-    kf = Keyframes(torch.rand(b, n, device="cuda") < 0.05, torch.randn(b, n, d, device="cuda"))
-    return model, (x, torch.randint(0, 1000, (b,), device="cuda"), torch.randn(b, e, device="cuda"), kf, pad)
+    model, *args = _setup("small", b, n)
+    return model, tuple(args)
 
 
 def _count_calls(monkeypatch):
