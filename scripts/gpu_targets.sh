@@ -41,7 +41,7 @@
 #     bash scripts/gpu_targets.sh ncu_dct    # Nsight Compute sections of the DCT tile kernel at the target shape
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #     bash scripts/gpu_targets.sh attention  # Triton GPU tests, tiles with / without keys ahead, training attention
-#     bash scripts/gpu_targets.sh train_attention  # the triton attention op's model tests and op timings
+#     bash scripts/gpu_targets.sh train_attention  # the triton attention op's model tests and op timings (4 / 8 draws)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
@@ -326,12 +326,14 @@ PYEOF
     step tests_attention 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton.py \
       tests/ops/test_triton_attention.py tests/ops/test_dma.py -k "triton or attention or ahead"
     ;;
-  train_attention)  # the triton op's model tests (training forward / backward, compiled), then the decoder's attention
-    # at the op level again (after the four-uniforms-per-Philox-call change)
+  train_attention)  # the triton op's model and op tests (both dropout streams), then the decoder's attention at the op
+    # level: cuDNN and the triton op with 4 float uniforms a Philox call, then the triton op with 8 16-bit numbers a call
     step tests_train_attention 150 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_train_attention.py \
       tests/ops/test_triton_attention.py
     step attn_self 90 "$PY" benchmarks/bench_attention.py --tokens 64,96,128,160,192 --masks bool \
       --kernels default,triton --json "$WORK/attn_self.json"
+    step attn_self_draws8 60 env DIFFKFC_TRITON_DROPOUT_DRAWS=8 "$PY" benchmarks/bench_attention.py \
+      --tokens 64,96,128,160,192 --masks bool --kernels triton --json "$WORK/attn_self_draws8.json"
     ;;
   train_attn_sdpa|train_attn_triton)  # the compiled step-graph training step at a fixed 158 frames (160 tokens), the
     # decoder's attention on SDPA (cuDNN) or on the triton op: one a call (the compile took over 150 s on an H100,

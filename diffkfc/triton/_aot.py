@@ -69,7 +69,9 @@ def _source(fn, dtype: torch.dtype, consts: dict, scale_ty: str = "fp32") -> AST
             sig[name] = "i32"
             attrs[(i,)] = [["tt.divisibility", 16]]
         else:
-            sig[name] = scale_ty if "scale" in name else "fp32" if name in ("DROP_P", "INV_KEEP") else "i32"
+            drop_int = name == "DROP_P" and consts.get("DRAWS") == 8  # an integer threshold
+            sig[name] = scale_ty if "scale" in name else "i32" if drop_int else "fp32" if name in (
+                "DROP_P", "INV_KEEP") else "i32"
     return ASTSource(fn, sig, constexprs=cx, attrs=attrs)
 
 
@@ -90,9 +92,10 @@ def _resources(cubin: bytes) -> tuple[int, int, str]:
 
 
 def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: int = 90,
-                   scale_ty: str = "fp32", dropout: bool = False) -> Report:
+                   scale_ty: str = "fp32", dropout: bool = False, draws: int = 4) -> Report:
     """Compile one kernel with the production block sizes for ``arch`` and report
-    (``dropout``: the attention-dropout variant of :mod:`diffkfc.triton.attention`)."""
+    (``dropout``: the attention-dropout variant of :mod:`diffkfc.triton.attention`, with
+    ``draws`` keys a Philox call)."""
     block_d = max(16, triton.next_power_of_2(dh))
     fake_q = torch.empty(128, 8, 1, dh, dtype=dtype)  # as many heads as the benchmarks' B 128, H 8
     interpreting = dma._interpreting
@@ -110,12 +113,12 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
         consts = dict(BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
                       F64=dtype == torch.float64, PREC=prec, UPCAST=False, DH=dh,
                       BAND=window < 195,  # as for N = 196 frames: no band test for a global window
-                      DROPOUT=dropout, **({} if kind == "dkdv" else dict(AHEAD=dma._ahead(kind, cfg))))
+                      DROPOUT=dropout, DRAWS=draws, **({} if kind == "dkdv" else dict(AHEAD=dma._ahead(kind, cfg))))
     ck = triton.compile(_source(fn, dtype, consts, scale_ty), target=GPUTarget("cuda", arch, 32),
                         options=dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages))
     regs, spill, sass = _resources(ck.asm["cubin"])
     mma = next((m for m in ("HGMMA", "HMMA", "DMMA") if m in sass), "FMA")
-    return Report(kind + ("+drop" if dropout else ""), _TY[dtype], dh, window, tuple(cfg), regs, spill,
+    return Report(kind + (f"+drop{draws}" if dropout else ""), _TY[dtype], dh, window, tuple(cfg), regs, spill,
                   ck.metadata.shared, mma)
 
 
@@ -129,15 +132,17 @@ def main(argv=None) -> None:
     p.add_argument("--scale-type", default="fp32", choices=["fp32", "fp64"],
                    help="type of the float scale arguments (fp64: as torch.compile / Inductor launches)")
     p.add_argument("--dropout", action="store_true", help="also the attention-dropout variants (fwd, dq, dkdv)")
+    p.add_argument("--draws", type=int, nargs="+", default=[4], choices=[4, 8],
+                   help="keys a Philox call of the dropout variants (DIFFKFC_TRITON_DROPOUT_DRAWS)")
     args = p.parse_args(argv)
     for dt in args.dtype:
         for dh in args.dh:
             for w in args.window:
                 for kind in args.kind:
                     print(compile_kernel(kind, getattr(torch, dt), dh, w, args.arch, args.scale_type), flush=True)
-                    if args.dropout and kind != "pre" and dt != "float64":
-                        print(compile_kernel(kind, getattr(torch, dt), dh, w, args.arch, args.scale_type, True),
-                              flush=True)
+                    for draws in args.draws if args.dropout and kind != "pre" and dt != "float64" else ():
+                        print(compile_kernel(kind, getattr(torch, dt), dh, w, args.arch, args.scale_type, True,
+                                             draws), flush=True)
 
 
 if __name__ == "__main__":

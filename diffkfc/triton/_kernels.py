@@ -33,9 +33,9 @@ Conventions shared by all kernels:
   measured faster (:func:`diffkfc.triton.dma._ahead`); the results are the same either way.
 * ``NK`` is the number of keys (``N`` that of queries; the dilated mask attention has
   ``NK == N``, the decoder's cross-attention of :mod:`diffkfc.triton.attention` ``N - 2``).
-  ``DROPOUT`` (constexpr) drops probabilities where a Philox uniform (:func:`_keep`: one
-  Philox call for four consecutive keys of a query) is below ``DROP_P`` and scales the rest
-  by ``INV_KEEP``: forward, dq and dk / dv kernels draw the same number for the same score,
+  ``DROPOUT`` (constexpr) drops probabilities where a Philox number (:func:`_keep`: one
+  Philox call for ``DRAWS`` = 4 or 8 consecutive keys of a query) is below ``DROP_P`` and
+  scales the rest by ``INV_KEEP``: forward, dq and dk / dv kernels draw the same number for the same score,
   so no mask is stored. ``SEED`` points to the call's int64 seed (any pointer when off).
 """
 from __future__ import annotations
@@ -94,16 +94,29 @@ def _tile_ptrs(base, offs_row, offs_d, s_row, s_d):
 
 
 @triton.jit
-def _keep(seed, offs_q, start_k, NK, DROP_P, BLOCK_Q: tl.constexpr, BLOCK_K: tl.constexpr):
+def _keep(seed, offs_q, start_k, NK, DROP_P, BLOCK_Q: tl.constexpr, BLOCK_K: tl.constexpr, DRAWS: tl.constexpr):
     """Attention dropout's keep mask ``[BLOCK_Q, BLOCK_K]`` of queries ``offs_q`` against the
-    keys ``start_k ..`` (a multiple of 4) of one batch·head. One Philox call keyed by ``seed``
-    (the call's seed + batch·head) at counter ``i · ceil(NK / 4) + j // 4`` gives the four
-    uniforms of keys ``j .. j + 3``, so every kernel and tile shape draws the same number for
-    the same score, with a quarter of the Philox rounds of one draw per score."""
-    groups = start_k // 4 + tl.arange(0, BLOCK_K // 4)
-    u0, u1, u2, u3 = tl.rand4x(seed, offs_q[:, None] * ((NK + 3) // 4) + groups[None, :])
-    u = tl.reshape(tl.join(tl.join(u0, u1), tl.join(u2, u3)), [BLOCK_Q, BLOCK_K])
-    return u >= DROP_P
+    keys ``start_k ..`` (a multiple of ``DRAWS``) of one batch·head. One Philox call keyed by
+    ``seed`` (the call's seed + batch·head) at counter ``i · ceil(NK / DRAWS) + j // DRAWS``
+    decides ``DRAWS`` consecutive keys of a query, so every kernel and tile shape draws the same
+    number for the same score:
+
+    * ``DRAWS == 4``: its four float32 uniforms, kept where ``>= DROP_P`` (a float);
+    * ``DRAWS == 8``: the two 16-bit halves of each of its four words, kept where ``>= DROP_P``
+      (an integer threshold ``round(p · 2¹⁶)``), an eighth of the Philox rounds of one draw
+      per score (FlashAttention draws 8-bit numbers the same way).
+    """
+    groups = start_k // DRAWS + tl.arange(0, BLOCK_K // DRAWS)
+    counter = offs_q[:, None] * ((NK + DRAWS - 1) // DRAWS) + groups[None, :]
+    if DRAWS == 8:
+        r0, r1, r2, r3 = tl.randint4x(seed, counter)
+        w = tl.reshape(tl.join(tl.join(r0, r1), tl.join(r2, r3)), [BLOCK_Q, BLOCK_K // 2])
+        u = tl.reshape(tl.join(w & 0xFFFF, w >> 16), [BLOCK_Q, BLOCK_K])
+        return u.to(tl.int32) >= DROP_P  # halves < 2¹⁶: exact as int32
+    else:
+        u0, u1, u2, u3 = tl.rand4x(seed, counter)
+        u = tl.reshape(tl.join(tl.join(u0, u1), tl.join(u2, u3)), [BLOCK_Q, BLOCK_K])
+        return u >= DROP_P
 
 
 @triton.jit
@@ -117,7 +130,7 @@ def _dma_fwd_kernel(
     qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
-    AHEAD: tl.constexpr = False, DROPOUT: tl.constexpr = False,
+    AHEAD: tl.constexpr = False, DROPOUT: tl.constexpr = False, DRAWS: tl.constexpr = 4,
 ):
     n_tiles = tl.cdiv(N, BLOCK_M)
     pid = tl.program_id(0)
@@ -172,7 +185,7 @@ def _dma_fwd_kernel(
         alpha = tl.exp2(m_i - shift)
         l_i = l_i * alpha + tl.sum(p, 1)  # the softmax's sum is over all its terms, dropped or not
         if DROPOUT:
-            p = tl.where(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N), p, 0.0)
+            p = tl.where(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N, DRAWS), p, 0.0)
         acc = _mm(p.to(v.dtype), v, acc * alpha[:, None], PREC, UPCAST, F64)
         m_i = m_new
 
@@ -232,7 +245,7 @@ def _dma_bwd_dq_kernel(
     scale_hi, scale_lo, qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
-    AHEAD: tl.constexpr = False, DROPOUT: tl.constexpr = False,
+    AHEAD: tl.constexpr = False, DROPOUT: tl.constexpr = False, DRAWS: tl.constexpr = 4,
 ):
     """``dQ = scale · dS @ K`` for one query tile, over the key tiles of its band."""
     n_tiles = tl.cdiv(N, BLOCK_M)
@@ -284,7 +297,7 @@ def _dma_bwd_dq_kernel(
         p = tl.exp2(s - lse2[:, None])  # masked: 2^-inf = 0 (lse2 is finite or +inf)
         dp = _mm(do, tl.trans(v), tl.zeros([BLOCK_M, BLOCK_N], dtype=acc_t), PREC, UPCAST, F64)
         if DROPOUT:  # d(P·Z / keep) = dP · Z / keep; delta = rowsum(dO · O) already holds the dropout
-            dp = tl.where(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N), dp * INV_KEEP, 0.0)
+            dp = tl.where(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N, DRAWS), dp * INV_KEEP, 0.0)
         ds = p * (dp - delta[:, None])
         dq = _mm(ds.to(k.dtype), k, dq, PREC, UPCAST, F64)
 
@@ -306,7 +319,7 @@ def _dma_bwd_dkdv_kernel(
     scale_hi, scale_lo, qk_scale_hi, qk_scale_lo, SEED, DROP_P, INV_KEEP,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
     F64: tl.constexpr, PREC: tl.constexpr, UPCAST: tl.constexpr, BAND: tl.constexpr = True,
-    DROPOUT: tl.constexpr = False,
+    DROPOUT: tl.constexpr = False, DRAWS: tl.constexpr = 4,
 ):
     """``dV = Pᵀ @ dO``, ``dK = scale · dSᵀ @ Q`` for one key tile (``BLOCK_N`` keys), over
     the query tiles (``BLOCK_M``) of its band. The band is symmetric, so every key tile owns
@@ -355,7 +368,7 @@ def _dma_bwd_dkdv_kernel(
             s_t = tl.where(_band(offs_n, offs_m, WINDOW), s_t, float("-inf"))
         p_t = tl.exp2(s_t - lse2[None, :])
         if DROPOUT:  # dV = (P·Z / keep)ᵀ dO; d(P·Z / keep) = dP · Z / keep
-            keep_t = tl.trans(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N))
+            keep_t = tl.trans(_keep(seed, offs_m, start_n, NK, DROP_P, BLOCK_M, BLOCK_N, DRAWS))
             dv = _mm(tl.where(keep_t, p_t * INV_KEEP, 0.0).to(do.dtype), do, dv, PREC, UPCAST, F64)
             dp_t = _mm(v, tl.trans(do), tl.zeros([BLOCK_N, BLOCK_M], dtype=acc_t), PREC, UPCAST, F64)
             dp_t = tl.where(keep_t, dp_t * INV_KEEP, 0.0)

@@ -233,11 +233,35 @@ def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
     return valid.to(torch.int8).contiguous()
 
 
+def dropout_draws() -> int:
+    """Keys decided by one Philox call of the attention dropout (``_kernels._keep``): 4
+    (float32 uniforms, the default) or 8 (16-bit numbers); ``DIFFKFC_TRITON_DROPOUT_DRAWS``
+    picks."""
+    setting = os.environ.get("DIFFKFC_TRITON_DROPOUT_DRAWS", "4")
+    if setting not in ("4", "8"):
+        raise ValueError(f"DIFFKFC_TRITON_DROPOUT_DRAWS must be 4 or 8, got {setting!r}")
+    return int(setting)
+
+
+def effective_dropout(dropout_p: float, draws: int | None = None) -> float:
+    """The drop probability the kernels apply for ``dropout_p``: ``dropout_p`` itself with
+    float uniforms, ``round(dropout_p · 2¹⁶) / 2¹⁶`` with 16-bit numbers (``draws == 8``; at
+    most 2⁻¹⁷ away). The kept probabilities are scaled by ``1 / (1 - effective_dropout)``,
+    so the expectation is exact either way."""
+    if (dropout_draws() if draws is None else draws) == 8:
+        return min(round(dropout_p * 65536), 65535) / 65536
+    return dropout_p
+
+
 def _dropout_args(dropout_p: float, seed: torch.Tensor | None) -> tuple:
-    """``SEED, DROP_P, INV_KEEP`` of a launch (the mask bytes stand in for an unused seed)."""
+    """``SEED, DROP_P, INV_KEEP`` and the ``DRAWS`` of a launch (the mask bytes stand in for
+    an unused seed)."""
     if dropout_p <= 0.0:
-        return None, 0.0, 1.0
-    return seed, _to_f32(dropout_p), _to_f32(1.0 / (1.0 - dropout_p))
+        return None, 0.0, 1.0, 4
+    draws = dropout_draws()
+    p = effective_dropout(dropout_p, draws)
+    threshold = round(p * 65536) if draws == 8 else _to_f32(p)
+    return seed, threshold, _to_f32(1.0 / (1.0 - p)), draws
 
 
 def _span(n: int, nk: int) -> int:
@@ -264,7 +288,7 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
     qk_hi, qk_lo = _split(scale * _LOG2E)
     grid = (triton.cdiv(n, cfg.block_m) * b * h,)
     valid8 = _mask_bytes(valid)
-    seed, drop_p, inv_keep = _dropout_args(dropout_p, seed)
+    seed, drop_p, inv_keep, draws = _dropout_args(dropout_p, seed)
     with _device(q):
         wrap_triton(_k._dma_fwd_kernel)[grid](
             q, k, v, valid8, out, lse,
@@ -272,7 +296,8 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
             h, n, nk, dh, window, qk_hi, qk_lo, valid8 if seed is None else seed, drop_p, inv_keep,
             BLOCK_M=cfg.block_m, BLOCK_N=cfg.block_n, BLOCK_D=block_d,
             F64=q.dtype == torch.float64, PREC=_precision(q.dtype), UPCAST=_upcast(q), BAND=window < span,
-            AHEAD=_ahead("fwd", cfg), DROPOUT=seed is not None, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            AHEAD=_ahead("fwd", cfg), DROPOUT=seed is not None, DRAWS=draws, num_warps=cfg.num_warps,
+            num_stages=cfg.num_stages,
         )
     return out, lse
 
@@ -297,8 +322,8 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
     s_hi, s_lo = _split(scale)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     delta = torch.empty((b, h, n), dtype=lse.dtype, device=q.device)
-    seed, drop_p, inv_keep = _dropout_args(dropout_p, seed)
-    drop = dict(DROPOUT=seed is not None)
+    seed, drop_p, inv_keep, draws = _dropout_args(dropout_p, seed)
+    drop = dict(DROPOUT=seed is not None, DRAWS=draws)
     seed = valid8 if seed is None else seed
 
     with _device(q):

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 pytest.importorskip("triton", reason="triton is not installed (pip install 'diffkfc[triton]')")
-from diffkfc.triton import attention  # noqa: E402
+from diffkfc.triton import attention, dma  # noqa: E402
 
 HAS_CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if HAS_CUDA else "cpu"
@@ -71,8 +71,16 @@ def _keep_mask(b, h, n, nk, valid, seed, dropout_p):
     return out != 0
 
 
-@pytest.mark.parametrize("n,nk", [(30, 30), (32, 30), (17, 25)])
-def test_dropout_backward_redraws_the_forward_mask(n, nk):
+@pytest.fixture(params=[4, 8], ids=["draws4", "draws8"])
+def draws(request, monkeypatch):
+    """Both random streams of the kernels: 4 float32 uniforms or 8 16-bit numbers a Philox call."""
+    monkeypatch.setenv("DIFFKFC_TRITON_DROPOUT_DRAWS", str(request.param))
+    return request.param
+
+
+# on the GPU also several tiles of every kernel (64- / 128-row tiles) and a partial last group
+@pytest.mark.parametrize("n,nk", [(30, 30), (32, 30), (17, 25)] + ([(150, 148), (200, 197)] if HAS_CUDA else []))
+def test_dropout_backward_redraws_the_forward_mask(n, nk, draws):
     b, h, p = 2, 2, 0.3
     seed = torch.tensor([12345], dtype=torch.int64, device=DEVICE)
     q, k, v, valid = _inputs(b, h, n, nk, 32, seed=n * nk)
@@ -83,12 +91,12 @@ def test_dropout_backward_redraws_the_forward_mask(n, nk):
     assert not keep[~valid[:, None, None, :].expand(b, h, n, nk)].any()
     grad = torch.randn(q.shape, generator=torch.Generator().manual_seed(2)).to(DEVICE)
     got = _op(q, k, v, valid, grad, dropout_p=p, seed=seed)
-    want = _reference(q, k, v, valid, 32 ** -0.5, grad, keep=keep, dropout_p=p)
+    want = _reference(q, k, v, valid, 32 ** -0.5, grad, keep=keep, dropout_p=dma.effective_dropout(p, draws))
     for name, a, w in zip(("out", "dq", "dk", "dv"), got, want):
         assert (a.double() - w).abs().max().item() < 5e-5, name
 
 
-def test_dropout_seeds_and_heads_draw_different_masks():
+def test_dropout_seeds_and_heads_draw_different_masks(draws):
     b, h, n, p = 1, 2, 24, 0.5
     valid = torch.ones(b, n, dtype=torch.bool, device=DEVICE)
     one = _keep_mask(b, h, n, n, valid, torch.tensor([7], device=DEVICE), p)
@@ -97,6 +105,19 @@ def test_dropout_seeds_and_heads_draw_different_masks():
     assert torch.equal(one, again)
     assert not torch.equal(one, other)
     assert not torch.equal(one[0, 0], one[0, 1])  # each head its own stream
+
+
+def test_effective_dropout_of_16_bit_numbers():
+    assert dma.effective_dropout(0.1, 4) == 0.1
+    assert dma.effective_dropout(0.1, 8) == 6554 / 65536
+    assert abs(dma.effective_dropout(0.3, 8) - 0.3) <= 2 ** -17
+    assert dma.effective_dropout(0.9999999, 8) == 65535 / 65536  # never every score
+
+
+def test_dropout_draws_setting_is_checked(monkeypatch):
+    monkeypatch.setenv("DIFFKFC_TRITON_DROPOUT_DRAWS", "16")
+    with pytest.raises(ValueError, match="DIFFKFC_TRITON_DROPOUT_DRAWS"):
+        dma.dropout_draws()
 
 
 def test_bad_arguments_name_the_argument():
