@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import functools
 import json
+import os
 import platform
 import resource
 import sys
@@ -187,12 +188,19 @@ def _run(args, path: str, device: torch.device) -> dict:
 
     count_step = dataclasses.replace(step, model=net, cuda_graphs=False, loss_fn=None, step_graphs=False)
     flops = []
-    for i, (b, emb) in enumerate(prepared):
-        counter = FlopCounterMode(display=False)
-        with counter:
-            count_step(b.to(device, non_blocking=True), emb.to(device, non_blocking=True),
-                       step_generator(step_seed(0, 10**6 + i, 0, 1), device))
-        flops.append(float(counter.get_total_flops()))
+    # the model's FLOPs whatever kernels run its attention: counted on SDPA, whose formulas the
+    # counter has (the triton op of DIFFKFC_TRAIN_ATTENTION=triton has none)
+    attention = os.environ.pop("DIFFKFC_TRAIN_ATTENTION", None)
+    try:
+        for i, (b, emb) in enumerate(prepared):
+            counter = FlopCounterMode(display=False)
+            with counter:
+                count_step(b.to(device, non_blocking=True), emb.to(device, non_blocking=True),
+                           step_generator(step_seed(0, 10**6 + i, 0, 1), device))
+            flops.append(float(counter.get_total_flops()))
+    finally:
+        if attention is not None:
+            os.environ["DIFFKFC_TRAIN_ATTENTION"] = attention
     # Warm up on every prepared batch at least once: each padded length may need its own
     # JIT specialisation (Triton kernels, compiled graphs), which must not land in the timed steps.
     # CUDA graphs (cudagraph trees): a shape's first call warms up, its second records the graph
@@ -278,7 +286,7 @@ def profile_steps(one, start: int, n: int, device: torch.device) -> None:
             torch.cuda.synchronize(device)
     key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     print(f"profile of {n} steps, sorted by {key}:")
-    print(prof.key_averages().table(sort_by=key, row_limit=25, max_name_column_width=70))
+    print(prof.key_averages().table(sort_by=key, row_limit=40, max_name_column_width=70))
     if device.type == "cuda":  # where the host's time goes (a launch-bound step)
         print(f"profile of {n} steps, sorted by cpu_time_total:")
         print(prof.key_averages().table(sort_by="cpu_time_total", row_limit=30, max_name_column_width=70))
@@ -286,6 +294,37 @@ def profile_steps(one, start: int, n: int, device: torch.device) -> None:
         launches = sum(e.count for e in prof.key_averages() if e.key in ("cudaLaunchKernel", "cudaLaunchKernelExC",
                                                                            "cuLaunchKernel", "cuLaunchKernelEx"))
         print(f"per step: {ops / n:.0f} aten ops (nested included), {launches / n:.0f} kernel launches")
+        print_kernel_classes(prof.key_averages(), n)
+
+
+# kernel name -> class of the step's GPU time (first match wins; the rest is "other")
+KERNEL_CLASSES = (
+    ("GEMM (cuBLAS)", ("nvjet", "gemm", "cutlass", "sm90_xmma", "ampere_")),
+    ("attention (cuDNN / SDPA)", ("cudnn", "fmha", "flash", "attention")),
+    ("attention (triton op)", ("_dma_fwd_kernel", "_dma_bwd")),
+    ("DMA / DCT (CUDA kernels)", ("diffkfc::",)),
+    ("optimizer (Adam, clipping)", ("multi_tensor_apply", "_foreach", "adam")),
+    ("random numbers (ATen)", ("philox", "fused_dropout", "distribution_elementwise")),
+    ("Inductor: dropout / LayerNorm / GELU", ("dropout", "layer_norm", "gelu")),
+    ("Inductor: other reductions", ("triton_red", "triton_per")),
+    ("Inductor: other pointwise", ("triton_poi",)),
+    ("copies (memcpy / memset)", ("Memcpy", "Memset", "copy_")),
+)
+
+
+def print_kernel_classes(events, n: int) -> None:
+    """The GPU time of ``n`` profiled steps by class of kernel (:data:`KERNEL_CLASSES`), per step."""
+    totals: dict[str, float] = {}
+    for e in events:
+        us = getattr(e, "self_device_time_total", None) or getattr(e, "self_cuda_time_total", 0)
+        if not us or e.key.startswith(("aten::", "cuda")):
+            continue
+        name = next((c for c, keys in KERNEL_CLASSES if any(k in e.key for k in keys)), "other")
+        totals[name] = totals.get(name, 0.0) + us
+    whole = sum(totals.values()) or 1.0
+    print(f"GPU time per step by kernel class ({whole / n / 1e3:.2f} ms in all):")
+    for name, us in sorted(totals.items(), key=lambda kv: -kv[1]):
+        print(f"  {name:40s} {us / n / 1e3:7.3f} ms  {100 * us / whole:5.1f} %")
 
 
 def print_table(row: dict) -> None:

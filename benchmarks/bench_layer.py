@@ -1,0 +1,93 @@
+"""The decoder's layers at training shapes, compiled: GPU time of forward + backward per
+variant of the two things that decide their non-GEMM time, the attention kernels
+(``DIFFKFC_TRAIN_ATTENTION``: cuDNN's SDPA or the triton op with dropout in its kernels) and
+Inductor's random numbers (``fallback_random``: dropout from ATen's kernel, four numbers a
+Philox call, instead of one Philox call per element fused into Inductor's own kernels).
+
+Each variant compiles the same ``--layers`` pre-norm :class:`diffkfc.model.layers.Decoder`
+(paper preset widths, dropout 0.1) under bf16 autocast, as the training step does, and
+times ``loss.backward()`` of its output over ``--iters`` calls (GPU kernel time under
+``torch.profiler``: the rows compare kernels, not Python). A diagnostic for choosing the
+training step's defaults; ``bench_train.py`` times the step itself.
+
+    python benchmarks/bench_layer.py                      # B 64, 160 tokens, 2 layers
+    python benchmarks/bench_layer.py --variants sdpa:0,triton:1 --tokens 130
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_attention import gpu_ms  # noqa: E402
+
+from diffkfc.model.config import model_config  # noqa: E402
+from diffkfc.model.layers import Decoder  # noqa: E402
+
+
+def run_variant(attention: str, fallback_random: bool, a: argparse.Namespace) -> dict:
+    os.environ["DIFFKFC_TRAIN_ATTENTION"] = attention
+    torch._dynamo.reset()
+    cfg = model_config("paper", dropout=a.dropout)
+    torch.manual_seed(0)
+    net = Decoder(d_model=cfg.d_model, num_heads=cfg.num_heads, ffn_dim=cfg.ffn_dim, num_layers=a.layers,
+                  dropout=cfg.dropout, activation=cfg.activation, norm_first=cfg.norm_first).cuda().train()
+    b, n, m = a.batch, a.tokens, a.tokens - 2
+    x = torch.randn(b, n, cfg.d_model, device="cuda", requires_grad=True)
+    memory = torch.randn(b, m, cfg.d_model, device="cuda", requires_grad=True)
+    lengths = torch.randint(max(1, m - 31), m + 1, (b,), device="cuda")  # a length bucket's padding
+    memory_mask = torch.arange(m, device="cuda")[None, :] < lengths[:, None]
+    key_mask = torch.cat([torch.ones(b, 2, dtype=torch.bool, device="cuda"), memory_mask], dim=1)
+    fn = torch.compile(net, options={"fallback_random": fallback_random})
+
+    def step():
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            out = fn(x, key_mask, memory, memory_mask)
+        out.float().square().mean().backward()
+
+    step()  # compile outside the timed calls
+    ms = gpu_ms(step, a.iters)
+    return {"attention": attention, "fallback_random": fallback_random, "ms": ms, "ms_per_layer": ms / a.layers}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--tokens", type=int, default=160, help="decoder tokens (frames + 2); memory = tokens - 2")
+    p.add_argument("--layers", type=int, default=2)
+    p.add_argument("--dropout", type=float, default=0.1)
+    p.add_argument("--iters", type=int, default=20)
+    p.add_argument("--variants", default="sdpa:0,sdpa:1,triton:0,triton:1",
+                   help="comma list of attention:fallback_random (attention: sdpa | triton)")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    if not torch.cuda.is_available():
+        p.error("needs a CUDA device")
+    variants = []
+    for v in a.variants.split(","):
+        att, _, fr = v.partition(":")
+        if att not in ("sdpa", "triton") or fr not in ("0", "1"):
+            p.error(f"--variants: each item is attention:fallback_random (sdpa|triton:0|1), got {v!r}")
+        variants.append((att, fr == "1"))
+    print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}  B {a.batch}  tokens {a.tokens}  "
+          f"layers {a.layers}  dropout {a.dropout}  triton dropout draws "
+          f"{os.environ.get('DIFFKFC_TRITON_DROPOUT_DRAWS', '4')}  (GPU ms, forward + backward)")
+    rows = []
+    for att, fr in variants:
+        row = run_variant(att, fr, a)
+        rows.append(row)
+        print(f"attention {att:6s}  fallback_random {int(fr)}  {row['ms']:.3f} ms  ({row['ms_per_layer']:.3f} a layer)",
+              flush=True)
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump({"device": torch.cuda.get_device_name(), "torch": torch.__version__, "args": vars(a),
+                       "rows": rows}, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
