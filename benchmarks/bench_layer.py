@@ -2,7 +2,10 @@
 variant of the two things that decide their non-GEMM time, the attention kernels
 (``DIFFKFC_TRAIN_ATTENTION``: cuDNN's SDPA or the triton op with dropout in its kernels) and
 Inductor's random numbers (``fallback_random``: dropout from ATen's kernel, four numbers a
-Philox call, instead of one Philox call per element fused into Inductor's own kernels).
+Philox call, instead of one Philox call per element fused into Inductor's own kernels),
+and Inductor's mix-order reductions (``triton.mix_order_reduction``: the LayerNorm
+backward's row and column sums as one kernel; the training step turns them off for its
+dynamic-length graph, :func:`diffkfc.training.losses.inductor_workarounds`).
 
 Each variant compiles the same ``--layers`` pre-norm :class:`diffkfc.model.layers.Decoder`
 (paper preset widths, dropout 0.1) under bf16 autocast, as the training step does, and
@@ -11,7 +14,7 @@ times ``loss.backward()`` of its output over ``--iters`` calls (GPU kernel time 
 training step's defaults; ``bench_train.py`` times the step itself.
 
     python benchmarks/bench_layer.py                      # B 64, 160 tokens, 2 layers
-    python benchmarks/bench_layer.py --variants sdpa:0,triton:1 --tokens 130
+    python benchmarks/bench_layer.py --variants sdpa:0,triton:1,sdpa:0:0 --tokens 130
 """
 from __future__ import annotations
 
@@ -29,7 +32,7 @@ from diffkfc.model.config import model_config  # noqa: E402
 from diffkfc.model.layers import Decoder  # noqa: E402
 
 
-def run_variant(attention: str, fallback_random: bool, a: argparse.Namespace) -> dict:
+def run_variant(attention: str, fallback_random: bool, mix_order: bool, a: argparse.Namespace) -> dict:
     os.environ["DIFFKFC_TRAIN_ATTENTION"] = attention
     torch._dynamo.reset()
     cfg = model_config("paper", dropout=a.dropout)
@@ -42,7 +45,12 @@ def run_variant(attention: str, fallback_random: bool, a: argparse.Namespace) ->
     lengths = torch.randint(max(1, m - 31), m + 1, (b,), device="cuda")  # a length bucket's padding
     memory_mask = torch.arange(m, device="cuda")[None, :] < lengths[:, None]
     key_mask = torch.cat([torch.ones(b, 2, dtype=torch.bool, device="cuda"), memory_mask], dim=1)
-    fn = torch.compile(net, options={"fallback_random": fallback_random})
+    options = {"fallback_random": fallback_random}
+    from torch._inductor import config as inductor_config
+
+    if hasattr(inductor_config.triton, "mix_order_reduction"):
+        options["triton.mix_order_reduction"] = mix_order
+    fn = torch.compile(net, options=options)
 
     def step():
         with torch.autocast("cuda", dtype=torch.bfloat16):
@@ -51,7 +59,8 @@ def run_variant(attention: str, fallback_random: bool, a: argparse.Namespace) ->
 
     step()  # compile outside the timed calls
     ms = gpu_ms(step, a.iters)
-    return {"attention": attention, "fallback_random": fallback_random, "ms": ms, "ms_per_layer": ms / a.layers}
+    return {"attention": attention, "fallback_random": fallback_random, "mix_order_reduction": mix_order, "ms": ms,
+            "ms_per_layer": ms / a.layers}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,27 +70,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--layers", type=int, default=2)
     p.add_argument("--dropout", type=float, default=0.1)
     p.add_argument("--iters", type=int, default=20)
-    p.add_argument("--variants", default="sdpa:0,sdpa:1,triton:0,triton:1",
-                   help="comma list of attention:fallback_random (attention: sdpa | triton)")
+    p.add_argument("--variants", default="sdpa:0,sdpa:1,triton:0,triton:1,sdpa:0:0",
+                   help="comma list of attention:fallback_random[:mix_order_reduction] (attention: sdpa | "
+                        "triton; 0 | 1; mix-order reductions default 1)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
-    if not torch.cuda.is_available():
-        p.error("needs a CUDA device")
     variants = []
     for v in a.variants.split(","):
-        att, _, fr = v.partition(":")
-        if att not in ("sdpa", "triton") or fr not in ("0", "1"):
-            p.error(f"--variants: each item is attention:fallback_random (sdpa|triton:0|1), got {v!r}")
-        variants.append((att, fr == "1"))
+        att, fr, mix = (v.split(":") + ["1", "1"])[:3] if v.count(":") < 3 else ("", "", "")
+        if att not in ("sdpa", "triton") or fr not in ("0", "1") or mix not in ("0", "1"):
+            p.error(f"--variants: each item is attention:fallback_random[:mix_order_reduction] "
+                    f"(sdpa|triton:0|1[:0|1]), got {v!r}")
+        variants.append((att, fr == "1", mix == "1"))
+    if not torch.cuda.is_available():
+        p.error("needs a CUDA device")
     print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}  B {a.batch}  tokens {a.tokens}  "
           f"layers {a.layers}  dropout {a.dropout}  triton dropout draws "
           f"{os.environ.get('DIFFKFC_TRITON_DROPOUT_DRAWS', '4')}  (GPU ms, forward + backward)")
     rows = []
-    for att, fr in variants:
-        row = run_variant(att, fr, a)
+    for att, fr, mix in variants:
+        row = run_variant(att, fr, mix, a)
         rows.append(row)
-        print(f"attention {att:6s}  fallback_random {int(fr)}  {row['ms']:.3f} ms  ({row['ms_per_layer']:.3f} a layer)",
-              flush=True)
+        print(f"attention {att:6s}  fallback_random {int(fr)}  mix_order_reduction {int(mix)}  {row['ms']:.3f} ms  "
+              f"({row['ms_per_layer']:.3f} a layer)", flush=True)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump({"device": torch.cuda.get_device_name(), "torch": torch.__version__, "args": vars(a),
