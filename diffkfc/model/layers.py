@@ -310,7 +310,8 @@ def train_attention() -> str:
     (``DIFFKFC_TRAIN_ATTENTION``): ``sdpa`` (the default: PyTorch's choice, cuDNN's attention
     on Hopper) or ``triton`` (:func:`diffkfc.triton.attention.key_masked_attention`: the
     boolean key mask and the attention dropout drawn in its kernels; the same mathematics,
-    another random stream). Sampling and evaluation (no dropout) always take SDPA."""
+    another random stream). Sampling and evaluation (no dropout) and the pure-PyTorch path
+    (``DIFFKFC_BACKEND=reference``) always take SDPA."""
     kind = os.environ.get("DIFFKFC_TRAIN_ATTENTION") or "sdpa"
     if kind not in TRAIN_ATTENTIONS:
         raise ValueError(f"DIFFKFC_TRAIN_ATTENTION must be one of {TRAIN_ATTENTIONS}, got {kind!r}")
@@ -331,7 +332,8 @@ def _triton_attention(q, k, v, attn_mask, dropout_p):
 
 
 def _sdpa(q, k, v, attn_mask, dropout_p):
-    if dropout_p > 0.0 and q.is_cuda and train_attention() == "triton":
+    # the pure-PyTorch path (a forced ``reference`` backend) keeps SDPA
+    if dropout_p > 0.0 and q.is_cuda and train_attention() == "triton" and _forced_backend() != "reference":
         return _triton_attention(q, k, v, attn_mask, dropout_p)
     names = sdpa_backends()
     if names is None:

@@ -85,9 +85,24 @@ def test_evaluation_is_unchanged(monkeypatch):
 
 
 @requires_gpu
-def test_dropout_statistics_match_sdpa(monkeypatch):
+def test_pure_pytorch_path_keeps_sdpa(monkeypatch):
+    from diffkfc import ops
+
+    monkeypatch.setenv("DIFFKFC_TRAIN_ATTENTION", "triton")
+    calls = _count_calls(monkeypatch)
+    q = torch.randn(2, 2, 5, 8, device="cuda")
+    with ops.backend("reference"):
+        out = layers._sdpa(q, q, q, None, 0.1)
+    assert out.shape == q.shape and not calls
+
+
+@requires_gpu
+@pytest.mark.parametrize("draws", ["4", "8"])
+def test_dropout_statistics_match_sdpa(monkeypatch, draws):
     """Over many draws the triton op's dropout has SDPA's mean and spread (another stream,
-    the same distribution): the mean output of 200 calls, and the per-call variance."""
+    the same distribution): the mean output of 200 calls, and the per-call variance; with
+    either of the op's random streams (4 or 8 keys a Philox call)."""
+    monkeypatch.setenv("DIFFKFC_TRITON_DROPOUT_DRAWS", draws)
     g = torch.Generator(device="cuda").manual_seed(0)
     q, k, v = (torch.randn(4, 2, 50, 64, device="cuda", dtype=torch.bfloat16, generator=g) for _ in range(3))
     valid = torch.arange(50, device="cuda")[None] < torch.tensor([50, 45, 30, 12], device="cuda")[:, None]
