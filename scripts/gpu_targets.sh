@@ -42,6 +42,7 @@
 #     bash scripts/gpu_targets.sh tune       # candidate tiles of the Triton DMA kernels
 #     bash scripts/gpu_targets.sh attention  # Triton GPU tests, tiles with / without keys ahead, training attention
 #     bash scripts/gpu_targets.sh train_attention  # the triton attention op's model tests and op timings (4 / 8 draws)
+#     bash scripts/gpu_targets.sh train_grouped    # the target's training step with $TRAIN_KNOBS / $TRAIN_ARGS, a profile
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
@@ -345,6 +346,14 @@ PYEOF
   train_attention_grouped)  # the same on length-grouped 40-196-frame batches (the target's), triton op only
     step train_attn_grouped 560 env DIFFKFC_TRAIN_ATTENTION=triton "$PY" $T --paths fast --compile --step-graphs \
       --length-bucket 32 --group-by-length 50 --json "$WORK/train_attn_grouped.json"
+    ;;
+  train_grouped)  # the target's training step (length-grouped 40-196-frame batches, compiled, step graphs) and the
+    # pure-PyTorch step in the same run, with the environment knobs of $TRAIN_KNOBS (e.g. "DIFFKFC_TRAIN_ATTENTION=triton
+    # DIFFKFC_TRITON_DROPOUT_DRAWS=8") and more bench_train arguments in $TRAIN_ARGS (e.g. "--inductor-options
+    # fallback_random=true"), then a 6-step profile with the GPU time by kernel class
+    # shellcheck disable=SC2086
+    step train_grouped 560 env ${TRAIN_KNOBS:-} "$PY" $T --paths fast,reference --compile --step-graphs \
+      --length-bucket 32 --group-by-length 50 ${TRAIN_ARGS:-} --profile 6 --json "$WORK/train_grouped.json"
     ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
     step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"
