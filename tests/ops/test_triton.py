@@ -349,6 +349,16 @@ def test_kernels_compile_for_sm90_with_wgmma_and_no_spills():
     assert len(lines) == 3 and all("FMA" in line for line in lines), lines
 
 
+def test_dropout_kernels_compile_for_sm90_with_wgmma_and_no_spills():
+    """The attention-dropout variants (both random streams: 4 float uniforms or 8 16-bit
+    numbers a Philox call) at the training attention's shape, global window, bf16 Dh 64."""
+    lines = _aot(["--arch", "90", "--dtype", "bfloat16", "--dh", "64", "--window", "195", "--kind", "fwd", "dq",
+                  "dkdv", "--dropout", "--draws", "4", "8"])
+    assert len(lines) == 9 and sum("+drop8" in line for line in lines) == 3, lines
+    for line in lines:
+        assert "HGMMA" in line and "spill=0" in line, line
+
+
 # ----------------------------------------------------------------------------- GPU only
 
 
