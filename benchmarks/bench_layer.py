@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--layers", type=int, default=2)
     p.add_argument("--dropout", type=float, default=0.1)
     p.add_argument("--iters", type=int, default=20)
-    p.add_argument("--variants", default="sdpa:0,sdpa:1,triton:0,triton:1,sdpa:0:0",
+    p.add_argument("--variants", default="sdpa:0,triton:0,sdpa:1,triton:1,sdpa:0:0",
                    help="comma list of attention:fallback_random[:mix_order_reduction] (attention: sdpa | "
                         "triton; 0 | 1; mix-order reductions default 1)")
     p.add_argument("--json", default=None)
