@@ -69,9 +69,12 @@ def _source(fn, dtype: torch.dtype, consts: dict, scale_ty: str = "fp32") -> AST
             sig[name] = "i32"
             attrs[(i,)] = [["tt.divisibility", 16]]
         else:
-            drop_int = name == "DROP_P" and consts.get("DRAWS") == 8  # an integer threshold
-            sig[name] = scale_ty if "scale" in name else "i32" if drop_int else "fp32" if name in (
-                "DROP_P", "INV_KEEP") else "i32"
+            if "scale" in name:
+                sig[name] = scale_ty
+            elif name == "INV_KEEP" or (name == "DROP_P" and consts.get("DRAWS") != 8):
+                sig[name] = "fp32"
+            else:  # sizes, the window, and the 16-bit stream's integer threshold DROP_P
+                sig[name] = "i32"
     return ASTSource(fn, sig, constexprs=cx, attrs=attrs)
 
 

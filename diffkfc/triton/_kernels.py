@@ -35,8 +35,9 @@ Conventions shared by all kernels:
   ``NK == N``, the decoder's cross-attention of :mod:`diffkfc.triton.attention` ``N - 2``).
   ``DROPOUT`` (constexpr) drops probabilities where a Philox number (:func:`_keep`: one
   Philox call for ``DRAWS`` = 4 or 8 consecutive keys of a query) is below ``DROP_P`` and
-  scales the rest by ``INV_KEEP``: forward, dq and dk / dv kernels draw the same number for the same score,
-  so no mask is stored. ``SEED`` points to the call's int64 seed (any pointer when off).
+  scales the rest by ``INV_KEEP``: forward, dq and dk / dv kernels draw the same number for
+  the same score, so no mask is stored. ``SEED`` points to the call's int64 seed (any
+  pointer when off).
 """
 from __future__ import annotations
 

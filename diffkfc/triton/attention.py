@@ -6,9 +6,9 @@ The dilated mask attention's kernels (:mod:`diffkfc.triton._kernels`) with a glo
 ``N``-frame memory), and dropout drawn in the kernels: one Philox call keyed by (seed +
 batch·head, ``i · ceil(NK / D) + j // D``) decides ``D`` consecutive keys ``j`` of query ``i``
 (``D`` = 4 float32 uniforms, or 8 16-bit numbers with ``DIFFKFC_TRITON_DROPOUT_DRAWS=8``,
-:func:`diffkfc.triton.dma.effective_dropout`); a score is kept when its number is at least
-``dropout_p`` and scaled by ``1 / (1 - dropout_p)``. The backward kernels draw the same
-numbers, so no mask is stored.
+:func:`diffkfc.triton.dma.effective_dropout`: the drop probability ``p`` the numbers can
+express); a score is kept when its number is at least ``p`` and scaled by ``1 / (1 - p)``.
+The backward kernels draw the same numbers, so no mask is stored.
 The seed is an int64 ``[1]`` tensor drawn on the device from torch's generator, so a step
 recorded in a CUDA graph draws a new mask at every replay.
 
