@@ -236,7 +236,8 @@ def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
 def dropout_draws() -> int:
     """Keys decided by one Philox call of the attention dropout (``_kernels._keep``): 4
     (float32 uniforms, the default) or 8 (16-bit numbers); ``DIFFKFC_TRITON_DROPOUT_DRAWS``
-    picks."""
+    picks. Forward and backward read it at each call (a compiled graph at its tracing), so
+    set it before training starts, not between a forward and its backward."""
     setting = os.environ.get("DIFFKFC_TRITON_DROPOUT_DRAWS", "4")
     if setting not in ("4", "8"):
         raise ValueError(f"DIFFKFC_TRITON_DROPOUT_DRAWS must be 4 or 8, got {setting!r}")
