@@ -10,3 +10,33 @@ def test_bench_train_smoke(tmp_path, capsys, repo_script):
     row = json.loads(out.read_text())["results"][0]
     assert row["preset"] == "tiny" and row["steps_per_s"] > 0 and row["samples_per_s"] == 2 * row["steps_per_s"]
     assert "CPU" in capsys.readouterr().out
+
+
+def test_profile_kernel_classes(capsys, repo_script):
+    """--profile's summary puts each kernel in its class and leaves host-side rows out."""
+    import types
+
+    bench = repo_script("benchmarks/bench_train.py")
+    rows = [("nvjet_sm90_tst_128x160_64x5_2x1_v_bz_NNT", 400.0),
+            ("cudnn_generated_fort_native_sdpa_sm90_flash_fprop", 200.0),
+            ("triton_per_fused__to_copy_add_native_dropout_backward_native_layer_norm", 100.0),
+            ("triton_red_fused_sum_19", 50.0), ("triton_poi_fused_add_3", 25.0),
+            ("void at::native::multi_tensor_apply_kernel<...>", 25.0), ("Memcpy HtoD (Pinned -> Device)", 10.0),
+            ("aten::mm", 999.0), ("cudaGraphLaunch", 999.0), ("some_other_kernel", 6.0)]
+    events = [types.SimpleNamespace(key=k, self_device_time_total=us) for k, us in rows]
+    bench.print_kernel_classes(events, 2)
+    out = capsys.readouterr().out
+    assert "(0.41 ms in all)" in out  # 816 µs over 2 steps; the aten:: and cuda* rows are not kernels
+    lines = {ln.strip().split("  ")[0]: ln for ln in out.splitlines()[1:]}
+    assert "0.200 ms" in lines["GEMM (cuBLAS)"] and "0.100 ms" in lines["attention (cuDNN / SDPA)"]
+    assert "0.050 ms" in lines["Inductor: dropout / LayerNorm / GELU"]
+    assert "0.025 ms" in lines["Inductor: other reductions"] and "0.003 ms" in lines["other"]
+
+
+def test_bench_layer_checks_its_variants(capsys, repo_script):
+    import pytest
+
+    bench = repo_script("benchmarks/bench_layer.py")
+    with pytest.raises(SystemExit):
+        bench.main(["--variants", "sdpa:2"])
+    assert "--variants" in capsys.readouterr().err
