@@ -51,16 +51,23 @@ def gpu_ms(fn, iters: int) -> float:
 
 
 def case(b: int, h: int, n: int, dh: int, *, masked: str, dropout: float, kernel: str, backward: bool,
-         iters: int, dtype: torch.dtype, keys: int | None = None) -> float | None:
+         iters: int, dtype: torch.dtype, keys: int | None = None, packed: bool = False) -> float | None:
     """``n`` queries against ``keys`` keys (default ``n``; the decoder's cross-attention has
-    ``n - 2``)."""
+    ``n - 2``). ``packed``: q, k, v are views of one ``[B, N, 3, H, Dh]`` tensor and the output's
+    gradient is laid out as ``[B, N, H, Dh]``, as in the decoder's self-attention."""
     if kernel == "triton" and masked == "float":
         return None  # the triton op takes the boolean key mask only
     nk = n if keys is None else keys
+    if packed and nk != n:
+        return None
     g = torch.Generator(device="cuda").manual_seed(0)
-    q = torch.randn(b, h, n, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
-    k, v = (torch.randn(b, h, nk, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
-            for _ in range(2))
+    if packed:
+        qkv = torch.randn(b, n, 3, h, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)
+    else:
+        q = torch.randn(b, h, n, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
+        k, v = (torch.randn(b, h, nk, dh, device="cuda", dtype=dtype, generator=g, requires_grad=backward)
+                for _ in range(2))
     mask = key_valid = None
     if masked != "none":  # a few padded keys in every row, as in a length-grouped batch
         lengths = nk - torch.randint(0, 8, (b,), device="cuda", generator=g)
@@ -69,6 +76,8 @@ def case(b: int, h: int, n: int, dh: int, *, masked: str, dropout: float, kernel
         if masked == "float":  # the same mask as an additive bias (0 / -inf)
             mask = torch.zeros(mask.shape, device="cuda", dtype=dtype).masked_fill(~mask, float("-inf"))
     grad = torch.randn_like(q) if backward else None
+    if backward and packed:
+        grad = torch.randn(b, n, h, dh, device="cuda", dtype=dtype, generator=g).transpose(1, 2)
 
     def call():
         if kernel == "triton":
@@ -108,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--masks", default="none,bool,float", help="comma list of none, bool, float")
     p.add_argument("--key-delta", type=int, default=0,
                    help="keys = tokens + this (-2: the decoder's cross-attention to the N-frame memory)")
+    p.add_argument("--packed", action="store_true",
+                   help="q, k, v as views of one [B, N, 3, H, Dh] projection (the self-attention's layout)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if not torch.cuda.is_available():
@@ -123,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         p.error(f"--kernels: unknown {bad}; choose from {sorted(KERNELS)}")
     print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}  B {a.batch} H {a.heads} "
-          f"Dh {a.head_dim} bf16, keys = tokens {a.key_delta:+d}; GPU ms per call (kernels only)")
+          f"Dh {a.head_dim} bf16, keys = tokens {a.key_delta:+d}{', packed q k v' if a.packed else ''}; "
+          f"GPU ms per call (kernels only)")
     print(f"{'tokens':>6} {'mask':>5} {'dropout':>7} {'kernel':>9} {'fwd':>8} {'fwd+bwd':>8}")
     rows = []
     for n in tokens:
@@ -134,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
                     for bwd in (False, True):
                         r["fwdbwd_ms" if bwd else "fwd_ms"] = case(
                             a.batch, a.heads, n, a.head_dim, masked=masked, dropout=dropout, kernel=kern,
-                            backward=bwd, iters=a.iters, dtype=torch.bfloat16, keys=n + a.key_delta)
+                            backward=bwd, iters=a.iters, dtype=torch.bfloat16, keys=n + a.key_delta,
+                            packed=a.packed)
                     rows.append(r)
                     f = lambda x: "-" if x is None else f"{x:.4f}"  # noqa: E731
                     print(f"{n:>6} {masked:>5} {dropout:>7} {kern:>9} {f(r['fwd_ms']):>8} "

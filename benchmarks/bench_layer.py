@@ -59,8 +59,28 @@ def run_variant(attention: str, fallback_random: bool, mix_order: bool, a: argpa
 
     step()  # compile outside the timed calls
     ms = gpu_ms(step, a.iters)
+    if a.profile:
+        profile_rows(step, a.iters, a.profile)
     return {"attention": attention, "fallback_random": fallback_random, "mix_order_reduction": mix_order, "ms": ms,
             "ms_per_layer": ms / a.layers}
+
+
+def profile_rows(step, iters: int, rows: int) -> None:
+    """The GPU time of one ``step()`` by kernel class, then its ``rows`` costliest kernels."""
+    from bench_train import print_kernel_classes
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(iters):
+            step()
+        torch.cuda.synchronize()
+    events = prof.key_averages()
+    print_kernel_classes(events, iters)
+    kernels = [e for e in events if not e.key.startswith(("aten::", "cuda"))]
+    time = lambda e: getattr(e, "self_device_time_total", None) or getattr(e, "self_cuda_time_total", 0)  # noqa: E731
+    for e in sorted(kernels, key=time, reverse=True)[:rows]:
+        print(f"    {time(e) / iters:8.1f} us  x{e.count / iters:4.1f}  {e.key[:110]}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default="sdpa:0,triton:0,sdpa:1,triton:1,sdpa:0:0",
                    help="comma list of attention:fallback_random[:mix_order_reduction] (attention: sdpa | "
                         "triton; 0 | 1; mix-order reductions default 1)")
+    p.add_argument("--profile", type=int, default=0, metavar="ROWS",
+                   help="also print each variant's GPU time by kernel class and its ROWS costliest kernels")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     variants = []
@@ -86,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("needs a CUDA device")
     print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}  B {a.batch}  tokens {a.tokens}  "
           f"layers {a.layers}  dropout {a.dropout}  triton dropout draws "
-          f"{os.environ.get('DIFFKFC_TRITON_DROPOUT_DRAWS', '4')}  (GPU ms, forward + backward)")
+          f"{os.environ.get('DIFFKFC_TRITON_DROPOUT_DRAWS', '8')}  (GPU ms, forward + backward)")
     rows = []
     for att, fr, mix in variants:
         row = run_variant(att, fr, mix, a)

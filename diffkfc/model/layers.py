@@ -310,8 +310,8 @@ def train_attention() -> str:
     (``DIFFKFC_TRAIN_ATTENTION``): ``sdpa`` (the default: PyTorch's choice, cuDNN's attention
     on Hopper) or ``triton`` (:func:`diffkfc.triton.attention.key_masked_attention`: the
     boolean key mask and the attention dropout drawn in its kernels; the same mathematics,
-    another random stream). Sampling and evaluation (no dropout) and the pure-PyTorch path
-    (``DIFFKFC_BACKEND=reference``) always take SDPA."""
+    another random stream; heads up to 128 wide). Sampling and evaluation (no dropout) and the
+    pure-PyTorch path (``DIFFKFC_BACKEND=reference``) always take SDPA."""
     kind = os.environ.get("DIFFKFC_TRAIN_ATTENTION") or "sdpa"
     if kind not in TRAIN_ATTENTIONS:
         raise ValueError(f"DIFFKFC_TRAIN_ATTENTION must be one of {TRAIN_ATTENTIONS}, got {kind!r}")
@@ -334,7 +334,10 @@ def _triton_attention(q, k, v, attn_mask, dropout_p):
 def _sdpa(q, k, v, attn_mask, dropout_p):
     # the pure-PyTorch path (a forced ``reference`` backend) keeps SDPA
     if dropout_p > 0.0 and q.is_cuda and train_attention() == "triton" and _forced_backend() != "reference":
-        return _triton_attention(q, k, v, attn_mask, dropout_p)
+        from ..triton.attention import MAX_DROPOUT_HEAD_DIM
+
+        if q.shape[-1] <= MAX_DROPOUT_HEAD_DIM:  # wider heads keep SDPA
+            return _triton_attention(q, k, v, attn_mask, dropout_p)
     names = sdpa_backends()
     if names is None:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)

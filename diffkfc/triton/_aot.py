@@ -104,7 +104,7 @@ def compile_kernel(kind: str, dtype: torch.dtype, dh: int, window: int, arch: in
     interpreting = dma._interpreting
     dma._interpreting = lambda t: False  # block sizes of a GPU run (fake_q lives on the CPU)
     try:
-        cfg = dma._blocks("dq" if kind == "pre" else kind, fake_q, block_d, window)
+        cfg = dma._blocks("dq" if kind == "pre" else kind, fake_q, block_d, window, dropout=dropout)
         prec = dma._precision(dtype)
     finally:
         dma._interpreting = interpreting

@@ -5,7 +5,7 @@ The dilated mask attention's kernels (:mod:`diffkfc.triton._kernels`) with a glo
 ``NK`` keys against ``N`` queries (cross-attention: the decoder's ``N + 2`` tokens against the
 ``N``-frame memory), and dropout drawn in the kernels: one Philox call keyed by (seed +
 batch·head, ``i · ceil(NK / D) + j // D``) decides ``D`` consecutive keys ``j`` of query ``i``
-(``D`` = 4 float32 uniforms, or 8 16-bit numbers with ``DIFFKFC_TRITON_DROPOUT_DRAWS=8``,
+(``D`` = 8 16-bit numbers, or 4 float32 uniforms with ``DIFFKFC_TRITON_DROPOUT_DRAWS=4``,
 :func:`diffkfc.triton.dma.effective_dropout`: the drop probability ``p`` the numbers can
 express); a score is kept when its number is at least ``p`` and scaled by ``1 / (1 - p)``.
 The backward kernels draw the same numbers, so no mask is stored.
@@ -28,7 +28,9 @@ import torch
 
 from . import dma as _dma
 
-__all__ = ["key_masked_attention", "draw_seed"]
+__all__ = ["key_masked_attention", "draw_seed", "MAX_DROPOUT_HEAD_DIM"]
+
+MAX_DROPOUT_HEAD_DIM = 128  # the largest head size the kernels draw attention dropout for
 
 _FORWARD = "diffkfc::attention_triton_forward"
 _BACKWARD = "diffkfc::attention_triton_backward"
@@ -94,7 +96,7 @@ def key_masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_
     """``softmax(q kᵀ · scale, keys where key_valid) @ v`` with attention dropout.
 
     ``q`` ``[B, H, N, Dh]``, ``k`` / ``v`` ``[B, H, NK, Dh]`` (float16, bfloat16 or float32;
-    ``Dh <= 256``), ``key_valid`` ``[B, NK]`` bool (True = attend; ``None`` = every key).
+    ``Dh <= 256``; with dropout ``Dh <= 128``), ``key_valid`` ``[B, NK]`` bool (True = attend; ``None`` = every key).
     ``scale`` defaults to ``Dh ** -0.5``; ``dropout_p`` in ``[0, 1)``; ``seed`` (int64
     ``[1]``, on ``q``'s device) defaults to :func:`draw_seed`. Differentiable in q, k, v.
     """
@@ -120,6 +122,11 @@ def key_masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_
     dropout_p = float(dropout_p)
     if not 0.0 <= dropout_p < 1.0:
         raise ValueError(f"key_masked_attention: dropout_p must lie in [0, 1), got {dropout_p}")
+    if dropout_p > 0.0 and dh > MAX_DROPOUT_HEAD_DIM:
+        # on an H200 (2026-12-24) the 16 x 16 tiles of Dh in (128, 256] drew wrong keep masks
+        # (about 30 % kept at p = 0.3); without dropout they match the reference (tested)
+        raise ValueError(f"key_masked_attention: dropout_p > 0 needs a head size Dh <= {MAX_DROPOUT_HEAD_DIM}, "
+                         f"got Dh {dh} (use F.scaled_dot_product_attention)")
     if seed is None:
         seed = draw_seed(q.device)
     elif seed.shape != (1,) or seed.dtype != torch.int64 or seed.device != q.device:

@@ -93,7 +93,24 @@ def _interpreting(t: torch.Tensor) -> bool:
     return t.device.type == "cpu" or os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
-def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
+# Key tiles (``block_n`` of the forward and dq kernels) of at least this many keys when the
+# kernels draw attention dropout: on an H200 (2026-12-24) the 16 x 16 tiles of Dh 148 drew wrong
+# keep masks (about 30 % kept at p = 0.3) and the float32 Dh 128 cases (16-key tiles) failed
+# too (a run cut off before its report); every passing case had 32- or 64-key tiles, the
+# dk / dv kernel's 16-query tiles included. Not yet run on a GPU with this clamp.
+DROPOUT_MIN_KEY_TILE = 32
+
+
+def _blocks(kind: str, q: torch.Tensor, block_d: int, window: int, dropout: bool = False) -> _Blocks:
+    """:func:`_tiles`, with key tiles of at least :data:`DROPOUT_MIN_KEY_TILE` keys in the
+    forward and dq kernels when they draw attention dropout."""
+    cfg = _tiles(kind, q, block_d, window)
+    if dropout and kind in ("fwd", "dq") and cfg.block_n < DROPOUT_MIN_KEY_TILE:
+        cfg = cfg._replace(block_n=DROPOUT_MIN_KEY_TILE)
+    return cfg
+
+
+def _tiles(kind: str, q: torch.Tensor, block_d: int, window: int) -> _Blocks:
     """Tile sizes per kernel (``fwd``, ``dq``, ``dkdv``), head size, dtype and window.
 
     Starting points for H100/H200 (they compile for sm_90 to HGMMA without register
@@ -234,11 +251,12 @@ def _mask_bytes(valid: torch.Tensor) -> torch.Tensor:
 
 
 def dropout_draws() -> int:
-    """Keys decided by one Philox call of the attention dropout (``_kernels._keep``): 4
-    (float32 uniforms, the default) or 8 (16-bit numbers); ``DIFFKFC_TRITON_DROPOUT_DRAWS``
-    picks. Forward and backward read it at each call (a compiled graph at its tracing), so
+    """Keys decided by one Philox call of the attention dropout (``_kernels._keep``): 8
+    (16-bit numbers, the default) or 4 (float32 uniforms); ``DIFFKFC_TRITON_DROPOUT_DRAWS``
+    picks. Eight were faster at every training length (H200, 2026-12-24, B 64 H 8 Dh 64 bf16,
+    forward + backward: 0.195 against 0.218 ms at 160 tokens; ``benchmarks/RESULTS.md``). Forward and backward read it at each call (a compiled graph at its tracing), so
     set it before training starts, not between a forward and its backward."""
-    setting = os.environ.get("DIFFKFC_TRITON_DROPOUT_DRAWS", "4")
+    setting = os.environ.get("DIFFKFC_TRITON_DROPOUT_DRAWS", "8")
     if setting not in ("4", "8"):
         raise ValueError(f"DIFFKFC_TRITON_DROPOUT_DRAWS must be 4 or 8, got {setting!r}")
     return int(setting)
@@ -285,7 +303,7 @@ def _forward_body(q, k, v, valid, window: int, scale: float, launch: bool = True
     span = _span(n, nk)
     window = min(window, span)  # a wider window is global (ops.GLOBAL_SPAN under compile)
     block_d = _block_d(dh)
-    cfg = _blocks("fwd", q, block_d, window)
+    cfg = _blocks("fwd", q, block_d, window, dropout=dropout_p > 0.0)
     qk_hi, qk_lo = _split(scale * _LOG2E)
     grid = (triton.cdiv(n, cfg.block_m) * b * h,)
     valid8 = _mask_bytes(valid)
@@ -333,7 +351,7 @@ def _backward_body(grad_out, q, k, v, valid, out, lse, window: int, scale: float
             out, grad_out, delta, *_strides(out), *_strides(grad_out), h, n, dh,
             BLOCK_M=pre_m, BLOCK_D=block_d, num_warps=4, num_stages=1,
         )
-        cfg = _blocks("dq", q, block_d, window)
+        cfg = _blocks("dq", q, block_d, window, dropout=dropout_p > 0.0)
         wrap_triton(_k._dma_bwd_dq_kernel)[(triton.cdiv(n, cfg.block_m) * b * h,)](
             q, k, v, valid8, grad_out, lse, delta, dq,
             *_strides(q), *_strides(k), *_strides(v), *_strides(grad_out), *_strides(dq),

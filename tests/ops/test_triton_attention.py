@@ -61,14 +61,17 @@ def test_without_dropout_matches_masked_softmax(n, nk):
         assert (a.double() - w).abs().max().item() < 2e-5, name
 
 
-def _keep_mask(b, h, n, nk, valid, seed, dropout_p):
-    """The keep mask the kernels draw for ``seed``: a forward with ``v`` = the identity
-    (``Dh = NK``) and ``q = k = 0`` (uniform probabilities over the valid keys)."""
-    z = torch.zeros(b, h, n, nk, device=DEVICE)
-    eye = torch.eye(nk, device=DEVICE).expand(b, h, nk, nk).contiguous()
-    out = attention.key_masked_attention(z, torch.zeros(b, h, nk, nk, device=DEVICE), eye, valid,
-                                         dropout_p=dropout_p, seed=seed)
-    return out != 0
+def _keep_mask(b, h, n, nk, valid, seed, dropout_p, dh=32):
+    """The keep mask the kernels draw for ``seed``: forwards with ``q = k = 0`` (uniform
+    probabilities over the valid keys) and ``v`` = ``dh`` columns of the identity, so the
+    output's column ``d`` is nonzero where key ``c·dh + d`` is kept (``dh`` = the head size
+    of the model's tiles: a head size of ``NK`` would test other tiles than the op's)."""
+    z = torch.zeros(b, h, n, dh, device=DEVICE)
+    zk = torch.zeros(b, h, nk, dh, device=DEVICE)
+    eye = torch.eye(nk, (nk + dh - 1) // dh * dh, device=DEVICE)
+    cols = [attention.key_masked_attention(z, zk, eye[:, c:c + dh].expand(b, h, nk, dh).contiguous(), valid,
+                                           dropout_p=dropout_p, seed=seed) for c in range(0, eye.shape[1], dh)]
+    return torch.cat(cols, dim=-1)[..., :nk] != 0
 
 
 @pytest.fixture(params=[4, 8], ids=["draws4", "draws8"])
@@ -79,11 +82,12 @@ def draws(request, monkeypatch):
 
 
 # on the GPU also several tiles of every kernel (64- / 128-row tiles) and a partial last group
-@pytest.mark.parametrize("n,nk", [(30, 30), (32, 30), (17, 25)] + ([(150, 148), (200, 197)] if HAS_CUDA else []))
-def test_dropout_backward_redraws_the_forward_mask(n, nk, draws):
+@pytest.mark.parametrize("n,nk,dh", [(30, 30, 32), (32, 30, 32), (17, 25, 32)]
+                         + ([(150, 148, 32), (200, 197, 32), (150, 148, 128)] if HAS_CUDA else []))
+def test_dropout_backward_redraws_the_forward_mask(n, nk, dh, draws):
     b, h, p = 2, 2, 0.3
     seed = torch.tensor([12345], dtype=torch.int64, device=DEVICE)
-    q, k, v, valid = _inputs(b, h, n, nk, 32, seed=n * nk)
+    q, k, v, valid = _inputs(b, h, n, nk, dh, seed=n * nk)
     keep = _keep_mask(b, h, n, nk, valid, seed, p)
     # dropped: about p of the valid scores; invalid keys never carry probability
     frac = 1.0 - keep[valid[:, None, None, :].expand(b, h, n, nk)].float().mean().item()
@@ -91,9 +95,23 @@ def test_dropout_backward_redraws_the_forward_mask(n, nk, draws):
     assert not keep[~valid[:, None, None, :].expand(b, h, n, nk)].any()
     grad = torch.randn(q.shape, generator=torch.Generator().manual_seed(2)).to(DEVICE)
     got = _op(q, k, v, valid, grad, dropout_p=p, seed=seed)
-    want = _reference(q, k, v, valid, 32 ** -0.5, grad, keep=keep, dropout_p=dma.effective_dropout(p, draws))
+    want = _reference(q, k, v, valid, dh ** -0.5, grad, keep=keep, dropout_p=dma.effective_dropout(p, draws))
     for name, a, w in zip(("out", "dq", "dk", "dv"), got, want):
         assert (a.double() - w).abs().max().item() < 5e-5, name
+
+
+@pytest.mark.parametrize("dh", [148, 256])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_head_sizes_above_128_match_masked_softmax(dh, dtype):
+    """``Dh`` in (128, 256] (padded to 256 columns: other tiles than the model's Dh 64)."""
+    q, k, v, valid = _inputs(2, 1, 40, 37, dh, seed=dh, dtype=dtype)
+    grad = torch.randn(q.shape, generator=torch.Generator().manual_seed(3)).to(DEVICE, dtype)
+    got = _op(q, k, v, valid, grad)
+    want = _reference(q, k, v, valid, dh ** -0.5, grad)
+    tol = 2e-5 if dtype == torch.float32 else 3e-2
+    for name, a, w in zip(("out", "dq", "dk", "dv"), got, want):
+        err = (a.double() - w).abs().max().item()
+        assert err < tol * max(1.0, w.abs().max().item()), (name, err)
 
 
 def test_dropout_seeds_and_heads_draw_different_masks(draws):
@@ -105,6 +123,16 @@ def test_dropout_seeds_and_heads_draw_different_masks(draws):
     assert torch.equal(one, again)
     assert not torch.equal(one, other)
     assert not torch.equal(one[0, 0], one[0, 1])  # each head its own stream
+
+
+def test_dropout_takes_key_tiles_of_32_or_more():
+    """The forward and dq kernels draw dropout on key tiles of >= 32 keys (16-key tiles drew
+    wrong masks on an H200); the dk / dv kernel's key tiles own its accumulators, unchanged."""
+    q = torch.zeros(2, 2, 40, 16)
+    for kind in ("fwd", "dq"):
+        assert dma._blocks(kind, q, 16, 39).block_n == 16  # the interpreter's 16 x 16 tiles
+        assert dma._blocks(kind, q, 16, 39, dropout=True).block_n == dma.DROPOUT_MIN_KEY_TILE == 32
+    assert dma._blocks("dkdv", q, 16, 39, dropout=True) == dma._blocks("dkdv", q, 16, 39)
 
 
 def test_effective_dropout_of_16_bit_numbers():
@@ -128,5 +156,8 @@ def test_bad_arguments_name_the_argument():
         attention.key_masked_attention(q, k, v, valid[:, :4])
     with pytest.raises(ValueError, match="k and v"):
         attention.key_masked_attention(q, k[..., :8], v, valid)
+    with pytest.raises(ValueError, match="dropout_p > 0 needs a head size Dh <= 128"):
+        wide = torch.zeros(1, 1, 8, 129, device=DEVICE)
+        attention.key_masked_attention(wide, wide, wide, valid, dropout_p=0.1)
     with pytest.raises(ValueError, match="seed"):
         attention.key_masked_attention(q, k, v, valid, dropout_p=0.1, seed=torch.zeros(2, dtype=torch.int64))
