@@ -32,8 +32,13 @@ from diffkfc.model.config import model_config  # noqa: E402
 from diffkfc.model.layers import Decoder  # noqa: E402
 
 
+ATTENTIONS = ("sdpa", "triton", "triton_opaque")
+
+
 def run_variant(attention: str, fallback_random: bool, mix_order: bool, a: argparse.Namespace) -> dict:
-    os.environ["DIFFKFC_TRAIN_ATTENTION"] = attention
+    # triton_opaque: the triton op as an opaque custom_op (DIFFKFC_TRITON_ATTENTION_OPAQUE=1)
+    os.environ["DIFFKFC_TRAIN_ATTENTION"] = attention.split("_")[0]
+    os.environ["DIFFKFC_TRITON_ATTENTION_OPAQUE"] = "1" if attention == "triton_opaque" else "0"
     torch._dynamo.reset()
     cfg = model_config("paper", dropout=a.dropout)
     torch.manual_seed(0)
@@ -92,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--variants", default="sdpa:0,triton:0,sdpa:1,triton:1,sdpa:0:0",
                    help="comma list of attention:fallback_random[:mix_order_reduction] (attention: sdpa | "
-                        "triton; 0 | 1; mix-order reductions default 1)")
+                        "triton | triton_opaque, the triton op as an opaque custom_op; 0 | 1; mix-order "
+                        "reductions default 1)")
     p.add_argument("--profile", type=int, default=0, metavar="ROWS",
                    help="also print each variant's GPU time by kernel class and its ROWS costliest kernels")
     p.add_argument("--json", default=None)
@@ -100,9 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     variants = []
     for v in a.variants.split(","):
         att, fr, mix = (v.split(":") + ["1", "1"])[:3] if v.count(":") < 3 else ("", "", "")
-        if att not in ("sdpa", "triton") or fr not in ("0", "1") or mix not in ("0", "1"):
+        if att not in ATTENTIONS or fr not in ("0", "1") or mix not in ("0", "1"):
             p.error(f"--variants: each item is attention:fallback_random[:mix_order_reduction] "
-                    f"(sdpa|triton:0|1[:0|1]), got {v!r}")
+                    f"({'|'.join(ATTENTIONS)}:0|1[:0|1]), got {v!r}")
         variants.append((att, fr == "1", mix == "1"))
     if not torch.cuda.is_available():
         p.error("needs a CUDA device")

@@ -43,6 +43,7 @@
 #     bash scripts/gpu_targets.sh attention  # Triton GPU tests, tiles with / without keys ahead, training attention
 #     bash scripts/gpu_targets.sh train_attention  # the triton attention op's model tests and op timings (4 / 8 draws)
 #     bash scripts/gpu_targets.sh train_grouped    # the target's training step with $TRAIN_KNOBS / $TRAIN_ARGS, a profile
+#     bash scripts/gpu_targets.sh layer_attention  # the Triton attention's GPU tests; decoder layers on cuDNN / triton_op / opaque
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
@@ -354,6 +355,14 @@ PYEOF
     # shellcheck disable=SC2086
     step train_grouped 560 env ${TRAIN_KNOBS:-} "$PY" $T --paths fast,reference --compile --step-graphs \
       --length-bucket 32 --group-by-length 50 ${TRAIN_ARGS:-} --profile 6 --json "$WORK/train_grouped.json"
+    ;;
+  layer_attention)  # the Triton training attention's GPU tests (the >= 32-key tiles with dropout, the opaque pair),
+    # then the compiled decoder layers as the training step compiles them (fallback_random and mix-order reductions
+    # off) on cuDNN, the triton_op and the opaque custom_op, with profiles
+    step tests_attention 150 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton_attention.py \
+      tests/model/test_train_attention.py
+    step layer_attention 300 "$PY" benchmarks/bench_layer.py --variants sdpa:0:0,triton:0:0,triton_opaque:0:0 \
+      --profile 14 --json "$WORK/layer_attention.json"
     ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
     step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"

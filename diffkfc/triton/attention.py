@@ -18,11 +18,16 @@ Two operators (``torch.library.triton_op`` where it exists, as :mod:`.dma`):
 * ``diffkfc::attention_triton_backward(grad_out, q, k, v, key_valid, out, lse2, scale, dropout_p, seed)
   -> (dq, dk, dv)``
 
+and, where those are ``triton_op``, the same two as opaque ``custom_op`` (``..._opaque``;
+:func:`opaque`), whose kernels Inductor does not launch itself.
+
 The same mathematics as ``F.scaled_dot_product_attention(q, k, v, attn_mask=key_valid[:, None,
 None, :], dropout_p=dropout_p)``, but with another random stream; a query whose keys are all
 masked gets 0 (SDPA gives NaN).
 """
 from __future__ import annotations
+
+import os
 
 import torch
 
@@ -55,33 +60,58 @@ def _attention_triton_backward(
                                dropout_p=dropout_p, seed=seed)
 
 
-_forward_op, _backward_op = _dma.define_ops(_FORWARD, _attention_triton_forward, _BACKWARD,
-                                            _attention_triton_backward)
-if not _dma._USE_TRITON_OP:
+def _define(forward_name: str, backward_name: str, opaque: bool):
+    """The forward and backward operators, with their fakes (on the ``custom_op`` path) and the
+    forward's autograd. ``opaque``: ``custom_op`` whatever torch has, so that Inductor calls
+    the op as a whole and Triton's own launcher runs the kernels (as eagerly), instead of
+    Inductor launching them from its generated code (``triton_op``)."""
+    if opaque:
+        forward_op = torch.library.custom_op(forward_name, _attention_triton_forward, mutates_args=())
+        backward_op = torch.library.custom_op(backward_name, _attention_triton_backward, mutates_args=())
+    else:
+        forward_op, backward_op = _dma.define_ops(forward_name, _attention_triton_forward, backward_name,
+                                                  _attention_triton_backward)
+    if opaque or not _dma._USE_TRITON_OP:
 
-    @_forward_op.register_fake
-    def _(q, k, v, key_valid, scale, dropout_p, seed):
-        return _dma._forward_body(q, k, v, key_valid, _global(q, k), scale, launch=False)
+        @forward_op.register_fake
+        def _(q, k, v, key_valid, scale, dropout_p, seed):
+            return _dma._forward_body(q, k, v, key_valid, _global(q, k), scale, launch=False)
 
-    @_backward_op.register_fake
-    def _(grad_out, q, k, v, key_valid, out, lse, scale, dropout_p, seed):
-        return _dma._backward_body(grad_out, q, k, v, key_valid, out, lse, _global(q, k), scale, launch=False)
+        @backward_op.register_fake
+        def _(grad_out, q, k, v, key_valid, out, lse, scale, dropout_p, seed):
+            return _dma._backward_body(grad_out, q, k, v, key_valid, out, lse, _global(q, k), scale, launch=False)
+
+    def setup_context(ctx, inputs, output):
+        q, k, v, key_valid, scale, dropout_p, seed = inputs
+        out, lse = output
+        ctx.save_for_backward(q, k, v, key_valid, out, lse, seed)
+        ctx.scale, ctx.dropout_p = scale, dropout_p
+
+    def backward(ctx, grad_out, grad_lse):
+        q, k, v, key_valid, out, lse, seed = ctx.saved_tensors
+        dq, dk, dv = backward_op(grad_out, q, k, v, key_valid, out, lse, ctx.scale, ctx.dropout_p, seed)
+        return dq, dk, dv, None, None, None, None
+
+    forward_op.register_autograd(backward, setup_context=setup_context)
+    return forward_op, backward_op
 
 
-def _setup_context(ctx, inputs, output):
-    q, k, v, key_valid, scale, dropout_p, seed = inputs
-    out, lse = output
-    ctx.save_for_backward(q, k, v, key_valid, out, lse, seed)
-    ctx.scale, ctx.dropout_p = scale, dropout_p
+_forward_op, _backward_op = _define(_FORWARD, _BACKWARD, opaque=False)
+if _dma._USE_TRITON_OP:
+    _opaque_forward_op, _ = _define(_FORWARD + "_opaque", _BACKWARD + "_opaque", opaque=True)
+else:  # custom_op already
+    _opaque_forward_op = _forward_op
 
 
-def _backward(ctx, grad_out, grad_lse):
-    q, k, v, key_valid, out, lse, seed = ctx.saved_tensors
-    dq, dk, dv = _backward_op(grad_out, q, k, v, key_valid, out, lse, ctx.scale, ctx.dropout_p, seed)
-    return dq, dk, dv, None, None, None, None
-
-
-_forward_op.register_autograd(_backward, setup_context=_setup_context)
+def opaque() -> bool:
+    """Whether :func:`key_masked_attention` takes the opaque ``custom_op`` pair
+    (``DIFFKFC_TRITON_ATTENTION_OPAQUE=1``; default 0: ``triton_op``, traced by Inductor). A
+    diagnostic: inside the compiled decoder layers the kernels ran ~25 % slower than alone
+    (H200, 2026-12-24); the opaque pair keeps their launch as eager."""
+    setting = os.environ.get("DIFFKFC_TRITON_ATTENTION_OPAQUE", "0")
+    if setting not in ("0", "1"):
+        raise ValueError(f"DIFFKFC_TRITON_ATTENTION_OPAQUE must be 0 or 1, got {setting!r}")
+    return setting == "1"
 
 
 def draw_seed(device: torch.device | str) -> torch.Tensor:
@@ -133,5 +163,5 @@ def key_masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_
         raise ValueError(f"key_masked_attention: seed must be an int64 [1] tensor on {q.device}, "
                          f"got {seed.dtype} {tuple(seed.shape)} on {seed.device}")
     scale = float(dh ** -0.5 if scale is None else scale)
-    out, _ = _forward_op(q, k, v, key_valid, scale, dropout_p, seed)
+    out, _ = (_opaque_forward_op if opaque() else _forward_op)(q, k, v, key_valid, scale, dropout_p, seed)
     return out

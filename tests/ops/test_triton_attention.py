@@ -135,6 +135,31 @@ def test_dropout_takes_key_tiles_of_32_or_more():
     assert dma._blocks("dkdv", q, 16, 39, dropout=True) == dma._blocks("dkdv", q, 16, 39)
 
 
+def test_opaque_pair_gives_the_same_numbers(monkeypatch):
+    """``DIFFKFC_TRITON_ATTENTION_OPAQUE=1`` (the ops as opaque custom_ops on the GPU) runs the
+    same kernels: the same outputs and gradients for the same seed, eager and compiled."""
+    q, k, v, valid = _inputs(2, 2, 40, 38, 32, seed=9)
+    grad = torch.randn(q.shape, generator=torch.Generator().manual_seed(5)).to(DEVICE)
+    seed = torch.tensor([77], dtype=torch.int64, device=DEVICE)
+    runs = {}
+    for setting in ("0", "1"):
+        monkeypatch.setenv("DIFFKFC_TRITON_ATTENTION_OPAQUE", setting)
+        assert attention.opaque() == (setting == "1")
+        runs[setting] = _op(q, k, v, valid, grad, dropout_p=0.2, seed=seed)
+        if HAS_CUDA:  # compiled: triton_op traced by Inductor against the opaque custom_op
+            torch._dynamo.reset()
+            fn = torch.compile(lambda *t: attention.key_masked_attention(*t, dropout_p=0.2, seed=seed), fullgraph=True)
+            qc = q.detach().requires_grad_(True)
+            out = fn(qc, k, v, valid)
+            torch.testing.assert_close(out, runs[setting][0], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(torch.autograd.grad(out, qc, grad)[0], runs[setting][1], rtol=1e-5, atol=1e-6)
+    for a, b in zip(runs["0"], runs["1"]):
+        assert torch.equal(a, b)
+    monkeypatch.setenv("DIFFKFC_TRITON_ATTENTION_OPAQUE", "yes")
+    with pytest.raises(ValueError, match="DIFFKFC_TRITON_ATTENTION_OPAQUE"):
+        attention.opaque()
+
+
 def test_effective_dropout_of_16_bit_numbers():
     assert dma.effective_dropout(0.1, 4) == 0.1
     assert dma.effective_dropout(0.1, 8) == 6554 / 65536
