@@ -126,7 +126,8 @@ def key_masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_
     """``softmax(q kᵀ · scale, keys where key_valid) @ v`` with attention dropout.
 
     ``q`` ``[B, H, N, Dh]``, ``k`` / ``v`` ``[B, H, NK, Dh]`` (float16, bfloat16 or float32;
-    ``Dh <= 256``; with dropout ``Dh <= 128``), ``key_valid`` ``[B, NK]`` bool (True = attend; ``None`` = every key).
+    ``Dh <= 256``; with dropout ``Dh <= 128``), ``key_valid`` ``[B, NK]`` bool (True = attend;
+    ``None`` = every key).
     ``scale`` defaults to ``Dh ** -0.5``; ``dropout_p`` in ``[0, 1)``; ``seed`` (int64
     ``[1]``, on ``q``'s device) defaults to :func:`draw_seed`. Differentiable in q, k, v.
     """

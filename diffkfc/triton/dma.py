@@ -254,8 +254,9 @@ def dropout_draws() -> int:
     """Keys decided by one Philox call of the attention dropout (``_kernels._keep``): 8
     (16-bit numbers, the default) or 4 (float32 uniforms); ``DIFFKFC_TRITON_DROPOUT_DRAWS``
     picks. Eight were faster at every training length (H200, 2026-12-24, B 64 H 8 Dh 64 bf16,
-    forward + backward: 0.195 against 0.218 ms at 160 tokens; ``benchmarks/RESULTS.md``). Forward and backward read it at each call (a compiled graph at its tracing), so
-    set it before training starts, not between a forward and its backward."""
+    forward + backward: 0.195 against 0.218 ms at 160 tokens; ``benchmarks/RESULTS.md``).
+    Forward and backward read it at each call (a compiled graph at its tracing), so set it
+    before training starts, not between a forward and its backward."""
     setting = os.environ.get("DIFFKFC_TRITON_DROPOUT_DRAWS", "8")
     if setting not in ("4", "8"):
         raise ValueError(f"DIFFKFC_TRITON_DROPOUT_DRAWS must be 4 or 8, got {setting!r}")
