@@ -33,6 +33,12 @@ KERNELS = {"default": None, "cudnn": SDPBackend.CUDNN_ATTENTION, "efficient": SD
            "flash": SDPBackend.FLASH_ATTENTION, "triton": "triton"}
 
 
+def self_us(event) -> float:
+    """A profiler row's own GPU time in µs (each kernel counted once, not again under the op
+    or autograd node that launched it)."""
+    return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0)
+
+
 def gpu_ms(fn, iters: int) -> float:
     """Mean GPU kernel time of one ``fn()`` call, in ms."""
     from torch.profiler import ProfilerActivity, profile
@@ -44,9 +50,7 @@ def gpu_ms(fn, iters: int) -> float:
         for _ in range(iters):
             fn()
         torch.cuda.synchronize()
-    # self time: each kernel counted once (not again under the op or autograd node that launched it)
-    total_us = sum(getattr(e, "self_device_time_total", None) or getattr(e, "self_cuda_time_total", 0)
-                   for e in prof.key_averages())
+    total_us = sum(self_us(e) for e in prof.key_averages())
     return total_us / iters / 1e3
 
 

@@ -26,7 +26,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_attention import gpu_ms  # noqa: E402
+from bench_attention import gpu_ms, self_us  # noqa: E402
 
 from diffkfc.model.config import model_config  # noqa: E402
 from diffkfc.model.layers import Decoder  # noqa: E402
@@ -83,9 +83,8 @@ def profile_rows(step, iters: int, rows: int) -> None:
     events = prof.key_averages()
     print_kernel_classes(events, iters)
     kernels = [e for e in events if not e.key.startswith(("aten::", "cuda"))]
-    time = lambda e: getattr(e, "self_device_time_total", None) or getattr(e, "self_cuda_time_total", 0)  # noqa: E731
-    for e in sorted(kernels, key=time, reverse=True)[:rows]:
-        print(f"    {time(e) / iters:8.1f} us  x{e.count / iters:4.1f}  {e.key[:110]}")
+    for e in sorted(kernels, key=self_us, reverse=True)[:rows]:
+        print(f"    {self_us(e) / iters:8.1f} us  x{e.count / iters:4.1f}  {e.key[:110]}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,9 +111,10 @@ def main(argv: list[str] | None = None) -> int:
         variants.append((att, fr == "1", mix == "1"))
     if not torch.cuda.is_available():
         p.error("needs a CUDA device")
+    from diffkfc.triton.dma import dropout_draws
     print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}  B {a.batch}  tokens {a.tokens}  "
           f"layers {a.layers}  dropout {a.dropout}  triton dropout draws "
-          f"{os.environ.get('DIFFKFC_TRITON_DROPOUT_DRAWS', '8')}  (GPU ms, forward + backward)")
+          f"{dropout_draws()}  (GPU ms, forward + backward)")
     rows = []
     for att, fr, mix in variants:
         row = run_variant(att, fr, mix, a)
