@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from .config import ModelConfig
+from .dropout import SeededDropout, number_sites
 from .keyframes import Keyframes
 from .layers import Decoder, KeyframeEncoder, TimestepEmbedding, aligned_linear, sinusoidal_embedding
 
@@ -132,7 +133,12 @@ class DiffKFC(nn.Module):
             activation=c.activation, norm_first=c.norm_first,
         )
         self.head = nn.Linear(d, c.feature_dim)
-        self.input_dropout = nn.Dropout(c.dropout)
+        # one dropout module each for the encoder's and the decoder's input tokens (no state:
+        # checkpoints of the one shared module load unchanged), so each has its own hash seed
+        self.input_dropout = SeededDropout(c.dropout)
+        self.token_dropout = SeededDropout(c.dropout)
+        #: hash-dropout seeds a training step draws for this network (:mod:`diffkfc.model.dropout`)
+        self.dropout_sites = number_sites(self)
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
@@ -165,11 +171,13 @@ class DiffKFC(nn.Module):
 
     # ------------------------------------------------------------------ encoder
     def encode_condition(self, text_emb: torch.Tensor, keyframes: Keyframes,
-                         pad_mask: torch.Tensor | None = None) -> Condition:
+                         pad_mask: torch.Tensor | None = None, *,
+                         dropout_seeds: torch.Tensor | None = None) -> Condition:
         """Keyframe encoder: text ``[B, E]`` + keyframes ``[B, N, D]`` → :class:`Condition`.
 
         Never sees the diffusion step. ``pad_mask`` ``[B, N]`` bool, True = real frame
-        (default: all real). Keyframes on padding frames are ignored.
+        (default: all real). Keyframes on padding frames are ignored. ``dropout_seeds``: the
+        training step's hash-dropout seeds, ``int32 [dropout_sites]`` (``None``: torch's dropout).
         """
         c = self.config
         if not isinstance(keyframes, Keyframes):
@@ -193,9 +201,9 @@ class DiffKFC(nn.Module):
         tokens = torch.cat(parts, dim=-1)
         text = self.text_embed(text_emb.to(device=device, dtype=self.text_embed.weight.dtype))  # y_c  [B, d]
         z0 = aligned_linear(tokens, self.keyframe_embed) + text[:, None, :] + self._positions(n, device)
-        z0 = self.input_dropout(z0)
+        z0 = self.input_dropout(z0, dropout_seeds)
         valid = keyframes.frame_mask().to(device) & pad
-        memory = self.encoder(z0, valid, pad)
+        memory = self.encoder(z0, valid, pad, dropout_seeds)
         return Condition(memory=memory, memory_mask=pad, text=text)
 
     # ------------------------------------------------------------------ decoder
@@ -210,7 +218,8 @@ class DiffKFC(nn.Module):
         return self.time_embed(t)
 
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition,
-                pad_mask: torch.Tensor | None = None, *, t_emb: torch.Tensor | None = None) -> torch.Tensor:
+                pad_mask: torch.Tensor | None = None, *, t_emb: torch.Tensor | None = None,
+                dropout_seeds: torch.Tensor | None = None) -> torch.Tensor:
         """Decoder: predicted x0 ``[B, N, D]`` from ``x_t`` ``[B, N, D]``, steps ``t`` ``[B]`` and ``cond``.
 
         Padding frames (``pad_mask`` False) never influence real frames and come out 0.
@@ -218,7 +227,7 @@ class DiffKFC(nn.Module):
         Flash / efficient kernels); cross-attention uses ``cond.memory_mask`` (``None`` after
         ``prepare_condition(padded=False)``) and ``cond.kv`` when present. ``t_emb``: the time
         tokens ``[B, d]`` of ``t`` from :meth:`embed_timesteps`, computed ahead (then ``t`` is
-        only checked).
+        only checked). ``dropout_seeds``: as for :meth:`encode_condition`.
         """
         c = self.config
         if not isinstance(x_t, torch.Tensor) or x_t.dim() != 3 or x_t.shape[-1] != c.feature_dim:
@@ -243,15 +252,16 @@ class DiffKFC(nn.Module):
         frames = aligned_linear(x_t.to(device=device, dtype=self.motion_embed.weight.dtype), self.motion_embed)
         frames = frames + self._positions(n, device)
         tokens = torch.cat([y_t[:, None].to(frames.dtype), cond.text[:, None].to(frames.dtype), frames], dim=1)
-        tokens = self.input_dropout(tokens)
+        tokens = self.token_dropout(tokens, dropout_seeds)
         lead = self.CONDITION_TOKENS
         key_mask = None if pad is None else torch.cat([torch.ones(b, lead, dtype=torch.bool, device=device), pad], dim=1)
-        h = self.decoder(tokens, key_mask, cond.memory, cond.memory_mask, cond.kv)
+        h = self.decoder(tokens, key_mask, cond.memory, cond.memory_mask, cond.kv, dropout_seeds)
         out = aligned_linear(h[:, lead:], self.head)
         return out if pad is None else out.masked_fill(~pad[..., None], 0.0)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, text_emb: torch.Tensor, keyframes: Keyframes,
-                pad_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """``denoise(x_t, t, encode_condition(text_emb, keyframes, pad_mask), pad_mask)``."""
-        cond = self.encode_condition(text_emb, keyframes, pad_mask)
-        return self.denoise(x_t, t, cond, pad_mask)
+                pad_mask: torch.Tensor | None = None, *, dropout_seeds: torch.Tensor | None = None) -> torch.Tensor:
+        """``denoise(x_t, t, encode_condition(text_emb, keyframes, pad_mask), pad_mask)``;
+        ``dropout_seeds``: the training step's hash-dropout seeds (:mod:`diffkfc.model.dropout`)."""
+        cond = self.encode_condition(text_emb, keyframes, pad_mask, dropout_seeds=dropout_seeds)
+        return self.denoise(x_t, t, cond, pad_mask, dropout_seeds=dropout_seeds)

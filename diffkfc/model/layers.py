@@ -17,6 +17,7 @@ from torch import nn
 from .. import ops
 from ..ops.choice import forced_backend as _forced_backend
 from .config import GLOBAL_WINDOW
+from .dropout import SeededDropout, SeededSequential
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
            "sdpa_mask_kind", "SDPA_MASKS", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding",
@@ -181,8 +182,8 @@ class DMABlock(nn.Module):
         self.backend: str | None = None
         self.qkv = nn.Linear(d_model, 3 * d_model)
         self.fc = nn.Linear(2 * d_model, d_model)
-        self.mlp = nn.Sequential(
-            nn.Linear(d_model, ffn_dim), _activation(activation), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+        self.mlp = SeededSequential(
+            nn.Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), nn.Linear(ffn_dim, d_model)
         )
 
     def resolved_window(self, n: int) -> int:
@@ -192,7 +193,8 @@ class DMABlock(nn.Module):
     def is_global(self) -> bool:
         return self.window == GLOBAL_WINDOW
 
-    def forward(self, z: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, valid: torch.Tensor, seeds: torch.Tensor | None = None) -> torch.Tensor:
+        """``seeds``: the step's hash-dropout seeds (:mod:`diffkfc.model.dropout`), or ``None``."""
         b, n, d = z.shape
         h = self.num_heads
         q, k, v = self.qkv(z).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # each [B, H, N, Dh]
@@ -207,7 +209,7 @@ class DMABlock(nn.Module):
                 att = ops.dilated_mask_attention(q, k, v, valid, window)
         # [att | z] in one copy: both as [B, N, H, Dh] heads, concatenated over the heads
         z_cat = torch.cat([att.transpose(1, 2), z.to(att.dtype).reshape(b, n, h, d // h)], dim=2).view(b, n, 2 * d)
-        return self.mlp(self.fc(z_cat))
+        return self.mlp(self.fc(z_cat), seeds)
 
 
 class KeyframeEncoder(nn.Module):
@@ -228,12 +230,13 @@ class KeyframeEncoder(nn.Module):
             for w in windows
         )
 
-    def forward(self, z0: torch.Tensor, valid: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+    def forward(self, z0: torch.Tensor, valid: torch.Tensor, pad: torch.Tensor,
+                seeds: torch.Tensor | None = None) -> torch.Tensor:
         z = z0
         valid = valid & pad
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            z = block(z, valid)
+            z = block(z, valid, seeds)
             if i == last:  # (the last block's dilation would feed nothing)
                 break
             if block.is_global:  # dilation by N - 1: every real frame, once any token is valid
@@ -406,24 +409,27 @@ class DecoderLayer(nn.Module):
         self.norm_first = norm_first
         self.self_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=False)
         self.cross_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=True)
-        self.ffn = nn.Sequential(
-            nn.Linear(d_model, ffn_dim), _activation(activation), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+        self.ffn = SeededSequential(
+            nn.Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), nn.Linear(ffn_dim, d_model)
         )
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d_model), nn.LayerNorm(d_model), nn.LayerNorm(d_model)
-        self.drop1, self.drop2, self.drop3 = nn.Dropout(dropout), nn.Dropout(dropout), nn.Dropout(dropout)
+        self.drop1, self.drop2, self.drop3 = SeededDropout(dropout), SeededDropout(dropout), SeededDropout(dropout)
 
     def forward(self, x: torch.Tensor, self_mask: torch.Tensor | None, memory: torch.Tensor | None,
-                cross_mask: torch.Tensor | None, kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+                cross_mask: torch.Tensor | None, kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+                seeds: torch.Tensor | None = None) -> torch.Tensor:
         """``self_mask`` / ``cross_mask``: SDPA-ready masks (:func:`sdpa_key_mask`) or ``None``;
-        ``kv``: this layer's cached cross-attention K/V of ``memory`` (then ``memory`` may be ``None``)."""
+        ``kv``: this layer's cached cross-attention K/V of ``memory`` (then ``memory`` may be ``None``);
+        ``seeds``: the step's hash-dropout seeds (:mod:`diffkfc.model.dropout`), or ``None``."""
+        s = seeds
         if self.norm_first:
-            x = x + self.drop1(self.self_attn(self.norm1(x), self_mask))
-            x = x + self.drop2(self.cross_attn(self.norm2(x), cross_mask, memory, kv))
-            x = x + self.drop3(self.ffn(self.norm3(x)))
+            x = x + self.drop1(self.self_attn(self.norm1(x), self_mask), s)
+            x = x + self.drop2(self.cross_attn(self.norm2(x), cross_mask, memory, kv), s)
+            x = x + self.drop3(self.ffn(self.norm3(x), s), s)
         else:
-            x = self.norm1(x + self.drop1(self.self_attn(x, self_mask)))
-            x = self.norm2(x + self.drop2(self.cross_attn(x, cross_mask, memory, kv)))
-            x = self.norm3(x + self.drop3(self.ffn(x)))
+            x = self.norm1(x + self.drop1(self.self_attn(x, self_mask), s))
+            x = self.norm2(x + self.drop2(self.cross_attn(x, cross_mask, memory, kv), s))
+            x = self.norm3(x + self.drop3(self.ffn(x, s), s))
         return x
 
 
@@ -446,15 +452,17 @@ class Decoder(nn.Module):
 
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None, memory: torch.Tensor | None,
                 memory_mask: torch.Tensor | None,
-                kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None) -> torch.Tensor:
+                kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None,
+                seeds: torch.Tensor | None = None) -> torch.Tensor:
         """``key_mask`` ``[B, S]`` / ``memory_mask`` ``[B, M]`` bool (True = attend), ``None`` =
-        no padding (SDPA without a mask: the Flash path); ``kv``: :meth:`project_memory`."""
+        no padding (SDPA without a mask: the Flash path); ``kv``: :meth:`project_memory`;
+        ``seeds``: the step's hash-dropout seeds (:mod:`diffkfc.model.dropout`), or ``None``."""
         dtype = _attention_dtype(x)
         self_mask, cross_mask = sdpa_key_mask(key_mask, dtype), sdpa_key_mask(memory_mask, dtype)
         if self.layers and all(layer.norm_first for layer in self.layers) and fused_norm_enabled(x, self.training):
             return self._forward_fused(x, self_mask, memory, cross_mask, kv)
         for i, layer in enumerate(self.layers):
-            x = layer(x, self_mask, memory, cross_mask, None if kv is None else kv[i])
+            x = layer(x, self_mask, memory, cross_mask, None if kv is None else kv[i], seeds)
         return self.norm(x)
 
     def _forward_fused(self, x, self_mask, memory, cross_mask, kv) -> torch.Tensor:

@@ -113,7 +113,7 @@ class TrainStep:
             torch.compiler.cudagraph_mark_step_begin()
         self.model.train()
         x0, pad, draws = training_draws(self.model, batch, text_emb, self.schedule, generator=generator,
-                                        **self.loss_kwargs)
+                                        dropout_sites=self.dropout_sites(), **self.loss_kwargs)
         inputs = (x0, pad, text_emb, draws)
         if self.step_graphs:
             if self._graphs is None:
@@ -126,6 +126,18 @@ class TrainStep:
         if self.ema is not None:
             self.ema.update(self.net)
         return out
+
+    def dropout_sites(self) -> int:
+        """Hash-dropout seeds this step draws: the network's dropout sites where
+        :func:`~diffkfc.model.dropout.uses_hash_dropout` holds (by default the compiled step
+        on CUDA), else 0 (torch's dropout)."""
+        from ..model.dropout import uses_hash_dropout
+
+        sites = int(getattr(self.net, "dropout_sites", 0))
+        compiled = self.loss_fn is not None and getattr(self.loss_fn, "_kw", {}).get("backend", "inductor") == "inductor"
+        if not sites or not uses_hash_dropout(self.device, compiled):
+            return 0
+        return sites
 
     def _update(self, x0: torch.Tensor, pad: torch.Tensor, text_emb: torch.Tensor, draws: Any) -> dict[str, Any]:
         """The loss, backward, clipping and Adam: the part a step graph records."""

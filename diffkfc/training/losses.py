@@ -164,6 +164,9 @@ def _draw(kind: str, shape, generator: torch.Generator | None, device: torch.dev
         out = torch.rand(shape, generator=generator, device=gen_device)
     elif kind == "randn":
         out = torch.randn(shape, generator=generator, device=gen_device)
+    elif kind == "seeds":  # 32-bit words (int32)
+        out = torch.randint(-(1 << 31), (1 << 31) - 1, shape, generator=generator, device=gen_device,
+                            dtype=torch.int32)
     else:
         out = torch.randint(kw["high"], shape, generator=generator, device=gen_device)
     return out.to(device)
@@ -182,6 +185,8 @@ class TrainingDraws:
         drop_kf, drop_txt: bool ``[B]``, condition dropout.
         t: int64 ``[B]`` diffusion steps.
         noise: ``[B, N, F]`` ε.
+        dropout_seeds: int32 ``[S]``, one seed per dropout site of the network for its hash
+            dropout (:mod:`diffkfc.model.dropout`), drawn last; ``None``: torch's dropout.
     """
 
     keyframes: Keyframes
@@ -190,6 +195,7 @@ class TrainingDraws:
     drop_txt: torch.Tensor
     t: torch.Tensor
     noise: torch.Tensor
+    dropout_seeds: torch.Tensor | None = None
 
 
 def _placement_on(model, skeleton, mean, std) -> bool:
@@ -225,10 +231,12 @@ def draw_training_inputs(
     keyframes: Keyframes | None = None,
     t: torch.Tensor | None = None,
     placement_drop: float = 0.2,
+    dropout_sites: int = 0,
 ) -> TrainingDraws:
     """Steps 1–3 of the module docstring: the random draws of one step, in a fixed order
-    (keyframes, placement kept, keyframe / text dropout, ``t``, ε), all on the device and
-    without a host sync. ``placement``: whether the model takes placed keyframes."""
+    (keyframes, placement kept, keyframe / text dropout, ``t``, ε, then ``dropout_sites``
+    hash-dropout seeds, none by default), all on the device and without a host sync.
+    ``placement``: whether the model takes placed keyframes."""
     x0 = batch.features
     b, n, _ = x0.shape
     device = x0.device
@@ -248,7 +256,8 @@ def draw_training_inputs(
     else:  # given: checked here, once (on the CPU; the forward process does not read it back)
         t = schedule._check_t(t, b)
     noise = _draw("randn", x0.shape, generator, device).to(x0.dtype)
-    return TrainingDraws(keyframes, keep, drop_kf, drop_txt, t, noise)
+    seeds = _draw("seeds", (int(dropout_sites),), generator, device) if dropout_sites else None
+    return TrainingDraws(keyframes, keep, drop_kf, drop_txt, t, noise, seeds)
 
 
 def loss_from_draws(
@@ -284,7 +293,10 @@ def loss_from_draws(
     x_t = schedule.add_noise(x0, draws.noise, draws.t, check_values=False)  # checked when drawn
     amp = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext())
     with amp:
-        pred = model(x_t, draws.t, text_emb, keyframes, pad)
+        if draws.dropout_seeds is None:
+            pred = model(x_t, draws.t, text_emb, keyframes, pad)
+        else:
+            pred = model(x_t, draws.t, text_emb, keyframes, pad, dropout_seeds=draws.dropout_seeds)
 
     fmask = keyframes.feature_mask()
     target_w = (~fmask) & pad[..., None]  # (1 - M), padding excluded
@@ -478,8 +490,10 @@ def training_draws(
     keyframes: Keyframes | None = None,
     t: torch.Tensor | None = None,
     placement_drop: float = 0.2,
+    dropout_sites: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor, TrainingDraws]:
-    """The first half of :func:`training_loss` (same arguments): its checks and draws.
+    """The first half of :func:`training_loss` (same arguments, and ``dropout_sites``
+    hash-dropout seeds to draw, :func:`draw_training_inputs`): its checks and draws.
     Returns ``(x0, pad, draws)``, what :func:`loss_from_draws` takes besides the model, text
     and schedule — the split a whole-step CUDA graph needs (the draws stay outside it,
     :mod:`diffkfc.training.graphs`)."""
@@ -489,5 +503,6 @@ def training_draws(
     pad = batch.mask.to(x0.device)
     draws = draw_training_inputs(batch, schedule, placement=_placement_on(model, skeleton, mean, std),
                                  keyframe_rate=keyframe_rate, keyframe_drop=keyframe_drop, text_drop=text_drop,
-                                 generator=generator, keyframes=keyframes, t=t, placement_drop=placement_drop)
+                                 generator=generator, keyframes=keyframes, t=t, placement_drop=placement_drop,
+                                 dropout_sites=dropout_sites)
     return x0, pad, draws

@@ -37,6 +37,7 @@ def test_bench_layer_checks_its_variants(capsys, repo_script):
     import pytest
 
     bench = repo_script("benchmarks/bench_layer.py")
-    with pytest.raises(SystemExit):
-        bench.main(["--variants", "sdpa:2"])
-    assert "--variants" in capsys.readouterr().err
+    for bad in ("sdpa:2", "sdpa", "sdpa:0:0:philox", "sdpa:0:0:hash:1"):
+        with pytest.raises(SystemExit):
+            bench.main(["--variants", bad])
+        assert "--variants" in capsys.readouterr().err
