@@ -39,6 +39,7 @@ from diffkfc import ops
 from diffkfc.data import MotionBatch, bucket_length, get_skeleton
 from diffkfc.diffusion import NoiseSchedule
 from diffkfc.training.losses import LossWeights, compile_loss
+from diffkfc.training.prefetch import prefetch_to_device
 from diffkfc.model import DiffKFC, HashEncoder, model_config
 from diffkfc.training.data import ShardedBatches, StepBatches, step_generator, step_seed
 from diffkfc.training.ema import EMA
@@ -166,10 +167,22 @@ def _run(args, path: str, device: torch.device) -> dict:
     if device.type == "cuda":  # as diffkfc train's DataLoader(pin_memory=True): asynchronous copies
         prepared = [(b.pin_memory(), emb.pin_memory()) for b, emb in prepared]
 
-    def one(i: int) -> dict:
+    def one(i: int) -> dict:  # eager first steps and the FLOP count: copies on the compute stream
         b, emb = prepared[i % len(prepared)]
         g = step_generator(step_seed(0, i, 0, 1), device)
         return step(b.to(device, non_blocking=True), emb.to(device, non_blocking=True), g)
+
+    def steps(start: int, count: int):
+        """Steps ``start ..`` as ``diffkfc train`` runs them: each batch copied to the device on a
+        side stream while the step before runs (:func:`diffkfc.training.prefetch.prefetch_to_device`)."""
+        def move(i):
+            b, emb = prepared[i % len(prepared)]
+            return i, b.to(device, non_blocking=True), emb.to(device, non_blocking=True)
+
+        out = None
+        for i, b, emb in prefetch_to_device(range(start, start + count), move, device):
+            out = step(b, emb, step_generator(step_seed(0, i, 0, 1), device))
+        return out
 
     # correctness first: a finite loss and weights that move
     before = [p.detach().clone() for p in net.parameters()]
@@ -213,15 +226,15 @@ def _run(args, path: str, device: torch.device) -> dict:
     frames = 0
     step_flops = 0.0
     t0 = time.perf_counter()
-    for i in range(args.steps):
+    for i in range(warmup, warmup + args.steps):
         frames += int(prepared[i % len(prepared)][0].lengths.sum())
         step_flops += flops[i % len(prepared)]
-        terms = one(warmup + i)
+    terms = steps(warmup, args.steps)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     elapsed = time.perf_counter() - t0
     if args.profile:
-        profile_steps(one, warmup + args.steps, args.profile, device)
+        profile_steps(steps, warmup + args.steps, args.profile, device)
     if device.type == "cuda":
         peak = torch.cuda.max_memory_allocated(device)
         peak_kind = "cuda_max_memory_allocated"
@@ -274,14 +287,14 @@ def _graph_report(step) -> dict | None:
             "eager": sum(e.graph is None for e in g.graphs.values()), "replays": g.replays}
 
 
-def profile_steps(one, start: int, n: int, device: torch.device) -> None:
-    """Print the ops and kernels that take the time of ``n`` more steps (torch.profiler)."""
+def profile_steps(steps, start: int, n: int, device: torch.device) -> None:
+    """Print the ops and kernels that take the time of ``n`` more steps (torch.profiler;
+    ``steps(start, n)`` runs them)."""
     from torch.profiler import ProfilerActivity, profile
 
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     with profile(activities=acts) as prof:
-        for i in range(n):
-            one(start + i)
+        steps(start, n)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
     key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"

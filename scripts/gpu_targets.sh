@@ -369,7 +369,7 @@ PYEOF
   layer_dropout)  # layer_attention with the hash dropout (diffkfc.model.dropout): its GPU test with the Triton
     # attention's, then the compiled decoder layers with Inductor's Philox dropout and the hash, on cuDNN / opaque triton
     step tests_dropout 200 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton_attention.py \
-      tests/model/test_train_attention.py tests/model/test_dropout.py
+      tests/model/test_train_attention.py tests/model/test_dropout.py tests/train/test_prefetch.py
     step layer_dropout 300 "$PY" benchmarks/bench_layer.py --profile 14 --json "$WORK/layer_dropout.json" \
       --variants sdpa:0:0:native,sdpa:0:0:hash,triton:0:0:native,triton_opaque:0:0:native,triton_opaque:0:0:hash
     ;;

@@ -48,6 +48,7 @@ from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_
 from .ddp import DistContext, init_distributed, resolve_device
 from .ema import EMA
 from .losses import compile_loss, compile_options
+from .prefetch import prefetch_to_device
 from .state import capture_rng, restore_rng, weights_digest
 from .text import ensure_text_cache
 
@@ -437,16 +438,20 @@ class Trainer:
         count = 0
         t_last = time.perf_counter()
         last_saved = self.resume_dir if self.step >= cfg.max_steps else None
+
+        def to_device(item):  # one step ahead, its copies on a side stream (prefetch_to_device)
+            step, batch = item
+            batch = _batch_to(batch, device)
+            text_emb = self.cache.encode(list(batch.texts))
+            if device.type == "cuda":  # pinned: an asynchronous copy (from pageable memory it would sync)
+                text_emb = text_emb.pin_memory()
+            return step, batch, text_emb.to(device, non_blocking=True)
+
         try:
-            for step, batch in loader:
+            for step, batch, text_emb in prefetch_to_device(loader, to_device, device):
                 seed = step_seed(cfg.seed, step, ctx.rank, MODEL_STREAM)
                 seed_globals(seed)
                 generator = step_generator(seed, device)
-                batch = _batch_to(batch, device)
-                text_emb = self.cache.encode(list(batch.texts))
-                if device.type == "cuda":  # pinned: an asynchronous copy (from pageable memory it would sync)
-                    text_emb = text_emb.pin_memory()
-                text_emb = text_emb.to(device, non_blocking=True)
                 terms = self.step_fn(batch, text_emb, generator)  # device tensors: no host read per step
                 self.step = done = step + 1
                 for k, v in terms.items():
