@@ -141,7 +141,9 @@ def _run(args, path: str, device: torch.device) -> dict:
     amp = amp_dtype_for("fp32" if path == "reference" else args.precision, device)
     model, loss_fn = net, None
     if path == "fast" and args.compile:
-        dynamic = None if args.length_bucket else True  # as diffkfc train --compile
+        # as diffkfc train --compile: with length buckets automatic (the first length static, a dynamic
+        # graph from the second on), without them dynamic; --shapes static compiles each padded length alone
+        dynamic = {"auto": None if args.length_bucket else True, "static": False, "dynamic": True}[args.shapes]
         if args.compile_scope == "model":  # the network only (diffkfc train under DDP)
             model = torch.compile(net, dynamic=dynamic, **({"mode": args.compile_mode} if args.compile_mode else {}))
         else:  # the whole loss (diffkfc train --compile on one process)
@@ -253,6 +255,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "compiled": bool(path == "fast" and args.compile),
         "compile_mode": args.compile_mode if path == "fast" and args.compile else "",
         "inductor_options": inductor_options(args.inductor_options) if path == "fast" and args.compile else {},
+        "compile_shapes": args.shapes if path == "fast" and args.compile else "",
         "compile_scope": (("model (the whole loss failed to compile)" if getattr(loss_fn, "fallback", None)
                            else args.compile_scope) if path == "fast" and args.compile else ""),
         "compile_failure": getattr(loss_fn, "fallback", None),
@@ -403,6 +406,10 @@ def main(argv=None) -> int:
                    help="with --compile: the whole loss (network + forward process + kinematic losses, as "
                         "diffkfc train --compile) or the network only (as under DDP)")
     p.add_argument("--compile-mode", default="", help="torch.compile mode with --compile (e.g. reduce-overhead)")
+    p.add_argument("--shapes", default="auto", choices=["auto", "static", "dynamic"],
+                   help="with --compile: the lengths as diffkfc train compiles them (auto: the first padded "
+                        "length static, then one dynamic-length graph), one static graph per padded length, "
+                        "or one dynamic graph")
     p.add_argument("--step-graphs", action="store_true",
                    help="the fast path's whole step (loss, backward, clipping, Adam) as one CUDA graph per batch "
                         "shape, as diffkfc train --step-graphs (with --compile: the default mode)")
@@ -431,6 +438,14 @@ def main(argv=None) -> int:
         p.error("--profile must be >= 0")
     if args.group_by_length < 0:
         p.error("--group-by-length must be >= 0")
+    if args.shapes != "auto" and not args.compile:
+        p.error("--shapes needs --compile")
+    if args.shapes == "static":  # a graph per padded length: Dynamo must keep them all
+        import torch._dynamo.config as dynamo_config
+
+        for name in ("recompile_limit", "cache_size_limit"):
+            if hasattr(dynamo_config, name):
+                setattr(dynamo_config, name, max(getattr(dynamo_config, name), 32))
     if args.step_graphs and args.compile_mode in ("reduce-overhead", "max-autotune"):
         p.error(f"--step-graphs records the whole step as one CUDA graph; --compile-mode {args.compile_mode} "
                 "would record graphs inside it")

@@ -45,7 +45,8 @@
 #     bash scripts/gpu_targets.sh train_grouped    # the target's training step with $TRAIN_KNOBS / $TRAIN_ARGS, a profile
 #     bash scripts/gpu_targets.sh layer_attention  # the Triton attention's GPU tests; decoder layers on cuDNN / triton_op / opaque
 #     bash scripts/gpu_targets.sh layer_dropout    # the hash dropout's GPU test; decoder layers with Philox / hash dropout
-#     bash scripts/gpu_targets.sh train_dropout    # the training step with Philox / hash dropout (/ opaque triton attention)
+#     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
+#                                                  # static shapes, the opaque triton attention)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
@@ -371,15 +372,24 @@ PYEOF
     step tests_dropout 200 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton_attention.py \
       tests/model/test_train_attention.py tests/model/test_dropout.py tests/train/test_prefetch.py
     step layer_dropout 300 "$PY" benchmarks/bench_layer.py --profile 14 --json "$WORK/layer_dropout.json" \
-      --variants sdpa:0:0:native,sdpa:0:0:hash,triton:0:0:native,triton_opaque:0:0:native,triton_opaque:0:0:hash
+      --variants ${LAYER_VARIANTS:-sdpa:0:0:native,sdpa:0:0:hash,triton_opaque:0:0:hash}
     ;;
-  train_dropout)  # the target's training step, fast path only: Inductor's Philox dropout, then the hash, then the
-    # hash with the opaque Triton attention (each compiles its own graphs; no profile)
-    for v in native:DIFFKFC_TRAIN_DROPOUT=native hash:DIFFKFC_TRAIN_DROPOUT=hash \
-        hash_triton:"DIFFKFC_TRAIN_DROPOUT=hash DIFFKFC_TRAIN_ATTENTION=triton DIFFKFC_TRITON_ATTENTION_OPAQUE=1"; do
+  train_dropout)  # the target's training step, fast path only, for each of $TRAIN_VARIANTS (default "native hash"):
+    # native / hash: Inductor's Philox dropout or the hash (diffkfc.model.dropout); *_static: one static graph per
+    # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention
+    for v in ${TRAIN_VARIANTS:-native hash}; do
+      case "$v" in
+        native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
+        hash) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="" ;;
+        native_static) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="--shapes static" ;;
+        hash_static) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="--shapes static" ;;
+        hash_opaque) knobs="DIFFKFC_TRAIN_DROPOUT=hash DIFFKFC_TRAIN_ATTENTION=triton DIFFKFC_TRITON_ATTENTION_OPAQUE=1"
+          args="" ;;
+        *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
+      esac
       # shellcheck disable=SC2086
-      step "train_${v%%:*}" 200 env ${v#*:} "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
-        --group-by-length 50 ${TRAIN_ARGS:-} --json "$WORK/train_${v%%:*}.json"
+      step "train_$v" 300 env $knobs "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
+        --group-by-length 50 $args ${TRAIN_ARGS:-} --json "$WORK/train_$v.json"
     done
     ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
