@@ -90,8 +90,8 @@ def hash_keep(shape: tuple[int, ...] | torch.Size, p: float, seed: torch.Tensor 
         device = seed.device if device is None else device
         seed = seed.to(torch.int32)
     numel = 1
-    for s in shape:
-        numel *= int(s)
+    for s in shape:  # (no int(): sizes may be symbolic under torch.compile)
+        numel = numel * s
     if numel >= 1 << 31:
         raise ValueError(f"hash_keep: at most 2^31 - 1 elements, got {numel}")
     index = torch.arange(numel, device=device, dtype=torch.int32).view(tuple(shape))

@@ -187,3 +187,18 @@ def test_compiled_hash_dropout_on_cuda_gives_the_cpu_masks():
         assert not bool((g[~keep] != 0).any()), s
         assert float((g[keep] != 0).float().mean()) > 0.99, s
     torch._dynamo.reset()
+
+
+def test_a_dynamic_length_stays_dynamic_under_compile():
+    """The mask's size is symbolic in a dynamic graph: two lengths, one graph."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    f = torch.compile(lambda x, s: hash_dropout(x, 0.1, s), backend="aot_eager", dynamic=True)
+    seed = torch.tensor(9, dtype=torch.int32)
+    for n in (40, 72):
+        x = torch.randn(3, n, 16)
+        assert torch.equal(f(x, seed), hash_dropout(x, 0.1, seed))
+    assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+    torch._dynamo.reset()
