@@ -45,6 +45,7 @@
 #     bash scripts/gpu_targets.sh train_grouped    # the target's training step with $TRAIN_KNOBS / $TRAIN_ARGS, a profile
 #     bash scripts/gpu_targets.sh layer_attention  # the Triton attention's GPU tests; decoder layers on cuDNN / triton_op / opaque
 #     bash scripts/gpu_targets.sh layer_dropout    # the hash dropout's GPU test; decoder layers with Philox / hash dropout
+#     bash scripts/gpu_targets.sh dropout_quick    # the hash dropout's and prefetch's GPU tests; layers with Philox / hash
 #     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
 #                                                  # static shapes, the opaque triton attention)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
@@ -373,6 +374,13 @@ PYEOF
       tests/model/test_train_attention.py tests/model/test_dropout.py tests/train/test_prefetch.py
     step layer_dropout 300 "$PY" benchmarks/bench_layer.py --profile 14 --json "$WORK/layer_dropout.json" \
       --variants ${LAYER_VARIANTS:-sdpa:0:0:native,sdpa:0:0:hash,triton_opaque:0:0:hash}
+    ;;
+  dropout_quick)  # the hash dropout's and the prefetch's GPU tests, then the compiled decoder layers with Inductor's
+    # Philox dropout and with the hash ($LAYER_VARIANTS), with profiles
+    step tests_dropout_quick 100 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_dropout.py \
+      tests/train/test_prefetch.py
+    step layer_dropout 200 "$PY" benchmarks/bench_layer.py --profile 14 --json "$WORK/layer_dropout.json" \
+      --variants ${LAYER_VARIANTS:-sdpa:0:0:native,sdpa:0:0:hash}
     ;;
   train_dropout)  # the target's training step, fast path only, for each of $TRAIN_VARIANTS (default "native hash"):
     # native / hash: Inductor's Philox dropout or the hash (diffkfc.model.dropout); *_static: one static graph per
