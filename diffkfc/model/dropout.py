@@ -31,7 +31,7 @@ import os
 import torch
 from torch import nn
 
-__all__ = ["SeededDropout", "SeededSequential", "number_sites", "hash_keep", "hash_dropout", "fmix32",
+__all__ = ["SeededDropout", "SeededSequential", "number_sites", "hash_keep", "hash_dropout", "effective_rate", "fmix32",
            "train_dropout", "TRAIN_DROPOUTS", "uses_hash_dropout"]
 
 TRAIN_DROPOUTS = ("auto", "hash", "native")
@@ -96,7 +96,7 @@ def hash_keep(shape: tuple[int, ...] | torch.Size, p: float, seed: torch.Tensor 
         raise ValueError(f"hash_keep: at most 2^31 - 1 elements, got {numel}")
     index = torch.arange(numel, device=device, dtype=torch.int32).view(tuple(shape))
     h = fmix32(fmix32(index) + seed)
-    return _shr(h, 32 - _BITS) >= int(round(float(p) * (1 << _BITS)))
+    return _shr(h, 32 - _BITS) >= round(float(p) * (1 << _BITS))
 
 
 def hash_dropout(x: torch.Tensor, p: float, seed: torch.Tensor | int) -> torch.Tensor:
@@ -107,7 +107,14 @@ def hash_dropout(x: torch.Tensor, p: float, seed: torch.Tensor | int) -> torch.T
     if p == 0.0:
         return x
     keep = hash_keep(x.shape, p, seed, x.device)
-    return torch.where(keep, x * (1.0 / (1.0 - p)), torch.zeros((), dtype=x.dtype, device=x.device))
+    scale = 1.0 / (1.0 - effective_rate(p))
+    return torch.where(keep, x * scale, torch.zeros((), dtype=x.dtype, device=x.device))
+
+
+def effective_rate(p: float) -> float:
+    """The drop probability :func:`hash_keep` draws at: ``round(p · 2^24) / 2^24`` (within
+    ``2^-25`` of ``p``); :func:`hash_dropout` scales the kept values by its exact ``1 / (1 - rate)``."""
+    return round(float(p) * (1 << _BITS)) / (1 << _BITS)
 
 
 class SeededDropout(nn.Dropout):

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from diffkfc.model import DiffKFC, model_config
-from diffkfc.model.dropout import (SeededDropout, fmix32, hash_dropout, hash_keep, number_sites, train_dropout,
-                                   uses_hash_dropout)
+from diffkfc.model.dropout import (SeededDropout, effective_rate, fmix32, hash_dropout, hash_keep, number_sites,
+                                   train_dropout, uses_hash_dropout)
 
 from ._helpers import inputs, tiny_model
 
@@ -67,10 +67,11 @@ def test_hash_dropout_scales_kept_values_and_its_gradient_is_the_same_mask():
     seed = torch.tensor(7, dtype=torch.int32)
     y = hash_dropout(x, 0.25, seed)
     keep = hash_keep(x.shape, 0.25, seed)
-    torch.testing.assert_close(y, torch.where(keep, x / 0.75, 0.0))
+    torch.testing.assert_close(y, torch.where(keep, x / 0.75, 0.0))  # 0.25 · 2^24 is whole: exact
     g = torch.randn_like(x)
     y.backward(g)
     torch.testing.assert_close(x.grad, torch.where(keep, g / 0.75, 0.0))
+    assert effective_rate(0.1) == round(0.1 * 2 ** 24) / 2 ** 24 and abs(effective_rate(0.1) - 0.1) < 2 ** -25
     assert hash_dropout(x, 0.0, seed) is x
     with pytest.raises(ValueError, match="p must lie"):
         hash_dropout(x, 1.0, seed)
