@@ -84,7 +84,8 @@ step() {  # step NAME LIMIT_S CMD...
 }
 
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv 2>&1 | tee -a "$LOG"
-step build 300 "$PY" setup.py build_ext --inplace
+# SKIP_BUILD=1: parts that need no CUDA extension (the Triton / Inductor layers, the hash dropout)
+[ "${SKIP_BUILD:-0}" = 1 ] || step build 300 "$PY" setup.py build_ext --inplace
 "$PY" -c "import torch, diffkfc.ops as o; print('torch', torch.__version__, o.extension_status(), o.available_backends('cuda'))" 2>&1 | tee -a "$LOG"
 
 S="benchmarks/bench_sample.py --presets paper --length 196 --samplers ddim50 --precisions bf16-true"
