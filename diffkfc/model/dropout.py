@@ -1,10 +1,10 @@
 """Dropout whose keep masks come from a cheap counter hash, for the compiled training step.
 
 Inductor fuses dropout into the kernels around it (the GELU, the residual add and the next
-LayerNorm) but draws every element's number with one Philox-4x32-10 call of its own: ~150
-integer operations an element, which makes those kernels compute-bound at ~4x their
-memory floor (a GELU + dropout over ``[64, 134, 1024]`` bf16 took 43 µs on an H200 where
-its bytes need ~10; ``benchmarks/RESULTS.md``). Here an element's number is two rounds of
+LayerNorm) but draws every element's number with one Philox-4x32-10 call of its own (ten rounds
+of 32-bit multiplies for one number): a GELU + dropout over ``[64, 134, 1024]`` bf16 took
+43 µs on an H200 where its bytes need ~10 (``benchmarks/RESULTS.md``), which we read as
+the integer work of the draws. Here an element's number is two rounds of
 MurmurHash3's 32-bit finaliser (``fmix32``, ~16 operations) of its flat index and a 32-bit
 seed of the call site::
 
