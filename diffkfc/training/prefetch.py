@@ -12,6 +12,7 @@ tensors arrive either way: a copy is a copy.
 """
 from __future__ import annotations
 
+import os
 from typing import Any, Callable, Iterable, Iterator
 
 import torch
@@ -27,14 +28,18 @@ def _tensors(obj: Any) -> list[torch.Tensor]:
 
 def prefetch_to_device(items: Iterable[Any], move: Callable[[Any], Any], device: torch.device | str) -> Iterator[Any]:
     """``move(item)`` for each item, in order, with the copies of the next item issued
-    ahead on a side stream where ``device`` is CUDA (elsewhere: ``move`` item by item).
+    ahead on a side stream where ``device`` is CUDA (elsewhere, or with ``DIFFKFC_PREFETCH=0``:
+    ``move`` item by item, on the current stream).
 
     ``move`` must only copy (``tensor.to(device, non_blocking=True)`` from pinned memory,
     for the copies to overlap) and may do host work (e.g. look up text embeddings); it is
     called one item ahead of the one handed out.
     """
     device = torch.device(device)
-    if device.type != "cuda":
+    setting = os.environ.get("DIFFKFC_PREFETCH", "")
+    if setting not in ("", "0", "1"):
+        raise ValueError(f"DIFFKFC_PREFETCH must be 0 or 1, got {setting!r}")
+    if device.type != "cuda" or setting == "0":
         for item in items:
             yield move(item)
         return

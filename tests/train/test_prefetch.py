@@ -19,6 +19,14 @@ def test_on_the_cpu_it_moves_each_item_once_in_order():
     assert list(prefetch_to_device([], move, "cpu")) == []
 
 
+def test_the_setting_is_checked(monkeypatch):
+    monkeypatch.setenv("DIFFKFC_PREFETCH", "yes")
+    with pytest.raises(ValueError, match="DIFFKFC_PREFETCH"):
+        list(prefetch_to_device(range(2), lambda i: i, "cpu"))
+    monkeypatch.setenv("DIFFKFC_PREFETCH", "0")
+    assert list(prefetch_to_device(range(2), lambda i: i, "cpu")) == [0, 1]
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_on_cuda_it_moves_one_item_ahead_and_the_values_arrive():
     device = torch.device("cuda")
