@@ -39,10 +39,10 @@ from diffkfc import ops
 from diffkfc.data import MotionBatch, bucket_length, get_skeleton
 from diffkfc.diffusion import NoiseSchedule
 from diffkfc.training.losses import LossWeights, compile_loss
-from diffkfc.training.prefetch import prefetch_to_device
 from diffkfc.model import DiffKFC, HashEncoder, model_config
 from diffkfc.training.data import ShardedBatches, StepBatches, step_generator, step_seed
 from diffkfc.training.ema import EMA
+from diffkfc.training.prefetch import prefetch_to_device
 from diffkfc.training.loop import TrainStep, amp_dtype_for
 
 
