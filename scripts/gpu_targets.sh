@@ -44,8 +44,8 @@
 #     bash scripts/gpu_targets.sh train_attention  # the triton attention op's model tests and op timings (4 / 8 draws)
 #     bash scripts/gpu_targets.sh train_grouped    # the target's training step with $TRAIN_KNOBS / $TRAIN_ARGS, a profile
 #     bash scripts/gpu_targets.sh layer_attention  # the Triton attention's GPU tests; decoder layers on cuDNN / triton_op / opaque
-#     bash scripts/gpu_targets.sh layer_dropout    # the hash dropout's GPU test; decoder layers with Philox / hash dropout
 #     bash scripts/gpu_targets.sh dropout_quick    # the hash dropout's and prefetch's GPU tests; layers with Philox / hash
+#                                                  # dropout ($LAYER_VARIANTS, e.g. triton_opaque:0:0:hash)
 #     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
 #                                                  # static shapes, the opaque triton attention)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
@@ -368,13 +368,6 @@ PYEOF
       tests/model/test_train_attention.py
     step layer_attention 300 "$PY" benchmarks/bench_layer.py --variants sdpa:0:0,triton:0:0,triton_opaque:0:0 \
       --profile 14 --json "$WORK/layer_attention.json"
-    ;;
-  layer_dropout)  # layer_attention with the hash dropout (diffkfc.model.dropout): its GPU test with the Triton
-    # attention's, then the compiled decoder layers with Inductor's Philox dropout and the hash, on cuDNN / opaque triton
-    step tests_dropout 200 "$PY" -m pytest -q -n 8 -p no:cacheprovider tests/ops/test_triton_attention.py \
-      tests/model/test_train_attention.py tests/model/test_dropout.py tests/train/test_prefetch.py
-    step layer_dropout 300 "$PY" benchmarks/bench_layer.py --profile 14 --json "$WORK/layer_dropout.json" \
-      --variants ${LAYER_VARIANTS:-sdpa:0:0:native,sdpa:0:0:hash,triton_opaque:0:0:hash}
     ;;
   dropout_quick)  # the hash dropout's and the prefetch's GPU tests, then the compiled decoder layers with Inductor's
     # Philox dropout and with the hash ($LAYER_VARIANTS), with profiles

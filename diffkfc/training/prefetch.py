@@ -17,13 +17,9 @@ from typing import Any, Callable, Iterable, Iterator
 
 import torch
 
+from .graphs import tensor_leaves
+
 __all__ = ["prefetch_to_device"]
-
-
-def _tensors(obj: Any) -> list[torch.Tensor]:
-    from .graphs import tensor_leaves
-
-    return tensor_leaves(obj)
 
 
 def prefetch_to_device(items: Iterable[Any], move: Callable[[Any], Any], device: torch.device | str) -> Iterator[Any]:
@@ -62,7 +58,7 @@ def prefetch_to_device(items: Iterable[Any], move: Callable[[Any], Any], device:
         moved, done = ahead
         main = torch.cuda.current_stream(device)
         main.wait_event(done)
-        for t in _tensors(moved):
+        for t in tensor_leaves(moved):
             if t.is_cuda:
                 t.record_stream(main)
         ahead = fetch()
