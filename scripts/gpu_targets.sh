@@ -47,7 +47,7 @@
 #     bash scripts/gpu_targets.sh dropout_quick    # the hash dropout's and prefetch's GPU tests; layers with Philox / hash
 #                                                  # dropout ($LAYER_VARIANTS, e.g. triton_opaque:0:0:hash)
 #     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
-#                                                  # static shapes, the opaque triton attention)
+#                                                  # static shapes, the opaque triton attention, Inductor's combo kernels)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
 #     bash scripts/gpu_targets.sh dkdv_skip  # the dk / dv kernel skipping keyless queries: tests, timings
 #     bash scripts/gpu_targets.sh bwd_sparse # the SPARSE backward kernels (the default): tests, timings at 5-100 % valid
@@ -378,7 +378,8 @@ PYEOF
     ;;
   train_dropout)  # the target's training step, fast path only, for each of $TRAIN_VARIANTS (default "native hash"):
     # native / hash: Inductor's Philox dropout or the hash (diffkfc.model.dropout); *_static: one static graph per
-    # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention
+    # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention;
+    # hash_combo: the hash with Inductor's combo kernels (independent small kernels launched as one)
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -387,6 +388,7 @@ PYEOF
         hash_static) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="--shapes static" ;;
         hash_opaque) knobs="DIFFKFC_TRAIN_DROPOUT=hash DIFFKFC_TRAIN_ATTENTION=triton DIFFKFC_TRITON_ATTENTION_OPAQUE=1"
           args="" ;;
+        hash_combo) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="--inductor-options combo_kernels=true" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       # shellcheck disable=SC2086
