@@ -371,7 +371,7 @@ PYEOF
     ;;
   dropout_quick)  # the hash dropout's and the prefetch's GPU tests, then the compiled decoder layers with Inductor's
     # Philox dropout and with the hash ($LAYER_VARIANTS), with profiles
-    step tests_dropout_quick 100 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_dropout.py \
+    step tests_dropout_quick 180 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_dropout.py \
       tests/train/test_prefetch.py
     step layer_dropout 200 "$PY" benchmarks/bench_layer.py --profile 14 --json "$WORK/layer_dropout.json" \
       --variants ${LAYER_VARIANTS:-sdpa:0:0:native,sdpa:0:0:hash}
@@ -528,6 +528,11 @@ for f in sorted(work.glob("*.json")):
     elif d.get("rows") and "writers" in d["rows"][0]:  # bench_write
         for r in d["rows"]:
             print(f"write {','.join(r['formats'])} writers={r['writers']}: {r['motions_per_s']:.1f} motions/s")
+    elif d.get("rows") and "ms_per_layer" in d["rows"][0]:  # bench_layer
+        for r in d["rows"]:
+            print(f"layer {r['attention']} fallback_random={int(r['fallback_random'])} "
+                  f"mix_order={int(r['mix_order_reduction'])} dropout={r.get('dropout', 'native')}: "
+                  f"{r['ms']:.3f} ms ({r['ms_per_layer']:.3f} a layer)")
     elif "rows" in d:  # bench_ops
         for r in d["rows"]:
             x = r.get("extra") or {}

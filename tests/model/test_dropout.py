@@ -174,19 +174,20 @@ def test_seeds_are_drawn_last_so_the_other_draws_stay_the_same():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_compiled_hash_dropout_on_cuda_gives_the_cpu_masks():
     """Inductor's Triton code for the hash (int32 multiplies wrapping on the GPU) draws the
-    masks the CPU draws, and its backward applies the same mask."""
+    masks the CPU draws, and its backward applies the same mask. Positive inputs: GELU of a
+    kept value is then never 0 (below x ~ -5.6, float32's 1 + erf(x / sqrt 2) is 0, so a kept
+    element of a ``randn`` input may read as dropped)."""
     torch._dynamo.reset()
-    x = torch.randn(64, 131, 1024, device="cuda", dtype=torch.bfloat16, requires_grad=True)
+    x = (torch.rand(64, 131, 1024, device="cuda") + 0.5).to(torch.bfloat16).requires_grad_()
     f = torch.compile(lambda x, s: torch.nn.functional.gelu(hash_dropout(x, 0.1, s)))
     for s in (3, -(1 << 31), 987654321):
         seed = torch.tensor(s, dtype=torch.int32)
         want = hash_keep(x.shape, 0.1, seed)
         y = f(x, seed.cuda())
         keep = want.cuda()
-        assert torch.equal(y != 0, keep & (x != 0)), s
+        assert torch.equal(y != 0, keep), (s, int((y != 0).ne(keep).sum()))
         (g,) = torch.autograd.grad(y.float().sum(), x)
-        assert not bool((g[~keep] != 0).any()), s
-        assert float((g[keep] != 0).float().mean()) > 0.99, s
+        assert torch.equal(g != 0, keep), (s, int((g != 0).ne(keep).sum()))
     torch._dynamo.reset()
 
 
