@@ -175,8 +175,8 @@ def test_seeds_are_drawn_last_so_the_other_draws_stay_the_same():
 def test_compiled_hash_dropout_on_cuda_gives_the_cpu_masks():
     """Inductor's Triton code for the hash (int32 multiplies wrapping on the GPU) draws the
     masks the CPU draws, and its backward applies the same mask. Positive inputs: GELU of a
-    kept value is then never 0 (below x ~ -5.6, float32's 1 + erf(x / sqrt 2) is 0, so a kept
-    element of a ``randn`` input may read as dropped)."""
+    kept value is then never 0 (below x ~ -5.5, float32's 1 + erf(x / sqrt 2) may be 0, so a kept
+    element of a ``randn`` input could read as dropped)."""
     torch._dynamo.reset()
     x = (torch.rand(64, 131, 1024, device="cuda") + 0.5).to(torch.bfloat16).requires_grad_()
     f = torch.compile(lambda x, s: torch.nn.functional.gelu(hash_dropout(x, 0.1, s)))
