@@ -46,6 +46,7 @@
 #     bash scripts/gpu_targets.sh layer_attention  # the Triton attention's GPU tests; decoder layers on cuDNN / triton_op / opaque
 #     bash scripts/gpu_targets.sh dropout_quick    # the hash dropout's and prefetch's GPU tests; layers with Philox / hash
 #                                                  # dropout ($LAYER_VARIANTS, e.g. triton_opaque:0:0:hash)
+#     bash scripts/gpu_targets.sh dropout_tests    # those GPU tests alone (e.g. `dropout_tests train_dropout`)
 #     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
 #                                                  # static shapes, the opaque triton attention, Inductor's combo kernels)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
@@ -368,6 +369,9 @@ PYEOF
       tests/model/test_train_attention.py
     step layer_attention 300 "$PY" benchmarks/bench_layer.py --variants sdpa:0:0,triton:0:0,triton_opaque:0:0 \
       --profile 14 --json "$WORK/layer_attention.json"
+    ;;
+  dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
+    step tests_dropout 180 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_dropout.py tests/train/test_prefetch.py
     ;;
   dropout_quick)  # the hash dropout's and the prefetch's GPU tests, then the compiled decoder layers with Inductor's
     # Philox dropout and with the hash ($LAYER_VARIANTS), with profiles
