@@ -91,6 +91,7 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv 2>&1 | tee -
 
 S="benchmarks/bench_sample.py --presets paper --length 196 --samplers ddim50 --precisions bf16-true"
 T="benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20"
+DROPOUT_TESTS="tests/model/test_dropout.py tests/train/test_prefetch.py"  # the hash dropout's and the prefetch's
 for P in $PARTS; do
 case "$P" in
   kernels)
@@ -371,12 +372,13 @@ PYEOF
       --profile 14 --json "$WORK/layer_attention.json"
     ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
-    step tests_dropout 180 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_dropout.py tests/train/test_prefetch.py
+    # shellcheck disable=SC2086
+    step tests_dropout 180 "$PY" -m pytest -q -p no:cacheprovider $DROPOUT_TESTS
     ;;
   dropout_quick)  # the hash dropout's and the prefetch's GPU tests, then the compiled decoder layers with Inductor's
     # Philox dropout and with the hash ($LAYER_VARIANTS), with profiles
-    step tests_dropout_quick 180 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_dropout.py \
-      tests/train/test_prefetch.py
+    # shellcheck disable=SC2086
+    step tests_dropout_quick 180 "$PY" -m pytest -q -p no:cacheprovider $DROPOUT_TESTS
     step layer_dropout 200 "$PY" benchmarks/bench_layer.py --profile 14 --json "$WORK/layer_dropout.json" \
       --variants ${LAYER_VARIANTS:-sdpa:0:0:native,sdpa:0:0:hash}
     ;;
