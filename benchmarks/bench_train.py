@@ -41,6 +41,7 @@ from diffkfc.diffusion import NoiseSchedule
 from diffkfc.training.losses import LossWeights, compile_loss
 from diffkfc.model import DiffKFC, HashEncoder, model_config
 from diffkfc.training.data import ShardedBatches, StepBatches, step_generator, step_seed
+from diffkfc.training.config import TrainConfig
 from diffkfc.training.ema import EMA
 from diffkfc.training.prefetch import prefetch_to_device
 from diffkfc.training.loop import TrainStep, amp_dtype_for
@@ -137,7 +138,7 @@ def _run(args, path: str, device: torch.device) -> dict:
     torch.manual_seed(0)
     net = DiffKFC(cfg).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-4, fused=device.type == "cuda")
-    ema = EMA(net, decay=0.9999)
+    ema = EMA(net, decay=TrainConfig.ema_decay, every=args.ema_every)
     amp = amp_dtype_for("fp32" if path == "reference" else args.precision, device)
     model, loss_fn = net, None
     if path == "fast" and args.compile:
@@ -262,6 +263,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "length_bucket": args.length_bucket,
         "pad_offset": args.pad_offset,
         "group_by_length": args.group_by_length,
+        "ema_every": args.ema_every,
         "step_graphs": _graph_report(step),
         "mean_padded_frames": sum(int(b.features.shape[1]) for b, _ in prepared) / len(prepared),
         "mean_frames": sum(float(b.lengths.float().mean()) for b, _ in prepared) / len(prepared),
@@ -424,6 +426,9 @@ def main(argv=None) -> int:
                         "evenly spaced over a run of G length-sorted batches (default 0: random batches)")
     p.add_argument("--loss", default="full", choices=["full", "simple"],
                    help="full (Eq. 3 + the kinematic terms, as diffkfc train) or simple (Eq. 3 only)")
+    p.add_argument("--ema-every", type=int, default=TrainConfig.ema_every, metavar="K",
+                   help=f"fold the weights into the EMA every K steps (default {TrainConfig.ema_every}, "
+                        "as diffkfc train; 1 = every step)")
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after timing, profile N more steps and print the top ops/kernels")
@@ -436,6 +441,8 @@ def main(argv=None) -> int:
         p.error("--steps and --warmup must be >= 1")
     if args.profile < 0:
         p.error("--profile must be >= 0")
+    if args.ema_every < 1:
+        p.error("--ema-every must be >= 1")
     if args.group_by_length < 0:
         p.error("--group-by-length must be >= 0")
     if args.shapes != "auto" and not args.compile:

@@ -79,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--ema-decay", type=float, default=None, help=f"EMA decay (default: {d.ema_decay})")
     o.add_argument("--no-ema-warmup", dest="ema_warmup", action="store_false", default=None,
                    help="use the EMA decay from step 0 (default: min(decay, (1+t)/(10+t)))")
+    o.add_argument("--ema-every", type=int, default=None,
+                   help=f"fold the weights into the EMA every N steps, with the product of their decays "
+                        f"(default: {d.ema_every}; 1 = every step)")
     o.add_argument("--seed", type=int, default=None, help="run seed (default: 0)")
     o.add_argument("--keyframe-rate", type=float, default=None, help="keyframe fraction (default: 0.05)")
     o.add_argument("--keyframe-drop", type=float, default=None, help="P(no keyframes) (default: 0.1)")
@@ -98,7 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # Settings a resumed run goes on with when the command line does not give them (so that
 # `diffkfc train --resume RUN` continues RUN as it was trained, not with the defaults).
 RUN_SETTINGS = ("split", "precision", "length_bucket", "group_by_length", "batch_size", "lr", "grad_clip",
-                "ema_decay", "ema_warmup", "seed", "keyframe_rate", "keyframe_drop", "text_drop", "placement_drop",
+                "ema_decay", "ema_warmup", "ema_every", "seed", "keyframe_rate", "keyframe_drop", "text_drop", "placement_drop",
                 "save_every", "log_every", "keep_last", "loss_weights")
 
 
@@ -108,7 +111,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     given = dict(
         split=args.split, precision=args.precision, length_bucket=args.length_bucket,
         group_by_length=args.group_by_length, batch_size=args.batch_size,
-        lr=args.lr, grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup, seed=args.seed,
+        lr=args.lr, grad_clip=args.grad_clip, ema_decay=args.ema_decay, ema_warmup=args.ema_warmup,
+        ema_every=args.ema_every, seed=args.seed,
         keyframe_rate=args.keyframe_rate, keyframe_drop=args.keyframe_drop, text_drop=args.text_drop,
         placement_drop=args.placement_drop, save_every=args.save_every, log_every=args.log_every,
         keep_last=args.keep_last,
@@ -125,6 +129,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         for name in RUN_SETTINGS:
             if name not in given and run.get(name) is not None:
                 given[name] = run[name]
+        if run and "ema_every" not in given and "ema_every" not in run:
+            given["ema_every"] = 1  # a run from before ema_every folded every step
     return TrainConfig(
         data=args.data, out=args.out, resume=args.resume, overwrite=args.overwrite, preset=args.preset,
         text_encoder=args.text_encoder, text_encoder_path=args.text_encoder_path, device=args.device,

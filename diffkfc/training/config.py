@@ -37,6 +37,8 @@ class TrainConfig:
             checkpoints and log are deleted first).
         lr: Adam learning rate (constant, as in the paper).
         ema_decay: EMA decay; ``ema_warmup`` uses ``min(decay, (1+t)/(10+t))``.
+        ema_every: fold the weights into the EMA every this many steps, with the product of
+            their decays (:class:`~diffkfc.training.ema.EMA`; ``1`` = every step).
         grad_clip: max global gradient norm (``0`` = no clipping).
         seed: run seed; every step's randomness is derived from ``(seed, step, rank)``.
         save_every: checkpoint every this many steps (and always at the end).
@@ -96,6 +98,7 @@ class TrainConfig:
     lr: float = 1e-4
     ema_decay: float = 0.9999
     ema_warmup: bool = True
+    ema_every: int = 10
     grad_clip: float = 1.0
     seed: int = 0
     save_every: int = 10_000
@@ -138,6 +141,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
         if not 0.0 <= self.ema_decay <= 1.0:
             raise ValueError(f"TrainConfig.ema_decay must lie in [0, 1], got {self.ema_decay}")
+        if isinstance(self.ema_every, bool) or not isinstance(self.ema_every, int) or self.ema_every < 1:
+            raise ValueError(f"TrainConfig.ema_every must be an int >= 1, got {self.ema_every!r}")
         if self.grad_clip < 0:
             raise ValueError(f"TrainConfig.grad_clip must be >= 0, got {self.grad_clip}")
         if self.augment is not None and self.augment not in AUGMENTS:

@@ -320,7 +320,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         net = self.net = DiffKFC(model_cfg).to(device)
         optimizer = self.optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=device.type == "cuda")
-        ema = self.ema = EMA(net, decay=cfg.ema_decay, warmup=cfg.ema_warmup)
+        ema = self.ema = EMA(net, decay=cfg.ema_decay, warmup=cfg.ema_warmup, every=cfg.ema_every)
         self.step = 0
         if resume_dir is not None:
             _check_same_model(resume_cfg["model"], model_cfg.to_dict(), resume_dir)
@@ -328,7 +328,8 @@ class Trainer:
             state = load_train_state(resume_dir)
             ema_file = resume_dir / EMA_FILE
             ema_state = load_weights(ema_file, net.state_dict()) if ema_file.is_file() else net.state_dict()
-            ema.load_state_dict(ema_state, num_updates=int(state.get("ema_updates", resume_cfg["step"])))
+            ema.load_state_dict(ema_state, num_updates=int(state.get("ema_updates", resume_cfg["step"])),
+                                num_steps=int(resume_cfg["step"]))
             optimizer.load_state_dict(load_optimizer_state(resume_dir))
             for group in optimizer.param_groups:  # the run's lr wins over the checkpoint's
                 group["lr"] = cfg.lr

@@ -43,11 +43,12 @@ def test_loss_goes_down_on_deepmimic(deepmimic_dir, tmp_path):
 
 
 def test_resume_is_bitwise_exact(tiny_data, tmp_path):
-    """20 steps straight == 10 steps, then --resume for 10 more (through the CLI)."""
+    """20 steps straight == 10 steps, then --resume for 10 more (through the CLI; the EMA
+    folds every 3 steps, so one step is pending at the resume and the CLI restores ema_every)."""
     from diffkfc.cli import main
 
-    straight = train(tiny_config(tiny_data, tmp_path / "a", max_steps=20, save_every=10))
-    first = train(tiny_config(tiny_data, tmp_path / "b", max_steps=10, save_every=10))
+    straight = train(tiny_config(tiny_data, tmp_path / "a", max_steps=20, save_every=10, ema_every=3))
+    first = train(tiny_config(tiny_data, tmp_path / "b", max_steps=10, save_every=10, ema_every=3))
     argv = ["train", "--data", str(tiny_data), "--out", str(tmp_path / "b"), "--preset", "tiny", "--text-encoder",
             "hash", "--batch-size", "4", "--max-steps", "20", "--save-every", "10", "--log-every", "5",
             "--resume", str(first.parent.parent)]  # a run directory: resumes from its newest checkpoint
@@ -152,6 +153,10 @@ def test_cli_arguments_build_the_config():
         parser.parse_args(["--preset", "huge"])
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(batch_size=0)
+    assert default.ema_every == 10 and config_from_args(parser.parse_args(["--ema-every", "1"])).ema_every == 1
+    for bad in (0, -1, 2.5):
+        with pytest.raises(ValueError, match="ema_every"):
+            TrainConfig(ema_every=bad)
 
 
 def test_text_cache_reused_and_never_clobbered(tiny_data, tmp_path, monkeypatch):
@@ -227,11 +232,12 @@ def test_cli_resume_goes_on_with_the_runs_settings(tiny_data, tmp_path):
     first = config_from_args(parser.parse_args([
         "--data", str(tiny_data), "--out", str(run), "--preset", "tiny", "--text-encoder", "hash", "--batch-size", "3",
         "--lr", "3e-4", "--seed", "5", "--keyframe-rate", "0.2", "--no-ema-warmup", "--length-bucket", "16",
-        "--group-by-length", "2", "--kf-world-weight", "0.5", "--max-steps", "2", "--save-every", "2", "--log-every", "1"]))
+        "--group-by-length", "2", "--kf-world-weight", "0.5", "--max-steps", "2", "--save-every", "2", "--log-every", "1",
+        "--ema-every", "4"]))
     train(first)
     resumed = config_from_args(parser.parse_args(["--resume", str(run), "--max-steps", "3"]))
-    for name in ("batch_size", "lr", "seed", "keyframe_rate", "ema_warmup", "length_bucket", "group_by_length",
-                 "loss_weights", "save_every", "log_every"):
+    for name in ("batch_size", "lr", "seed", "keyframe_rate", "ema_warmup", "ema_every", "length_bucket",
+                 "group_by_length", "loss_weights", "save_every", "log_every"):
         assert getattr(resumed, name) == getattr(first, name), name
     assert resumed.resolved().data == str(tiny_data)
     assert train(resumed) == run / "checkpoints" / "step-00000003"
@@ -239,3 +245,10 @@ def test_cli_resume_goes_on_with_the_runs_settings(tiny_data, tmp_path):
     assert (over.lr, over.batch_size, over.seed) == (1e-5, 2, 5)
     # without --resume: the defaults
     assert config_from_args(parser.parse_args(["--data", "d"])).batch_size == TrainConfig().batch_size
+    # a run saved before ema_every existed folded its EMA every step, and goes on so
+    newest = run / "checkpoints" / "step-00000003" / "config.json"
+    cfg = json.loads(newest.read_text())
+    del cfg["train"]["ema_every"]
+    newest.write_text(json.dumps(cfg))
+    assert config_from_args(parser.parse_args(["--resume", str(run)])).ema_every == 1
+    assert config_from_args(parser.parse_args(["--resume", str(run), "--ema-every", "5"])).ema_every == 5
