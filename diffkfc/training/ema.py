@@ -9,8 +9,9 @@ so that early, poor weights are forgotten quickly. Buffers are copied, not avera
 (1 - keep) · param``, ``keep = Π decay_t``: the same average for weights that move little
 within ``k`` steps, for ``1/k`` of the memory traffic (the lerp reads and writes every
 weight in fp32: 0.156 ms a step in a profile of the ``paper`` training step on an H200,
-over a third of fused Adam's 0.42 ms). The schedule depends only on the step count, so a resumed run folds exactly
-where an uninterrupted one does; a checkpoint's EMA holds the steps up to the last fold.
+over a third of fused Adam's 0.42 ms). The schedule depends only on the step count, so a
+resumed run folds exactly where an uninterrupted one does; a checkpoint's EMA holds the
+steps up to the last fold.
 The state dict uses the model's own ``state_dict`` keys, so ``ema.safetensors`` loads
 straight into a fresh ``DiffKFC``.
 """
