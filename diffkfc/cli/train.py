@@ -101,8 +101,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # Settings a resumed run goes on with when the command line does not give them (so that
 # `diffkfc train --resume RUN` continues RUN as it was trained, not with the defaults).
 RUN_SETTINGS = ("split", "precision", "length_bucket", "group_by_length", "batch_size", "lr", "grad_clip",
-                "ema_decay", "ema_warmup", "ema_every", "seed", "keyframe_rate", "keyframe_drop", "text_drop", "placement_drop",
-                "save_every", "log_every", "keep_last", "loss_weights")
+                "ema_decay", "ema_warmup", "ema_every", "seed", "keyframe_rate", "keyframe_drop", "text_drop",
+                "placement_drop", "save_every", "log_every", "keep_last", "loss_weights")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
