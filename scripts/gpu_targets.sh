@@ -371,6 +371,9 @@ PYEOF
     step layer_attention 300 "$PY" benchmarks/bench_layer.py --variants sdpa:0:0,triton:0:0,triton_opaque:0:0 \
       --profile 14 --json "$WORK/layer_attention.json"
     ;;
+  split_tests)  # the split q / k / v projections' GPU tests (eager and compiled, against the packed GEMM)
+    step tests_split 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_split_projections.py
+    ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
     # shellcheck disable=SC2086
     step tests_dropout 180 "$PY" -m pytest -q -p no:cacheprovider $DROPOUT_TESTS
@@ -385,7 +388,8 @@ PYEOF
   train_dropout)  # the target's training step, fast path only, for each of $TRAIN_VARIANTS (default "native hash"):
     # native / hash: Inductor's Philox dropout or the hash (diffkfc.model.dropout); *_static: one static graph per
     # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention;
-    # hash_combo: the hash with Inductor's combo kernels (independent small kernels launched as one)
+    # hash_combo: the hash with Inductor's combo kernels (independent small kernels launched as one); split /
+    # split_prof (with a profile) / packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -395,10 +399,13 @@ PYEOF
         hash_opaque) knobs="DIFFKFC_TRAIN_DROPOUT=hash DIFFKFC_TRAIN_ATTENTION=triton DIFFKFC_TRITON_ATTENTION_OPAQUE=1"
           args="" ;;
         hash_combo) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="--inductor-options combo_kernels=true" ;;
+        split) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="" ;;
+        split_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="--profile 6" ;;
+        packed) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=0"; args="" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       # shellcheck disable=SC2086
-      step "train_$v" 300 env $knobs "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
+      step "train_$v" 400 env $knobs "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
         --group-by-length 50 $args ${TRAIN_ARGS:-} --json "$WORK/train_$v.json"
     done
     ;;

@@ -20,7 +20,7 @@ from .config import GLOBAL_WINDOW
 from .dropout import SeededDropout, SeededSequential
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
-           "sdpa_mask_kind", "SDPA_MASKS", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding",
+           "sdpa_mask_kind", "SDPA_MASKS", "split_projections", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding",
            "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
@@ -321,6 +321,33 @@ def train_attention() -> str:
     return kind
 
 
+def split_projections() -> bool:
+    """Whether the decoder's attention computes q, k and v (and the cross-attention's k and v)
+    while training as one GEMM each on row blocks of the packed ``qkv`` / ``kv`` weight
+    (``DIFFKFC_SPLIT_QKV``: ``1``, or ``0`` for the one packed GEMM).
+
+    With the packed GEMM, autograd gathers the attention's dq, dk and dv into the packed
+    gradient: a copy of three activations a layer (the ``stack`` kernels of a training profile).
+    Split, each GEMM's backward reads its gradient as the attention returns it. The same sums;
+    the parameters and checkpoints are the same. Sampling keeps the packed GEMM."""
+    setting = os.environ.get("DIFFKFC_SPLIT_QKV") or "0"
+    if setting not in ("0", "1"):
+        raise ValueError(f"DIFFKFC_SPLIT_QKV must be 0 or 1, got {setting!r}")
+    return setting == "1"
+
+
+def _split_linear(layer: nn.Linear, x: torch.Tensor, parts: int) -> tuple[torch.Tensor, ...]:
+    """``layer(x).chunk(parts, -1)`` as ``parts`` GEMMs on row blocks of ``layer``'s weight
+    (:func:`split_projections`); under autocast the weight and ``x`` are cast once, not per block."""
+    w, b = layer.weight, layer.bias
+    dtype = _attention_dtype(x)
+    if w.dtype != dtype:
+        w, b = w.to(dtype), None if b is None else b.to(dtype)
+    x = x.to(dtype)
+    bs = (None,) * parts if b is None else b.chunk(parts)
+    return tuple(F.linear(x, wi, bi) for wi, bi in zip(w.chunk(parts), bs))
+
+
 def _triton_attention(q, k, v, attn_mask, dropout_p):
     """The decoder's attention on :mod:`diffkfc.triton.attention`: ``attn_mask`` is what
     :func:`sdpa_key_mask` built (``[B, 1, 1, S]`` bool or 0 / -inf bias, or ``None``)."""
@@ -373,6 +400,9 @@ class _Attention(nn.Module):
         The memory does not depend on the diffusion step, so a sampler computes this once."""
         b, s, d = memory.shape
         h = self.num_heads
+        if self.training and split_projections():
+            k, v = (t.view(b, s, h, d // h).transpose(1, 2) for t in _split_linear(self.kv, memory, 2))
+            return k, v
         k, v = self.kv(memory).view(b, s, 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
         return k, v
 
@@ -388,6 +418,8 @@ class _Attention(nn.Module):
             k, v = kv
             if k.dtype != q.dtype:  # K/V cached outside the autocast region of this call
                 k, v = k.to(q.dtype), v.to(q.dtype)
+        elif self.training and split_projections():
+            q, k, v = (t.view(b, n, h, d // h).transpose(1, 2) for t in _split_linear(self.qkv, x, 3))
         else:
             q, k, v = self.qkv(x).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
         if attn_mask is not None and attn_mask.dtype != torch.bool and attn_mask.dtype != q.dtype:
