@@ -299,9 +299,11 @@ def profile_steps(steps, start: int, n: int, device: torch.device) -> None:
 
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     with profile(activities=acts) as prof:
+        t0 = time.perf_counter()
         steps(start, n)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
+        wall_us = 1e6 * (time.perf_counter() - t0)
     key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     print(f"profile of {n} steps, sorted by {key}:")
     print(prof.key_averages().table(sort_by=key, row_limit=40, max_name_column_width=70))
@@ -313,6 +315,7 @@ def profile_steps(steps, start: int, n: int, device: torch.device) -> None:
                                                                            "cuLaunchKernel", "cuLaunchKernelEx"))
         print(f"per step: {ops / n:.0f} aten ops (nested included), {launches / n:.0f} kernel launches")
         print_kernel_classes(prof.key_averages(), n)
+        print_gpu_timeline(prof.events(), n, wall_us)
 
 
 # kernel name -> class of the step's GPU time (first match wins; the rest is "other")
@@ -343,6 +346,45 @@ def print_kernel_classes(events, n: int) -> None:
     print(f"GPU time per step by kernel class ({whole / n / 1e3:.2f} ms in all):")
     for name, us in sorted(totals.items(), key=lambda kv: -kv[1]):
         print(f"  {name:40s} {us / n / 1e3:7.3f} ms  {100 * us / whole:5.1f} %")
+
+
+GAP_BINS_US = (2.0, 10.0, 100.0)  # idle gaps on the GPU timeline: <= 2 µs, 2-10, 10-100, > 100
+
+
+def print_gpu_timeline(events, n: int, wall_us: float, top: int = 5) -> None:
+    """Where the GPU waits during ``n`` profiled steps: its device events (kernels, copies;
+    every stream; not the profiler's annotations) merged into busy spans, the idle time between them by size of gap, and the
+    longest gaps with the kernels on either side. ``wall_us``: the profiled steps' wall time
+    (with the profiler's own overhead)."""
+    from torch.autograd import DeviceType
+
+    spans = sorted((e.time_range.start, e.time_range.end, e.name) for e in events
+                   if getattr(e, "device_type", None) == DeviceType.CUDA and not getattr(e, "is_user_annotation", False)
+                   and e.time_range.end > e.time_range.start)  # (a record_function range on the GPU: not work)
+    if not spans:
+        print("GPU timeline: no device events")
+        return
+    merged = [list(spans[0])]  # [start, end, name of the last event to end]
+    gaps = []  # (idle µs, kernel before, kernel after)
+    for start, end, name in spans[1:]:
+        last = merged[-1]
+        if start > last[1]:
+            gaps.append((start - last[1], last[2], name))
+            merged.append([start, end, name])
+        elif end > last[1]:
+            last[1], last[2] = end, name
+    busy = sum(e - s for s, e, _ in merged)
+    span = merged[-1][1] - merged[0][0]
+    print(f"GPU timeline per step: {len(spans) / n:.1f} device events, busy {busy / n / 1e3:.3f} ms, idle between "
+          f"them {(span - busy) / n / 1e3:.3f} ms (first to last event {span / n / 1e3:.3f} ms; wall with the "
+          f"profiler {wall_us / n / 1e3:.3f} ms)")
+    edges = (0.0,) + GAP_BINS_US + (float("inf"),)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = [g for g, _, _ in gaps if lo < g <= hi]
+        label = f"> {lo:g} µs" if hi == float("inf") else f"{lo:g}-{hi:g} µs"
+        print(f"  idle gaps {label:12s} {len(sel) / n:8.1f} a step, {sum(sel) / n / 1e3:7.3f} ms a step")
+    for g, before, after in sorted(gaps, key=lambda t: -t[0])[:top]:
+        print(f"  gap {g:9.1f} µs after {before[:60]!r} before {after[:60]!r}")
 
 
 def print_table(row: dict) -> None:

@@ -108,16 +108,18 @@ def test_gpu_bf16_training_matches(monkeypatch, compiled):
     with torch.autocast("cuda", dtype=torch.bfloat16):
         out0 = run(*args)
     out0.float().square().mean().backward()
-    g0 = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    g0 = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
     model.zero_grad(set_to_none=True)
     torch._dynamo.reset()
     run = torch.compile(model, dynamic=False) if compiled else model
     monkeypatch.setenv("DIFFKFC_SPLIT_QKV", "1")
+    calls = _count_splits(monkeypatch)
     with torch.autocast("cuda", dtype=torch.bfloat16):
         out1 = run(*args)
+    assert calls  # the split path ran (traced, when compiled)
     out1.float().square().mean().backward()
     torch.testing.assert_close(out1.float(), out0.float(), rtol=2e-2, atol=2e-2)
-    for n, p in model.named_parameters():
-        if n in g0:
-            err = (p.grad - g0[n]).abs().max() / g0[n].abs().max().clamp_min(1e-12)
-            assert err < 5e-2, n
+    for name, p in model.named_parameters():
+        if name in g0:
+            err = (p.grad - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
+            assert err < 5e-2, name
