@@ -388,7 +388,7 @@ PYEOF
   train_dropout)  # the target's training step, fast path only, for each of $TRAIN_VARIANTS (default "native hash"):
     # native / hash: Inductor's Philox dropout or the hash (diffkfc.model.dropout); *_static: one static graph per
     # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention;
-    # hash_combo: the hash with Inductor's combo kernels (independent small kernels launched as one); split /
+    # hash_combo / native_combo: with Inductor's combo kernels (independent small kernels launched as one); split /
     # split_prof (with a profile) / packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
@@ -399,6 +399,7 @@ PYEOF
         hash_opaque) knobs="DIFFKFC_TRAIN_DROPOUT=hash DIFFKFC_TRAIN_ATTENTION=triton DIFFKFC_TRITON_ATTENTION_OPAQUE=1"
           args="" ;;
         hash_combo) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="--inductor-options combo_kernels=true" ;;
+        native_combo) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="--inductor-options combo_kernels=true" ;;
         split) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="" ;;
         split_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="--profile 6" ;;
         packed) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=0"; args="" ;;

@@ -40,7 +40,8 @@ TRAIN_DROPOUTS = ("auto", "hash", "native")
 _M1 = 0x85EBCA6B - (1 << 32)
 _M2 = 0xC2B2AE35 - (1 << 32)
 _BITS = 24  # bits of h compared with p (keep rates in steps of 2^-24)
-#: whether ``auto`` takes the hash (the compiled training step on CUDA); off until measured
+#: whether ``auto`` takes the hash (the compiled training step on CUDA); off: measured slower
+#: (17.7 against 16.6 ms a training step on an H100, 2026-12-24)
 AUTO_HASH = False
 
 
