@@ -371,8 +371,9 @@ PYEOF
     step layer_attention 300 "$PY" benchmarks/bench_layer.py --variants sdpa:0:0,triton:0:0,triton_opaque:0:0 \
       --profile 14 --json "$WORK/layer_attention.json"
     ;;
-  split_tests)  # the split q / k / v projections' GPU tests (eager and compiled, against the packed GEMM)
-    step tests_split 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_split_projections.py
+  split_tests)  # the split q / k / v projections' and the bf16 residual's GPU tests (eager and compiled)
+    step tests_split 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_split_projections.py \
+      tests/model/test_bf16_residual.py
     ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
     # shellcheck disable=SC2086
@@ -390,6 +391,7 @@ PYEOF
     # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention;
     # hash_combo / native_combo: with Inductor's combo kernels (independent small kernels launched as one); split /
     # split_prof (with a profile) / packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
+    # bf16res / bf16res_prof: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1)
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -403,6 +405,8 @@ PYEOF
         split) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="" ;;
         split_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="--profile 6" ;;
         packed) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=0"; args="" ;;
+        bf16res) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1"; args="" ;;
+        bf16res_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1"; args="--profile 6" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       # shellcheck disable=SC2086
@@ -504,7 +508,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal)" >&2
+    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal split_tests dropout_tests train_dropout)" >&2
     exit 2
     ;;
 esac
@@ -522,7 +526,8 @@ for f in sorted(work.glob("*.json")):
             print(f"{f.stem}: {r['path']:>9} {r['precision']} compiled={r['compiled']} {r.get('compile_mode') or ''} "
                   f"{r['ms_per_step']:.1f} ms/step {r['samples_per_s']:.0f} samples/s "
                   f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul"
-                  + (f" step graphs {r['step_graphs']}" if r.get("step_graphs") else ""))
+                  + (f" step graphs {r['step_graphs']}" if r.get("step_graphs") else "")
+                  + (f" knobs {r['knobs']}" if r.get("knobs") else ""))
         if d.get("ratio_reference_over_fast"):
             print(f"{f.stem}: reference/fast = {d['ratio_reference_over_fast']:.2f}x")
     elif "matmul" in d:  # bench_sample

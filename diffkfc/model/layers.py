@@ -20,7 +20,7 @@ from .config import GLOBAL_WINDOW
 from .dropout import SeededDropout, SeededSequential
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
-           "sdpa_mask_kind", "SDPA_MASKS", "split_projections", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding",
+           "sdpa_mask_kind", "SDPA_MASKS", "bf16_residual", "split_projections", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding",
            "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
@@ -321,6 +321,22 @@ def train_attention() -> str:
     return kind
 
 
+def bf16_residual() -> bool:
+    """Whether the pre-norm decoder's residual stream is kept in autocast's 16-bit dtype while
+    training (``DIFFKFC_BF16_RESIDUAL=1``; ``0``, the default, keeps it in float32).
+
+    Under autocast the projections return bf16 but the tokens, and so every residual sum,
+    are float32: each LayerNorm reads float32 rows, each add writes them, and their gradients
+    flow back in float32, the bulk of the bytes of the step's fused LayerNorm / dropout / add
+    kernels. In bf16 (as Megatron-LM trains without ``fp32_residual_connection``) those
+    bytes halve; the LayerNorms still compute in float32 (autocast upcasts their input), the
+    weights and Adam stay float32. Sampling, evaluation and float32 training are unchanged."""
+    setting = os.environ.get("DIFFKFC_BF16_RESIDUAL") or "0"
+    if setting not in ("0", "1"):
+        raise ValueError(f"DIFFKFC_BF16_RESIDUAL must be 0 or 1, got {setting!r}")
+    return setting == "1"
+
+
 def split_projections() -> bool:
     """Whether the decoder's attention computes q, k and v (and the cross-attention's k and v)
     while training as one GEMM each on row blocks of the packed ``qkv`` / ``kv`` weight
@@ -491,6 +507,9 @@ class Decoder(nn.Module):
         ``seeds``: the step's hash-dropout seeds (:mod:`diffkfc.model.dropout`), or ``None``."""
         dtype = _attention_dtype(x)
         self_mask, cross_mask = sdpa_key_mask(key_mask, dtype), sdpa_key_mask(memory_mask, dtype)
+        if self.training and dtype != x.dtype and self.layers and all(layer.norm_first for layer in self.layers) \
+                and bf16_residual():
+            x = x.to(dtype)  # the residual stream in autocast's dtype (bf16_residual)
         if self.layers and all(layer.norm_first for layer in self.layers) and fused_norm_enabled(x, self.training):
             return self._forward_fused(x, self_mask, memory, cross_mask, kv)
         for i, layer in enumerate(self.layers):
