@@ -26,3 +26,45 @@ def inputs(model: DiffKFC, b: int = 3, n: int = 20, lengths=None, seed: int = 1)
     kf = Keyframes.from_indices(key_idx, values)
     t = torch.randint(0, 1000, (b,), generator=g)
     return x_t, t, text, kf, pad
+
+
+def check_switch(monkeypatch, env: str, read) -> None:
+    """A ``0`` / ``1`` environment switch: off when unset, on at ``1``, a clear error otherwise."""
+    import pytest
+
+    monkeypatch.setenv(env, "yes")
+    with pytest.raises(ValueError, match=env):
+        read()
+    monkeypatch.setenv(env, "1")
+    assert read()
+    monkeypatch.delenv(env)
+    assert not read()
+
+
+def paper_batch_cuda(b: int = 6, n: int = 120):
+    """The ``paper`` model with dropout off (the same function however it computes) and a
+    padded batch of ``b`` motions of up to ``n`` frames on CUDA: ``(model, forward args)``."""
+    from diffkfc.model import model_config
+
+    torch.manual_seed(0)
+    model = DiffKFC(model_config("paper", dropout=0.0)).cuda()
+    d, e = model.config.feature_dim, model.config.text_dim
+    lengths = torch.randint(40, n + 1, (b,), device="cuda")
+    pad = torch.arange(n, device="cuda")[None] < lengths[:, None]
+    kf = Keyframes(torch.rand(b, n, device="cuda") < 0.05, torch.randn(b, n, d, device="cuda"))
+    return model, (torch.randn(b, n, d, device="cuda"), torch.randint(0, 1000, (b,), device="cuda"),
+                   torch.randn(b, e, device="cuda"), kf, pad)
+
+
+def loss_and_grads(model, args, autocast: str | None = None):
+    """A training forward (under bf16 autocast on ``autocast``'s device type, if given) and the
+    backward of the mean squared output: ``(output as float32, {parameter name: gradient})``."""
+    model.zero_grad(set_to_none=True)
+    if autocast is None:
+        out = model(*args)
+    else:
+        with torch.autocast(autocast, dtype=torch.bfloat16):
+            out = model(*args)
+    out.float().square().mean().backward()
+    return out.detach().float(), {n: p.grad.detach().clone() for n, p in model.named_parameters()
+                                  if p.grad is not None}

@@ -11,19 +11,13 @@ import torch
 
 from diffkfc.model import layers
 
-from ._helpers import inputs, tiny_model
+from ._helpers import check_switch, inputs, loss_and_grads, paper_batch_cuda, tiny_model
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
 def test_setting_is_checked(monkeypatch):
-    monkeypatch.setenv("DIFFKFC_BF16_RESIDUAL", "bf16")
-    with pytest.raises(ValueError, match="DIFFKFC_BF16_RESIDUAL"):
-        layers.bf16_residual()
-    monkeypatch.setenv("DIFFKFC_BF16_RESIDUAL", "1")
-    assert layers.bf16_residual()
-    monkeypatch.delenv("DIFFKFC_BF16_RESIDUAL")
-    assert not layers.bf16_residual()
+    check_switch(monkeypatch, "DIFFKFC_BF16_RESIDUAL", layers.bf16_residual)
 
 
 def _layer_input_dtypes(model):
@@ -32,23 +26,12 @@ def _layer_input_dtypes(model):
     return seen, hooks
 
 
-def _run(model, args, device_type=None):
-    model.zero_grad(set_to_none=True)
-    if device_type is None:
-        out = model(*args)
-    else:
-        with torch.autocast(device_type, dtype=torch.bfloat16):
-            out = model(*args)
-    out.float().square().mean().backward()
-    return out.detach().float(), {n: p.grad.detach().clone() for n, p in model.named_parameters() if p.grad is not None}
-
-
 def _both(model, args, monkeypatch, device_type):
     runs = []
     for setting in ("0", "1"):
         monkeypatch.setenv("DIFFKFC_BF16_RESIDUAL", setting)
         seen, hooks = _layer_input_dtypes(model)
-        runs.append((*_run(model, args, device_type), seen))
+        runs.append((*loss_and_grads(model, args, device_type), seen))
         for h in hooks:
             h.remove()
     return runs
@@ -91,22 +74,14 @@ def test_nothing_changes_elsewhere(monkeypatch, case):
 
 @requires_gpu
 def test_gpu_compiled_training(monkeypatch):
-    from diffkfc.model import DiffKFC, Keyframes, model_config
-
-    torch.manual_seed(0)
-    model = DiffKFC(model_config("paper", dropout=0.0)).cuda().train()
-    b, n, d, e = 6, 120, model.config.feature_dim, model.config.text_dim
-    lengths = torch.randint(40, n + 1, (b,), device="cuda")
-    pad = torch.arange(n, device="cuda")[None] < lengths[:, None]
-    kf = Keyframes(torch.rand(b, n, device="cuda") < 0.05, torch.randn(b, n, d, device="cuda"))
-    args = (torch.randn(b, n, d, device="cuda"), torch.randint(0, 1000, (b,), device="cuda"),
-            torch.randn(b, e, device="cuda"), kf, pad)
+    model, args = paper_batch_cuda()
+    model.train()
     results = []
     for setting in ("0", "1"):
         monkeypatch.setenv("DIFFKFC_BF16_RESIDUAL", setting)
         torch._dynamo.reset()
         run = torch.compile(model, dynamic=False)
-        results.append(_run(run, args, "cuda"))
+        results.append(loss_and_grads(run, args, "cuda"))
     (out0, g0), (out1, g1) = results
     torch.testing.assert_close(out1, out0, rtol=5e-2, atol=5e-2)
     for name in g0:

@@ -12,19 +12,13 @@ import torch
 
 from diffkfc.model import layers
 
-from ._helpers import inputs, tiny_model
+from ._helpers import check_switch, inputs, loss_and_grads, paper_batch_cuda, tiny_model
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
 def test_setting_is_checked(monkeypatch):
-    monkeypatch.setenv("DIFFKFC_SPLIT_QKV", "yes")
-    with pytest.raises(ValueError, match="DIFFKFC_SPLIT_QKV"):
-        layers.split_projections()
-    monkeypatch.setenv("DIFFKFC_SPLIT_QKV", "1")
-    assert layers.split_projections()
-    monkeypatch.delenv("DIFFKFC_SPLIT_QKV")
-    assert not layers.split_projections()
+    check_switch(monkeypatch, "DIFFKFC_SPLIT_QKV", layers.split_projections)
 
 
 def _count_splits(monkeypatch):
@@ -39,25 +33,12 @@ def _count_splits(monkeypatch):
     return calls
 
 
-def _loss_and_grads(model, args, autocast=None):
-    model.zero_grad(set_to_none=True)
-    if autocast is None:
-        out = model(*args)
-    else:
-        with torch.autocast(autocast, dtype=torch.bfloat16):
-            out = model(*args)
-    loss = out.float().square().mean()
-    loss.backward()
-    return out.detach().float(), {n: p.grad.detach().clone() for n, p in model.named_parameters()
-                                  if p.grad is not None}
-
-
 def _compare(model, args, monkeypatch, *, autocast=None, rtol=1e-5, atol=1e-6):
     monkeypatch.setenv("DIFFKFC_SPLIT_QKV", "0")
-    out0, g0 = _loss_and_grads(model, args, autocast)
+    out0, g0 = loss_and_grads(model, args, autocast)
     monkeypatch.setenv("DIFFKFC_SPLIT_QKV", "1")
     calls = _count_splits(monkeypatch)
-    out1, g1 = _loss_and_grads(model, args, autocast)
+    out1, g1 = loss_and_grads(model, args, autocast)
     layers_n = model.config.decoder_layers
     assert sorted(calls) == [2] * layers_n + [3] * layers_n  # every decoder layer: cross kv, self qkv
     torch.testing.assert_close(out1, out0, rtol=rtol, atol=atol)
@@ -92,34 +73,18 @@ def test_evaluation_keeps_the_packed_gemm(monkeypatch):
 @requires_gpu
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
 def test_gpu_bf16_training_matches(monkeypatch, compiled):
-    from diffkfc.model import DiffKFC, Keyframes, model_config
-
-    torch.manual_seed(0)
-    model = DiffKFC(model_config("paper", dropout=0.0)).cuda()  # dropout off: the same function both ways
-    b, n, d, e = 6, 120, model.config.feature_dim, model.config.text_dim
-    lengths = torch.randint(40, n + 1, (b,), device="cuda")
-    pad = torch.arange(n, device="cuda")[None] < lengths[:, None]
-    kf = Keyframes(torch.rand(b, n, device="cuda") < 0.05, torch.randn(b, n, d, device="cuda"))
-    args = (torch.randn(b, n, d, device="cuda"), torch.randint(0, 1000, (b,), device="cuda"),
-            torch.randn(b, e, device="cuda"), kf, pad)
+    model, args = paper_batch_cuda()
     model.train()
-    run = torch.compile(model, dynamic=False) if compiled else model
-    monkeypatch.setenv("DIFFKFC_SPLIT_QKV", "0")
-    with torch.autocast("cuda", dtype=torch.bfloat16):
-        out0 = run(*args)
-    out0.float().square().mean().backward()
-    g0 = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
-    model.zero_grad(set_to_none=True)
-    torch._dynamo.reset()
-    run = torch.compile(model, dynamic=False) if compiled else model
-    monkeypatch.setenv("DIFFKFC_SPLIT_QKV", "1")
-    calls = _count_splits(monkeypatch)
-    with torch.autocast("cuda", dtype=torch.bfloat16):
-        out1 = run(*args)
-    assert calls  # the split path ran (traced, when compiled)
-    out1.float().square().mean().backward()
-    torch.testing.assert_close(out1.float(), out0.float(), rtol=2e-2, atol=2e-2)
-    for name, p in model.named_parameters():
-        if name in g0:
-            err = (p.grad - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
-            assert err < 5e-2, name
+    results = []
+    for setting in ("0", "1"):
+        monkeypatch.setenv("DIFFKFC_SPLIT_QKV", setting)
+        calls = _count_splits(monkeypatch)
+        torch._dynamo.reset()
+        results.append(loss_and_grads(torch.compile(model, dynamic=False) if compiled else model, args, "cuda"))
+        assert bool(calls) == (setting == "1")  # the split path ran only when asked (traced, when compiled)
+    (out0, g0), (out1, g1) = results
+    torch.testing.assert_close(out1, out0, rtol=2e-2, atol=2e-2)
+    assert g1.keys() == g0.keys()
+    for name in g0:
+        err = (g1[name] - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
+        assert err < 5e-2, name
