@@ -371,9 +371,10 @@ PYEOF
     step layer_attention 300 "$PY" benchmarks/bench_layer.py --variants sdpa:0:0,triton:0:0,triton_opaque:0:0 \
       --profile 14 --json "$WORK/layer_attention.json"
     ;;
-  split_tests)  # the split q / k / v projections' and the bf16 residual's GPU tests (eager and compiled)
+  split_tests)  # the GPU tests of the split q / k / v projections, the bf16 residual (eager and compiled) and
+    # the clipping in fused Adam (eager and step graphs)
     step tests_split 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_split_projections.py \
-      tests/model/test_bf16_residual.py
+      tests/model/test_bf16_residual.py tests/train/test_clipping.py
     ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
     # shellcheck disable=SC2086
@@ -391,7 +392,8 @@ PYEOF
     # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention;
     # hash_combo / native_combo: with Inductor's combo kernels (independent small kernels launched as one); split /
     # split_prof (with a profile) / packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
-    # bf16res / bf16res_prof: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1)
+    # bf16res / bf16res_prof: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
+    # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -407,6 +409,8 @@ PYEOF
         packed) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=0"; args="" ;;
         bf16res) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1"; args="" ;;
         bf16res_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1"; args="--profile 6" ;;
+        bf16res_clip) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1 DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
+        clipadam) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       # shellcheck disable=SC2086

@@ -151,7 +151,9 @@ class TrainStep:
         loss.backward()
         params = [p for p in self.net.parameters() if p.grad is not None]
         if self.grad_clip > 0:
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+            from .clipping import clip_gradients
+
+            grad_norm = clip_gradients(params, self.grad_clip, self.optimizer)
         else:
             grad_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm([p.grad.detach() for p in params])))
         self.optimizer.step()

@@ -1,0 +1,43 @@
+"""Gradient-norm clipping, optionally folded into fused Adam (``DIFFKFC_CLIP_IN_ADAM=1``).
+
+:func:`torch.nn.utils.clip_grad_norm_` reads every gradient once for the norm and then
+reads and writes it again to scale it (``_foreach_mul_``: 45 M float32 gradients at the
+``paper`` size, ~360 MB, ~0.1 ms a step on an H100). Fused Adam (``fused=True``) can divide
+each gradient by a ``grad_scale`` tensor as it reads it (the attribute :class:`torch.amp.GradScaler`
+sets), so the scale costs no pass of its own: ``grad_scale = max((norm + 1e-6) / max_norm, 1)``
+is the inverse of ``clip_grad_norm_``'s clamped coefficient. The update is the same up to
+rounding (a division in place of a multiplication); the returned norm is the same total norm.
+"""
+from __future__ import annotations
+
+import os
+
+import torch
+
+__all__ = ["clip_in_adam", "clip_gradients"]
+
+
+def clip_in_adam() -> bool:
+    """``DIFFKFC_CLIP_IN_ADAM``: ``1`` folds the clipping into fused Adam's ``grad_scale``
+    where the optimizer is fused; ``0`` (the default) clips with ``clip_grad_norm_``."""
+    setting = os.environ.get("DIFFKFC_CLIP_IN_ADAM") or "0"
+    if setting not in ("0", "1"):
+        raise ValueError(f"DIFFKFC_CLIP_IN_ADAM must be 0 or 1, got {setting!r}")
+    return setting == "1"
+
+
+def _fused(optimizer: torch.optim.Optimizer) -> bool:
+    return isinstance(optimizer, (torch.optim.Adam, torch.optim.AdamW)) and all(
+        g.get("fused") for g in optimizer.param_groups)
+
+
+def clip_gradients(params: list[torch.Tensor], max_norm: float, optimizer: torch.optim.Optimizer) -> torch.Tensor:
+    """Clip the gradients of ``params`` to total norm ``max_norm`` (``> 0``) for the next
+    ``optimizer.step()``; returns the total norm before clipping (a 0-d device tensor)."""
+    if not (clip_in_adam() and _fused(optimizer)):
+        if _fused(optimizer):
+            optimizer.grad_scale = None  # type: ignore[attr-defined]
+        return torch.nn.utils.clip_grad_norm_(params, max_norm)
+    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm([p.grad for p in params])))
+    optimizer.grad_scale = ((norm.float() + 1e-6) / max_norm).clamp(min=1.0)  # type: ignore[attr-defined]
+    return norm
