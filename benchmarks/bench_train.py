@@ -264,7 +264,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "pad_offset": args.pad_offset,
         "group_by_length": args.group_by_length,
         "ema_every": args.ema_every,
-        "knobs": {k: v for k, v in sorted(os.environ.items()) if k.startswith("DIFFKFC_")},
+        "knobs": {k: v for k, v in sorted(os.environ.items()) if k.startswith(("DIFFKFC_", "TORCHINDUCTOR_"))},
         "step_graphs": _graph_report(step),
         "mean_padded_frames": sum(int(b.features.shape[1]) for b, _ in prepared) / len(prepared),
         "mean_frames": sum(float(b.lengths.float().mean()) for b, _ in prepared) / len(prepared),

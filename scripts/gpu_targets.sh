@@ -393,7 +393,8 @@ PYEOF
     # hash_combo / native_combo: with Inductor's combo kernels (independent small kernels launched as one); split /
     # split_prof (with a profile) / packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
     # bf16res / bf16res_prof: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
-    # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both
+    # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
+    # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail)
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -411,6 +412,7 @@ PYEOF
         bf16res_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1"; args="--profile 6" ;;
         bf16res_clip) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1 DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         clipadam) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
+        native_pdl) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_ENABLE_PDL=1"; args="" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       # shellcheck disable=SC2086

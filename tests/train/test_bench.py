@@ -9,7 +9,7 @@ def test_bench_train_smoke(tmp_path, capsys, repo_script):
                        "--max-frames", "48", "--json", str(out)]) == 0
     row = json.loads(out.read_text())["results"][0]
     assert row["preset"] == "tiny" and row["steps_per_s"] > 0 and row["samples_per_s"] == 2 * row["steps_per_s"]
-    assert isinstance(row["knobs"], dict) and all(k.startswith("DIFFKFC_") for k in row["knobs"])
+    assert isinstance(row["knobs"], dict) and all(k.startswith(("DIFFKFC_", "TORCHINDUCTOR_")) for k in row["knobs"])
     assert "CPU" in capsys.readouterr().out
 
 
