@@ -354,9 +354,9 @@ GAP_BINS_US = (2.0, 10.0, 100.0)  # idle gaps on the GPU timeline: <= 2 µs, 2-1
 
 def print_gpu_timeline(events, n: int, wall_us: float, top: int = 5) -> None:
     """Where the GPU waits during ``n`` profiled steps: its device events (kernels, copies;
-    every stream; not the profiler's annotations) merged into busy spans, the idle time between them by size of gap, and the
-    longest gaps with the kernels on either side. ``wall_us``: the profiled steps' wall time
-    (with the profiler's own overhead)."""
+    every stream; not the profiler's annotations) merged into busy spans, the idle time
+    between them by size of gap, and the longest gaps with the kernels on either side.
+    ``wall_us``: the profiled steps' wall time (with the profiler's own overhead)."""
     from torch.autograd import DeviceType
 
     spans = sorted((e.time_range.start, e.time_range.end, e.name) for e in events

@@ -16,12 +16,13 @@ from torch import nn
 
 from .. import ops
 from ..ops.choice import forced_backend as _forced_backend
+from ..switches import env_switch
 from .config import GLOBAL_WINDOW
 from .dropout import SeededDropout, SeededSequential
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
-           "sdpa_mask_kind", "SDPA_MASKS", "bf16_residual", "split_projections", "train_attention", "TRAIN_ATTENTIONS", "sinusoidal_embedding",
-           "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
+           "sdpa_mask_kind", "SDPA_MASKS", "bf16_residual", "split_projections", "train_attention", "TRAIN_ATTENTIONS",
+           "sinusoidal_embedding", "TimestepEmbedding", "DMABlock", "KeyframeEncoder", "DecoderLayer", "Decoder"]
 
 
 def sinusoidal_embedding(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -331,10 +332,7 @@ def bf16_residual() -> bool:
     kernels. In bf16 (as Megatron-LM trains without ``fp32_residual_connection``) those
     bytes halve; the LayerNorms still compute in float32 (autocast upcasts their input), the
     weights and Adam stay float32. Sampling, evaluation and float32 training are unchanged."""
-    setting = os.environ.get("DIFFKFC_BF16_RESIDUAL") or "0"
-    if setting not in ("0", "1"):
-        raise ValueError(f"DIFFKFC_BF16_RESIDUAL must be 0 or 1, got {setting!r}")
-    return setting == "1"
+    return env_switch("DIFFKFC_BF16_RESIDUAL")
 
 
 def split_projections() -> bool:
@@ -346,10 +344,7 @@ def split_projections() -> bool:
     gradient: a copy of three activations a layer (the ``stack`` kernels of a training profile).
     Split, each GEMM's backward reads its gradient as the attention returns it. The same sums;
     the parameters and checkpoints are the same. Sampling keeps the packed GEMM."""
-    setting = os.environ.get("DIFFKFC_SPLIT_QKV") or "0"
-    if setting not in ("0", "1"):
-        raise ValueError(f"DIFFKFC_SPLIT_QKV must be 0 or 1, got {setting!r}")
-    return setting == "1"
+    return env_switch("DIFFKFC_SPLIT_QKV")
 
 
 def _split_linear(layer: nn.Linear, x: torch.Tensor, parts: int) -> tuple[torch.Tensor, ...]:

@@ -10,9 +10,9 @@ rounding (a division in place of a multiplication); the returned norm is the sam
 """
 from __future__ import annotations
 
-import os
-
 import torch
+
+from ..switches import env_switch
 
 __all__ = ["clip_in_adam", "clip_gradients"]
 
@@ -20,10 +20,7 @@ __all__ = ["clip_in_adam", "clip_gradients"]
 def clip_in_adam() -> bool:
     """``DIFFKFC_CLIP_IN_ADAM``: ``1`` folds the clipping into fused Adam's ``grad_scale``
     where the optimizer is fused; ``0`` (the default) clips with ``clip_grad_norm_``."""
-    setting = os.environ.get("DIFFKFC_CLIP_IN_ADAM") or "0"
-    if setting not in ("0", "1"):
-        raise ValueError(f"DIFFKFC_CLIP_IN_ADAM must be 0 or 1, got {setting!r}")
-    return setting == "1"
+    return env_switch("DIFFKFC_CLIP_IN_ADAM")
 
 
 def _fused(optimizer: torch.optim.Optimizer) -> bool:

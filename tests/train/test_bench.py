@@ -54,7 +54,8 @@ def test_profile_gpu_timeline(capsys, repo_script):
     bench = repo_script("benchmarks/bench_train.py")
 
     def ev(name, start, end, kind=DeviceType.CUDA):
-        return types.SimpleNamespace(name=name, device_type=kind, time_range=types.SimpleNamespace(start=start, end=end))
+        span = types.SimpleNamespace(start=start, end=end)
+        return types.SimpleNamespace(name=name, device_type=kind, time_range=span)
 
     events = [ev("a", 0, 10), ev("copy", 5, 12), ev("b", 13, 20),  # overlap, then a 1 µs gap
               ev("c", 25, 30), ev("d", 230, 240),  # 5 µs, then 200 µs
@@ -66,7 +67,8 @@ def test_profile_gpu_timeline(capsys, repo_script):
     assert "2.5 device events" in out  # 5 events over 2 steps
     first = out.splitlines()[0]
     # busy: [0, 12] + [13, 20] + [25, 30] + [230, 240] = 34 µs; idle 1 + 5 + 200 = 206 µs; over 2 steps
-    assert "busy 0.017 ms" in first and "idle between them 0.103 ms" in first and "wall with the profiler 0.300 ms" in first
+    assert "busy 0.017 ms" in first and "idle between them 0.103 ms" in first
+    assert "wall with the profiler 0.300 ms" in first
     lines = out.splitlines()
     assert "0.5 a step" in lines[1] and "0.5 a step" in lines[2] and "0.0 a step" in lines[3]
     assert "0.5 a step" in lines[4] and "0.100 ms a step" in lines[4]
