@@ -479,6 +479,28 @@ PYEOF
     step train_graphs_triton 200 env DIFFKFC_BACKEND=triton "$PY" $T --paths fast --compile \
       --compile-mode reduce-overhead --length-bucket 32 --json "$WORK/train_graphs_triton.json"
     ;;
+  train_ab)  # does the step train as well with $AB_KNOB (default DIFFKFC_BF16_RESIDUAL) on? `diffkfc train` on the
+    # carried data (carry .carry/deepmimic), paper preset, compiled with step graphs, $AB_STEPS steps (default 4000)
+    # from seed 0 with it off, then on; the two log.jsonl side by side
+    knob=${AB_KNOB:-DIFFKFC_BF16_RESIDUAL}
+    for v in 0 1; do
+      rm -rf "/tmp/train_ab_$v"
+      step "train_ab_$v" 280 env "$knob=$v" "$PY" -m diffkfc train --data .carry/deepmimic --out "/tmp/train_ab_$v" \
+        --preset paper --compile --step-graphs --length-bucket 32 --group-by-length 50 --batch-size 64 \
+        --max-steps "${AB_STEPS:-4000}" --save-every 1000000 --log-every 250 --seed 0
+      cp "/tmp/train_ab_$v/log.jsonl" "$WORK/train_ab_${v}_log.jsonl" 2>/dev/null || true
+    done
+    "$PY" - "$WORK" "$knob" <<'PYEOF' 2>&1 | tee -a "$LOG"
+import json, pathlib, sys
+work, knob = pathlib.Path(sys.argv[1]), sys.argv[2]
+runs = [[json.loads(line) for line in (work / f"train_ab_{v}_log.jsonl").read_text().splitlines()]
+        if (work / f"train_ab_{v}_log.jsonl").exists() else [] for v in (0, 1)]
+print(f"step  loss {knob}=0  loss {knob}=1  simple =0  simple =1  steps/s =0  =1")
+for a, b in zip(*runs):
+    print(f"{a['step']:5d}  {a['loss']:10.4f}  {b['loss']:10.4f}  {a['simple']:9.4f}  {b['simple']:9.4f}  "
+          f"{a['steps_per_s']:6.1f}  {b['steps_per_s']:6.1f}")
+PYEOF
+    ;;
   train_cli)  # the loop users run: `diffkfc train` on the carried data (.carry/deepmimic), paper preset,
     # compiled with CUDA graphs (logging, EMA and checkpoints around the graph-replayed step), then resumed
     rm -rf /tmp/train_cli
@@ -514,7 +536,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal split_tests dropout_tests train_dropout)" >&2
+    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal split_tests dropout_tests train_dropout train_ab)" >&2
     exit 2
     ;;
 esac
