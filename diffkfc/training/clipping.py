@@ -14,7 +14,7 @@ import torch
 
 from ..switches import env_switch
 
-__all__ = ["clip_in_adam", "clip_gradients"]
+__all__ = ["clip_in_adam", "clip_gradients", "total_norm"]
 
 
 def clip_in_adam() -> bool:
@@ -28,13 +28,22 @@ def _fused(optimizer: torch.optim.Optimizer) -> bool:
         g.get("fused") for g in optimizer.param_groups)
 
 
+def total_norm(params: list[torch.Tensor]) -> torch.Tensor:
+    """The 2-norm of all of ``params``' gradients together (a 0-d device tensor)."""
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm([p.grad.detach() for p in params])))
+
+
 def clip_gradients(params: list[torch.Tensor], max_norm: float, optimizer: torch.optim.Optimizer) -> torch.Tensor:
-    """Clip the gradients of ``params`` to total norm ``max_norm`` (``> 0``) for the next
-    ``optimizer.step()``; returns the total norm before clipping (a 0-d device tensor)."""
-    if not (clip_in_adam() and _fused(optimizer)):
-        if _fused(optimizer):
-            optimizer.grad_scale = None  # type: ignore[attr-defined]
+    """Clip the gradients of ``params`` to total norm ``max_norm`` for the next
+    ``optimizer.step()`` (``max_norm <= 0``: no clipping); returns the total norm before
+    clipping (a 0-d device tensor)."""
+    in_adam = max_norm > 0 and clip_in_adam() and _fused(optimizer)
+    if not in_adam and getattr(optimizer, "grad_scale", None) is not None:
+        optimizer.grad_scale = None  # type: ignore[attr-defined]  # a scale set by an earlier step
+    if max_norm <= 0:
+        return total_norm(params)
+    if not in_adam:
         return torch.nn.utils.clip_grad_norm_(params, max_norm)
-    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm([p.grad for p in params])))
+    norm = total_norm(params)
     optimizer.grad_scale = ((norm.float() + 1e-6) / max_norm).clamp(min=1.0)  # type: ignore[attr-defined]
     return norm

@@ -43,6 +43,7 @@ from ..model.checkpoint import (
     resolve_checkpoint,
     save_checkpoint,
 )
+from .clipping import clip_gradients
 from .config import TrainConfig
 from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_generator, step_seed
 from .ddp import DistContext, init_distributed, resolve_device
@@ -150,12 +151,7 @@ class TrainStep:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for p in self.net.parameters() if p.grad is not None]
-        if self.grad_clip > 0:
-            from .clipping import clip_gradients
-
-            grad_norm = clip_gradients(params, self.grad_clip, self.optimizer)
-        else:
-            grad_norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm([p.grad.detach() for p in params])))
+        grad_norm = clip_gradients(params, self.grad_clip, self.optimizer)
         self.optimizer.step()
         # (a CUDA graph's outputs are overwritten by its next replay: the caller gets copies)
         keep = (lambda v: v.detach().float().clone()) if self.cuda_graphs else (lambda v: v.detach().float())

@@ -41,21 +41,6 @@ def check_switch(monkeypatch, env: str, read) -> None:
     assert not read()
 
 
-def paper_batch_cuda(b: int = 6, n: int = 120):
-    """The ``paper`` model with dropout off (the same function however it computes) and a
-    padded batch of ``b`` motions of up to ``n`` frames on CUDA: ``(model, forward args)``."""
-    from diffkfc.model import model_config
-
-    torch.manual_seed(0)
-    model = DiffKFC(model_config("paper", dropout=0.0)).cuda()
-    d, e = model.config.feature_dim, model.config.text_dim
-    lengths = torch.randint(40, n + 1, (b,), device="cuda")
-    pad = torch.arange(n, device="cuda")[None] < lengths[:, None]
-    kf = Keyframes(torch.rand(b, n, device="cuda") < 0.05, torch.randn(b, n, d, device="cuda"))
-    return model, (torch.randn(b, n, d, device="cuda"), torch.randint(0, 1000, (b,), device="cuda"),
-                   torch.randn(b, e, device="cuda"), kf, pad)
-
-
 def loss_and_grads(model, args, autocast: str | None = None):
     """A training forward (under bf16 autocast on ``autocast``'s device type, if given) and the
     backward of the mean squared output: ``(output as float32, {parameter name: gradient})``."""

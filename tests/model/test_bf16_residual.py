@@ -11,7 +11,7 @@ import torch
 
 from diffkfc.model import layers
 
-from ._helpers import check_switch, inputs, loss_and_grads, paper_batch_cuda, tiny_model
+from ._helpers import check_switch, inputs, loss_and_grads, tiny_model
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -74,7 +74,9 @@ def test_nothing_changes_elsewhere(monkeypatch, case):
 
 @requires_gpu
 def test_gpu_compiled_training(monkeypatch):
-    model, args = paper_batch_cuda()
+    from .test_gpu import _setup
+
+    model, *args = _setup("paper", 6, 120, dropout=0.0)  # dropout off: the same function both ways
     model.train()
     results = []
     for setting in ("0", "1"):

@@ -13,11 +13,11 @@ import torch
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
-def _setup(preset: str = "paper", b: int = 8, n: int = 196):
+def _setup(preset: str = "paper", b: int = 8, n: int = 196, **overrides):
     from diffkfc.model import DiffKFC, Keyframes, model_config
 
     torch.manual_seed(0)
-    model = DiffKFC(model_config(preset)).cuda()
+    model = DiffKFC(model_config(preset, **overrides)).cuda()
     d, e = model.config.feature_dim, model.config.text_dim
     lengths = torch.randint(40, n + 1, (b,), device="cuda")
     lengths[0] = n

@@ -12,7 +12,7 @@ import torch
 
 from diffkfc.model import layers
 
-from ._helpers import check_switch, inputs, loss_and_grads, paper_batch_cuda, tiny_model
+from ._helpers import check_switch, inputs, loss_and_grads, tiny_model
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -73,7 +73,9 @@ def test_evaluation_keeps_the_packed_gemm(monkeypatch):
 @requires_gpu
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
 def test_gpu_bf16_training_matches(monkeypatch, compiled):
-    model, args = paper_batch_cuda()
+    from .test_gpu import _setup
+
+    model, *args = _setup("paper", 6, 120, dropout=0.0)  # dropout off: the same function both ways
     model.train()
     results = []
     for setting in ("0", "1"):

@@ -90,3 +90,16 @@ def test_training_steps_on_the_gpu_match(monkeypatch, graphs):
     torch.testing.assert_close(t1, t0, rtol=1e-5, atol=1e-6)
     for a, b in zip(w1, w0):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("setting", ["0", "1"])
+def test_no_clipping_returns_the_norm_and_leaves_the_gradients(monkeypatch, setting):
+    monkeypatch.setenv("DIFFKFC_CLIP_IN_ADAM", setting)
+    net = _net_and_grads(100.0)
+    grads = [p.grad.clone() for p in net.parameters()]
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2, fused=True)
+    opt.grad_scale = torch.tensor(3.0)  # left by an earlier clipped step
+    norm = clipping.clip_gradients(list(net.parameters()), 0.0, opt)
+    expected = torch.linalg.vector_norm(torch.cat([g.reshape(-1) for g in grads]))
+    torch.testing.assert_close(norm, expected)
+    assert opt.grad_scale is None and all(torch.equal(p.grad, g) for p, g in zip(net.parameters(), grads))
