@@ -4,8 +4,10 @@ Runs the exact step of ``diffkfc train`` (:class:`diffkfc.training.loop.TrainSte
 loss under autocast, backward, grad clipping, Adam, EMA) on synthetic HumanML3D-size
 batches (t2m skeleton, 263 features, lengths 40..196 padded to the longest; hash text
 embeddings) or on a real data set directory (``--data``). Checks first that one step
-gives a finite loss and changes the weights, warms up, then times ``--steps`` steps
-(CUDA-synchronised). Peak memory is ``torch.cuda.max_memory_allocated`` over the timed
+gives a finite loss and changes the weights, warms up (its last pass over the batches
+through the timed path), then times ``--steps`` steps (CUDA-synchronised; each step's time
+is also read on the GPU's clock, events on the compute stream, and its median and maximum
+printed: one slow step shows as such). Peak memory is ``torch.cuda.max_memory_allocated`` over the timed
 steps on GPU (the process's peak RSS on CPU).
 
 Two paths in the same run (``--paths``): ``fast`` (automatic backends, ``--precision``,
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import gc
 import json
 import os
 import platform
@@ -175,16 +178,21 @@ def _run(args, path: str, device: torch.device) -> dict:
         g = step_generator(step_seed(0, i, 0, 1), device)
         return step(b.to(device, non_blocking=True), emb.to(device, non_blocking=True), g)
 
-    def steps(start: int, count: int):
+    def steps(start: int, count: int, marks: list | None = None):
         """Steps ``start ..`` as ``diffkfc train`` runs them: each batch copied to the device on a
-        side stream while the step before runs (:func:`diffkfc.training.prefetch.prefetch_to_device`)."""
+        side stream while the step before runs (:func:`diffkfc.training.prefetch.prefetch_to_device`).
+        ``marks`` collects a :class:`StepClock` mark before each step and one after the last."""
         def move(i):
             b, emb = prepared[i % len(prepared)]
             return i, b.to(device, non_blocking=True), emb.to(device, non_blocking=True)
 
         out = None
         for i, b, emb in prefetch_to_device(range(start, start + count), move, device):
+            if marks is not None:
+                marks.append(StepClock.mark(device))
             out = step(b, emb, step_generator(step_seed(0, i, 0, 1), device))
+        if marks is not None:
+            marks.append(StepClock.mark(device))
         return out
 
     # correctness first: a finite loss and weights that move
@@ -220,22 +228,30 @@ def _run(args, path: str, device: torch.device) -> dict:
     # Warm up on every prepared batch at least once: each padded length may need its own
     # JIT specialisation (Triton kernels, compiled graphs), which must not land in the timed steps.
     # CUDA graphs (cudagraph trees): a shape's first call warms up, its second records the graph
+    # The last pass over the prepared batches goes through the timed path (the prefetch's side
+    # stream and its allocator pool), so that no first use of it lands in the timed steps.
     warmup = max(args.warmup, (3 if step.cuda_graphs or step.step_graphs else 1) * len(prepared))
-    for i in range(1, warmup):
+    last_pass = max(1, warmup - len(prepared))
+    for i in range(1, last_pass):
         one(i)
+    if warmup > last_pass:
+        steps(last_pass, warmup - last_pass)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         torch.cuda.reset_peak_memory_stats(device)
     frames = 0
     step_flops = 0.0
-    t0 = time.perf_counter()
     for i in range(warmup, warmup + args.steps):
         frames += int(prepared[i % len(prepared)][0].lengths.sum())
         step_flops += flops[i % len(prepared)]
-    terms = steps(warmup, args.steps)
+    gc.collect()  # the warm-up's garbage (compilation, FLOP counting) is not the timed steps' to collect
+    marks: list = []
+    t0 = time.perf_counter()
+    terms = steps(warmup, args.steps, marks)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     elapsed = time.perf_counter() - t0
+    step_ms = StepClock.durations_ms(marks)
     if args.profile:
         profile_steps(steps, warmup + args.steps, args.profile, device)
     if device.type == "cuda":
@@ -275,6 +291,9 @@ def _run(args, path: str, device: torch.device) -> dict:
         "steps": args.steps,
         "warmup": warmup,
         "ms_per_step": 1e3 * elapsed / args.steps,
+        "step_ms": step_ms,
+        "step_ms_median": float(np.median(step_ms)),
+        "step_ms_max": max(step_ms),
         "steps_per_s": args.steps / elapsed,
         "samples_per_s": args.steps * args.batch_size / elapsed,
         "frames_per_s": frames / elapsed,
@@ -282,6 +301,26 @@ def _run(args, path: str, device: torch.device) -> dict:
         "peak_memory_kind": peak_kind,
         "last_loss": float(terms["loss"]),
     }
+
+
+class StepClock:
+    """Where each timed step begins: a CUDA event on the compute stream (the GPU's clock, so a
+    step's time includes the GPU waiting for the host) or the host's clock on the CPU."""
+
+    @staticmethod
+    def mark(device: torch.device):
+        if device.type == "cuda":
+            event = torch.cuda.Event(enable_timing=True)
+            event.record(torch.cuda.current_stream(device))
+            return event
+        return time.perf_counter()
+
+    @staticmethod
+    def durations_ms(marks: list) -> list[float]:
+        """Milliseconds between consecutive marks (call after synchronising)."""
+        if marks and isinstance(marks[0], torch.cuda.Event):
+            return [a.elapsed_time(b) for a, b in zip(marks[:-1], marks[1:])]
+        return [1e3 * (b - a) for a, b in zip(marks[:-1], marks[1:])]
 
 
 def _graph_report(step) -> dict | None:
@@ -401,6 +440,11 @@ def print_table(row: dict) -> None:
     print(f"data: {row['data']}{grouping}; mean length {row['mean_frames']:.1f} frames, padded to "
           f"{row['mean_padded_frames']:.1f}; {row['steps']} timed steps after {row['warmup']} warm-up (every prepared "
           f"batch at least once); peak memory = {row['peak_memory_kind']}; weights random")
+    if row.get("step_ms"):
+        ms = row["step_ms"]
+        slow = max(range(len(ms)), key=ms.__getitem__)
+        print(f"timed steps (GPU clock on CUDA): median {row['step_ms_median']:.2f} ms, "
+              f"max {ms[slow]:.2f} ms (timed step {slow}), min {min(ms):.2f} ms")
     if row.get("step_graphs"):
         g = row["step_graphs"]
         print(f"step graphs: {g['recorded']} shapes recorded, {g['eager']} left eager (capture failed), "

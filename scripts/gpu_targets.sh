@@ -90,7 +90,7 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv 2>&1 | tee -
 "$PY" -c "import torch, diffkfc.ops as o; print('torch', torch.__version__, o.extension_status(), o.available_backends('cuda'))" 2>&1 | tee -a "$LOG"
 
 S="benchmarks/bench_sample.py --presets paper --length 196 --samplers ddim50 --precisions bf16-true"
-T="benchmarks/bench_train.py --preset paper --batch-size 64 --steps 20"
+T="benchmarks/bench_train.py --preset paper --batch-size 64 --steps ${TRAIN_STEPS:-60}"
 DROPOUT_TESTS="tests/model/test_dropout.py tests/train/test_prefetch.py"  # the hash dropout's and the prefetch's
 for P in $PARTS; do
 case "$P" in
@@ -552,7 +552,8 @@ for f in sorted(work.glob("*.json")):
     if "results" in d:  # bench_train
         for r in d["results"]:
             print(f"{f.stem}: {r['path']:>9} {r['precision']} compiled={r['compiled']} {r.get('compile_mode') or ''} "
-                  f"{r['ms_per_step']:.1f} ms/step {r['samples_per_s']:.0f} samples/s "
+                  f"{r['ms_per_step']:.1f} ms/step (median {r.get('step_ms_median', float('nan')):.2f}, "
+                  f"max {r.get('step_ms_max', float('nan')):.2f}) {r['samples_per_s']:.0f} samples/s "
                   f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul"
                   + (f" step graphs {r['step_graphs']}" if r.get("step_graphs") else "")
                   + (f" knobs {r['knobs']}" if r.get("knobs") else ""))

@@ -19,7 +19,20 @@ import torch
 
 from .graphs import tensor_leaves
 
-__all__ = ["prefetch_to_device"]
+__all__ = ["prefetch_to_device", "side_stream"]
+
+_SIDE: dict[int, torch.cuda.Stream] = {}
+
+
+def side_stream(device: torch.device | str) -> torch.cuda.Stream:
+    """The copy stream of ``device``, one per device for the process: the caching allocator
+    keeps its blocks per stream, so a new stream for each call would allocate (``cudaMalloc``)
+    its copies' memory afresh and keep the last one's reserved."""
+    device = torch.device(device)
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    if index not in _SIDE:
+        _SIDE[index] = torch.cuda.Stream(torch.device("cuda", index))
+    return _SIDE[index]
 
 
 def prefetch_to_device(items: Iterable[Any], move: Callable[[Any], Any], device: torch.device | str) -> Iterator[Any]:
@@ -39,7 +52,7 @@ def prefetch_to_device(items: Iterable[Any], move: Callable[[Any], Any], device:
         for item in items:
             yield move(item)
         return
-    side = torch.cuda.Stream(device)
+    side = side_stream(device)
     source = iter(items)
 
     def fetch() -> tuple[Any, torch.cuda.Event] | None:

@@ -1,6 +1,9 @@
 """benchmarks/bench_train.py runs and writes its JSON (a tiny CPU smoke run)."""
 import json
 
+import pytest
+import torch
+
 
 def test_bench_train_smoke(tmp_path, capsys, repo_script):
     bench = repo_script("benchmarks/bench_train.py")
@@ -10,7 +13,37 @@ def test_bench_train_smoke(tmp_path, capsys, repo_script):
     row = json.loads(out.read_text())["results"][0]
     assert row["preset"] == "tiny" and row["steps_per_s"] > 0 and row["samples_per_s"] == 2 * row["steps_per_s"]
     assert isinstance(row["knobs"], dict) and all(k.startswith(("DIFFKFC_", "TORCHINDUCTOR_")) for k in row["knobs"])
-    assert "CPU" in capsys.readouterr().out
+    # each timed step's own time: as many as timed, within the window's wall time
+    assert len(row["step_ms"]) == 2 and all(t > 0 for t in row["step_ms"])
+    assert sum(row["step_ms"]) <= 2 * row["ms_per_step"] * 1.001 and row["step_ms_max"] == max(row["step_ms"])
+    out = capsys.readouterr().out
+    assert "CPU" in out and "timed steps" in out and "median" in out
+
+
+def test_step_clock_durations(repo_script):
+    """The clock's durations are the gaps between consecutive marks (host marks on the CPU)."""
+    bench = repo_script("benchmarks/bench_train.py")
+    assert bench.StepClock.durations_ms([1.0, 1.002, 1.005]) == pytest.approx([2.0, 3.0])
+    assert bench.StepClock.durations_ms([]) == []
+    marks = [bench.StepClock.mark(torch.device("cpu")) for _ in range(3)]
+    assert all(isinstance(m, float) for m in marks) and all(d >= 0 for d in bench.StepClock.durations_ms(marks))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_step_clock_on_the_gpu(repo_script):
+    """On CUDA the marks are events on the compute stream: a step of known GPU work reads longer
+    than an empty one."""
+    bench = repo_script("benchmarks/bench_train.py")
+    device = torch.device("cuda")
+    x = torch.randn(4096, 4096, device=device)
+    marks = [bench.StepClock.mark(device)]
+    marks.append(bench.StepClock.mark(device))
+    for _ in range(8):
+        x = x @ x / 64
+    marks.append(bench.StepClock.mark(device))
+    torch.cuda.synchronize(device)
+    empty, busy = bench.StepClock.durations_ms(marks)
+    assert busy > empty >= 0
 
 
 def test_profile_kernel_classes(capsys, repo_script):

@@ -83,13 +83,23 @@ def test_training_steps_on_the_gpu_match(monkeypatch, graphs):
             b, emb = batches[i % 2]
             out = step(b, emb, step_generator(seed, torch.device("cuda")))
             terms.append(torch.stack([out["loss"], out["grad_norm"]]).cpu())
-        runs.append((torch.stack(terms), [p.detach().clone() for p in net.parameters()], step))
-    (t0, w0, _), (t1, w1, step1) = runs
+        moments = [step.optimizer.state[p]["exp_avg"].clone() for p in net.parameters()]
+        runs.append((torch.stack(terms), [p.detach().clone() for p in net.parameters()], moments, step))
+    (t0, w0, m0, _), (t1, w1, m1, step1) = runs
     assert float(step1.optimizer.grad_scale) >= 1.0
     assert (t0[:, 1] > 1.0).any()  # some step was clipped
-    torch.testing.assert_close(t1, t0, rtol=1e-5, atol=1e-6)
+    # the first step starts from the same weights: the same loss and norm up to the GPU's summation order
+    torch.testing.assert_close(t1[0], t0[0], rtol=1e-5, atol=1e-6)
+    # later steps differ by float32 rounding (g / (1 / c) against g · c) and the GPU's run-to-run
+    # summation order, amplified over six steps at gradient norms of ~10²: 1e-3 is that drift
+    # (the H200 showed 1.6e-4), where a dropped scale would be off by the clipping factor (> 1)
+    torch.testing.assert_close(t1, t0, rtol=1e-3, atol=1e-5)
+    # Adam moves each weight by up to lr (1e-3) a step whatever the gradient's scale, and by the sign of
+    # near-zero moments, so the weights agree to a fifth of one step (the H200 showed 4e-5)
     for a, b in zip(w1, w0):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=2e-4)
+    for a, b in zip(m1, m0):  # Adam's first moments carry the clipped gradients' scale
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)
 
 
 @pytest.mark.parametrize("setting", ["0", "1"])

@@ -48,3 +48,21 @@ def test_on_cuda_it_moves_one_item_ahead_and_the_values_arrive():
     for i, value in enumerate(got):
         assert value == pytest.approx(float(host[i].sum()), rel=1e-4)
     assert torch.cuda.current_stream(device) == torch.cuda.default_stream(device)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_every_call_copies_on_the_same_side_stream():
+    """One copy stream per device for the process (the allocator's blocks are per stream)."""
+    from diffkfc.training.prefetch import side_stream
+
+    device = torch.device("cuda")
+    seen = []
+
+    def move(i):
+        seen.append(torch.cuda.current_stream(device))
+        return torch.ones(4).pin_memory().to(device, non_blocking=True)
+
+    for _ in range(2):
+        assert [float(x.sum()) for x in prefetch_to_device(range(2), move, device)] == [4.0, 4.0]
+    assert len(seen) == 4 and all(s == side_stream(device) for s in seen)
+    assert side_stream("cuda") == side_stream(device) != torch.cuda.current_stream(device)
