@@ -246,11 +246,12 @@ def _run(args, path: str, device: torch.device) -> dict:
         step_flops += flops[i % len(prepared)]
     gc.collect()  # the warm-up's garbage (compilation, FLOP counting) is not the timed steps' to collect
     marks: list = []
-    t0 = time.perf_counter()
-    terms = steps(warmup, args.steps, marks)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    elapsed = time.perf_counter() - t0
+    with GcWatch() as pauses:
+        t0 = time.perf_counter()
+        terms = steps(warmup, args.steps, marks)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        elapsed = time.perf_counter() - t0
     step_ms = StepClock.durations_ms(marks)
     if args.profile:
         profile_steps(steps, warmup + args.steps, args.profile, device)
@@ -294,6 +295,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "step_ms": step_ms,
         "step_ms_median": float(np.median(step_ms)),
         "step_ms_max": max(step_ms),
+        "gc_pauses": pauses.summary(),
         "steps_per_s": args.steps / elapsed,
         "samples_per_s": args.steps * args.batch_size / elapsed,
         "frames_per_s": frames / elapsed,
@@ -301,6 +303,31 @@ def _run(args, path: str, device: torch.device) -> dict:
         "peak_memory_kind": peak_kind,
         "last_loss": float(terms["loss"]),
     }
+
+
+class GcWatch:
+    """Python's garbage collections while the steps are timed (``gc.callbacks``): how many, by
+    generation, and their host time, so that a slow timed step can be told apart from a slow GPU."""
+
+    def __enter__(self):
+        self.events: list[tuple[int, float]] = []
+        self._t = 0.0
+        gc.callbacks.append(self._callback)
+        return self
+
+    def __exit__(self, *exc):
+        gc.callbacks.remove(self._callback)
+        return False
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t = time.perf_counter()
+        else:
+            self.events.append((int(info["generation"]), 1e3 * (time.perf_counter() - self._t)))
+
+    def summary(self) -> dict:
+        return {"collections": len(self.events), "oldest_generation": max((g for g, _ in self.events), default=-1),
+                "ms": sum(ms for _, ms in self.events), "longest_ms": max((ms for _, ms in self.events), default=0.0)}
 
 
 class StepClock:
@@ -445,6 +472,10 @@ def print_table(row: dict) -> None:
         slow = max(range(len(ms)), key=ms.__getitem__)
         print(f"timed steps (GPU clock on CUDA): median {row['step_ms_median']:.2f} ms, "
               f"max {ms[slow]:.2f} ms (timed step {slow}), min {min(ms):.2f} ms")
+    if row.get("gc_pauses"):
+        g = row["gc_pauses"]
+        print(f"garbage collections in the timed steps: {g['collections']} (oldest generation "
+              f"{g['oldest_generation']}), {g['ms']:.1f} ms of host time, the longest {g['longest_ms']:.1f} ms")
     if row.get("step_graphs"):
         g = row["step_graphs"]
         print(f"step graphs: {g['recorded']} shapes recorded, {g['eager']} left eager (capture failed), "

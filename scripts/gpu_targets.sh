@@ -556,6 +556,7 @@ for f in sorted(work.glob("*.json")):
                   f"max {r.get('step_ms_max', float('nan')):.2f}) {r['samples_per_s']:.0f} samples/s "
                   f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul"
                   + (f" step graphs {r['step_graphs']}" if r.get("step_graphs") else "")
+                  + (f" gc {r['gc_pauses']}" if r.get("gc_pauses") else "")
                   + (f" knobs {r['knobs']}" if r.get("knobs") else ""))
         if d.get("ratio_reference_over_fast"):
             print(f"{f.stem}: reference/fast = {d['ratio_reference_over_fast']:.2f}x")

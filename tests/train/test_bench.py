@@ -16,8 +16,22 @@ def test_bench_train_smoke(tmp_path, capsys, repo_script):
     # each timed step's own time: as many as timed, within the window's wall time
     assert len(row["step_ms"]) == 2 and all(t > 0 for t in row["step_ms"])
     assert sum(row["step_ms"]) <= 2 * row["ms_per_step"] * 1.001 and row["step_ms_max"] == max(row["step_ms"])
+    assert row["gc_pauses"]["collections"] >= 0 and row["gc_pauses"]["ms"] >= 0
     out = capsys.readouterr().out
     assert "CPU" in out and "timed steps" in out and "median" in out
+
+
+def test_gc_watch_counts_collections(repo_script):
+    """GcWatch sees a collection run inside it, with its generation, and none after it ends."""
+    import gc
+
+    bench = repo_script("benchmarks/bench_train.py")
+    with bench.GcWatch() as w:
+        gc.collect(2)
+    seen = w.summary()
+    assert seen["collections"] >= 1 and seen["oldest_generation"] == 2 and seen["ms"] >= seen["longest_ms"] >= 0
+    gc.collect()
+    assert w.summary() == seen and w._callback not in gc.callbacks
 
 
 def test_step_clock_durations(repo_script):
