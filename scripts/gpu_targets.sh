@@ -415,9 +415,11 @@ PYEOF
         native_pdl) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_ENABLE_PDL=1"; args="" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
+      name="train_$v"; k=2  # a variant listed twice (e.g. "native bf16res native": the order's effect) keeps both
+      while [ -e "$WORK/$name.json" ]; do name="train_${v}_$k"; k=$((k + 1)); done
       # shellcheck disable=SC2086
-      step "train_$v" 400 env $knobs "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
-        --group-by-length 50 $args ${TRAIN_ARGS:-} --json "$WORK/train_$v.json"
+      step "$name" 400 env $knobs "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
+        --group-by-length 50 $args ${TRAIN_ARGS:-} --json "$WORK/$name.json"
     done
     ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
