@@ -470,7 +470,8 @@ def print_table(row: dict) -> None:
     if row.get("step_ms"):
         ms = row["step_ms"]
         slow = max(range(len(ms)), key=ms.__getitem__)
-        print(f"timed steps (GPU clock on CUDA): median {row['step_ms_median']:.2f} ms, "
+        clock = "the host's clock" if row["device"].startswith("CPU") else "the GPU's clock"
+        print(f"timed steps ({clock}): median {row['step_ms_median']:.2f} ms, "
               f"max {ms[slow]:.2f} ms (timed step {slow}), min {min(ms):.2f} ms")
     if row.get("gc_pauses"):
         g = row["gc_pauses"]
