@@ -47,6 +47,8 @@
 #     bash scripts/gpu_targets.sh dropout_quick    # the hash dropout's and prefetch's GPU tests; layers with Philox / hash
 #                                                  # dropout ($LAYER_VARIANTS, e.g. triton_opaque:0:0:hash)
 #     bash scripts/gpu_targets.sh dropout_tests    # those GPU tests alone (e.g. `dropout_tests train_dropout`)
+#     bash scripts/gpu_targets.sh bias_grad        # the bias gradient's column sum (Inductor / ATen / cuBLAS) and the
+#                                                  # DIFFKFC_BIAS_GRAD switch's GPU tests (then train_dropout biasgrad)
 #     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
 #                                                  # static shapes, the opaque triton attention, Inductor's combo kernels)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
@@ -376,6 +378,12 @@ PYEOF
     step tests_split 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_split_projections.py \
       tests/model/test_bf16_residual.py tests/train/test_clipping.py
     ;;
+  bias_grad)  # the bias gradient's column sum alone (Inductor, ATen, cuBLAS, the copy floor) and the switch's GPU
+    # tests (DIFFKFC_BIAS_GRAD: the paper model compiled, with and without), the bench's per-step clock test
+    step bench_bias_grad 150 "$PY" benchmarks/bench_bias_grad.py --json "$WORK/bias_grad.json"
+    step tests_bias 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_bias_grad.py tests/train/test_bench.py \
+      tests/train/test_prefetch.py tests/train/test_clipping.py
+    ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
     # shellcheck disable=SC2086
     step tests_dropout 180 "$PY" -m pytest -q -p no:cacheprovider $DROPOUT_TESTS
@@ -394,7 +402,8 @@ PYEOF
     # split_prof (with a profile) / packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
     # bf16res / bf16res_prof: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
     # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
-    # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail)
+    # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail);
+    # biasgrad / biasgrad_prof: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1)
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -413,6 +422,8 @@ PYEOF
         bf16res_clip) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1 DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         clipadam) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         native_pdl) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_ENABLE_PDL=1"; args="" ;;
+        biasgrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="" ;;
+        biasgrad_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="--profile 6" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       name="train_$v"; k=2  # a variant listed twice (e.g. "native bf16res native": the order's effect) keeps both
@@ -538,7 +549,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal split_tests dropout_tests train_dropout train_ab)" >&2
+    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal split_tests bias_grad dropout_tests train_dropout train_ab)" >&2
     exit 2
     ;;
 esac

@@ -17,6 +17,7 @@ from torch import nn
 from .. import ops
 from ..ops.choice import forced_backend as _forced_backend
 from ..switches import env_switch
+from .bias import Linear
 from .config import GLOBAL_WINDOW
 from .dropout import SeededDropout, SeededSequential
 
@@ -181,10 +182,10 @@ class DMABlock(nn.Module):
         self.num_heads = num_heads
         self.window = int(window)
         self.backend: str | None = None
-        self.qkv = nn.Linear(d_model, 3 * d_model)
-        self.fc = nn.Linear(2 * d_model, d_model)
+        self.qkv = Linear(d_model, 3 * d_model)
+        self.fc = Linear(2 * d_model, d_model)
         self.mlp = SeededSequential(
-            nn.Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), nn.Linear(ffn_dim, d_model)
+            Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), Linear(ffn_dim, d_model)
         )
 
     def resolved_window(self, n: int) -> int:
@@ -400,11 +401,11 @@ class _Attention(nn.Module):
         self.dropout = dropout
         self.cross = cross
         if cross:
-            self.q = nn.Linear(d_model, d_model)
-            self.kv = nn.Linear(d_model, 2 * d_model)
+            self.q = Linear(d_model, d_model)
+            self.kv = Linear(d_model, 2 * d_model)
         else:
-            self.qkv = nn.Linear(d_model, 3 * d_model)
-        self.out = nn.Linear(d_model, d_model)
+            self.qkv = Linear(d_model, 3 * d_model)
+        self.out = Linear(d_model, d_model)
 
     def project_kv(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Cross-attention keys and values of ``memory`` ``[B, S, d]``: each ``[B, H, S, Dh]``.
@@ -453,7 +454,7 @@ class DecoderLayer(nn.Module):
         self.self_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=False)
         self.cross_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=True)
         self.ffn = SeededSequential(
-            nn.Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), nn.Linear(ffn_dim, d_model)
+            Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), Linear(ffn_dim, d_model)
         )
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d_model), nn.LayerNorm(d_model), nn.LayerNorm(d_model)
         self.drop1, self.drop2, self.drop3 = SeededDropout(dropout), SeededDropout(dropout), SeededDropout(dropout)

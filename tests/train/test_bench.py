@@ -121,3 +121,15 @@ def test_profile_gpu_timeline(capsys, repo_script):
     assert "0.5 a step" in lines[4] and "0.100 ms a step" in lines[4]
     assert "gap     200.0 µs after 'c' before 'd'" in lines[5]
     assert "after 'copy' before 'b'" in out  # the event that ended the merged span
+
+
+def test_bench_bias_grad_smoke(tmp_path, capsys, repo_script):
+    """bench_bias_grad.py checks each way of the sum against float64 and writes its rows (CPU)."""
+    bench = repo_script("benchmarks/bench_bias_grad.py")
+    out = tmp_path / "b.json"
+    assert bench.main(["--rows", "96", "--cols", "24,40", "--iters", "2", "--device", "cpu", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["rows"], r["cols"]) for r in rows] == [(96, 24), (96, 40)]
+    assert all(r[k] > 0 for r in rows for k in ("inductor_us", "aten_us", "mm_us", "floor_us"))
+    with pytest.raises(SystemExit):
+        bench.main(["--rows", "0", "--device", "cpu"])

@@ -1,0 +1,100 @@
+"""A linear layer's bias gradient at training shapes: the column sum of a ``[rows, C]`` bf16
+gradient, as Inductor compiles it and as ``DIFFKFC_BIAS_GRAD=1`` runs it.
+
+At the ``paper`` size the model has 88 linear layers with a bias that take the switch (56 of
+them in the decoder), each a sum over B 64 × ~134 tokens: 8,576 rows of 512, 1,024 or 1,536
+columns. Rows, each timed on the same tensor:
+
+- ``inductor``: ``g.sum(0).float()`` compiled (what autocast's bias gradient is in the
+  compiled step without the switch: a Triton reduction over the outer dimension);
+- ``aten``: :func:`diffkfc.model.bias.bias_grad` (ATen's reduction kernel, float32 out: the switch);
+- ``mm``: ``ones[1, rows] @ g`` on cuBLAS (another way to the same sums);
+- ``floor``: the bytes the sum reads at the copy rate measured here (``g.clone()``: 2× the bytes).
+
+GPU time is the kernels' own time under ``torch.profiler`` over ``--iters`` calls
+(``bench_attention.gpu_ms``); on the CPU the host time of a call. Every row is checked
+against the float64 sum first.
+
+    python benchmarks/bench_bias_grad.py
+    python benchmarks/bench_bias_grad.py --rows 8576 --cols 512,1024 --json out.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def host_ms(fn, iters: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    return 1e3 * (time.perf_counter() - t0) / iters
+
+
+def variants(device: torch.device) -> dict:
+    from diffkfc.model.bias import bias_grad
+
+    compiled = torch.compile(lambda g: g.sum(0).float(), dynamic=False)
+    return {
+        "inductor": compiled,
+        "aten": lambda g: bias_grad(g, torch.float32),
+        "mm": lambda g: (torch.ones(1, g.shape[0], dtype=g.dtype, device=g.device) @ g)[0].float(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rows", default="8192,8576,10240,12288", help="comma list of B·tokens (default: B 64 × 128..192)")
+    p.add_argument("--cols", default="512,1024,1536", help="comma list of output widths")
+    p.add_argument("--iters", type=int, default=50)
+    p.add_argument("--device", default=None, help="cuda | cpu (default: cuda when available)")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    try:
+        rows = [int(r) for r in a.rows.split(",")]
+        cols = [int(c) for c in a.cols.split(",")]
+    except ValueError:
+        p.error(f"--rows and --cols must be comma lists of integers, got {a.rows!r} / {a.cols!r}")
+    if min(rows + cols) < 1 or a.iters < 1:
+        p.error("--rows, --cols and --iters must be >= 1")
+    device = torch.device(a.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    if device.type == "cuda":
+        from bench_attention import gpu_ms as timer
+        name = torch.cuda.get_device_name(device)
+    else:
+        timer, name = host_ms, "CPU"
+    fns = variants(device)
+    print(f"device: {name}  torch {torch.__version__}; bf16 gradient [rows, cols] summed over rows, "
+          f"{'GPU kernel' if device.type == 'cuda' else 'host'} µs per call")
+    print(f"{'rows':>6} {'cols':>5} {'MB':>6} " + " ".join(f"{k:>9}" for k in fns) + f" {'floor':>7}")
+    out = []
+    for r in rows:
+        for c in cols:
+            g = torch.randn(r, c, device=device).to(torch.bfloat16)
+            want = g.double().sum(0)
+            row = {"rows": r, "cols": c, "mbytes": g.numel() * 2 / 1e6}
+            for k, fn in fns.items():
+                got = fn(g)
+                if not torch.allclose(got.double(), want, rtol=2e-2, atol=0.5):
+                    raise RuntimeError(f"bench_bias_grad: {k} gives the wrong sums at [{r}, {c}]")
+                row[k + "_us"] = 1e3 * timer(lambda: fn(g), a.iters)
+            copy_us = 1e3 * timer(lambda: g.clone(), a.iters)
+            row["floor_us"] = copy_us / 2  # the sum reads the bytes once; the copy reads and writes them
+            out.append(row)
+            print(f"{r:>6} {c:>5} {row['mbytes']:>6.1f} " + " ".join(f"{row[k + '_us']:>9.2f}" for k in fns)
+                  + f" {row['floor_us']:>7.2f}", flush=True)
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump({"device": name, "torch": torch.__version__, "rows": out}, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

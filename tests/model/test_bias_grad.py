@@ -1,0 +1,144 @@
+"""Linear layers whose bias gradient is one ATen column sum (``DIFFKFC_BIAS_GRAD=1``).
+
+The operator sums over every leading dimension in float32 and returns the bias's dtype; the
+layer gives ``nn.Linear``'s output and gradients (to rounding) in training, ``nn.Linear``
+itself elsewhere, eagerly and compiled; the model's parameters and function are the same.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from diffkfc.model import bias
+
+from ._helpers import check_switch, inputs, loss_and_grads, tiny_model
+
+requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+def test_setting_is_checked(monkeypatch):
+    check_switch(monkeypatch, "DIFFKFC_BIAS_GRAD", bias.bias_grad_sum)
+
+
+@pytest.mark.parametrize("dtype,out", [(torch.float32, torch.float32), (torch.bfloat16, torch.float32),
+                                       (torch.bfloat16, torch.bfloat16), (torch.float64, torch.float64)])
+def test_the_operator_sums_over_leading_dimensions(dtype, out):
+    g = torch.randn(3, 17, 24, generator=torch.Generator().manual_seed(0)).to(dtype)
+    got = bias.bias_grad(g, out)
+    assert got.shape == (24,) and got.dtype == out
+    want = g.double().sum((0, 1))
+    tol = 1e-5 if out == torch.float32 and dtype != torch.bfloat16 else 1e-2
+    torch.testing.assert_close(got.double(), want, rtol=tol, atol=tol * 10)
+    assert torch.equal(bias.bias_grad(g[0, 0], out), g[0, 0].to(out))  # one row: itself
+
+
+def test_the_operator_checks_and_registers():
+    with pytest.raises(ValueError, match="grad must have at least one dimension"):
+        bias.bias_grad(torch.tensor(1.0), torch.float32)
+    torch.library.opcheck(bias.bias_grad, (torch.randn(4, 6, 8), torch.float32))
+
+
+def _pair(bias_on: bool = True):
+    torch.manual_seed(0)
+    ref = nn.Linear(16, 24, bias=bias_on)
+    lin = bias.Linear(16, 24, bias=bias_on)
+    lin.load_state_dict(ref.state_dict())
+    assert lin.state_dict().keys() == ref.state_dict().keys()
+    return ref, lin
+
+
+def _grads(layer, x, autocast: bool = False, owner=None):
+    owner = layer if owner is None else owner  # the module whose parameters' names to report
+    owner.zero_grad(set_to_none=True)
+    x = x.clone().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        y = layer(x)
+    (y.float() * torch.linspace(-1, 1, y.shape[-1])).square().sum().backward()
+    return y.detach(), x.grad, {n: p.grad for n, p in owner.named_parameters()}
+
+
+@pytest.mark.parametrize("autocast", [False, True], ids=["fp32", "bf16"])
+def test_training_layer_matches_nn_linear(monkeypatch, autocast):
+    monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "1")
+    ref, lin = _pair()
+    x = torch.randn(5, 7, 16, generator=torch.Generator().manual_seed(1))
+    y0, dx0, g0 = _grads(ref, x, autocast)
+    y1, dx1, g1 = _grads(lin, x, autocast)
+    assert y1.dtype == y0.dtype and g1["bias"].dtype == torch.float32
+    tol = dict(rtol=2e-2, atol=2e-2) if autocast else dict(rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(y1, y0, **tol)
+    torch.testing.assert_close(dx1, dx0, **tol)
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], **tol)
+    # the bias gradient is the column sum of the output's gradient, whatever the path
+    y = lin(x.requires_grad_(False))
+    w = torch.linspace(-1, 1, 24)
+    assert torch.allclose(g1["bias"], (2 * (y0.float() * w) * w).sum((0, 1)).float(), rtol=2e-2 if autocast else 1e-5,
+                          atol=2e-2 if autocast else 1e-4)
+    assert y.shape == y0.shape
+
+
+@pytest.mark.parametrize("case", ["switch off", "evaluation", "no grad", "no bias"])
+def test_nn_linear_itself_elsewhere(monkeypatch, case):
+    monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "0" if case == "switch off" else "1")
+    ref, lin = _pair(bias_on=case != "no bias")
+    x = torch.randn(4, 16)
+    if case == "evaluation":
+        ref.eval(), lin.eval()
+    with torch.set_grad_enabled(case != "no grad"):
+        assert torch.equal(lin(x), ref(x))
+    if case in ("switch off", "no bias"):  # and the same gradients, bit for bit
+        _, dx0, g0 = _grads(ref, x)
+        _, dx1, g1 = _grads(lin, x)
+        assert torch.equal(dx0, dx1) and all(torch.equal(g0[n], g1[n]) for n in g0)
+
+
+def test_the_model_trains_the_same_function(monkeypatch):
+    model = tiny_model(dropout=0.0).train()
+    assert any(isinstance(m, bias.Linear) for m in model.decoder.modules())
+    args = inputs(model, b=3, n=20, lengths=[20, 13, 7])
+    runs = []
+    for setting in ("0", "1"):
+        monkeypatch.setenv("DIFFKFC_BIAS_GRAD", setting)
+        runs.append(loss_and_grads(model, args))
+    (out0, g0), (out1, g1) = runs
+    torch.testing.assert_close(out1, out0, rtol=1e-5, atol=1e-6)
+    assert g0.keys() == g1.keys()
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_compiled_without_graph_breaks(monkeypatch):
+    """Dynamo traces the layer's bias add and its backward's operator in one graph (CPU Inductor),
+    and the compiled gradients are the eager ones."""
+    monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "1")
+    torch._dynamo.reset()
+    _, lin = _pair()
+    x = torch.randn(6, 16, generator=torch.Generator().manual_seed(2))
+    _, dx0, g0 = _grads(lin, x)
+    compiled = torch.compile(lin, fullgraph=True)
+    _, dx1, g1 = _grads(compiled, x, owner=lin)
+    torch.testing.assert_close(dx1, dx0, rtol=1e-5, atol=1e-6)
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], rtol=1e-5, atol=1e-6)
+
+
+@requires_gpu
+def test_gpu_compiled_training(monkeypatch):
+    """The paper model compiled under bf16 autocast on the GPU: the same output and gradients
+    (to bf16 rounding) with the switch as without."""
+    from .test_gpu import _setup
+
+    model, *args = _setup("paper", 6, 120, dropout=0.0)
+    model.train()
+    results = []
+    for setting in ("0", "1"):
+        monkeypatch.setenv("DIFFKFC_BIAS_GRAD", setting)
+        torch._dynamo.reset()
+        results.append(loss_and_grads(torch.compile(model, dynamic=False), args, "cuda"))
+    (out0, g0), (out1, g1) = results
+    torch.testing.assert_close(out1, out0, rtol=5e-2, atol=5e-2)
+    for name in g0:
+        err = (g1[name] - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
+        assert err < 0.05, name
