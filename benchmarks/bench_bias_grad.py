@@ -11,12 +11,18 @@ columns. Rows, each timed on the same tensor:
 - ``mm``: ``ones[1, rows] @ g`` on cuBLAS (another way to the same sums);
 - ``floor``: the bytes the sum reads at the copy rate measured here (``g.clone()``: 2× the bytes).
 
+``--layer-norm`` adds the same question for a LayerNorm's weight and bias gradients (the
+other outer reductions of the step: 23 a step at ~20 µs on an H100 and an H200), float32 rows as the
+residual stream's: ``ln_inductor`` (``Σ dy·x̂`` and ``Σ dy`` compiled, x̂ from the saved mean
+and rstd), ``ln_aten`` (ATen's ``native_layer_norm_backward`` with only those two outputs),
+``ln_floor`` (their 2 × 4 bytes an element at the copy rate).
+
 GPU time is the kernels' own time under ``torch.profiler`` over ``--iters`` calls
 (``bench_attention.gpu_ms``); on the CPU the host time of a call. Every row is checked
 against the float64 sum first.
 
     python benchmarks/bench_bias_grad.py
-    python benchmarks/bench_bias_grad.py --rows 8576 --cols 512,1024 --json out.json
+    python benchmarks/bench_bias_grad.py --rows 8576 --cols 512,1024 --layer-norm --json out.json
 """
 from __future__ import annotations
 
@@ -48,12 +54,54 @@ def variants(device: torch.device) -> dict:
     }
 
 
+def ln_variants() -> dict:
+    """A LayerNorm's weight and bias gradients from ``dy``, ``x`` and the forward's mean / rstd."""
+    def inductor(dy, x, mean, rstd):
+        xhat = (x - mean) * rstd
+        return (dy * xhat).sum(0), dy.sum(0)
+
+    def aten(dy, x, mean, rstd):
+        d = x.shape[-1]
+        ones = x.new_ones(d)
+        _, dw, db = torch.ops.aten.native_layer_norm_backward(dy, x, [d], mean, rstd, ones, ones,
+                                                              [False, True, True])
+        return dw, db
+
+    return {"ln_inductor": torch.compile(inductor, dynamic=False), "ln_aten": aten}
+
+
+def ln_rows(rows, cols, timer, iters, device) -> list[dict]:
+    out = []
+    fns = ln_variants()
+    print(f"{'rows':>6} {'cols':>5} {'MB':>6} " + " ".join(f"{k:>11}" for k in fns) + f" {'ln_floor':>8}")
+    for r in rows:
+        for c in cols:
+            x = torch.randn(r, c, device=device) * 2 + 0.5
+            dy = torch.randn(r, c, device=device)
+            _, mean, rstd = torch.native_layer_norm(x, [c], None, None, 1e-5)
+            xhat = ((x.double() - x.double().mean(-1, keepdim=True))
+                    / (x.double().var(-1, unbiased=False, keepdim=True) + 1e-5).sqrt())
+            want = ((dy.double() * xhat).sum(0), dy.double().sum(0))
+            row = {"rows": r, "cols": c, "mbytes": 2 * x.numel() * 4 / 1e6}
+            for k, fn in fns.items():
+                got = fn(dy, x, mean, rstd)
+                if not all(torch.allclose(g.double(), w, rtol=1e-3, atol=1e-2) for g, w in zip(got, want)):
+                    raise RuntimeError(f"bench_bias_grad: {k} gives the wrong sums at [{r}, {c}]")
+                row[k + "_us"] = 1e3 * timer(lambda: fn(dy, x, mean, rstd), iters)
+            row["ln_floor_us"] = 1e3 * timer(lambda: torch.cat([x, dy]).clone(), iters) / 4  # cat + clone: 4 passes
+            out.append(row)
+            print(f"{r:>6} {c:>5} {row['mbytes']:>6.1f} " + " ".join(f"{row[k + '_us']:>11.2f}" for k in fns)
+                  + f" {row['ln_floor_us']:>8.2f}", flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rows", default="8192,8576,10240,12288", help="comma list of B·tokens (default: B 64 × 128..192)")
     p.add_argument("--cols", default="512,1024,1536", help="comma list of output widths")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--device", default=None, help="cuda | cpu (default: cuda when available)")
+    p.add_argument("--layer-norm", action="store_true", help="also a LayerNorm's weight and bias gradients")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     try:
@@ -90,9 +138,10 @@ def main(argv: list[str] | None = None) -> int:
             out.append(row)
             print(f"{r:>6} {c:>5} {row['mbytes']:>6.1f} " + " ".join(f"{row[k + '_us']:>9.2f}" for k in fns)
                   + f" {row['floor_us']:>7.2f}", flush=True)
+    ln = ln_rows(rows, cols, timer, a.iters, device) if a.layer_norm else []
     if a.json:
         with open(a.json, "w") as fh:
-            json.dump({"device": name, "torch": torch.__version__, "rows": out}, fh, indent=1)
+            json.dump({"device": name, "torch": torch.__version__, "rows": out, "layer_norm": ln}, fh, indent=1)
     return 0
 
 

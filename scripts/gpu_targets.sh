@@ -380,7 +380,7 @@ PYEOF
     ;;
   bias_grad)  # the bias gradient's column sum alone (Inductor, ATen, cuBLAS, the copy floor) and the switch's GPU
     # tests (DIFFKFC_BIAS_GRAD: the paper model compiled, with and without), the bench's per-step clock test
-    step bench_bias_grad 150 "$PY" benchmarks/bench_bias_grad.py --json "$WORK/bias_grad.json"
+    step bench_bias_grad 150 "$PY" benchmarks/bench_bias_grad.py --layer-norm --json "$WORK/bias_grad.json"
     step tests_bias 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_bias_grad.py tests/train/test_bench.py \
       tests/train/test_prefetch.py tests/train/test_clipping.py
     ;;

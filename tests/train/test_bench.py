@@ -127,8 +127,12 @@ def test_bench_bias_grad_smoke(tmp_path, capsys, repo_script):
     """bench_bias_grad.py checks each way of the sum against float64 and writes its rows (CPU)."""
     bench = repo_script("benchmarks/bench_bias_grad.py")
     out = tmp_path / "b.json"
-    assert bench.main(["--rows", "96", "--cols", "24,40", "--iters", "2", "--device", "cpu", "--json", str(out)]) == 0
-    rows = json.loads(out.read_text())["rows"]
+    assert bench.main(["--rows", "96", "--cols", "24,40", "--iters", "2", "--device", "cpu", "--layer-norm",
+                       "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    rows = got["rows"]
+    assert [(r["rows"], r["cols"]) for r in got["layer_norm"]] == [(96, 24), (96, 40)]
+    assert all(r[k] > 0 for r in got["layer_norm"] for k in ("ln_inductor_us", "ln_aten_us", "ln_floor_us"))
     assert [(r["rows"], r["cols"]) for r in rows] == [(96, 24), (96, 40)]
     assert all(r[k] > 0 for r in rows for k in ("inductor_us", "aten_us", "mm_us", "floor_us"))
     with pytest.raises(SystemExit):
