@@ -378,10 +378,12 @@ PYEOF
     step tests_split 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_split_projections.py \
       tests/model/test_bf16_residual.py tests/train/test_clipping.py
     ;;
-  bias_grad)  # the bias gradient's column sum alone (Inductor, ATen, cuBLAS, the copy floor) and the switch's GPU
-    # tests (DIFFKFC_BIAS_GRAD: the paper model compiled, with and without), the bench's per-step clock test
+  bias_grad)  # the bias gradient's column sum alone (Inductor, ATen, cuBLAS, the copy floor), the LayerNorm's weight
+    # and bias sums (Inductor, ATen), the switches' GPU tests (DIFFKFC_BIAS_GRAD, DIFFKFC_LN_GRAD: the paper model
+    # compiled, with and without), the bench's per-step clock, the prefetch's one stream, the clipping
     step bench_bias_grad 150 "$PY" benchmarks/bench_bias_grad.py --layer-norm --json "$WORK/bias_grad.json"
-    step tests_bias 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_bias_grad.py tests/train/test_bench.py \
+    step tests_bias 300 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_bias_grad.py \
+      tests/model/test_layer_norm_grad.py tests/train/test_bench.py \
       tests/train/test_prefetch.py tests/train/test_clipping.py
     ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
@@ -403,7 +405,8 @@ PYEOF
     # bf16res / bf16res_prof: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
     # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
     # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail);
-    # biasgrad / biasgrad_prof: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1)
+    # biasgrad / biasgrad_prof: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1); lngrad: the
+    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads_prof: both, with a profile
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -424,6 +427,8 @@ PYEOF
         native_pdl) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_ENABLE_PDL=1"; args="" ;;
         biasgrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="" ;;
         biasgrad_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="--profile 6" ;;
+        lngrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_LN_GRAD=1"; args="" ;;
+        grads_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1 DIFFKFC_LN_GRAD=1"; args="--profile 6" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       name="train_$v"; k=2  # a variant listed twice (e.g. "native bf16res native": the order's effect) keeps both

@@ -19,6 +19,7 @@ from ..ops.choice import forced_backend as _forced_backend
 from ..switches import env_switch
 from .bias import Linear
 from .config import GLOBAL_WINDOW
+from .layer_norm import LayerNorm
 from .dropout import SeededDropout, SeededSequential
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
@@ -456,7 +457,7 @@ class DecoderLayer(nn.Module):
         self.ffn = SeededSequential(
             Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), Linear(ffn_dim, d_model)
         )
-        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d_model), nn.LayerNorm(d_model), nn.LayerNorm(d_model)
+        self.norm1, self.norm2, self.norm3 = LayerNorm(d_model), LayerNorm(d_model), LayerNorm(d_model)
         self.drop1, self.drop2, self.drop3 = SeededDropout(dropout), SeededDropout(dropout), SeededDropout(dropout)
 
     def forward(self, x: torch.Tensor, self_mask: torch.Tensor | None, memory: torch.Tensor | None,
@@ -488,7 +489,7 @@ class Decoder(nn.Module):
                          activation=activation, norm_first=norm_first)
             for _ in range(num_layers)
         )
-        self.norm = nn.LayerNorm(d_model) if norm_first else nn.Identity()
+        self.norm = LayerNorm(d_model) if norm_first else nn.Identity()
 
     def project_memory(self, memory: torch.Tensor) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
         """Every layer's cross-attention K/V of ``memory`` (computed once per sample)."""

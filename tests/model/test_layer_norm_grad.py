@@ -1,0 +1,143 @@
+"""LayerNorms whose weight and bias gradients come from ATen's kernel (``DIFFKFC_LN_GRAD=1``).
+
+The operator gives ``Σ dy·x̂`` and ``Σ dy``; the layer gives ``nn.LayerNorm``'s output and
+gradients (to rounding) in training, eagerly, compiled and under autocast, and is
+``nn.LayerNorm`` itself elsewhere; the model trains the same function.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from diffkfc.model import layer_norm as ln
+
+from ._helpers import check_switch, inputs, loss_and_grads, tiny_model
+
+requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+def test_setting_is_checked(monkeypatch):
+    check_switch(monkeypatch, "DIFFKFC_LN_GRAD", ln.ln_grad_kernel)
+
+
+def _stats(x):
+    _, mean, rstd = torch.native_layer_norm(x, [x.shape[-1]], None, None, 1e-5)
+    return mean, rstd
+
+
+def test_the_operator_gives_the_affine_sums():
+    g = torch.Generator().manual_seed(0)
+    x, dy = torch.randn(3, 9, 16, generator=g) * 3 + 1, torch.randn(3, 9, 16, generator=g)
+    mean, rstd = _stats(x)
+    w, b = torch.randn(16, generator=g), torch.randn(16, generator=g)
+    dw, db = ln.affine_grad(dy, x, mean, rstd, w, b)
+    xd = x.double()
+    xhat = (xd - xd.mean(-1, keepdim=True)) / (xd.var(-1, unbiased=False, keepdim=True) + 1e-5).sqrt()
+    torch.testing.assert_close(dw.double(), (dy.double() * xhat).sum((0, 1)), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(db.double(), dy.double().sum((0, 1)), rtol=1e-5, atol=1e-5)
+    assert dw.dtype == db.dtype == torch.float32
+    torch.library.opcheck(ln.affine_grad, (dy, x, mean, rstd, w, b))
+    with pytest.raises(ValueError, match="grad .* must match x"):
+        ln.affine_grad(dy[:, :4], x, mean, rstd, w, b)
+
+
+def _pair(d=16):
+    torch.manual_seed(0)
+    ref = nn.LayerNorm(d)
+    with torch.no_grad():  # weights away from 1 / 0, so their gradients matter
+        ref.weight.uniform_(0.5, 1.5), ref.bias.uniform_(-0.5, 0.5)
+    lay = ln.LayerNorm(d)
+    lay.load_state_dict(ref.state_dict())
+    assert lay.state_dict().keys() == ref.state_dict().keys()
+    return ref, lay
+
+
+def _grads(layer, x, autocast: bool = False, owner=None):
+    owner = layer if owner is None else owner
+    owner.zero_grad(set_to_none=True)
+    x = x.clone().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        y = layer(x)
+    (y.float() * torch.linspace(-1, 2, y.shape[-1])).square().sum().backward()
+    return y.detach(), x.grad, {n: p.grad for n, p in owner.named_parameters()}
+
+
+@pytest.mark.parametrize("case", ["fp32", "bf16 autocast", "bf16 input"])
+def test_training_layer_matches_nn_layer_norm(monkeypatch, case):
+    monkeypatch.setenv("DIFFKFC_LN_GRAD", "1")
+    ref, lay = _pair()
+    x = torch.randn(5, 7, 16, generator=torch.Generator().manual_seed(1)) * 2 + 0.3
+    if case == "bf16 input":
+        x = x.to(torch.bfloat16)
+    y0, dx0, g0 = _grads(ref, x, case != "fp32")
+    y1, dx1, g1 = _grads(lay, x, case != "fp32")
+    assert y1.dtype == y0.dtype and dx1.dtype == dx0.dtype  # autocast casts both alike (CUDA: float32)
+    torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-5)
+    tol = dict(rtol=1e-2, atol=1e-2) if case == "bf16 input" else dict(rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(dx1.float(), dx0.float(), **tol)
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("case", ["switch off", "evaluation", "no grad"])
+def test_nn_layer_norm_itself_elsewhere(monkeypatch, case):
+    monkeypatch.setenv("DIFFKFC_LN_GRAD", "0" if case == "switch off" else "1")
+    ref, lay = _pair()
+    x = torch.randn(4, 16)
+    if case == "evaluation":
+        ref.eval(), lay.eval()
+    with torch.set_grad_enabled(case != "no grad"):
+        assert torch.equal(lay(x), ref(x))
+    if case == "switch off":
+        _, dx0, g0 = _grads(ref, x)
+        _, dx1, g1 = _grads(lay, x)
+        assert torch.equal(dx0, dx1) and all(torch.equal(g0[n], g1[n]) for n in g0)
+
+
+def test_the_model_trains_the_same_function(monkeypatch):
+    model = tiny_model(dropout=0.0).train()
+    assert sum(isinstance(m, ln.LayerNorm) for m in model.decoder.modules()) == 3 * len(model.decoder.layers) + 1
+    args = inputs(model, b=3, n=20, lengths=[20, 13, 7])
+    runs = []
+    for setting in ("0", "1"):
+        monkeypatch.setenv("DIFFKFC_LN_GRAD", setting)
+        runs.append(loss_and_grads(model, args))
+    (out0, g0), (out1, g1) = runs
+    torch.testing.assert_close(out1, out0, rtol=1e-5, atol=1e-6)
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_compiled_without_graph_breaks(monkeypatch):
+    """Dynamo traces the layer and its backward's operator in one graph (CPU Inductor); the
+    compiled gradients are the eager ones."""
+    monkeypatch.setenv("DIFFKFC_LN_GRAD", "1")
+    torch._dynamo.reset()
+    _, lay = _pair()
+    x = torch.randn(6, 5, 16, generator=torch.Generator().manual_seed(2))
+    _, dx0, g0 = _grads(lay, x)
+    _, dx1, g1 = _grads(torch.compile(lay, fullgraph=True), x, owner=lay)
+    torch.testing.assert_close(dx1, dx0, rtol=1e-5, atol=1e-6)
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], rtol=1e-5, atol=1e-6)
+
+
+@requires_gpu
+def test_gpu_compiled_training(monkeypatch):
+    """The paper model compiled under bf16 autocast on the GPU: the same output and gradients
+    (to bf16 rounding) with the switch as without."""
+    from .test_gpu import _setup
+
+    model, *args = _setup("paper", 6, 120, dropout=0.0)
+    model.train()
+    results = []
+    for setting in ("0", "1"):
+        monkeypatch.setenv("DIFFKFC_LN_GRAD", setting)
+        torch._dynamo.reset()
+        results.append(loss_and_grads(torch.compile(model, dynamic=False), args, "cuda"))
+    (out0, g0), (out1, g1) = results
+    torch.testing.assert_close(out1, out0, rtol=5e-2, atol=5e-2)
+    for name in g0:
+        err = (g1[name] - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
+        assert err < 0.05, name
