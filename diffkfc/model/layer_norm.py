@@ -5,7 +5,7 @@ row, which Inductor fuses with the dropout and residual gradients around it) and
 and bias gradients, ``Σ dy·x̂`` and ``Σ dy`` over every token (reductions over the outer
 dimension). Compiled, Inductor writes the second as a Triton reduction of its own: 23 a
 step at ~20 µs at the ``paper`` size on an H100 and an H200, for ~35 MB of float32 rows that
-need ~7 µs at an H200's copy rate (``benchmarks/RESULTS.md``, twenty-eighth session).
+need ~8 µs at the ~4.2 TB/s an H200 copies (``benchmarks/RESULTS.md``, twenty-eighth session).
 
 With the switch, :class:`LayerNorm` runs the same forward (``native_layer_norm``) and writes
 the input gradient as plain tensor code for Inductor to fuse, while the weight and bias
