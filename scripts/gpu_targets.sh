@@ -406,7 +406,10 @@ PYEOF
     # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
     # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail);
     # biasgrad / biasgrad_prof: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1); lngrad: the
-    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads_prof: both, with a profile
+    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads_prof: both, with a profile;
+    # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16: the
+    # weight gradients, K = B·tokens ~8.6k over 512-1,536 outputs, run on 64x64 tiles at ~a quarter of the rate)
+    # against cuBLAS for every product (its compile takes longer: run it alone on a warm machine)
     for v in ${TRAIN_VARIANTS:-native hash}; do
       case "$v" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
@@ -428,6 +431,8 @@ PYEOF
         biasgrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="" ;;
         biasgrad_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="--profile 6" ;;
         lngrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_LN_GRAD=1"; args="" ;;
+        native_autotune) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_MAX_AUTOTUNE_GEMM=1"
+          knobs="$knobs TORCHINDUCTOR_DECOMPOSE_K_THRESHOLD=16"; args="" ;;
         grads_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1 DIFFKFC_LN_GRAD=1"; args="--profile 6" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
