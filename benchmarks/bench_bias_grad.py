@@ -43,7 +43,7 @@ def host_ms(fn, iters: int) -> float:
     return 1e3 * (time.perf_counter() - t0) / iters
 
 
-def variants(device: torch.device) -> dict:
+def variants() -> dict:
     from diffkfc.model.bias import bias_grad
 
     compiled = torch.compile(lambda g: g.sum(0).float(), dynamic=False)
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         name = torch.cuda.get_device_name(device)
     else:
         timer, name = host_ms, "CPU"
-    fns = variants(device)
+    fns = variants()
     print(f"device: {name}  torch {torch.__version__}; bf16 gradient [rows, cols] summed over rows, "
           f"{'GPU kernel' if device.type == 'cuda' else 'host'} µs per call")
     print(f"{'rows':>6} {'cols':>5} {'MB':>6} " + " ".join(f"{k:>9}" for k in fns) + f" {'floor':>7}")
