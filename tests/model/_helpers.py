@@ -53,3 +53,41 @@ def loss_and_grads(model, args, autocast: str | None = None):
     out.float().square().mean().backward()
     return out.detach().float(), {n: p.grad.detach().clone() for n, p in model.named_parameters()
                                   if p.grad is not None}
+
+
+def layer_weights(c: int, top: float = 2.0) -> torch.Tensor:
+    """The output weights of :func:`layer_grads`' loss: ``linspace(-1, top)`` (unequal)."""
+    return torch.linspace(-1, top, c)
+
+
+def layer_grads(layer, x, autocast: bool = False, owner=None, top: float = 2.0):
+    """One layer's output, input gradient and ``{parameter name: gradient}`` for the loss
+    ``Σ (y · w)²`` (``w``: :func:`layer_weights`), under CPU bf16 autocast if ``autocast``;
+    ``owner``: the module whose parameters to report (a compiled layer's original)."""
+    owner = layer if owner is None else owner
+    owner.zero_grad(set_to_none=True)
+    x = x.clone().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        y = layer(x)
+    (y.float() * layer_weights(y.shape[-1], top)).square().sum().backward()
+    return y.detach(), x.grad, {n: p.grad for n, p in owner.named_parameters()}
+
+
+def check_compiled_switch_on_gpu(monkeypatch, env: str, grad_err: float = 0.05) -> None:
+    """The ``paper`` model compiled under bf16 autocast on the GPU with the switch ``env`` off,
+    then on (dropout off: the same function both ways): the outputs close and each gradient
+    within ``grad_err`` of its largest element."""
+    from .test_gpu import _setup
+
+    model, *args = _setup("paper", 6, 120, dropout=0.0)
+    model.train()
+    results = []
+    for setting in ("0", "1"):
+        monkeypatch.setenv(env, setting)
+        torch._dynamo.reset()
+        results.append(loss_and_grads(torch.compile(model, dynamic=False), args, "cuda"))
+    (out0, g0), (out1, g1) = results
+    torch.testing.assert_close(out1, out0, rtol=5e-2, atol=5e-2)
+    for name in g0:
+        err = (g1[name] - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
+        assert err < grad_err, name

@@ -11,7 +11,7 @@ import torch
 
 from diffkfc.model import layers
 
-from ._helpers import check_switch, inputs, loss_and_grads, tiny_model
+from ._helpers import check_compiled_switch_on_gpu, check_switch, inputs, loss_and_grads, tiny_model
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -74,18 +74,4 @@ def test_nothing_changes_elsewhere(monkeypatch, case):
 
 @requires_gpu
 def test_gpu_compiled_training(monkeypatch):
-    from .test_gpu import _setup
-
-    model, *args = _setup("paper", 6, 120, dropout=0.0)  # dropout off: the same function both ways
-    model.train()
-    results = []
-    for setting in ("0", "1"):
-        monkeypatch.setenv("DIFFKFC_BF16_RESIDUAL", setting)
-        torch._dynamo.reset()
-        run = torch.compile(model, dynamic=False)
-        results.append(loss_and_grads(run, args, "cuda"))
-    (out0, g0), (out1, g1) = results
-    torch.testing.assert_close(out1, out0, rtol=5e-2, atol=5e-2)
-    for name in g0:
-        err = (g1[name] - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
-        assert err < 0.1, name
+    check_compiled_switch_on_gpu(monkeypatch, "DIFFKFC_BF16_RESIDUAL", grad_err=0.1)

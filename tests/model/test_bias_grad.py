@@ -12,7 +12,8 @@ from torch import nn
 
 from diffkfc.model import bias
 
-from ._helpers import check_switch, inputs, loss_and_grads, tiny_model
+from ._helpers import (check_compiled_switch_on_gpu, check_switch, inputs, layer_grads, layer_weights, loss_and_grads,
+                       tiny_model)
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -48,23 +49,13 @@ def _pair(bias_on: bool = True):
     return ref, lin
 
 
-def _grads(layer, x, autocast: bool = False, owner=None):
-    owner = layer if owner is None else owner  # the module whose parameters' names to report
-    owner.zero_grad(set_to_none=True)
-    x = x.clone().requires_grad_(True)
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-        y = layer(x)
-    (y.float() * torch.linspace(-1, 1, y.shape[-1])).square().sum().backward()
-    return y.detach(), x.grad, {n: p.grad for n, p in owner.named_parameters()}
-
-
 @pytest.mark.parametrize("autocast", [False, True], ids=["fp32", "bf16"])
 def test_training_layer_matches_nn_linear(monkeypatch, autocast):
     monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "1")
     ref, lin = _pair()
     x = torch.randn(5, 7, 16, generator=torch.Generator().manual_seed(1))
-    y0, dx0, g0 = _grads(ref, x, autocast)
-    y1, dx1, g1 = _grads(lin, x, autocast)
+    y0, dx0, g0 = layer_grads(ref, x, autocast, top=1.0)
+    y1, dx1, g1 = layer_grads(lin, x, autocast, top=1.0)
     assert y1.dtype == y0.dtype and g1["bias"].dtype == torch.float32
     tol = dict(rtol=2e-2, atol=2e-2) if autocast else dict(rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(y1, y0, **tol)
@@ -73,7 +64,7 @@ def test_training_layer_matches_nn_linear(monkeypatch, autocast):
         torch.testing.assert_close(g1[name], g0[name], **tol)
     # the bias gradient is the column sum of the output's gradient, whatever the path
     y = lin(x.requires_grad_(False))
-    w = torch.linspace(-1, 1, 24)
+    w = layer_weights(24, 1.0)
     assert torch.allclose(g1["bias"], (2 * (y0.float() * w) * w).sum((0, 1)).float(), rtol=2e-2 if autocast else 1e-5,
                           atol=2e-2 if autocast else 1e-4)
     assert y.shape == y0.shape
@@ -89,8 +80,8 @@ def test_nn_linear_itself_elsewhere(monkeypatch, case):
     with torch.set_grad_enabled(case != "no grad"):
         assert torch.equal(lin(x), ref(x))
     if case in ("switch off", "no bias"):  # and the same gradients, bit for bit
-        _, dx0, g0 = _grads(ref, x)
-        _, dx1, g1 = _grads(lin, x)
+        _, dx0, g0 = layer_grads(ref, x)
+        _, dx1, g1 = layer_grads(lin, x)
         assert torch.equal(dx0, dx1) and all(torch.equal(g0[n], g1[n]) for n in g0)
 
 
@@ -116,9 +107,9 @@ def test_compiled_without_graph_breaks(monkeypatch):
     torch._dynamo.reset()
     _, lin = _pair()
     x = torch.randn(6, 16, generator=torch.Generator().manual_seed(2))
-    _, dx0, g0 = _grads(lin, x)
+    _, dx0, g0 = layer_grads(lin, x)
     compiled = torch.compile(lin, fullgraph=True)
-    _, dx1, g1 = _grads(compiled, x, owner=lin)
+    _, dx1, g1 = layer_grads(compiled, x, owner=lin)
     torch.testing.assert_close(dx1, dx0, rtol=1e-5, atol=1e-6)
     for name in g0:
         torch.testing.assert_close(g1[name], g0[name], rtol=1e-5, atol=1e-6)
@@ -128,17 +119,4 @@ def test_compiled_without_graph_breaks(monkeypatch):
 def test_gpu_compiled_training(monkeypatch):
     """The paper model compiled under bf16 autocast on the GPU: the same output and gradients
     (to bf16 rounding) with the switch as without."""
-    from .test_gpu import _setup
-
-    model, *args = _setup("paper", 6, 120, dropout=0.0)
-    model.train()
-    results = []
-    for setting in ("0", "1"):
-        monkeypatch.setenv("DIFFKFC_BIAS_GRAD", setting)
-        torch._dynamo.reset()
-        results.append(loss_and_grads(torch.compile(model, dynamic=False), args, "cuda"))
-    (out0, g0), (out1, g1) = results
-    torch.testing.assert_close(out1, out0, rtol=5e-2, atol=5e-2)
-    for name in g0:
-        err = (g1[name] - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
-        assert err < 0.05, name
+    check_compiled_switch_on_gpu(monkeypatch, "DIFFKFC_BIAS_GRAD", grad_err=0.05)

@@ -12,7 +12,7 @@ from torch import nn
 
 from diffkfc.model import layer_norm as ln
 
-from ._helpers import check_switch, inputs, loss_and_grads, tiny_model
+from ._helpers import check_compiled_switch_on_gpu, check_switch, inputs, layer_grads, loss_and_grads, tiny_model
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -53,16 +53,6 @@ def _pair(d=16):
     return ref, lay
 
 
-def _grads(layer, x, autocast: bool = False, owner=None):
-    owner = layer if owner is None else owner
-    owner.zero_grad(set_to_none=True)
-    x = x.clone().requires_grad_(True)
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-        y = layer(x)
-    (y.float() * torch.linspace(-1, 2, y.shape[-1])).square().sum().backward()
-    return y.detach(), x.grad, {n: p.grad for n, p in owner.named_parameters()}
-
-
 @pytest.mark.parametrize("case", ["fp32", "bf16 autocast", "bf16 input"])
 def test_training_layer_matches_nn_layer_norm(monkeypatch, case):
     monkeypatch.setenv("DIFFKFC_LN_GRAD", "1")
@@ -70,8 +60,8 @@ def test_training_layer_matches_nn_layer_norm(monkeypatch, case):
     x = torch.randn(5, 7, 16, generator=torch.Generator().manual_seed(1)) * 2 + 0.3
     if case == "bf16 input":
         x = x.to(torch.bfloat16)
-    y0, dx0, g0 = _grads(ref, x, case != "fp32")
-    y1, dx1, g1 = _grads(lay, x, case != "fp32")
+    y0, dx0, g0 = layer_grads(ref, x, case != "fp32")
+    y1, dx1, g1 = layer_grads(lay, x, case != "fp32")
     assert y1.dtype == y0.dtype and dx1.dtype == dx0.dtype  # autocast casts both alike (CUDA: float32)
     torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-5)
     tol = dict(rtol=1e-2, atol=1e-2) if case == "bf16 input" else dict(rtol=1e-4, atol=1e-5)
@@ -90,8 +80,8 @@ def test_nn_layer_norm_itself_elsewhere(monkeypatch, case):
     with torch.set_grad_enabled(case != "no grad"):
         assert torch.equal(lay(x), ref(x))
     if case == "switch off":
-        _, dx0, g0 = _grads(ref, x)
-        _, dx1, g1 = _grads(lay, x)
+        _, dx0, g0 = layer_grads(ref, x)
+        _, dx1, g1 = layer_grads(lay, x)
         assert torch.equal(dx0, dx1) and all(torch.equal(g0[n], g1[n]) for n in g0)
 
 
@@ -116,8 +106,8 @@ def test_compiled_without_graph_breaks(monkeypatch):
     torch._dynamo.reset()
     _, lay = _pair()
     x = torch.randn(6, 5, 16, generator=torch.Generator().manual_seed(2))
-    _, dx0, g0 = _grads(lay, x)
-    _, dx1, g1 = _grads(torch.compile(lay, fullgraph=True), x, owner=lay)
+    _, dx0, g0 = layer_grads(lay, x)
+    _, dx1, g1 = layer_grads(torch.compile(lay, fullgraph=True), x, owner=lay)
     torch.testing.assert_close(dx1, dx0, rtol=1e-5, atol=1e-6)
     for name in g0:
         torch.testing.assert_close(g1[name], g0[name], rtol=1e-5, atol=1e-6)
@@ -127,17 +117,4 @@ def test_compiled_without_graph_breaks(monkeypatch):
 def test_gpu_compiled_training(monkeypatch):
     """The paper model compiled under bf16 autocast on the GPU: the same output and gradients
     (to bf16 rounding) with the switch as without."""
-    from .test_gpu import _setup
-
-    model, *args = _setup("paper", 6, 120, dropout=0.0)
-    model.train()
-    results = []
-    for setting in ("0", "1"):
-        monkeypatch.setenv("DIFFKFC_LN_GRAD", setting)
-        torch._dynamo.reset()
-        results.append(loss_and_grads(torch.compile(model, dynamic=False), args, "cuda"))
-    (out0, g0), (out1, g1) = results
-    torch.testing.assert_close(out1, out0, rtol=5e-2, atol=5e-2)
-    for name in g0:
-        err = (g1[name] - g0[name]).abs().max() / g0[name].abs().max().clamp_min(1e-12)
-        assert err < 0.05, name
+    check_compiled_switch_on_gpu(monkeypatch, "DIFFKFC_LN_GRAD", grad_err=0.05)
