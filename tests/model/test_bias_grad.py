@@ -12,8 +12,8 @@ from torch import nn
 
 from diffkfc.model import bias
 
-from ._helpers import (check_compiled_switch_on_gpu, check_switch, inputs, layer_grads, layer_weights, loss_and_grads,
-                       tiny_model)
+from ._helpers import (check_compiled_layer, check_compiled_switch_on_gpu, check_model_switch, check_switch,
+                       layer_grads, layer_weights, tiny_model)
 
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -88,31 +88,15 @@ def test_nn_linear_itself_elsewhere(monkeypatch, case):
 def test_the_model_trains_the_same_function(monkeypatch):
     model = tiny_model(dropout=0.0).train()
     assert any(isinstance(m, bias.Linear) for m in model.decoder.modules())
-    args = inputs(model, b=3, n=20, lengths=[20, 13, 7])
-    runs = []
-    for setting in ("0", "1"):
-        monkeypatch.setenv("DIFFKFC_BIAS_GRAD", setting)
-        runs.append(loss_and_grads(model, args))
-    (out0, g0), (out1, g1) = runs
-    torch.testing.assert_close(out1, out0, rtol=1e-5, atol=1e-6)
-    assert g0.keys() == g1.keys()
-    for name in g0:
-        torch.testing.assert_close(g1[name], g0[name], rtol=1e-4, atol=1e-6, msg=name)
+    check_model_switch(monkeypatch, "DIFFKFC_BIAS_GRAD", model)
 
 
 def test_compiled_without_graph_breaks(monkeypatch):
     """Dynamo traces the layer's bias add and its backward's operator in one graph (CPU Inductor),
     and the compiled gradients are the eager ones."""
     monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "1")
-    torch._dynamo.reset()
     _, lin = _pair()
-    x = torch.randn(6, 16, generator=torch.Generator().manual_seed(2))
-    _, dx0, g0 = layer_grads(lin, x)
-    compiled = torch.compile(lin, fullgraph=True)
-    _, dx1, g1 = layer_grads(compiled, x, owner=lin)
-    torch.testing.assert_close(dx1, dx0, rtol=1e-5, atol=1e-6)
-    for name in g0:
-        torch.testing.assert_close(g1[name], g0[name], rtol=1e-5, atol=1e-6)
+    check_compiled_layer(lin, torch.randn(6, 16, generator=torch.Generator().manual_seed(2)))
 
 
 @requires_gpu
