@@ -69,10 +69,11 @@ class _LayerNorm(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad, _grad_mean, _grad_rstd):
         x, weight, bias, mean, rstd = ctx.saved_tensors
-        xhat = (x - mean) * rstd
+        xc = x.to(grad.dtype)  # the input as the forward computed it (autocast on CUDA: a bf16 x in float32)
+        xhat = (xc - mean) * rstd
         g = grad * weight
         dx = rstd * (g - g.mean(-1, keepdim=True) - xhat * (g * xhat).mean(-1, keepdim=True))
-        dw, db = affine_grad(grad, x, mean, rstd, weight, bias)
+        dw, db = affine_grad(grad, xc, mean, rstd, weight, bias)
         return dx.to(x.dtype), dw, db, None
 
 

@@ -105,3 +105,27 @@ def test_gpu_compiled_training(monkeypatch):
     """The paper model compiled under bf16 autocast on the GPU: the same output and gradients
     (to bf16 rounding) with the switch as without."""
     check_compiled_switch_on_gpu(monkeypatch, "DIFFKFC_LN_GRAD", grad_err=0.05)
+
+
+@requires_gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32 input", "bf16 input"])
+def test_gpu_autocast_layer_matches_nn_layer_norm(monkeypatch, dtype):
+    """Under CUDA autocast the input is taken in float32 as nn.LayerNorm's (a bf16 input too:
+    the bf16 residual stream): float32 output, and the same input and parameter gradients."""
+    monkeypatch.setenv("DIFFKFC_LN_GRAD", "1")
+    ref, lay = (m.cuda() for m in _pair(64))
+    x = (torch.randn(4, 9, 64, device="cuda") * 2 + 0.3).to(dtype)
+    runs = []
+    for layer in (ref, lay):
+        layer.zero_grad(set_to_none=True)
+        xi = x.clone().requires_grad_(True)
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            y = layer(xi)
+        (y.float() * torch.linspace(-1, 2, 64, device="cuda")).square().sum().backward()
+        runs.append((y.detach(), xi.grad, [p.grad for p in layer.parameters()]))
+    (y0, dx0, g0), (y1, dx1, g1) = runs
+    assert y0.dtype == y1.dtype == torch.float32 and dx1.dtype == dx0.dtype == dtype
+    torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(dx1.float(), dx0.float(), rtol=1e-2 if dtype == torch.bfloat16 else 1e-4, atol=1e-3)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-3)
