@@ -401,17 +401,20 @@ PYEOF
     # native / hash: Inductor's Philox dropout or the hash (diffkfc.model.dropout); *_static: one static graph per
     # padded length (bench_train --shapes static); hash_opaque: the hash with the opaque Triton attention;
     # hash_combo / native_combo: with Inductor's combo kernels (independent small kernels launched as one); split /
-    # split_prof (with a profile) / packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
-    # bf16res / bf16res_prof: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
+    # packed: the decoder's q, k, v as three GEMMs or the packed one (DIFFKFC_SPLIT_QKV)
+    # bf16res: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
     # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
     # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail);
-    # biasgrad / biasgrad_prof: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1); lngrad: the
-    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads_prof: both, with a profile;
+    # biasgrad: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1); lngrad: the
+    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads: both; any variant with the
+    # suffix _prof (e.g. split_prof, grads_prof): the same, then a 6-step profile;
     # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16: the
     # weight gradients, K = B·tokens ~8.6k over 512-1,536 outputs, run on 64x64 tiles at ~a quarter of the rate)
     # against cuBLAS for every product (its compile takes longer: run it alone on a warm machine)
     for v in ${TRAIN_VARIANTS:-native hash}; do
-      case "$v" in
+      prof=""  # any variant with the suffix _prof: the same, then a 6-step profile
+      case "$v" in *_prof) prof="--profile 6" ;; esac
+      case "${v%_prof}" in
         native) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="" ;;
         hash) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="" ;;
         native_static) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="--shapes static" ;;
@@ -421,26 +424,23 @@ PYEOF
         hash_combo) knobs="DIFFKFC_TRAIN_DROPOUT=hash"; args="--inductor-options combo_kernels=true" ;;
         native_combo) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="--inductor-options combo_kernels=true" ;;
         split) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="" ;;
-        split_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=1"; args="--profile 6" ;;
         packed) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_QKV=0"; args="" ;;
         bf16res) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1"; args="" ;;
-        bf16res_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1"; args="--profile 6" ;;
         bf16res_clip) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1 DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         clipadam) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         native_pdl) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_ENABLE_PDL=1"; args="" ;;
         biasgrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="" ;;
-        biasgrad_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="--profile 6" ;;
         lngrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_LN_GRAD=1"; args="" ;;
         native_autotune) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_MAX_AUTOTUNE_GEMM=1"
           knobs="$knobs TORCHINDUCTOR_DECOMPOSE_K_THRESHOLD=16"; args="" ;;
-        grads_prof) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1 DIFFKFC_LN_GRAD=1"; args="--profile 6" ;;
+        grads) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1 DIFFKFC_LN_GRAD=1"; args="" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       name="train_$v"; k=2  # a variant listed twice (e.g. "native bf16res native": the order's effect) keeps both
       while [ -e "$WORK/$name.json" ]; do name="train_${v}_$k"; k=$((k + 1)); done
       # shellcheck disable=SC2086
       step "$name" 400 env $knobs "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
-        --group-by-length 50 $args ${TRAIN_ARGS:-} --json "$WORK/$name.json"
+        --group-by-length 50 $args $prof ${TRAIN_ARGS:-} --json "$WORK/$name.json"
     done
     ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
