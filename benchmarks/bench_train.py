@@ -244,6 +244,8 @@ def _run(args, path: str, device: torch.device) -> dict:
     for i in range(warmup, warmup + args.steps):
         frames += int(prepared[i % len(prepared)][0].lengths.sum())
         step_flops += flops[i % len(prepared)]
+    if getattr(args, "turns", None) is not None:  # --take-turns: the others warmed up, the GPU ours alone
+        args.turns.take()
     gc.collect()  # the warm-up's garbage (compilation, FLOP counting) is not the timed steps' to collect
     marks: list = []
     with GcWatch() as pauses:
@@ -548,6 +550,10 @@ def main(argv=None) -> int:
     p.add_argument("--ema-every", type=int, default=TrainConfig.ema_every, metavar="K",
                    help=f"fold the weights into the EMA every K steps (default {TrainConfig.ema_every}, "
                         "as diffkfc train; 1 = every step)")
+    p.add_argument("--take-turns", default=None, metavar="FOLDER",
+                   help="one of --parties runs side by side on one GPU (benchmarks/timing_turns.py): compile and "
+                        "warm up together, then time one at a time; FOLDER is theirs to share")
+    p.add_argument("--parties", type=int, default=0, help="with --take-turns: how many runs share the GPU")
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after timing, profile N more steps and print the top ops/kernels")
@@ -564,6 +570,10 @@ def main(argv=None) -> int:
         p.error("--ema-every must be >= 1")
     if args.group_by_length < 0:
         p.error("--group-by-length must be >= 0")
+    if args.take_turns and args.parties < 1:
+        p.error("--take-turns needs --parties N (N >= 1: the runs that share the GPU)")
+    if args.parties and not args.take_turns:
+        p.error("--parties needs --take-turns FOLDER")
     if args.shapes != "auto" and not args.compile:
         p.error("--shapes needs --compile")
     if args.shapes == "static":  # a graph per padded length: Dynamo must keep them all
@@ -579,16 +589,43 @@ def main(argv=None) -> int:
     from bench_sample import matmul_rate
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    rate = matmul_rate(device)
-    print(f"measured matmul rate: {rate['tflops']:.1f} TFLOP/s ({rate['dtype']} {rate['n']}²)")
+    args.turns = None
+    if args.take_turns:
+        from timing_turns import TimingTurns
+
+        args.turns = TimingTurns(args.take_turns, args.parties).start()
+    try:
+        return _main(args, p, device, matmul_rate)
+    finally:
+        if args.turns is not None:
+            args.turns.finish()
+
+
+def _main(args, p, device, matmul_rate) -> int:
+    def measure_rate() -> dict:
+        rate = matmul_rate(device)
+        print(f"measured matmul rate: {rate['tflops']:.1f} TFLOP/s ({rate['dtype']} {rate['n']}²)")
+        return rate
+
+    # with --take-turns the rate is measured in this party's turn (the others' compiles and warm-up
+    # steps would share the GPU before it), after the timed steps
+    rate = None if args.turns is not None else measure_rate()
     rows = []
     for path in [x.strip() for x in args.paths.split(",") if x.strip()]:
         if path not in ("fast", "reference"):
             p.error(f"--paths: unknown path {path!r}")
         row = run(args, path)
-        row["fraction_of_matmul"] = row["model_tflops"] / rate["tflops"]
-        print_table(row)
+        if args.turns is not None:
+            row["timing_turns"] = dict(args.turns.report)
         rows.append(row)
+        if rate is not None:
+            row["fraction_of_matmul"] = row["model_tflops"] / rate["tflops"]
+            print_table(row)
+    if rate is None:
+        rate = measure_rate()
+        for row in rows:
+            row["fraction_of_matmul"] = row["model_tflops"] / rate["tflops"]
+            print_table(row)
     fast = next((r for r in rows if r["path"] == "fast"), None)
     ref = next((r for r in rows if r["path"] == "reference"), None)
     ratio = ref["ms_per_step"] / fast["ms_per_step"] if fast and ref else None

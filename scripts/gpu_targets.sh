@@ -411,6 +411,9 @@ PYEOF
     # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16: the
     # weight gradients, K = B·tokens ~8.6k over 512-1,536 outputs, run on 64x64 tiles at ~a quarter of the rate)
     # against cuBLAS for every product (its compile takes longer: run it alone on a warm machine)
+    # TRAIN_PARALLEL=1: the variants side by side (bench_train --take-turns: they compile together, then time
+    # one at a time, nothing else on the GPU), so that a call's 600 s hold more than two compiles
+    names=(); knob_list=(); arg_list=()
     for v in ${TRAIN_VARIANTS:-native hash}; do
       prof=""  # any variant with the suffix _prof: the same, then a 6-step profile
       case "$v" in *_prof) prof="--profile 6" ;; esac
@@ -437,11 +440,28 @@ PYEOF
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       name="train_$v"; k=2  # a variant listed twice (e.g. "native bf16res native": the order's effect) keeps both
-      while [ -e "$WORK/$name.json" ]; do name="train_${v}_$k"; k=$((k + 1)); done
-      # shellcheck disable=SC2086
-      step "$name" 400 env $knobs "$PY" $T --paths fast --compile --step-graphs --length-bucket 32 \
-        --group-by-length 50 $args $prof ${TRAIN_ARGS:-} --json "$WORK/$name.json"
+      while [ -e "$WORK/$name.json" ] || [[ " ${names[*]} " == *" $name "* ]]; do name="train_${v}_$k"; k=$((k + 1)); done
+      names+=("$name"); knob_list+=("$knobs"); arg_list+=("$args $prof")
     done
+    turns=""; limit=${TRAIN_LIMIT:-400}
+    if [ "${TRAIN_PARALLEL:-0}" = 1 ]; then
+      rm -rf "$WORK/turns"; turns="--take-turns $WORK/turns --parties ${#names[@]}"; limit=${TRAIN_LIMIT:-520}
+    fi
+    for i in "${!names[@]}"; do
+      name=${names[$i]}
+      # shellcheck disable=SC2086
+      run_variant() { step "$name" "$limit" env ${knob_list[$i]} "$PY" $T --paths fast --compile --step-graphs \
+        --length-bucket 32 --group-by-length 50 ${arg_list[$i]} ${TRAIN_ARGS:-} $turns --json "$WORK/$name.json"; }
+      if [ -n "$turns" ]; then
+        (run_variant; echo "$FAILED" >"$WORK/$name.failed") &
+      else
+        run_variant
+      fi
+    done
+    if [ -n "$turns" ]; then
+      wait
+      for name in "${names[@]}"; do [ "$(cat "$WORK/$name.failed" 2>/dev/null)" = 0 ] || FAILED=1; done
+    fi
     ;;
   tune)  # candidate Triton tiles at issue 16's kernel shapes (benchmarks/tune_triton.py)
     step tune 200 "$PY" benchmarks/tune_triton.py --json "$WORK/tune.json"

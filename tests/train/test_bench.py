@@ -137,3 +137,22 @@ def test_bench_bias_grad_smoke(tmp_path, capsys, repo_script):
     assert all(r[k] > 0 for r in rows for k in ("inductor_us", "aten_us", "mm_us", "floor_us"))
     with pytest.raises(SystemExit):
         bench.main(["--rows", "0", "--device", "cpu"])
+
+
+def test_bench_bias_grad_keeps_a_graph_per_shape(repo_script):
+    """Past Dynamo's recompile limit (8) a ``dynamic=False`` function runs eagerly, so a table of more
+    shapes than that timed ATen in its "inductor" rows: the benchmark raises the limit to its shapes."""
+    import torch._dynamo.config as dynamo_config
+
+    bench = repo_script("benchmarks/bench_bias_grad.py")
+    name = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
+    saved = getattr(dynamo_config, name)
+    try:
+        setattr(dynamo_config, name, 8)
+        bench.raise_recompile_limit(12)
+        assert getattr(dynamo_config, name) >= 12
+        setattr(dynamo_config, name, 64)
+        bench.raise_recompile_limit(12)  # never lowered
+        assert getattr(dynamo_config, name) == 64
+    finally:
+        setattr(dynamo_config, name, saved)
