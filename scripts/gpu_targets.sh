@@ -71,7 +71,9 @@ mkdir -p "$WORK" "$FINAL"
 export PYTHONPATH=$ROOT${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0a} MAX_JOBS=${MAX_JOBS:-16} DIFFKFC_FORCE_CUDA=1
 LOG="$FINAL/targets_$PART.log"
+LIVE="$FINAL/targets_$PART.live"  # removed at the end: LOG then holds it all
 : >"$LOG"
+: >"$LIVE"
 FAILED=0
 
 step() {  # step NAME LIMIT_S CMD...
@@ -79,8 +81,10 @@ step() {  # step NAME LIMIT_S CMD...
   shift 2
   local t=$(date +%s)
   echo "=== $name (limit ${limit}s): $*" | tee -a "$LOG"
-  timeout --signal=INT --kill-after=15 "$limit" "$@" >"$WORK/$name.log" 2>&1
-  local rc=$?
+  # the output also goes to $LIVE as it comes (a line a time, the step's name first): a call that runs past
+  # its limit is killed before the logs are gathered, but brings back what is under $OUT
+  timeout --signal=INT --kill-after=15 "$limit" "$@" 2>&1 | tee "$WORK/$name.log" | sed -u "s/^/[$name] /" >>"$LIVE"
+  local rc=${PIPESTATUS[0]}
   cat "$WORK/$name.log" >>"$LOG"
   echo "=== $name: rc=$rc, $(( $(date +%s) - t )) s" | tee -a "$LOG"
   [ $rc -eq 0 ] || FAILED=1
@@ -586,6 +590,7 @@ esac
 done
 
 tar -czf "$FINAL/targets_$PART.tar.gz" -C "$WORK" . 2>/dev/null || true
+rm -f "$LIVE"
 echo "=== summary" | tee -a "$LOG"
 "$PY" - "$WORK" <<'EOF' 2>&1 | tee -a "$LOG"
 import json, pathlib, sys
