@@ -5,7 +5,9 @@ gradient over every token: ``[B·N, out]`` summed over its rows. Compiled, Induc
 those sums as Triton reductions over the outer dimension; at the ``paper`` size (B 64,
 ~134 tokens: 8,576 rows of 512 columns) an H200 profile shows 32 of them a step at ~12 µs
 (``triton_red_fused_sum``), where the 8.8 MB each reads needs ~2 µs at the card's copy rate
-(``benchmarks/RESULTS.md``, twenty-eighth session). Not yet measured on a GPU.
+(``benchmarks/RESULTS.md``, twenty-eighth session). Measured slower, so opt-in: with
+``DIFFKFC_LN_GRAD=1`` too, 16.0 ms a training step against 14.6 on an H200 (2026-12-24);
+alone, ATen's sum of 8,576 × 512 bf16 rows took 13.1 µs against Inductor's 4.8 µs.
 
 With the switch, :class:`Linear` computes ``x Wᵀ`` and adds the bias as its own step, whose
 backward hands the gradient's column sum to :func:`bias_grad`: an opaque operator (Inductor

@@ -42,7 +42,8 @@ _M2 = 0xC2B2AE35 - (1 << 32)
 _BITS = 24  # bits of h compared with p (keep rates in steps of 2^-24)
 #: whether ``auto`` takes the hash (the compiled training step on CUDA); off: measured slower
 #: (17.7 against 16.6 ms a training step on an H100, 2026-12-24; that run was the first on a
-#: fresh machine, which has read slow every time, so it is to be re-timed before this changes)
+#: fresh machine, which read slow every time before bench_train collected the warm-up's garbage
+#: before timing, so it is to be re-timed before this changes)
 AUTO_HASH = False
 
 

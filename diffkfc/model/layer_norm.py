@@ -13,7 +13,9 @@ gradients go to :func:`affine_grad`, an opaque operator that runs ATen's
 ``native_layer_norm_backward`` for those two outputs only. Autocast casts its forward as it
 casts ``nn.LayerNorm``'s (float32 in and out on CUDA). Evaluation, sampling and anything
 without autograd keep ``nn.LayerNorm``'s forward; the parameters and checkpoints are its own.
-Not yet measured on a GPU: ``benchmarks/bench_bias_grad.py --layer-norm`` times the sums alone.
+Measured slower, so opt-in: with ``DIFFKFC_BIAS_GRAD=1`` too, 16.0 ms a training step against 14.6
+on an H200 (2026-12-24; ATen's kernels 25 a step at 30–53 µs); ``benchmarks/bench_bias_grad.py
+--layer-norm`` times the sums alone.
 """
 from __future__ import annotations
 
