@@ -17,12 +17,19 @@ residual stream's: ``ln_inductor`` (``Σ dy·x̂`` and ``Σ dy`` compiled, x̂ f
 and rstd), ``ln_aten`` (ATen's ``native_layer_norm_backward`` with only those two outputs),
 ``ln_floor`` (their 2 × 4 bytes an element at the copy rate).
 
+``--forward`` adds the forward's question (``DIFFKFC_SPLIT_BIAS``): a biased linear layer and
+the GELU after it, compiled on bf16 tensors, as Inductor writes it by default (``addmm``: the
+bias in cuBLAS's epilogue) and with the bias added after a plain product (``mm_add``: the add
+fused with the GELU), and the product alone (``mm``), at ``--rows`` × the model's
+(in, out) widths ``--widths``.
+
 GPU time is the kernels' own time under ``torch.profiler`` over ``--iters`` calls
 (``bench_attention.gpu_ms``); on the CPU the host time of a call. Every row is checked
 against the float64 sum first.
 
     python benchmarks/bench_bias_grad.py
     python benchmarks/bench_bias_grad.py --rows 8576 --cols 512,1024 --layer-norm --json out.json
+    python benchmarks/bench_bias_grad.py --rows 8576,12544 --forward
 """
 from __future__ import annotations
 
@@ -81,6 +88,46 @@ def ln_variants() -> dict:
     return {"ln_inductor": torch.compile(inductor, dynamic=False), "ln_aten": aten}
 
 
+def forward_variants() -> dict:
+    """A linear layer with its bias and the GELU after it, three ways (each compiled alone)."""
+    import torch.nn.functional as F
+
+    def addmm(x, w, b):
+        return F.gelu(F.linear(x, w, b))
+
+    def mm_add(x, w, b):
+        return F.gelu(F.linear(x, w) + b)
+
+    def mm(x, w, b):
+        return F.linear(x, w)
+
+    return {k: torch.compile(f, dynamic=False) for k, f in
+            (("addmm", addmm), ("mm_add", mm_add), ("mm", mm))}
+
+
+def forward_rows(rows, widths, timer, iters, device) -> list[dict]:
+    out = []
+    fns = forward_variants()
+    print(f"{'rows':>6} {'in':>5} {'out':>5} " + " ".join(f"{k:>9}" for k in fns) + "   (linear + GELU, bf16)")
+    for r in rows:
+        for c_in, c_out in widths:
+            g = torch.Generator(device=device).manual_seed(0)
+            x = torch.randn(r, c_in, device=device, generator=g).to(torch.bfloat16)
+            w = (torch.randn(c_out, c_in, device=device, generator=g) / c_in ** 0.5).to(torch.bfloat16)
+            b = torch.randn(c_out, device=device, generator=g).to(torch.bfloat16)
+            want = torch.nn.functional.gelu(x.float() @ w.float().t() + b.float())
+            row = {"rows": r, "in": c_in, "out": c_out}
+            for k, fn in fns.items():
+                got = fn(x, w, b).float()
+                ref = want if k != "mm" else x.float() @ w.float().t()
+                if not torch.allclose(got, ref, rtol=3e-2, atol=3e-2):
+                    raise RuntimeError(f"bench_bias_grad: {k} gives the wrong outputs at [{r}, {c_in} -> {c_out}]")
+                row[k + "_us"] = 1e3 * timer(lambda: fn(x, w, b), iters)
+            out.append(row)
+            print(f"{r:>6} {c_in:>5} {c_out:>5} " + " ".join(f"{row[k + '_us']:>9.2f}" for k in fns), flush=True)
+    return out
+
+
 def ln_rows(rows, cols, timer, iters, device) -> list[dict]:
     out = []
     fns = ln_variants()
@@ -113,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--device", default=None, help="cuda | cpu (default: cuda when available)")
     p.add_argument("--layer-norm", action="store_true", help="also a LayerNorm's weight and bias gradients")
+    p.add_argument("--forward", action="store_true", help="also a biased linear layer + GELU: addmm against mm + add")
+    p.add_argument("--widths", default="512:1536,512:512,512:1024,1024:512",
+                   help="with --forward: comma list of in:out widths (default: the decoder's)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     try:
@@ -120,10 +170,16 @@ def main(argv: list[str] | None = None) -> int:
         cols = [int(c) for c in a.cols.split(",")]
     except ValueError:
         p.error(f"--rows and --cols must be comma lists of integers, got {a.rows!r} / {a.cols!r}")
+    try:
+        widths = [tuple(int(v) for v in w.split(":")) for w in a.widths.split(",")]
+    except ValueError:
+        widths = []
+    if not widths or any(len(w) != 2 or min(w) < 1 for w in widths):
+        p.error(f"--widths must be a comma list of in:out pairs of positive integers, got {a.widths!r}")
     if min(rows + cols) < 1 or a.iters < 1:
         p.error("--rows, --cols and --iters must be >= 1")
     device = torch.device(a.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    raise_recompile_limit(len(rows) * len(cols))
+    raise_recompile_limit(len(rows) * max(len(cols), len(widths)))
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     if device.type == "cuda":
         from bench_attention import gpu_ms as timer
@@ -151,9 +207,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{r:>6} {c:>5} {row['mbytes']:>6.1f} " + " ".join(f"{row[k + '_us']:>9.2f}" for k in fns)
                   + f" {row['floor_us']:>7.2f}", flush=True)
     ln = ln_rows(rows, cols, timer, a.iters, device) if a.layer_norm else []
+    fwd = forward_rows(rows, widths, timer, a.iters, device) if a.forward else []
     if a.json:
         with open(a.json, "w") as fh:
-            json.dump({"device": name, "torch": torch.__version__, "rows": out, "layer_norm": ln}, fh, indent=1)
+            json.dump({"device": name, "torch": torch.__version__, "rows": out, "layer_norm": ln, "forward": fwd},
+                      fh, indent=1)
     return 0
 
 

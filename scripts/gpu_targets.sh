@@ -383,9 +383,10 @@ PYEOF
       tests/model/test_bf16_residual.py tests/train/test_clipping.py
     ;;
   bias_grad)  # the bias gradient's column sum alone (Inductor, ATen, cuBLAS, the copy floor), the LayerNorm's weight
-    # and bias sums (Inductor, ATen), the switches' GPU tests (DIFFKFC_BIAS_GRAD, DIFFKFC_LN_GRAD: the paper model
-    # compiled, with and without), the bench's per-step clock, the prefetch's one stream, the clipping
-    step bench_bias_grad 150 "$PY" benchmarks/bench_bias_grad.py --layer-norm --json "$WORK/bias_grad.json"
+    # and bias sums (Inductor, ATen), a biased linear + GELU as addmm and as mm + fused add (DIFFKFC_SPLIT_BIAS);
+    # the switches' GPU tests (DIFFKFC_BIAS_GRAD, DIFFKFC_SPLIT_BIAS, DIFFKFC_LN_GRAD: the paper model compiled,
+    # with and without), the bench's per-step clock, the prefetch's one stream, the clipping
+    step bench_bias_grad 150 "$PY" benchmarks/bench_bias_grad.py --layer-norm --forward --json "$WORK/bias_grad.json"
     step tests_bias 300 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_bias_grad.py \
       tests/model/test_layer_norm_grad.py tests/train/test_bench.py \
       tests/train/test_prefetch.py tests/train/test_clipping.py
@@ -410,7 +411,11 @@ PYEOF
     # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
     # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail);
     # biasgrad: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1); lngrad: the
-    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads: both; any variant with the
+    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads: both (both measured slower);
+    # splitbias: the 88 biased linear layers' products as plain mm, the bias added in Inductor's next kernel
+    # (DIFFKFC_SPLIT_BIAS=1; cuBLAS's addmm took ~2x the mm's time in an H200's autotuning); native_unfuse: the
+    # same for every biased linear through Inductor's own unfusing (keep_addmm_fused_for_half_dtypes, where the
+    # torch version has it); any variant with the
     # suffix _prof (e.g. split_prof, grads_prof): the same, then a 6-step profile;
     # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16: the
     # weight gradients, K = B·tokens ~8.6k over 512-1,536 outputs, run on 64x64 tiles at ~a quarter of the rate)
@@ -441,6 +446,8 @@ PYEOF
         native_autotune) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_MAX_AUTOTUNE_GEMM=1"
           knobs="$knobs TORCHINDUCTOR_DECOMPOSE_K_THRESHOLD=16"; args="" ;;
         grads) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1 DIFFKFC_LN_GRAD=1"; args="" ;;
+        splitbias) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_BIAS=1"; args="" ;;
+        native_unfuse) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="--inductor-options keep_addmm_fused_for_half_dtypes=false" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       name="train_$v"; k=2  # a variant listed twice (e.g. "native bf16res native": the order's effect) keeps both

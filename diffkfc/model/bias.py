@@ -17,6 +17,14 @@ The forward adds the bias after the product is rounded (a rounding more in bf16)
 gradients are the same sums. Evaluation, sampling and anything without autograd keep
 ``nn.Linear``'s forward; the parameters and checkpoints are ``nn.Linear``'s.
 ``benchmarks/bench_bias_grad.py`` times the sum alone both ways.
+
+``DIFFKFC_SPLIT_BIAS=1`` (opt-in, not yet timed in the training step) asks the other
+question, the forward's: Inductor lowers a biased linear layer to one ``addmm`` on cuBLAS,
+and in an H200's GEMM autotuning (2026-12-24) cuBLAS's ``addmm`` took 48–58 µs for products
+whose plain ``mm`` took 23–26 µs (``[12544, 1024] @ [1024, 512]``, ``[12672, 512] @ [512,
+1024]``). With the switch the training forward is ``F.linear(x, W)`` (an ``mm``) plus the
+bias cast to its dtype, an add Inductor fuses into the next kernel; the bias gradient stays
+autograd's (Inductor's reduction). ``bench_bias_grad.py --forward`` times the two forwards.
 """
 from __future__ import annotations
 
@@ -26,12 +34,18 @@ from torch import nn
 
 from ..switches import env_switch
 
-__all__ = ["Linear", "bias_grad", "bias_grad_sum"]
+__all__ = ["Linear", "bias_grad", "bias_grad_sum", "split_bias"]
 
 
 def bias_grad_sum() -> bool:
     """Whether training takes the bias gradients from :func:`bias_grad` (``DIFFKFC_BIAS_GRAD``)."""
     return env_switch("DIFFKFC_BIAS_GRAD")
+
+
+def split_bias() -> bool:
+    """Whether training adds each bias after its product, for Inductor to fuse, and leaves the bias
+    gradient to autograd (``DIFFKFC_SPLIT_BIAS``)."""
+    return env_switch("DIFFKFC_SPLIT_BIAS")
 
 
 @torch.library.custom_op("diffkfc::bias_grad", mutates_args=())
@@ -66,9 +80,15 @@ class _AddBias(torch.autograd.Function):
 
 class Linear(nn.Linear):
     """``nn.Linear`` whose training forward takes :func:`bias_grad` for the bias gradient
-    where ``DIFFKFC_BIAS_GRAD=1`` (the same parameters; elsewhere ``nn.Linear`` itself)."""
+    where ``DIFFKFC_BIAS_GRAD=1``, or adds the bias as a step of its own where
+    ``DIFFKFC_SPLIT_BIAS=1`` (the same parameters; elsewhere ``nn.Linear`` itself)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.bias is None or not (self.training and torch.is_grad_enabled() and bias_grad_sum()):
+        if self.bias is None or not (self.training and torch.is_grad_enabled()):
             return super().forward(x)
-        return _AddBias.apply(F.linear(x, self.weight), self.bias)
+        if bias_grad_sum():
+            return _AddBias.apply(F.linear(x, self.weight), self.bias)
+        if split_bias():  # Inductor: a plain product, the add fused into what follows
+            y = F.linear(x, self.weight)
+            return y + self.bias.to(y.dtype)
+        return super().forward(x)

@@ -1,4 +1,5 @@
-"""Linear layers whose bias gradient is one ATen column sum (``DIFFKFC_BIAS_GRAD=1``).
+"""Linear layers whose bias gradient is one ATen column sum (``DIFFKFC_BIAS_GRAD=1``), or whose
+bias is added after a plain product (``DIFFKFC_SPLIT_BIAS=1``).
 
 The operator sums over every leading dimension in float32 and returns the bias's dtype; the
 layer gives ``nn.Linear``'s output and gradients (to rounding) in training, ``nn.Linear``
@@ -18,8 +19,12 @@ from ._helpers import (check_compiled_layer, check_compiled_switch_on_gpu, check
 requires_gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
+SWITCHES = ["DIFFKFC_BIAS_GRAD", "DIFFKFC_SPLIT_BIAS"]
+
+
 def test_setting_is_checked(monkeypatch):
     check_switch(monkeypatch, "DIFFKFC_BIAS_GRAD", bias.bias_grad_sum)
+    check_switch(monkeypatch, "DIFFKFC_SPLIT_BIAS", bias.split_bias)
 
 
 @pytest.mark.parametrize("dtype,out", [(torch.float32, torch.float32), (torch.bfloat16, torch.float32),
@@ -49,9 +54,10 @@ def _pair(bias_on: bool = True):
     return ref, lin
 
 
+@pytest.mark.parametrize("env", SWITCHES)
 @pytest.mark.parametrize("autocast", [False, True], ids=["fp32", "bf16"])
-def test_training_layer_matches_nn_linear(monkeypatch, autocast):
-    monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "1")
+def test_training_layer_matches_nn_linear(monkeypatch, autocast, env):
+    monkeypatch.setenv(env, "1")
     ref, lin = _pair()
     x = torch.randn(5, 7, 16, generator=torch.Generator().manual_seed(1))
     y0, dx0, g0 = layer_grads(ref, x, autocast, top=1.0)
@@ -70,9 +76,10 @@ def test_training_layer_matches_nn_linear(monkeypatch, autocast):
     assert y.shape == y0.shape
 
 
+@pytest.mark.parametrize("env", SWITCHES)
 @pytest.mark.parametrize("case", ["switch off", "evaluation", "no grad", "no bias"])
-def test_nn_linear_itself_elsewhere(monkeypatch, case):
-    monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "0" if case == "switch off" else "1")
+def test_nn_linear_itself_elsewhere(monkeypatch, case, env):
+    monkeypatch.setenv(env, "0" if case == "switch off" else "1")
     ref, lin = _pair(bias_on=case != "no bias")
     x = torch.randn(4, 16)
     if case == "evaluation":
@@ -85,22 +92,46 @@ def test_nn_linear_itself_elsewhere(monkeypatch, case):
         assert torch.equal(dx0, dx1) and all(torch.equal(g0[n], g1[n]) for n in g0)
 
 
-def test_the_model_trains_the_same_function(monkeypatch):
+@pytest.mark.parametrize("env", SWITCHES)
+def test_the_model_trains_the_same_function(monkeypatch, env):
     model = tiny_model(dropout=0.0).train()
     assert any(isinstance(m, bias.Linear) for m in model.decoder.modules())
-    check_model_switch(monkeypatch, "DIFFKFC_BIAS_GRAD", model)
+    check_model_switch(monkeypatch, env, model)
 
 
-def test_compiled_without_graph_breaks(monkeypatch):
-    """Dynamo traces the layer's bias add and its backward's operator in one graph (CPU Inductor),
+@pytest.mark.parametrize("env", SWITCHES)
+def test_compiled_without_graph_breaks(monkeypatch, env):
+    """Dynamo traces the layer's bias add (and its backward's operator) in one graph (CPU Inductor),
     and the compiled gradients are the eager ones."""
-    monkeypatch.setenv("DIFFKFC_BIAS_GRAD", "1")
+    monkeypatch.setenv(env, "1")
     _, lin = _pair()
     check_compiled_layer(lin, torch.randn(6, 16, generator=torch.Generator().manual_seed(2)))
 
 
+def test_split_bias_compiles_to_a_plain_product(monkeypatch):
+    """With DIFFKFC_SPLIT_BIAS=1 Inductor's forward calls ``mm`` and adds the bias in its own
+    kernel (fused with the GELU after it); without, it calls ``addmm``."""
+    from torch._inductor.utils import run_and_get_code
+
+    _, lin = _pair()
+    x = torch.randn(6, 16)
+    codes = {}
+    for setting in ("0", "1"):
+        monkeypatch.setenv("DIFFKFC_SPLIT_BIAS", setting)
+        torch._dynamo.reset()
+        fn = torch.compile(lambda t: torch.nn.functional.gelu(lin(t)), fullgraph=True)
+        lin.train()  # the training forward, the weights needing gradients: the switch's path
+        out, code = run_and_get_code(fn, x)
+        codes[setting] = "\n".join(code)
+        torch.testing.assert_close(out, torch.nn.functional.gelu(torch.nn.functional.linear(x, lin.weight, lin.bias)),
+                                   rtol=1e-5, atol=1e-6)
+    assert "addmm" in codes["0"]
+    assert "addmm" not in codes["1"] and "extern_kernels.mm(" in codes["1"]
+
+
 @requires_gpu
-def test_gpu_compiled_training(monkeypatch):
+@pytest.mark.parametrize("env", SWITCHES)
+def test_gpu_compiled_training(monkeypatch, env):
     """The paper model compiled under bf16 autocast on the GPU: the same output and gradients
     (to bf16 rounding) with the switch as without."""
-    check_compiled_switch_on_gpu(monkeypatch, "DIFFKFC_BIAS_GRAD", grad_err=0.05)
+    check_compiled_switch_on_gpu(monkeypatch, env, grad_err=0.05)

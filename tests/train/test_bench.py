@@ -128,8 +128,10 @@ def test_bench_bias_grad_smoke(tmp_path, capsys, repo_script):
     bench = repo_script("benchmarks/bench_bias_grad.py")
     out = tmp_path / "b.json"
     assert bench.main(["--rows", "96", "--cols", "24,40", "--iters", "2", "--device", "cpu", "--layer-norm",
-                       "--json", str(out)]) == 0
+                       "--forward", "--widths", "16:24,24:16", "--json", str(out)]) == 0
     got = json.loads(out.read_text())
+    assert [(r["in"], r["out"]) for r in got["forward"]] == [(16, 24), (24, 16)]
+    assert all(r[k] > 0 for r in got["forward"] for k in ("addmm_us", "mm_add_us", "mm_us"))
     rows = got["rows"]
     assert [(r["rows"], r["cols"]) for r in got["layer_norm"]] == [(96, 24), (96, 40)]
     assert all(r[k] > 0 for r in got["layer_norm"] for k in ("ln_inductor_us", "ln_aten_us", "ln_floor_us"))
@@ -137,6 +139,9 @@ def test_bench_bias_grad_smoke(tmp_path, capsys, repo_script):
     assert all(r[k] > 0 for r in rows for k in ("inductor_us", "aten_us", "mm_us", "floor_us"))
     with pytest.raises(SystemExit):
         bench.main(["--rows", "0", "--device", "cpu"])
+    for bad in ("16", "16:0", "a:b"):
+        with pytest.raises(SystemExit):
+            bench.main(["--rows", "96", "--device", "cpu", "--forward", "--widths", bad])
 
 
 def test_bench_bias_grad_keeps_a_graph_per_shape(repo_script):
