@@ -91,6 +91,20 @@ step() {  # step NAME LIMIT_S CMD...
 }
 
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv 2>&1 | tee -a "$LOG"
+# Inductor's compile cache across machines (a fresh machine compiles each variant of the step for
+# ~250 s): INDUCTOR_CACHE_IN=.carry/inductor_cache.tar.gz (carried) is unpacked into the cache folder
+# first; INDUCTOR_CACHE_OUT=1 packs the folder into $OUT at the end where it fits what comes back
+# (16 MiB). The cache's keys hold the graph, the settings, torch's version and the card's name, so a
+# changed model or another card misses rather than reusing a wrong kernel.
+CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/torchinductor_$(whoami)}
+if [ -n "${INDUCTOR_CACHE_IN:-}" ]; then
+  if [ -f "$INDUCTOR_CACHE_IN" ]; then
+    mkdir -p "$CACHE_DIR" && tar -xzf "$INDUCTOR_CACHE_IN" -C "$CACHE_DIR" \
+      && echo "inductor cache: unpacked $INDUCTOR_CACHE_IN ($(du -sh "$CACHE_DIR" | cut -f1)) into $CACHE_DIR" | tee -a "$LOG"
+  else
+    echo "inductor cache: $INDUCTOR_CACHE_IN not found (carry it); compiling from scratch" | tee -a "$LOG"
+  fi
+fi
 # SKIP_BUILD=1: parts that need no CUDA extension (the Triton / Inductor layers, the hash dropout)
 [ "${SKIP_BUILD:-0}" = 1 ] || step build 300 "$PY" setup.py build_ext --inplace
 "$PY" -c "import torch, diffkfc.ops as o; print('torch', torch.__version__, o.extension_status(), o.available_backends('cuda'))" 2>&1 | tee -a "$LOG"
@@ -598,6 +612,16 @@ done
 
 tar -czf "$FINAL/targets_$PART.tar.gz" -C "$WORK" . 2>/dev/null || true
 rm -f "$LIVE"
+if [ "${INDUCTOR_CACHE_OUT:-0}" = 1 ] && [ -d "$CACHE_DIR" ]; then
+  tar -czf "$WORK/inductor_cache.tar.gz" -C "$CACHE_DIR" . 2>/dev/null
+  size=$(stat -c %s "$WORK/inductor_cache.tar.gz" 2>/dev/null || echo 0)
+  if [ "$size" -gt 0 ] && [ "$size" -le $((16 * 1024 * 1024 - 4096)) ]; then
+    mv "$WORK/inductor_cache.tar.gz" "$FINAL/inductor_cache.tar.gz"
+    echo "inductor cache: $((size / 1024)) KiB packed into \$OUT/inductor_cache.tar.gz" | tee -a "$LOG"
+  else
+    echo "inductor cache: $((size / 1024)) KiB packed, over the 16 MiB that comes back; not returned" | tee -a "$LOG"
+  fi
+fi
 echo "=== summary" | tee -a "$LOG"
 "$PY" - "$WORK" <<'EOF' 2>&1 | tee -a "$LOG"
 import json, pathlib, sys
