@@ -17,6 +17,10 @@ with ``torch.utils.flop_counter`` on every prepared batch during the warm-up; th
 matmul rate is measured in the run (``bench_sample.matmul_rate``: bf16 8192² on CUDA), and
 each row reports the achieved fraction. Random (untrained) weights.
 
+Several runs may share one GPU (``--take-turns FOLDER --parties N``,
+:mod:`timing_turns`): they compile and warm up side by side, then each measures the matmul
+rate and times its steps while the others wait.
+
     python benchmarks/bench_train.py --preset small --batch-size 64
     python benchmarks/bench_train.py --preset paper --batch-size 64 --json paper.json
     python benchmarks/bench_train.py --preset tiny --batch-size 8 --steps 5 --device cpu
