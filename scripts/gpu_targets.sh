@@ -431,9 +431,9 @@ PYEOF
     # same for every biased linear through Inductor's own unfusing (keep_addmm_fused_for_half_dtypes, where the
     # torch version has it); any variant with the
     # suffix _prof (e.g. split_prof, grads_prof): the same, then a 6-step profile;
-    # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16: the
-    # weight gradients, K = B·tokens ~8.6k over 512-1,536 outputs, run on 64x64 tiles at ~a quarter of the rate)
-    # against cuBLAS for every product (its compile takes longer: run it alone on a warm machine)
+    # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16)
+    # against cuBLAS for every product; on an H200 (2026-12-24) timing 29 products took 463 s and the call's
+    # 600 s ended inside the first graph, so it does not fit a call (cuBLAS won the weight gradients anyway)
     # TRAIN_PARALLEL=1: the variants side by side (bench_train --take-turns: they compile together, then time
     # one at a time, nothing else on the GPU), so that a call's 600 s hold more than two compiles
     names=(); knob_list=(); arg_list=()
