@@ -47,6 +47,7 @@
 #     bash scripts/gpu_targets.sh dropout_quick    # the hash dropout's and prefetch's GPU tests; layers with Philox / hash
 #                                                  # dropout ($LAYER_VARIANTS, e.g. triton_opaque:0:0:hash)
 #     bash scripts/gpu_targets.sh dropout_tests    # those GPU tests alone (e.g. `dropout_tests train_dropout`)
+#     bash scripts/gpu_targets.sh bias_forward     # a biased linear + GELU: cuBLAS's addmm against mm + a fused add
 #     bash scripts/gpu_targets.sh bias_grad        # the bias gradient's column sum (Inductor / ATen / cuBLAS) and the
 #                                                  # DIFFKFC_BIAS_GRAD switch's GPU tests (then train_dropout biasgrad)
 #     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
@@ -404,6 +405,11 @@ PYEOF
     step tests_bias 300 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_bias_grad.py \
       tests/model/test_layer_norm_grad.py tests/train/test_bench.py \
       tests/train/test_prefetch.py tests/train/test_clipping.py
+    ;;
+  bias_forward)  # a biased linear + GELU as cuBLAS's addmm and as mm + an add Inductor fuses (DIFFKFC_SPLIT_BIAS), alone
+    # (~30 s; before `TRAIN_PARALLEL=1 ... train_dropout` in one call)
+    step bench_bias_forward 120 "$PY" benchmarks/bench_bias_grad.py --forward --rows 8576,12544 --cols 512 \
+      --json "$WORK/bias_forward.json"
     ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
     # shellcheck disable=SC2086
