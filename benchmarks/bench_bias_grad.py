@@ -41,6 +41,9 @@ from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from dynamo_limits import raise_recompile_limit  # noqa: E402  (the compiled rows: one graph per shape)
+
 
 def host_ms(fn, iters: int) -> float:
     fn()
@@ -48,17 +51,6 @@ def host_ms(fn, iters: int) -> float:
     for _ in range(iters):
         fn()
     return 1e3 * (time.perf_counter() - t0) / iters
-
-
-def raise_recompile_limit(shapes: int) -> None:
-    """The compiled rows specialise on each shape (``dynamic=False``): Dynamo must keep one graph per
-    shape, or past its limit (8) it runs the function eagerly and the "inductor" rows time ATen
-    (2026-12-24: the rows past the eighth shape read 2-8x slow that way)."""
-    import torch._dynamo.config as dynamo_config
-
-    for name in ("recompile_limit", "cache_size_limit"):
-        if hasattr(dynamo_config, name):
-            setattr(dynamo_config, name, max(getattr(dynamo_config, name), shapes + 1))
 
 
 def variants() -> dict:
@@ -179,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     if min(rows + cols) < 1 or a.iters < 1:
         p.error("--rows, --cols and --iters must be >= 1")
     device = torch.device(a.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    raise_recompile_limit(len(rows) * max(len(cols), len(widths)))
+    raise_recompile_limit(len(rows) * max(len(cols), len(widths)) + 1)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     if device.type == "cuda":
         from bench_attention import gpu_ms as timer

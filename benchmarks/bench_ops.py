@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -180,16 +181,6 @@ def make_inputs(case: AttnCase, dtype, device, seed=0):
     return q, k, v, valid
 
 
-def _raise_recompile_limit(limit: int = 256) -> None:
-    """Every case and dtype compiles flex_attention anew; past dynamo's recompile limit
-    (8 by default) it silently falls back to an unfused dense implementation."""
-    import torch._dynamo
-
-    for name in ("recompile_limit", "cache_size_limit"):  # the name changed across torch versions
-        if hasattr(torch._dynamo.config, name):
-            setattr(torch._dynamo.config, name, max(getattr(torch._dynamo.config, name), limit))
-
-
 def flex_impl(case: AttnCase, valid, device):
     """flex_attention with a block mask for the band & valid pattern (GPU only)."""
     from torch.nn.attention.flex_attention import create_block_mask, flex_attention
@@ -203,7 +194,11 @@ def flex_impl(case: AttnCase, valid, device):
     bm = create_block_mask(mask_mod, case.batch, None, case.n, case.n, device=device)
     torch.cuda.synchronize()
     build_ms = (time.perf_counter() - t0) * 1e3
-    _raise_recompile_limit()
+    # every case and dtype compiles flex_attention anew
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from dynamo_limits import raise_recompile_limit
+
+    raise_recompile_limit(256)
     compiled = torch.compile(flex_attention)
 
     def run(q, k, v):

@@ -581,11 +581,10 @@ def main(argv=None) -> int:
     if args.shapes != "auto" and not args.compile:
         p.error("--shapes needs --compile")
     if args.shapes == "static":  # a graph per padded length: Dynamo must keep them all
-        import torch._dynamo.config as dynamo_config
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from dynamo_limits import raise_recompile_limit
 
-        for name in ("recompile_limit", "cache_size_limit"):
-            if hasattr(dynamo_config, name):
-                setattr(dynamo_config, name, max(getattr(dynamo_config, name), 32))
+        raise_recompile_limit(32)
     if args.step_graphs and args.compile_mode in ("reduce-overhead", "max-autotune"):
         p.error(f"--step-graphs records the whole step as one CUDA graph; --compile-mode {args.compile_mode} "
                 "would record graphs inside it")
