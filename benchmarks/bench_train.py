@@ -199,6 +199,8 @@ def _run(args, path: str, device: torch.device) -> dict:
             marks.append(StepClock.mark(device))
         return out
 
+    if args.warm_cache is not None:  # fill the compile cache for a share of the lengths, then stop
+        return _warm_cache(args, prepared, one, step)
     # correctness first: a finite loss and weights that move
     before = [p.detach().clone() for p in net.parameters()]
     terms = one(0)
@@ -289,6 +291,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         "ema_every": args.ema_every,
         "knobs": {k: v for k, v in sorted(os.environ.items()) if k.startswith(("DIFFKFC_", "TORCHINDUCTOR_"))},
         "step_graphs": _graph_report(step),
+        "compile_counters": compile_counters() if path == "fast" and args.compile else {},
         "mean_padded_frames": sum(int(b.features.shape[1]) for b, _ in prepared) / len(prepared),
         "mean_frames": sum(float(b.lengths.float().mean()) for b, _ in prepared) / len(prepared),
         "weights": "random",
@@ -354,6 +357,39 @@ class StepClock:
         if marks and isinstance(marks[0], torch.cuda.Event):
             return [a.elapsed_time(b) for a, b in zip(marks[:-1], marks[1:])]
         return [1e3 * (b - a) for a, b in zip(marks[:-1], marks[1:])]
+
+
+def _warm_cache(args, prepared, one, step) -> dict:
+    """``--warm-cache I/K``: one step of each batch whose padded length is the I-th, (I + K)-th, ...
+    of the distinct lengths in the order they come (their compiles land in Inductor's on-disk
+    cache, which a later run of the same settings reads back), nothing timed."""
+    index, parts = args.warm_cache
+    lengths = list(dict.fromkeys(int(b.features.shape[1]) for b, _ in prepared))
+    mine = lengths[index::parts]
+    t0 = time.perf_counter()
+    for n in mine:
+        i = next(j for j, (b, _) in enumerate(prepared) if int(b.features.shape[1]) == n)
+        one(i)
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    seconds = time.perf_counter() - t0
+    print(f"warm cache {index}/{parts}: padded lengths {mine} of {lengths} compiled in {seconds:.0f} s", flush=True)
+    return {"preset": args.preset, "path": "fast", "warm_cache": f"{index}/{parts}", "padded_lengths": mine,
+            "all_padded_lengths": lengths, "compile_s": seconds, "compile_counters": compile_counters()}
+
+
+def compile_counters() -> dict:
+    """Inductor's FX-graph and AOTAutograd cache hits and misses in this process (a run after
+    ``--warm-cache`` runs should hit)."""
+    try:
+        from torch._dynamo.utils import counters
+    except ImportError:  # pragma: no cover
+        return {}
+    keep = ("fxgraph_cache_hit", "fxgraph_cache_miss", "fxgraph_cache_bypass")
+    out = {k: int(v) for k, v in counters["inductor"].items() if k in keep}
+    out.update({f"aot_{k}": int(v) for k, v in counters["aot_autograd"].items()
+                if k in ("autograd_cache_hit", "autograd_cache_miss", "autograd_cache_bypass")})
+    return out
 
 
 def _graph_report(step) -> dict | None:
@@ -537,6 +573,10 @@ def main(argv=None) -> int:
                    help="with --compile: the lengths as diffkfc train compiles them (auto: the first padded "
                         "length static, then one dynamic-length graph), one static graph per padded length, "
                         "or one dynamic graph")
+    p.add_argument("--warm-cache", default=None, metavar="I/K",
+                   help="with --compile: compile only the I-th of every K distinct padded lengths (one step each, "
+                        "nothing timed), filling Inductor's on-disk cache; K such runs side by side, then the timed "
+                        "run reads the compiles back (--shapes static: a graph per length)")
     p.add_argument("--step-graphs", action="store_true",
                    help="the fast path's whole step (loss, backward, clipping, Adam) as one CUDA graph per batch "
                         "shape, as diffkfc train --step-graphs (with --compile: the default mode)")
@@ -580,6 +620,20 @@ def main(argv=None) -> int:
         p.error("--parties needs --take-turns FOLDER")
     if args.shapes != "auto" and not args.compile:
         p.error("--shapes needs --compile")
+    if args.warm_cache is not None:
+        try:
+            index, parts = (int(x) for x in args.warm_cache.split("/"))
+        except ValueError:
+            p.error(f"--warm-cache wants I/K (e.g. 0/6), got {args.warm_cache!r}")
+        if not 0 <= index < parts:
+            p.error(f"--warm-cache I/K needs 0 <= I < K, got {args.warm_cache!r}")
+        if not args.compile:
+            p.error("--warm-cache needs --compile")
+        if args.paths.replace(" ", "") != "fast":
+            p.error("--warm-cache fills the fast path's compile cache: use it with --paths fast")
+        if args.take_turns:
+            p.error("--warm-cache times nothing: it takes no --take-turns")
+        args.warm_cache = (index, parts)
     if args.shapes == "static":  # a graph per padded length: Dynamo must keep them all
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from dynamo_limits import raise_recompile_limit
@@ -610,6 +664,12 @@ def _main(args, p, device, matmul_rate) -> int:
         print(f"measured matmul rate: {rate['tflops']:.1f} TFLOP/s ({rate['dtype']} {rate['n']}²)")
         return rate
 
+    if args.warm_cache is not None:  # compiles only: no rate, no timing
+        row = run(args, "fast")
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "results": [row]}, fh, indent=2)
+        return 0
     # with --take-turns the rate is measured in this party's turn (the others' compiles and warm-up
     # steps would share the GPU before it), after the timed steps
     rate = None if args.turns is not None else measure_rate()

@@ -440,6 +440,7 @@ PYEOF
     # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16)
     # against cuBLAS for every product; on an H200 (2026-12-24) timing 29 products took 463 s and the call's
     # 600 s ended inside the first graph, so it does not fit a call (cuBLAS won the weight gradients anyway)
+    # *_static with TRAIN_PARALLEL=1: $WARM_PARTS runs first compile a share of the lengths each (--warm-cache)
     # TRAIN_PARALLEL=1: the variants side by side (bench_train --take-turns: they compile together, then time
     # one at a time, nothing else on the GPU), so that a call's 600 s hold more than two compiles
     names=(); knob_list=(); arg_list=()
@@ -481,8 +482,22 @@ PYEOF
     for i in "${!names[@]}"; do
       name=${names[$i]}
       # shellcheck disable=SC2086
-      run_variant() { step "$name" "$limit" env ${knob_list[$i]} "$PY" $T --paths fast --compile --step-graphs \
-        --length-bucket 32 --group-by-length 50 ${arg_list[$i]} ${TRAIN_ARGS:-} $turns --json "$WORK/$name.json"; }
+      run_variant() {
+        # a static variant run side by side first fills the compile cache: $WARM_PARTS runs at once (default 6),
+        # each compiling its share of the padded lengths (bench_train --warm-cache I/K); the timed run reads
+        # them back (a static run alone compiles six graphs one after the other, ~100 s each)
+        if [ -n "$turns" ] && [[ " ${arg_list[$i]} " == *" --shapes static "* ]]; then
+          local parts=${WARM_PARTS:-6} w
+          for ((w = 0; w < parts; w++)); do
+            step "${name}_warm$w" "${WARM_LIMIT:-330}" env ${knob_list[$i]} "$PY" $T --paths fast --compile \
+              --step-graphs --length-bucket 32 --group-by-length 50 ${arg_list[$i]} ${TRAIN_ARGS:-} \
+              --warm-cache "$w/$parts" --json "$WORK/${name}_warm$w.json" &
+          done
+          wait
+        fi
+        step "$name" "$limit" env ${knob_list[$i]} "$PY" $T --paths fast --compile --step-graphs \
+          --length-bucket 32 --group-by-length 50 ${arg_list[$i]} ${TRAIN_ARGS:-} $turns --json "$WORK/$name.json"
+      }
       if [ -n "$turns" ]; then
         (run_variant; echo "$FAILED" >"$WORK/$name.failed") &
       else
@@ -636,13 +651,18 @@ for f in sorted(work.glob("*.json")):
     d = json.loads(f.read_text())
     if "results" in d:  # bench_train
         for r in d["results"]:
+            if "warm_cache" in r:  # --warm-cache: compiles only
+                print(f"{f.stem}: warm cache {r['warm_cache']} lengths {r['padded_lengths']} {r['compile_s']:.0f} s "
+                      f"{r.get('compile_counters')}")
+                continue
             print(f"{f.stem}: {r['path']:>9} {r['precision']} compiled={r['compiled']} {r.get('compile_mode') or ''} "
                   f"{r['ms_per_step']:.1f} ms/step (median {r.get('step_ms_median', float('nan')):.2f}, "
                   f"max {r.get('step_ms_max', float('nan')):.2f}) {r['samples_per_s']:.0f} samples/s "
                   f"{100 * r.get('fraction_of_matmul', 0):.1f} % of matmul"
                   + (f" step graphs {r['step_graphs']}" if r.get("step_graphs") else "")
                   + (f" gc {r['gc_pauses']}" if r.get("gc_pauses") else "")
-                  + (f" knobs {r['knobs']}" if r.get("knobs") else ""))
+                  + (f" knobs {r['knobs']}" if r.get("knobs") else "")
+                  + (f" compile {r['compile_counters']}" if r.get("compile_counters") else ""))
         if d.get("ratio_reference_over_fast"):
             print(f"{f.stem}: reference/fast = {d['ratio_reference_over_fast']:.2f}x")
     elif "matmul" in d:  # bench_sample
@@ -667,6 +687,13 @@ for f in sorted(work.glob("*.json")):
             print(f"layer {r['attention']} fallback_random={int(r['fallback_random'])} "
                   f"mix_order={int(r['mix_order_reduction'])} dropout={r.get('dropout', 'native')}: "
                   f"{r['ms']:.3f} ms ({r['ms_per_layer']:.3f} a layer)")
+    elif "forward" in d or "layer_norm" in d:  # bench_bias_grad
+        for r in d.get("rows", []):
+            print(f"bias sum {r['rows']}x{r['cols']}: inductor {r['inductor_us']:.2f} aten {r['aten_us']:.2f} "
+                  f"mm {r['mm_us']:.2f} floor {r['floor_us']:.2f} us")
+        for key in ("layer_norm", "forward"):
+            for r in d.get(key) or []:
+                print(f"{key} {r}")
     elif "rows" in d:  # bench_ops
         for r in d["rows"]:
             x = r.get("extra") or {}
