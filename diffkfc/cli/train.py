@@ -19,7 +19,7 @@ import argparse
 import logging
 
 from diffkfc.training import TrainConfig, train
-from diffkfc.training.config import COMPILE_MODES, PRECISIONS, TEXT_ENCODERS
+from diffkfc.training.config import COMPILE_MODES, COMPILE_SHAPES, PRECISIONS, TEXT_ENCODERS
 
 __all__ = ["TrainConfig", "train", "add_arguments", "run_from_args", "config_from_args"]
 
@@ -55,6 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="torch.compile mode with --compile (reduce-overhead: CUDA graphs per shape, use with "
                         "--length-bucket; paper preset, batch 64, one H200: 20.3 ms per step against 30.0 "
                         "without, benchmarks/RESULTS.md)")
+    g.add_argument("--compile-shapes", default=d.compile_shapes, choices=COMPILE_SHAPES,
+                   help="with --compile: auto (the default: with --length-bucket the first padded length static, "
+                        "one dynamic-length graph for the rest), static (a graph per padded length, ~100 s of "
+                        "compile each for the paper preset, cached on disk; faster steps) or dynamic")
     g.add_argument("--step-graphs", action="store_true", default=False,
                    help="record the whole step (loss, backward, clipping, Adam) as one CUDA graph per batch shape "
                         "and replay it: the host costs a few launches per step (CUDA, one process; with "
@@ -135,7 +139,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         data=args.data, out=args.out, resume=args.resume, overwrite=args.overwrite, preset=args.preset,
         text_encoder=args.text_encoder, text_encoder_path=args.text_encoder_path, device=args.device,
         num_workers=args.num_workers, max_steps=args.max_steps, augment=args.augment, compile=args.compile,
-        compile_mode=args.compile_mode, step_graphs=args.step_graphs, **given,
+        compile_mode=args.compile_mode, compile_shapes=args.compile_shapes, step_graphs=args.step_graphs, **given,
     )
 
 

@@ -10,6 +10,8 @@ __all__ = ["TrainConfig", "PRECISIONS", "TEXT_ENCODERS"]
 
 PRECISIONS = ("auto", "bf16", "fp32")
 COMPILE_MODES = ("", "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+#: How ``compile`` treats the padded lengths (:attr:`TrainConfig.compile_shapes`).
+COMPILE_SHAPES = ("auto", "static", "dynamic")
 TEXT_ENCODERS = ("minilm", "clip", "hash")
 
 
@@ -68,6 +70,12 @@ class TrainConfig:
             ``length_bucket``: the first padded length compiles a graph of its own, the
             second one graph with a dynamic length that every later length reuses (the
             global DMA block passes the constant ``ops.GLOBAL_SPAN``). Checkpoints hold the bare network's weights either way.
+        compile_shapes: how ``compile`` treats the padded lengths: ``"auto"`` (the default:
+            as above with ``length_bucket``, else one dynamic graph), ``"static"`` (a graph of
+            its own per padded length, each compiled when its length first comes: ~100 s
+            each for the ``paper`` preset on a 16-core host, cached on disk for later runs;
+            kernels that know their sizes, faster per step) or ``"dynamic"`` (one graph for
+            every length). Use ``"static"`` with ``length_bucket``.
         compile_mode: ``torch.compile``'s ``mode`` with ``compile`` (``""`` = its default;
             ``"reduce-overhead"`` records CUDA graphs per shape: use with
             ``length_bucket``).
@@ -122,6 +130,7 @@ class TrainConfig:
     placement_drop: float = 0.2
     compile: str = ""
     compile_mode: str = ""
+    compile_shapes: str = "auto"
     length_bucket: int = 0
     group_by_length: int = 0
     step_graphs: bool = False
@@ -157,6 +166,14 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
         if self.compile_mode and not self.compile:
             raise ValueError("TrainConfig.compile_mode needs compile (a torch.compile backend, e.g. 'inductor')")
+        if self.compile_shapes not in COMPILE_SHAPES:
+            raise ValueError(f"TrainConfig.compile_shapes must be one of {COMPILE_SHAPES}, got {self.compile_shapes!r}")
+        if self.compile_shapes != "auto" and not self.compile:
+            raise ValueError(f"TrainConfig.compile_shapes={self.compile_shapes!r} needs compile (a torch.compile "
+                             "backend, e.g. 'inductor')")
+        if self.compile_shapes == "static" and not self.length_bucket:
+            raise ValueError("TrainConfig.compile_shapes='static' needs length_bucket (without it every batch length "
+                             "would compile a graph of its own)")
         if not isinstance(self.step_graphs, bool):
             raise ValueError(f"TrainConfig.step_graphs must be a bool, got {self.step_graphs!r}")
         if self.step_graphs and self.compile_mode in ("reduce-overhead", "max-autotune"):

@@ -48,7 +48,7 @@ from .config import TrainConfig
 from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_generator, step_seed
 from .ddp import DistContext, init_distributed, resolve_device
 from .ema import EMA
-from .losses import compile_loss, compile_options
+from .losses import compile_loss, compile_options, padded_length_count, raise_recompile_limit
 from .prefetch import prefetch_to_device
 from .state import capture_rng, restore_rng, weights_digest
 from .text import ensure_text_cache
@@ -345,8 +345,11 @@ class Trainer:
         if cfg.compile:
             kw = compile_options(cfg.compile, cfg.compile_mode)
             # with length buckets a few static shapes; without, dynamic shapes (the global DMA
-            # window still specialises on N: past dynamo's recompile limit it runs eagerly)
-            dynamic = None if cfg.length_bucket else True
+            # window still specialises on N: past dynamo's recompile limit it runs eagerly);
+            # compile_shapes="static": a graph per padded length, all of them kept
+            dynamic = {"auto": None if cfg.length_bucket else True, "static": False, "dynamic": True}[cfg.compile_shapes]
+            if cfg.compile_shapes == "static":
+                raise_recompile_limit(padded_length_count(dataset.max_length, cfg.length_bucket) + 4)
             if ctx.distributed:  # the DDP module compiled, after DDP as torch recommends
                 self.model = torch.compile(self.model, backend=cfg.compile, dynamic=dynamic, **kw)
             else:  # the whole loss: network, forward process and kinematic losses in one graph

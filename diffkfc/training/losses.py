@@ -356,6 +356,25 @@ def _compiler_failures() -> tuple[type, ...]:
     return tuple(kinds)
 
 
+def raise_recompile_limit(limit: int) -> None:
+    """Keep at least ``limit`` compiled graphs per function (never lowers the setting). Past
+    Dynamo's limit (8 by default) a ``dynamic=False`` function runs eagerly from then on."""
+    import torch._dynamo.config as dynamo_config
+
+    for name in ("recompile_limit", "cache_size_limit"):  # the name changed across torch versions
+        if hasattr(dynamo_config, name):
+            setattr(dynamo_config, name, max(getattr(dynamo_config, name), int(limit)))
+
+
+def padded_length_count(max_frames: int, bucket: int, offset: int = 2) -> int:
+    """How many padded lengths ``collate_motions(pad_multiple=bucket, pad_offset=offset,
+    max_frames=max_frames)`` can give: the multiples of ``bucket`` up to ``max_frames + offset``,
+    and ``max_frames`` itself (at most)."""
+    if bucket < 1 or max_frames < 1:
+        raise ValueError(f"padded_length_count: max_frames and bucket must be >= 1, got {max_frames}, {bucket}")
+    return -(-(int(max_frames) + int(offset) % int(bucket)) // int(bucket)) + 1
+
+
 def inductor_workarounds(backend: str) -> dict:
     """Inductor settings the training step needs on the installed torch: ``{}`` for another
     backend or a torch without the setting.

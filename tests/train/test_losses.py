@@ -330,3 +330,19 @@ def test_compile_options_turn_off_mix_order_reductions_under_the_callers_setting
         assert compile_options("inductor", "", {"triton.mix_order_reduction": True}) == {
             "options": {"triton.mix_order_reduction": True}}
         assert CompiledLoss("inductor")._kw["options"] == off
+
+
+@pytest.mark.parametrize("max_frames,bucket,offset", [(196, 32, 2), (196, 16, 2), (120, 32, 0), (31, 32, 2), (64, 1, 2)])
+def test_padded_length_count_bounds_the_lengths_collate_gives(max_frames, bucket, offset):
+    """Every length 1..max_frames padded as collate_motions pads it: at most padded_length_count
+    distinct lengths (the static compile's recompile limit comes from it), and for the t2m
+    bucket of 32 exactly the lengths a run sees, 30 (padded to 30) to 196."""
+    from diffkfc.data.humanml3d import bucket_length
+    from diffkfc.training.losses import padded_length_count
+
+    got = {bucket_length(n, bucket, offset, max_frames) for n in range(1, max_frames + 1)}
+    assert len(got) <= padded_length_count(max_frames, bucket, offset) <= len(got) + 1
+    if (max_frames, bucket, offset) == (196, 32, 2):
+        assert sorted(got) == [30, 62, 94, 126, 158, 190, 196]
+    with pytest.raises(ValueError, match="bucket must be >= 1"):
+        padded_length_count(max_frames, 0)

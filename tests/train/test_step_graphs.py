@@ -92,6 +92,10 @@ def test_cli_flag_reaches_the_config():
     add_arguments(parser)
     assert config_from_args(parser.parse_args(["--data", "d", "--compile", "--step-graphs"])).step_graphs is True
     assert config_from_args(parser.parse_args(["--data", "d"])).step_graphs is False
+    cfg = config_from_args(parser.parse_args(["--data", "d", "--compile", "--length-bucket", "32",
+                                              "--compile-shapes", "static"]))
+    assert (cfg.compile, cfg.compile_shapes, cfg.length_bucket) == ("inductor", "static", 32)
+    assert config_from_args(parser.parse_args(["--data", "d"])).compile_shapes == "auto"
     with pytest.raises(ValueError, match="step_graphs"):
         config_from_args(parser.parse_args(["--data", "d", "--compile", "--compile-mode", "reduce-overhead",
                                             "--step-graphs"]))

@@ -88,6 +88,34 @@ def test_compiled_training_matches_eager(tiny_data, tmp_path):
         TrainConfig(compile_mode="reduce-overhead")
 
 
+def test_compile_shapes_is_checked_and_static_keeps_a_graph_per_length(tiny_data, tmp_path):
+    """``compile_shapes``: one of auto / static / dynamic, only with ``compile``, and static only
+    with ``length_bucket``; a static run raises Dynamo's recompile limit past the number of
+    padded lengths the data can give (else the lengths past the eighth would run eagerly)."""
+    import torch._dynamo.config as dynamo_config
+
+    from diffkfc.data import MotionDataset
+    from diffkfc.training.losses import padded_length_count
+
+    with pytest.raises(ValueError, match="compile_shapes must be one of"):
+        TrainConfig(compile="inductor", compile_shapes="fixed")
+    with pytest.raises(ValueError, match="compile_shapes='static' needs compile"):
+        TrainConfig(compile_shapes="static", length_bucket=32)
+    with pytest.raises(ValueError, match="needs length_bucket"):
+        TrainConfig(compile="inductor", compile_shapes="static")
+    name = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
+    before = getattr(dynamo_config, name)
+    try:
+        setattr(dynamo_config, name, 2)
+        run = train(tiny_config(tiny_data, tmp_path / "static", max_steps=2, log_every=1, length_bucket=4,
+                                compile="aot_eager", compile_shapes="static"))
+        assert load_checkpoint(run, use_ema=False).model is not None
+        max_length = int(MotionDataset(tiny_data, "train").max_length)
+        assert getattr(dynamo_config, name) >= padded_length_count(max_length, 4) + 4 > 2
+    finally:
+        setattr(dynamo_config, name, before)
+
+
 def test_length_buckets_train(tiny_data, tmp_path):
     """length_bucket pads batches to a multiple of its frames (masked out): the run trains and
     resumes exactly like any other (the padding is part of the deterministic batch)."""
