@@ -161,3 +161,45 @@ def test_bench_bias_grad_keeps_a_graph_per_shape(repo_script):
         assert getattr(dynamo_config, name) == 64
     finally:
         setattr(dynamo_config, name, saved)
+
+
+def test_bench_train_warm_cache_checks_its_argument(repo_script):
+    bench = repo_script("benchmarks/bench_train.py")
+    for bad in (["--warm-cache", "2/2", "--compile"], ["--warm-cache", "x", "--compile"], ["--warm-cache", "0/2"],
+                ["--warm-cache", "0/2", "--compile", "--paths", "fast,reference"],
+                ["--warm-cache", "0/2", "--compile", "--paths", "fast", "--take-turns", "t", "--parties", "2"]):
+        with pytest.raises(SystemExit):
+            bench.main(["--preset", "tiny", "--device", "cpu", *bad])
+
+
+@pytest.mark.slow
+def test_bench_train_warm_cache_runs_fill_the_timed_runs_compiles(tmp_path):
+    """Two ``--warm-cache I/2`` runs side by side compile the static graphs of their lengths
+    into Inductor's on-disk cache and time nothing; the timed ``--shapes static`` run after them
+    reads every graph back (hits, no miss)."""
+    import os
+    import subprocess
+    import sys
+
+    from .conftest import REPO, run_process_group
+
+    args = ["benchmarks/bench_train.py", "--preset", "tiny", "--batch-size", "4", "--steps", "4", "--warmup", "1",
+            "--device", "cpu", "--paths", "fast", "--compile", "--shapes", "static", "--length-bucket", "8",
+            "--min-frames", "30", "--max-frames", "48", "--group-by-length", "4"]
+    cmd = [sys.executable]
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "cache"), OMP_NUM_THREADS="1")
+    warm = [subprocess.Popen([*cmd, *args, "--warm-cache", f"{i}/2", "--json", str(tmp_path / f"w{i}.json")], env=env,
+                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    for p in warm:
+        out, _ = p.communicate(timeout=600)
+        assert p.returncode == 0, out[-3000:]
+    shares = [json.loads((tmp_path / f"w{i}.json").read_text())["results"][0] for i in range(2)]
+    lengths = shares[0]["all_padded_lengths"]
+    assert sorted(shares[0]["padded_lengths"] + shares[1]["padded_lengths"]) == sorted(lengths)
+    assert all(s["compile_counters"].get("fxgraph_cache_miss", 0) >= 1 for s in shares if s["padded_lengths"])
+    done = run_process_group([*cmd, *args, "--json", str(tmp_path / "t.json")], env=env, cwd=REPO, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:]
+    row = json.loads((tmp_path / "t.json").read_text())["results"][0]
+    assert row["compile_counters"].get("fxgraph_cache_miss", 0) == 0, row["compile_counters"]
+    assert row["compile_counters"].get("fxgraph_cache_hit", 0) >= len(lengths), row["compile_counters"]
