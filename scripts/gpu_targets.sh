@@ -440,6 +440,8 @@ PYEOF
     # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16)
     # against cuBLAS for every product; on an H200 (2026-12-24) timing 29 products took 463 s and the call's
     # 600 s ended inside the first graph, so it does not fit a call (cuBLAS won the weight gradients anyway)
+    # native_multi: Inductor's multi-kernels (persistent and looped variants of each reduction, the faster picked
+    # at run time per size: the dynamic-length graph's reductions without a static size);
     # *_static with TRAIN_PARALLEL=1: $WARM_PARTS runs first compile a share of the lengths each (--warm-cache)
     # TRAIN_PARALLEL=1: the variants side by side (bench_train --take-turns: they compile together, then time
     # one at a time, nothing else on the GPU), so that a call's 600 s hold more than two compiles
@@ -462,6 +464,7 @@ PYEOF
         bf16res_clip) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BF16_RESIDUAL=1 DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         clipadam) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         native_pdl) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_ENABLE_PDL=1"; args="" ;;
+        native_multi) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_MULTI_KERNEL=1"; args="" ;;
         biasgrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="" ;;
         lngrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_LN_GRAD=1"; args="" ;;
         native_autotune) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_MAX_AUTOTUNE_GEMM=1"
