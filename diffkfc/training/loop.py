@@ -349,7 +349,8 @@ class Trainer:
             # compile_shapes="static": a graph per padded length, all of them kept
             dynamic = {"auto": None if cfg.length_bucket else True, "static": False, "dynamic": True}[cfg.compile_shapes]
             if cfg.compile_shapes == "static":
-                raise_recompile_limit(padded_length_count(dataset.max_length, cfg.length_bucket) + 4)
+                raise_recompile_limit(padded_length_count(dataset.max_length, cfg.length_bucket,
+                                                          DiffKFC.CONDITION_TOKENS) + 4)
             if ctx.distributed:  # the DDP module compiled, after DDP as torch recommends
                 self.model = torch.compile(self.model, backend=cfg.compile, dynamic=dynamic, **kw)
             else:  # the whole loss: network, forward process and kinematic losses in one graph
