@@ -200,7 +200,7 @@ def _run(args, path: str, device: torch.device) -> dict:
         return out
 
     if args.warm_cache is not None:  # fill the compile cache for a share of the lengths, then stop
-        return _warm_cache(args, prepared, one, step)
+        return _warm_cache(args, prepared, one)
     # correctness first: a finite loss and weights that move
     before = [p.detach().clone() for p in net.parameters()]
     terms = one(0)
@@ -359,7 +359,7 @@ class StepClock:
         return [1e3 * (b - a) for a, b in zip(marks[:-1], marks[1:])]
 
 
-def _warm_cache(args, prepared, one, step) -> dict:
+def _warm_cache(args, prepared, one) -> dict:
     """``--warm-cache I/K``: one step of each batch whose padded length is the I-th, (I + K)-th, ...
     of the distinct lengths in the order they come (their compiles land in Inductor's on-disk
     cache, which a later run of the same settings reads back), nothing timed."""
