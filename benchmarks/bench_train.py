@@ -45,7 +45,7 @@ import torch
 from diffkfc import ops
 from diffkfc.data import MotionBatch, bucket_length, get_skeleton
 from diffkfc.diffusion import NoiseSchedule
-from diffkfc.training.losses import LossWeights, compile_loss
+from diffkfc.training.losses import LossWeights, compile_dynamic, compile_loss
 from diffkfc.model import DiffKFC, HashEncoder, model_config
 from diffkfc.training.data import ShardedBatches, StepBatches, step_generator, step_seed
 from diffkfc.training.config import TrainConfig
@@ -151,7 +151,7 @@ def _run(args, path: str, device: torch.device) -> dict:
     if path == "fast" and args.compile:
         # as diffkfc train --compile: with length buckets automatic (the first length static, a dynamic
         # graph from the second on), without them dynamic; --shapes static compiles each padded length alone
-        dynamic = {"auto": None if args.length_bucket else True, "static": False, "dynamic": True}[args.shapes]
+        dynamic = compile_dynamic(args.shapes, args.length_bucket)
         if args.compile_scope == "model":  # the network only (diffkfc train under DDP)
             model = torch.compile(net, dynamic=dynamic, **({"mode": args.compile_mode} if args.compile_mode else {}))
         else:  # the whole loss (diffkfc train --compile on one process)

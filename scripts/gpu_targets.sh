@@ -489,17 +489,17 @@ PYEOF
         # a static variant run side by side first fills the compile cache: $WARM_PARTS runs at once (default 6),
         # each compiling its share of the padded lengths (bench_train --warm-cache I/K); the timed run reads
         # them back (a static run alone compiles six graphs one after the other, ~100 s each)
+        local cmd=(env ${knob_list[$i]} "$PY" $T --paths fast --compile --step-graphs --length-bucket 32
+          --group-by-length 50 ${arg_list[$i]} ${TRAIN_ARGS:-})
         if [ -n "$turns" ] && [[ " ${arg_list[$i]} " == *" --shapes static "* ]]; then
           local parts=${WARM_PARTS:-6} w
           for ((w = 0; w < parts; w++)); do
-            step "${name}_warm$w" "${WARM_LIMIT:-330}" env ${knob_list[$i]} "$PY" $T --paths fast --compile \
-              --step-graphs --length-bucket 32 --group-by-length 50 ${arg_list[$i]} ${TRAIN_ARGS:-} \
-              --warm-cache "$w/$parts" --json "$WORK/${name}_warm$w.json" &
+            step "${name}_warm$w" "${WARM_LIMIT:-330}" "${cmd[@]}" --warm-cache "$w/$parts" \
+              --json "$WORK/${name}_warm$w.json" &
           done
           wait
         fi
-        step "$name" "$limit" env ${knob_list[$i]} "$PY" $T --paths fast --compile --step-graphs \
-          --length-bucket 32 --group-by-length 50 ${arg_list[$i]} ${TRAIN_ARGS:-} $turns --json "$WORK/$name.json"
+        step "$name" "$limit" "${cmd[@]}" $turns --json "$WORK/$name.json"
       }
       if [ -n "$turns" ]; then
         (run_variant; echo "$FAILED" >"$WORK/$name.failed") &

@@ -48,7 +48,8 @@ from .config import TrainConfig
 from .data import MODEL_STREAM, ShardedBatches, StepBatches, seed_globals, step_generator, step_seed
 from .ddp import DistContext, init_distributed, resolve_device
 from .ema import EMA
-from .losses import compile_loss, compile_options, padded_length_count, raise_recompile_limit
+from .losses import (compile_dynamic, compile_loss, compile_options, padded_length_count,
+                     raise_recompile_limit)
 from .prefetch import prefetch_to_device
 from .state import capture_rng, restore_rng, weights_digest
 from .text import ensure_text_cache
@@ -347,7 +348,7 @@ class Trainer:
             # with length buckets a few static shapes; without, dynamic shapes (the global DMA
             # window still specialises on N: past dynamo's recompile limit it runs eagerly);
             # compile_shapes="static": a graph per padded length, all of them kept
-            dynamic = {"auto": None if cfg.length_bucket else True, "static": False, "dynamic": True}[cfg.compile_shapes]
+            dynamic = compile_dynamic(cfg.compile_shapes, cfg.length_bucket)
             if cfg.compile_shapes == "static":
                 raise_recompile_limit(padded_length_count(dataset.max_length, cfg.length_bucket,
                                                           DiffKFC.CONDITION_TOKENS) + 4)

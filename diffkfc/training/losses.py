@@ -366,6 +366,15 @@ def raise_recompile_limit(limit: int) -> None:
             setattr(dynamo_config, name, max(getattr(dynamo_config, name), int(limit)))
 
 
+def compile_dynamic(shapes: str, length_bucket: int) -> bool | None:
+    """``torch.compile``'s ``dynamic`` for ``TrainConfig.compile_shapes``: ``"auto"`` is Dynamo's
+    automatic choice with length buckets (the first length static, a dynamic graph from the
+    second on) and dynamic without; ``"static"`` a graph per length; ``"dynamic"`` one graph."""
+    if shapes not in ("auto", "static", "dynamic"):
+        raise ValueError(f"compile_dynamic: shapes must be auto, static or dynamic, got {shapes!r}")
+    return {"auto": None if length_bucket else True, "static": False, "dynamic": True}[shapes]
+
+
 def padded_length_count(max_frames: int, bucket: int, offset: int = 2) -> int:
     """How many padded lengths ``collate_motions(pad_multiple=bucket, pad_offset=offset,
     max_frames=max_frames)`` can give: the multiples of ``bucket`` up to ``max_frames + offset``,

@@ -346,3 +346,12 @@ def test_padded_length_count_bounds_the_lengths_collate_gives(max_frames, bucket
         assert sorted(got) == [30, 62, 94, 126, 158, 190, 196]
     with pytest.raises(ValueError, match="bucket must be >= 1"):
         padded_length_count(max_frames, 0)
+
+
+def test_compile_dynamic_maps_the_shape_setting():
+    from diffkfc.training.losses import compile_dynamic
+
+    assert compile_dynamic("auto", 32) is None and compile_dynamic("auto", 0) is True
+    assert compile_dynamic("static", 32) is False and compile_dynamic("dynamic", 32) is True
+    with pytest.raises(ValueError, match="shapes must be"):
+        compile_dynamic("fixed", 32)

@@ -88,7 +88,7 @@ def test_compiled_training_matches_eager(tiny_data, tmp_path):
         TrainConfig(compile_mode="reduce-overhead")
 
 
-def test_compile_shapes_is_checked_and_static_keeps_a_graph_per_length(tiny_data, tmp_path):
+def test_compile_shapes_is_checked_and_static_raises_the_recompile_limit(tiny_data, tmp_path):
     """``compile_shapes``: one of auto / static / dynamic, only with ``compile``, and static only
     with ``length_bucket``; a static run raises Dynamo's recompile limit past the number of
     padded lengths the data can give (else the lengths past the eighth would run eagerly)."""
