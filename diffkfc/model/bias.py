@@ -18,13 +18,15 @@ gradients are the same sums. Evaluation, sampling and anything without autograd 
 ``nn.Linear``'s forward; the parameters and checkpoints are ``nn.Linear``'s.
 ``benchmarks/bench_bias_grad.py`` times the sum alone both ways.
 
-``DIFFKFC_SPLIT_BIAS=1`` (opt-in, not yet timed in the training step) asks the other
-question, the forward's: Inductor lowers a biased linear layer to one ``addmm`` on cuBLAS,
-and in an H200's GEMM autotuning (2026-12-24) cuBLAS's ``addmm`` took 48–58 µs for products
-whose plain ``mm`` took 23–26 µs (``[12544, 1024] @ [1024, 512]``, ``[12672, 512] @ [512,
-1024]``). With the switch the training forward is ``F.linear(x, W)`` (an ``mm``) plus the
-bias cast to its dtype, an add Inductor fuses into the next kernel; the bias gradient stays
-autograd's (Inductor's reduction). ``bench_bias_grad.py --forward`` times the two forwards.
+``DIFFKFC_SPLIT_BIAS=1`` (opt-in, measured slower) asks the other question, the forward's:
+Inductor lowers a biased linear layer to one ``addmm`` on cuBLAS, and in an H200's GEMM
+autotuning (2026-12-24) cuBLAS's ``addmm`` took 48–58 µs for products whose plain ``mm``
+took 23–26 µs. With the switch the training forward is ``F.linear(x, W)`` (an ``mm``) plus
+the bias cast to its dtype, an add Inductor fuses into the next kernel; the bias gradient
+stays autograd's (Inductor's reduction). Timed, the ``mm`` + fused add + GELU costs what
+``addmm`` + GELU costs (45.8 against 45.0 µs at 8,576 × 512 → 1,536,
+``bench_bias_grad.py --forward``), and the training step is slower with the switch: 16.1 ms
+against 14.1 on an H200 (2026-12-24, ``benchmarks/RESULTS.md``, thirtieth session).
 """
 from __future__ import annotations
 
