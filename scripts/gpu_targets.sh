@@ -47,9 +47,6 @@
 #     bash scripts/gpu_targets.sh dropout_quick    # the hash dropout's and prefetch's GPU tests; layers with Philox / hash
 #                                                  # dropout ($LAYER_VARIANTS, e.g. triton_opaque:0:0:hash)
 #     bash scripts/gpu_targets.sh dropout_tests    # those GPU tests alone (e.g. `dropout_tests train_dropout`)
-#     bash scripts/gpu_targets.sh bias_forward     # a biased linear + GELU: cuBLAS's addmm against mm + a fused add
-#     bash scripts/gpu_targets.sh bias_grad        # the bias gradient's column sum (Inductor / ATen / cuBLAS) and the
-#                                                  # DIFFKFC_BIAS_GRAD switch's GPU tests (then train_dropout biasgrad)
 #     bash scripts/gpu_targets.sh train_dropout    # the training step, each of $TRAIN_VARIANTS (Philox / hash dropout,
 #                                                  # static shapes, the opaque triton attention, Inductor's combo kernels)
 #     bash scripts/gpu_targets.sh train_attn_sdpa  # the training step, decoder attention on SDPA (then train_attn_triton)
@@ -397,20 +394,6 @@ PYEOF
     step tests_split 240 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_split_projections.py \
       tests/model/test_bf16_residual.py tests/train/test_clipping.py
     ;;
-  bias_grad)  # the bias gradient's column sum alone (Inductor, ATen, cuBLAS, the copy floor), the LayerNorm's weight
-    # and bias sums (Inductor, ATen), a biased linear + GELU as addmm and as mm + fused add (DIFFKFC_SPLIT_BIAS);
-    # the switches' GPU tests (DIFFKFC_BIAS_GRAD, DIFFKFC_SPLIT_BIAS, DIFFKFC_LN_GRAD: the paper model compiled,
-    # with and without), the bench's per-step clock, the prefetch's one stream, the clipping
-    step bench_bias_grad 150 "$PY" benchmarks/bench_bias_grad.py --layer-norm --forward --json "$WORK/bias_grad.json"
-    step tests_bias 300 "$PY" -m pytest -q -p no:cacheprovider tests/model/test_bias_grad.py \
-      tests/model/test_layer_norm_grad.py tests/train/test_bench.py \
-      tests/train/test_prefetch.py tests/train/test_clipping.py
-    ;;
-  bias_forward)  # a biased linear + GELU as cuBLAS's addmm and as mm + an add Inductor fuses (DIFFKFC_SPLIT_BIAS), alone
-    # (~30 s; before `TRAIN_PARALLEL=1 ... train_dropout` in one call)
-    step bench_bias_forward 120 "$PY" benchmarks/bench_bias_grad.py --forward --rows 8576,12544 --cols 512 \
-      --json "$WORK/bias_forward.json"
-    ;;
   dropout_tests)  # the hash dropout's and the prefetch's GPU tests alone (before train_dropout in one call)
     # shellcheck disable=SC2086
     step tests_dropout 180 "$PY" -m pytest -q -p no:cacheprovider $DROPOUT_TESTS
@@ -430,12 +413,7 @@ PYEOF
     # bf16res: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
     # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
     # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail);
-    # biasgrad: the bias gradients as one ATen column sum each (DIFFKFC_BIAS_GRAD=1); lngrad: the
-    # LayerNorm weight / bias gradients from ATen's kernel (DIFFKFC_LN_GRAD=1); grads: both (both measured slower);
-    # splitbias: the 88 biased linear layers' products as plain mm, the bias added in Inductor's next kernel
-    # (DIFFKFC_SPLIT_BIAS=1; cuBLAS's addmm took ~2x the mm's time in an H200's autotuning); native_unfuse: the
-    # same for every biased linear through Inductor's own unfusing (keep_addmm_fused_for_half_dtypes, where the
-    # torch version has it); any variant with the
+    # any variant with the
     # suffix _prof (e.g. split_prof, grads_prof): the same, then a 6-step profile;
     # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16)
     # against cuBLAS for every product; on an H200 (2026-12-24) timing 29 products took 463 s and the call's
@@ -465,13 +443,8 @@ PYEOF
         clipadam) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_CLIP_IN_ADAM=1"; args="" ;;
         native_pdl) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_ENABLE_PDL=1"; args="" ;;
         native_multi) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_MULTI_KERNEL=1"; args="" ;;
-        biasgrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1"; args="" ;;
-        lngrad) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_LN_GRAD=1"; args="" ;;
         native_autotune) knobs="DIFFKFC_TRAIN_DROPOUT=native TORCHINDUCTOR_MAX_AUTOTUNE_GEMM=1"
           knobs="$knobs TORCHINDUCTOR_DECOMPOSE_K_THRESHOLD=16"; args="" ;;
-        grads) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_BIAS_GRAD=1 DIFFKFC_LN_GRAD=1"; args="" ;;
-        splitbias) knobs="DIFFKFC_TRAIN_DROPOUT=native DIFFKFC_SPLIT_BIAS=1"; args="" ;;
-        native_unfuse) knobs="DIFFKFC_TRAIN_DROPOUT=native"; args="--inductor-options keep_addmm_fused_for_half_dtypes=false" ;;
         *) echo "train_dropout: unknown variant $v" | tee -a "$LOG"; FAILED=1; continue ;;
       esac
       name="train_$v"; k=2  # a variant listed twice (e.g. "native bf16res native": the order's effect) keeps both
@@ -628,7 +601,7 @@ PYEOF
       --json "$WORK/train_combo.json"
     ;;
   *)
-    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal split_tests bias_grad dropout_tests train_dropout train_ab)" >&2
+    echo "usage: $0 PART... (attention train_attention train_attn_sdpa train_attn_triton train_attention_grouped changed ops dct_tests dct_few ncu_dct profile_dma profile_dkdv_skip variants world world_b8 sample1_short kernels check report jobs sampling_tests verify sample sample_triton_blocks sample_fwd_sparse sample1 sample1_autotune sdpa train train_wide compiled compiled_wide compiled_triton graphs graphs_grouped graphs_step graphs_step_grouped train_fwd_sparse train_knobs train_knobs_combo graphs_cdt train_cli_graphs train_cli_workers dkdv_skip bwd_sparse fwd_sparse graphs_triton train_cli combo tune minimal split_tests dropout_tests train_dropout train_ab)" >&2
     exit 2
     ;;
 esac
@@ -690,13 +663,6 @@ for f in sorted(work.glob("*.json")):
             print(f"layer {r['attention']} fallback_random={int(r['fallback_random'])} "
                   f"mix_order={int(r['mix_order_reduction'])} dropout={r.get('dropout', 'native')}: "
                   f"{r['ms']:.3f} ms ({r['ms_per_layer']:.3f} a layer)")
-    elif "forward" in d or "layer_norm" in d:  # bench_bias_grad
-        for r in d.get("rows", []):
-            print(f"bias sum {r['rows']}x{r['cols']}: inductor {r['inductor_us']:.2f} aten {r['aten_us']:.2f} "
-                  f"mm {r['mm_us']:.2f} floor {r['floor_us']:.2f} us")
-        for key in ("layer_norm", "forward"):
-            for r in d.get(key) or []:
-                print(f"{key} {r}")
     elif "rows" in d:  # bench_ops
         for r in d["rows"]:
             x = r.get("extra") or {}

@@ -17,9 +17,7 @@ from torch import nn
 from .. import ops
 from ..ops.choice import forced_backend as _forced_backend
 from ..switches import env_switch
-from .bias import Linear
 from .config import GLOBAL_WINDOW
-from .layer_norm import LayerNorm
 from .dropout import SeededDropout, SeededSequential
 
 __all__ = ["aligned_linear", "padded_linear", "fused_norm_enabled", "sdpa_backends", "SDPA_BACKENDS", "sdpa_key_mask",
@@ -183,10 +181,10 @@ class DMABlock(nn.Module):
         self.num_heads = num_heads
         self.window = int(window)
         self.backend: str | None = None
-        self.qkv = Linear(d_model, 3 * d_model)
-        self.fc = Linear(2 * d_model, d_model)
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.fc = nn.Linear(2 * d_model, d_model)
         self.mlp = SeededSequential(
-            Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), Linear(ffn_dim, d_model)
+            nn.Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), nn.Linear(ffn_dim, d_model)
         )
 
     def resolved_window(self, n: int) -> int:
@@ -402,11 +400,11 @@ class _Attention(nn.Module):
         self.dropout = dropout
         self.cross = cross
         if cross:
-            self.q = Linear(d_model, d_model)
-            self.kv = Linear(d_model, 2 * d_model)
+            self.q = nn.Linear(d_model, d_model)
+            self.kv = nn.Linear(d_model, 2 * d_model)
         else:
-            self.qkv = Linear(d_model, 3 * d_model)
-        self.out = Linear(d_model, d_model)
+            self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.out = nn.Linear(d_model, d_model)
 
     def project_kv(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Cross-attention keys and values of ``memory`` ``[B, S, d]``: each ``[B, H, S, Dh]``.
@@ -455,9 +453,9 @@ class DecoderLayer(nn.Module):
         self.self_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=False)
         self.cross_attn = _Attention(d_model=d_model, num_heads=num_heads, dropout=dropout, cross=True)
         self.ffn = SeededSequential(
-            Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), Linear(ffn_dim, d_model)
+            nn.Linear(d_model, ffn_dim), _activation(activation), SeededDropout(dropout), nn.Linear(ffn_dim, d_model)
         )
-        self.norm1, self.norm2, self.norm3 = LayerNorm(d_model), LayerNorm(d_model), LayerNorm(d_model)
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d_model), nn.LayerNorm(d_model), nn.LayerNorm(d_model)
         self.drop1, self.drop2, self.drop3 = SeededDropout(dropout), SeededDropout(dropout), SeededDropout(dropout)
 
     def forward(self, x: torch.Tensor, self_mask: torch.Tensor | None, memory: torch.Tensor | None,
@@ -489,7 +487,7 @@ class Decoder(nn.Module):
                          activation=activation, norm_first=norm_first)
             for _ in range(num_layers)
         )
-        self.norm = LayerNorm(d_model) if norm_first else nn.Identity()
+        self.norm = nn.LayerNorm(d_model) if norm_first else nn.Identity()
 
     def project_memory(self, memory: torch.Tensor) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
         """Every layer's cross-attention K/V of ``memory`` (computed once per sample)."""

@@ -93,21 +93,6 @@ def check_compiled_switch_on_gpu(monkeypatch, env: str, grad_err: float = 0.05) 
         assert err < grad_err, name
 
 
-def check_model_switch(monkeypatch, env: str, model) -> None:
-    """A training forward + backward of ``model`` (float32) with the switch ``env`` off, then
-    on: the same output to 1e-5 and the same gradients to 1e-4 (the same function)."""
-    args = inputs(model, b=3, n=20, lengths=[20, 13, 7])
-    runs = []
-    for setting in ("0", "1"):
-        monkeypatch.setenv(env, setting)
-        runs.append(loss_and_grads(model, args))
-    (out0, g0), (out1, g1) = runs
-    torch.testing.assert_close(out1, out0, rtol=1e-5, atol=1e-6)
-    assert g0.keys() == g1.keys()
-    for name in g0:
-        torch.testing.assert_close(g1[name], g0[name], rtol=1e-4, atol=1e-6, msg=name)
-
-
 def check_compiled_layer(layer, x) -> None:
     """``layer`` compiled with ``fullgraph=True`` (no graph break; CPU Inductor) gives the
     eager input and parameter gradients of :func:`layer_grads`."""

@@ -123,46 +123,6 @@ def test_profile_gpu_timeline(capsys, repo_script):
     assert "after 'copy' before 'b'" in out  # the event that ended the merged span
 
 
-def test_bench_bias_grad_smoke(tmp_path, capsys, repo_script):
-    """bench_bias_grad.py checks each way of the sum against float64 and writes its rows (CPU)."""
-    bench = repo_script("benchmarks/bench_bias_grad.py")
-    out = tmp_path / "b.json"
-    assert bench.main(["--rows", "96", "--cols", "24,40", "--iters", "2", "--device", "cpu", "--layer-norm",
-                       "--forward", "--widths", "16:24,24:16", "--json", str(out)]) == 0
-    got = json.loads(out.read_text())
-    assert [(r["in"], r["out"]) for r in got["forward"]] == [(16, 24), (24, 16)]
-    assert all(r[k] > 0 for r in got["forward"] for k in ("addmm_us", "mm_add_us", "mm_us"))
-    rows = got["rows"]
-    assert [(r["rows"], r["cols"]) for r in got["layer_norm"]] == [(96, 24), (96, 40)]
-    assert all(r[k] > 0 for r in got["layer_norm"] for k in ("ln_inductor_us", "ln_aten_us", "ln_floor_us"))
-    assert [(r["rows"], r["cols"]) for r in rows] == [(96, 24), (96, 40)]
-    assert all(r[k] > 0 for r in rows for k in ("inductor_us", "aten_us", "mm_us", "floor_us"))
-    with pytest.raises(SystemExit):
-        bench.main(["--rows", "0", "--device", "cpu"])
-    for bad in ("16", "16:0", "a:b"):
-        with pytest.raises(SystemExit):
-            bench.main(["--rows", "96", "--device", "cpu", "--forward", "--widths", bad])
-
-
-def test_bench_bias_grad_keeps_a_graph_per_shape(repo_script):
-    """Past Dynamo's recompile limit (8) a ``dynamic=False`` function runs eagerly, so a table of more
-    shapes than that timed ATen in its "inductor" rows: the benchmark raises the limit to its shapes."""
-    import torch._dynamo.config as dynamo_config
-
-    bench = repo_script("benchmarks/bench_bias_grad.py")
-    name = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
-    saved = getattr(dynamo_config, name)
-    try:
-        setattr(dynamo_config, name, 8)
-        bench.raise_recompile_limit(12)
-        assert getattr(dynamo_config, name) >= 12
-        setattr(dynamo_config, name, 64)
-        bench.raise_recompile_limit(12)  # never lowered
-        assert getattr(dynamo_config, name) == 64
-    finally:
-        setattr(dynamo_config, name, saved)
-
-
 def test_bench_train_warm_cache_checks_its_argument(repo_script):
     bench = repo_script("benchmarks/bench_train.py")
     for bad in (["--warm-cache", "2/2", "--compile"], ["--warm-cache", "x", "--compile"], ["--warm-cache", "0/2"],

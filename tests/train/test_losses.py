@@ -355,3 +355,23 @@ def test_compile_dynamic_maps_the_shape_setting():
     assert compile_dynamic("static", 32) is False and compile_dynamic("dynamic", 32) is True
     with pytest.raises(ValueError, match="shapes must be"):
         compile_dynamic("fixed", 32)
+
+
+def test_raise_recompile_limit_raises_and_never_lowers():
+    """Past Dynamo's recompile limit (8) a ``dynamic=False`` function runs eagerly, so a static
+    compile of more lengths than that would train (or time) eager code past the eighth."""
+    import torch._dynamo.config as dynamo_config
+
+    from diffkfc.training.losses import raise_recompile_limit
+
+    name = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
+    saved = getattr(dynamo_config, name)
+    try:
+        setattr(dynamo_config, name, 8)
+        raise_recompile_limit(12)
+        assert getattr(dynamo_config, name) == 12
+        setattr(dynamo_config, name, 64)
+        raise_recompile_limit(12)
+        assert getattr(dynamo_config, name) == 64
+    finally:
+        setattr(dynamo_config, name, saved)
