@@ -413,8 +413,7 @@ PYEOF
     # bf16res: the decoder's residual stream in bf16 (DIFFKFC_BF16_RESIDUAL=1); clipadam: the
     # clipping folded into fused Adam's grad_scale (DIFFKFC_CLIP_IN_ADAM=1); bf16res_clip: both; native_pdl: Inductor's
     # Triton kernels with programmatic dependent launch (Hopper: a kernel's prologue under the last one's tail);
-    # any variant with the
-    # suffix _prof (e.g. split_prof, grads_prof): the same, then a 6-step profile;
+    # any variant with the suffix _prof (e.g. split_prof, native_prof): the same, then a 6-step profile;
     # native_autotune: Inductor times Triton GEMM tiles (split-K by decomposition from K / max(M, N) >= 16)
     # against cuBLAS for every product; on an H200 (2026-12-24) timing 29 products took 463 s and the call's
     # 600 s ended inside the first graph, so it does not fit a call (cuBLAS won the weight gradients anyway)
