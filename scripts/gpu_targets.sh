@@ -30,6 +30,8 @@
 #     bash scripts/gpu_targets.sh train_cli  # `diffkfc train` with CUDA graphs on the carried data, then --resume
 #                                            # (train_cli_graphs: with --step-graphs on grouped batches)
 #     bash scripts/gpu_targets.sh train_cli_workers  # the same with --num-workers 0 and 2
+#     bash scripts/gpu_targets.sh train_cli_static   # the same with a static graph per length, compiled ahead
+#                                                    # by $COMPILE_WORKERS processes (--compile-workers)
 #     bash scripts/gpu_targets.sh combo      # the same with Inductor's combo kernels
 #     bash scripts/gpu_targets.sh check      # the kernels' cuda tests and timings (~2 min)
 #     bash scripts/gpu_targets.sh verify     # the shortest useful call: the cuda kernels' op tests
@@ -584,6 +586,15 @@ PYEOF
     step train_cli_graphs_resume 150 "$PY" -m diffkfc train --resume /tmp/train_cli_graphs --compile --step-graphs \
       --length-bucket 32 --max-steps 400 --save-every 100 --log-every 50
     cp /tmp/train_cli_graphs/log.jsonl "$WORK/train_cli_graphs_log.jsonl" 2>/dev/null || true
+    ;;
+  train_cli_static)  # the train_cli_graphs loop with a static graph per padded length (--compile-shapes static),
+    # compiled ahead by $COMPILE_WORKERS (default 6) processes side by side (--compile-workers): the compile time in
+    # the log ("compiled N padded lengths ... in S s"), steps/s in log.jsonl
+    rm -rf /tmp/train_cli_static
+    step train_cli_static "${TRAIN_LIMIT:-420}" "$PY" -m diffkfc train --data .carry/deepmimic --out /tmp/train_cli_static \
+      --preset paper --compile --compile-shapes static --compile-workers "${COMPILE_WORKERS:-6}" --step-graphs \
+      --length-bucket 32 --group-by-length 50 --batch-size 64 --max-steps 300 --save-every 300 --log-every 50
+    cp /tmp/train_cli_static/log.jsonl "$WORK/train_cli_static_log.jsonl" 2>/dev/null || true
     ;;
   train_cli_workers)  # the train_cli_graphs loop with the batches collated in the main process (--num-workers 0, the
     # default) and in 2 data-loader workers: whether the ~3-6 ms of host collation per batch costs step time

@@ -59,6 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="with --compile: auto (the default: with --length-bucket the first padded length static, "
                         "one dynamic-length graph for the rest), static (a graph per padded length, ~100 s of "
                         "compile each for the paper preset, cached on disk; faster steps) or dynamic")
+    g.add_argument("--compile-workers", type=int, default=d.compile_workers, metavar="W",
+                   help="with --compile-shapes static: W processes first compile the padded lengths side by side "
+                        "into Inductor's on-disk cache, which the run then reads (one process only; default 0: "
+                        "each length compiled when it first comes)")
     g.add_argument("--step-graphs", action="store_true", default=False,
                    help="record the whole step (loss, backward, clipping, Adam) as one CUDA graph per batch shape "
                         "and replay it: the host costs a few launches per step (CUDA, one process; with "
@@ -139,7 +143,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         data=args.data, out=args.out, resume=args.resume, overwrite=args.overwrite, preset=args.preset,
         text_encoder=args.text_encoder, text_encoder_path=args.text_encoder_path, device=args.device,
         num_workers=args.num_workers, max_steps=args.max_steps, augment=args.augment, compile=args.compile,
-        compile_mode=args.compile_mode, compile_shapes=args.compile_shapes, step_graphs=args.step_graphs, **given,
+        compile_mode=args.compile_mode, compile_shapes=args.compile_shapes,
+        compile_workers=args.compile_workers, step_graphs=args.step_graphs, **given,
     )
 
 

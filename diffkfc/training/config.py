@@ -76,6 +76,11 @@ class TrainConfig:
             each for the ``paper`` preset on a 16-core host, cached on disk for later runs;
             kernels that know their sizes, faster per step) or ``"dynamic"`` (one graph for
             every length). Use ``"static"`` with ``length_bucket``.
+        compile_workers: with ``compile_shapes="static"``, ``W > 0`` processes first compile
+            the run's padded lengths side by side (a share each, one step per length) into
+            Inductor's on-disk cache, which the run then reads back (:mod:`.precompile`):
+            the compiles of ``W`` lengths in the time of about one. One process only (not
+            under ``torchrun``); ``0`` = each length compiled when it first comes (the default).
         compile_mode: ``torch.compile``'s ``mode`` with ``compile`` (``""`` = its default;
             ``"reduce-overhead"`` records CUDA graphs per shape: use with
             ``length_bucket``).
@@ -131,6 +136,7 @@ class TrainConfig:
     compile: str = ""
     compile_mode: str = ""
     compile_shapes: str = "auto"
+    compile_workers: int = 0
     length_bucket: int = 0
     group_by_length: int = 0
     step_graphs: bool = False
@@ -142,7 +148,7 @@ class TrainConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
-        for name in ("keep_last", "num_workers", "seed", "length_bucket", "group_by_length"):
+        for name in ("keep_last", "num_workers", "seed", "length_bucket", "group_by_length", "compile_workers"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")
@@ -174,6 +180,9 @@ class TrainConfig:
         if self.compile_shapes == "static" and not self.length_bucket:
             raise ValueError("TrainConfig.compile_shapes='static' needs length_bucket (without it every batch length "
                              "would compile a graph of its own)")
+        if self.compile_workers and self.compile_shapes != "static":
+            raise ValueError(f"TrainConfig.compile_workers={self.compile_workers} needs compile_shapes='static' (a graph "
+                             f"per padded length to compile ahead), got compile_shapes={self.compile_shapes!r}")
         if not isinstance(self.step_graphs, bool):
             raise ValueError(f"TrainConfig.step_graphs must be a bool, got {self.step_graphs!r}")
         if self.step_graphs and self.compile_mode in ("reduce-overhead", "max-autotune"):

@@ -301,6 +301,9 @@ class Trainer:
             if not cfg.length_bucket:
                 log.warning("--step-graphs without --length-bucket: every padded length is a graph of its own "
                             "(16 at most, the rest eager); --length-bucket 32 keeps them few")
+        if cfg.compile_workers and ctx.distributed:
+            raise ValueError("--compile-workers compiles ahead for one process; under torchrun each rank compiles "
+                             "its own graphs (leave --compile-workers at 0)")
         self.out = Path(cfg.out)
         resume_dir = self.resume_dir = find_latest_checkpoint(cfg.resume) if cfg.resume else None
         resume_cfg = read_config(resume_dir) if resume_dir is not None else None
@@ -422,6 +425,18 @@ class Trainer:
                 raise RuntimeError(f"DDP ranks hold different weights at step {self.step}: {digests}")
         return digest
 
+    def precompile(self) -> dict[str, Any]:
+        """``compile_workers`` processes compile this run's static graphs side by side
+        (:func:`.precompile.precompile`); the run's steps then load them from Inductor's cache."""
+        from ..model import DiffKFC
+        from .precompile import padded_lengths, precompile
+
+        lengths = padded_lengths(self.dataset, self.cfg.length_bucket, DiffKFC.CONDITION_TOKENS)
+        log.info("compiling padded lengths %s with %d workers", lengths, min(self.cfg.compile_workers, len(lengths)))
+        self.precompiled = precompile(self.cfg, lengths, self.cfg.compile_workers,
+                                      show_progress=self.ctx.is_main and sys.stderr.isatty())
+        return self.precompiled
+
     # ------------------------------------------------------------------ loop
     def run(self) -> Path:
         cfg, ctx, device = self.cfg, self.ctx, self.device
@@ -437,6 +452,8 @@ class Trainer:
             batch_size=None, shuffle=False, num_workers=cfg.num_workers, pin_memory=device.type == "cuda",
         )
         show = ctx.is_main and sys.stderr.isatty()
+        if cfg.compile_workers and self.step < cfg.max_steps:
+            self.precompile()
         bar = _progress(cfg.max_steps, self.step, show)
         sums: dict[str, float] = {}
         count = 0
