@@ -35,7 +35,12 @@ from . import dma as _dma
 
 __all__ = ["key_masked_attention", "draw_seed", "MAX_DROPOUT_HEAD_DIM"]
 
-MAX_DROPOUT_HEAD_DIM = 128  # the largest head size the kernels draw attention dropout for
+# The largest head size the kernels draw attention dropout for: the sizes that passed on a GPU
+# (32 in the tests, the decoder's 64). On an H200 (2026-12-24) float32 Dh 128 drew the forward's
+# mask right but its dk was off by 3.3 (both random streams, 150 queries / 148 keys), where
+# the interpreter with the GPU's tiles matches the reference: a compiled-kernel fault not
+# found, so wider heads keep SDPA with dropout.
+MAX_DROPOUT_HEAD_DIM = 64
 
 _FORWARD = "diffkfc::attention_triton_forward"
 _BACKWARD = "diffkfc::attention_triton_backward"
@@ -155,7 +160,8 @@ def key_masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_
         raise ValueError(f"key_masked_attention: dropout_p must lie in [0, 1), got {dropout_p}")
     if dropout_p > 0.0 and dh > MAX_DROPOUT_HEAD_DIM:
         # on an H200 (2026-12-24) the 16 x 16 tiles of Dh in (128, 256] drew wrong keep masks
-        # (about 30 % kept at p = 0.3); without dropout they match the reference (tested)
+        # (about 30 % kept at p = 0.3), float32 Dh 128 a wrong dk; without dropout they match
+        # the reference (tested)
         raise ValueError(f"key_masked_attention: dropout_p > 0 needs a head size Dh <= {MAX_DROPOUT_HEAD_DIM}, "
                          f"got Dh {dh} (use F.scaled_dot_product_attention)")
     if seed is None:

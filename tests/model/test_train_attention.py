@@ -97,13 +97,13 @@ def test_pure_pytorch_path_keeps_sdpa(monkeypatch):
 
 
 @requires_gpu
-def test_heads_wider_than_128_keep_sdpa(monkeypatch):
-    """The triton op draws dropout for Dh <= 128 only (triton.attention.MAX_DROPOUT_HEAD_DIM)."""
+def test_heads_wider_than_64_keep_sdpa(monkeypatch):
+    """The triton op draws dropout for Dh <= 64 only (triton.attention.MAX_DROPOUT_HEAD_DIM)."""
     monkeypatch.setenv("DIFFKFC_TRAIN_ATTENTION", "triton")
     calls = _count_calls(monkeypatch)
-    wide = torch.randn(2, 2, 5, 160, device="cuda")
+    wide = torch.randn(2, 2, 5, 128, device="cuda")
     assert layers._sdpa(wide, wide, wide, None, 0.1).shape == wide.shape and not calls
-    narrow = torch.randn(2, 2, 5, 128, device="cuda")
+    narrow = torch.randn(2, 2, 5, 64, device="cuda")
     layers._sdpa(narrow, narrow, narrow, None, 0.1)
     assert len(calls) == 1
 

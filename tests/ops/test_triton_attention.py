@@ -83,7 +83,7 @@ def draws(request, monkeypatch):
 
 # on the GPU also several tiles of every kernel (64- / 128-row tiles) and a partial last group
 @pytest.mark.parametrize("n,nk,dh", [(30, 30, 32), (32, 30, 32), (17, 25, 32)]
-                         + ([(150, 148, 32), (200, 197, 32), (150, 148, 128)] if HAS_CUDA else []))
+                         + ([(150, 148, 32), (200, 197, 32), (150, 148, 64)] if HAS_CUDA else []))
 def test_dropout_backward_redraws_the_forward_mask(n, nk, dh, draws):
     b, h, p = 2, 2, 0.3
     seed = torch.tensor([12345], dtype=torch.int64, device=DEVICE)
@@ -181,8 +181,8 @@ def test_bad_arguments_name_the_argument():
         attention.key_masked_attention(q, k, v, valid[:, :4])
     with pytest.raises(ValueError, match="k and v"):
         attention.key_masked_attention(q, k[..., :8], v, valid)
-    with pytest.raises(ValueError, match="dropout_p > 0 needs a head size Dh <= 128"):
-        wide = torch.zeros(1, 1, 8, 129, device=DEVICE)
+    with pytest.raises(ValueError, match="dropout_p > 0 needs a head size Dh <= 64"):
+        wide = torch.zeros(1, 1, 8, 65, device=DEVICE)
         attention.key_masked_attention(wide, wide, wide, valid, dropout_p=0.1)
     with pytest.raises(ValueError, match="seed"):
         attention.key_masked_attention(q, k, v, valid, dropout_p=0.1, seed=torch.zeros(2, dtype=torch.int64))
