@@ -61,8 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "compile each for the paper preset, cached on disk; faster steps) or dynamic")
     g.add_argument("--compile-workers", type=int, default=d.compile_workers, metavar="W",
                    help="with --compile-shapes static: W processes first compile the padded lengths side by side "
-                        "into Inductor's on-disk cache, which the run then reads (one process only; default 0: "
-                        "each length compiled when it first comes)")
+                        "into Inductor's on-disk cache, which the run then reads (one process only; default: one per "
+                        "padded length up to half the CPU cores, none below 2; 0 = each length compiled when it "
+                        "first comes)")
     g.add_argument("--step-graphs", action="store_true", default=False,
                    help="record the whole step (loss, backward, clipping, Adam) as one CUDA graph per batch shape "
                         "and replay it: the host costs a few launches per step (CUDA, one process; with "

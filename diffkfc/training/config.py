@@ -80,7 +80,9 @@ class TrainConfig:
             the run's padded lengths side by side (a share each, one step per length) into
             Inductor's on-disk cache, which the run then reads back (:mod:`.precompile`):
             the compiles of ``W`` lengths in the time of about one. One process only (not
-            under ``torchrun``); ``0`` = each length compiled when it first comes (the default).
+            under ``torchrun``); ``0`` = each length compiled when it first comes; ``None``
+            (the default) = :func:`.precompile.auto_workers`: with static shapes and Inductor
+            in one process, one per padded length up to half the CPU cores (none below two).
         compile_mode: ``torch.compile``'s ``mode`` with ``compile`` (``""`` = its default;
             ``"reduce-overhead"`` records CUDA graphs per shape: use with
             ``length_bucket``).
@@ -136,7 +138,7 @@ class TrainConfig:
     compile: str = ""
     compile_mode: str = ""
     compile_shapes: str = "auto"
-    compile_workers: int = 0
+    compile_workers: int | None = None
     length_bucket: int = 0
     group_by_length: int = 0
     step_graphs: bool = False
@@ -150,6 +152,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
         for name in ("keep_last", "num_workers", "seed", "length_bucket", "group_by_length", "compile_workers"):
             v = getattr(self, name)
+            if v is None and name == "compile_workers":
+                continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {v!r}")
         if not self.lr > 0:

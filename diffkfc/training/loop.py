@@ -425,16 +425,24 @@ class Trainer:
                 raise RuntimeError(f"DDP ranks hold different weights at step {self.step}: {digests}")
         return digest
 
-    def precompile(self) -> dict[str, Any]:
-        """``compile_workers`` processes compile this run's static graphs side by side
-        (:func:`.precompile.precompile`); the run's steps then load them from Inductor's cache."""
+    def precompile(self) -> dict[str, Any] | None:
+        """With ``compile_workers`` (given, or :func:`.precompile.auto_workers`), that many
+        processes compile this run's static graphs side by side (:func:`.precompile.precompile`);
+        the run's steps then load them from Inductor's cache. ``None`` when none ran."""
         from ..model import DiffKFC
-        from .precompile import padded_lengths, precompile
+        from .precompile import auto_workers, padded_lengths, precompile
 
-        lengths = padded_lengths(self.dataset, self.cfg.length_bucket, DiffKFC.CONDITION_TOKENS)
-        log.info("compiling padded lengths %s with %d workers", lengths, min(self.cfg.compile_workers, len(lengths)))
-        self.precompiled = precompile(self.cfg, lengths, self.cfg.compile_workers,
-                                      show_progress=self.ctx.is_main and sys.stderr.isatty())
+        cfg = self.cfg
+        if cfg.compile_workers == 0 or cfg.compile_shapes != "static":
+            return None
+        lengths = padded_lengths(self.dataset, cfg.length_bucket, DiffKFC.CONDITION_TOKENS)
+        workers = cfg.compile_workers
+        if workers is None:
+            workers = auto_workers(cfg.compile, len(lengths), distributed=self.ctx.distributed)
+        if not workers:
+            return None
+        log.info("compiling padded lengths %s with %d workers", lengths, min(workers, len(lengths)))
+        self.precompiled = precompile(cfg, lengths, workers, show_progress=self.ctx.is_main and sys.stderr.isatty())
         return self.precompiled
 
     # ------------------------------------------------------------------ loop
@@ -452,7 +460,7 @@ class Trainer:
             batch_size=None, shuffle=False, num_workers=cfg.num_workers, pin_memory=device.type == "cuda",
         )
         show = ctx.is_main and sys.stderr.isatty()
-        if cfg.compile_workers and self.step < cfg.max_steps:
+        if self.step < cfg.max_steps:
             self.precompile()
         bar = _progress(cfg.max_steps, self.step, show)
         sums: dict[str, float] = {}

@@ -60,6 +60,18 @@ def test_compile_workers_is_checked(tiny_data):
     assert (cfg.compile_shapes, cfg.compile_workers) == ("static", 3)
 
 
+def test_auto_workers_one_per_length_up_to_half_the_cores():
+    from diffkfc.training.precompile import auto_workers
+
+    assert auto_workers("inductor", 6, cpus=16) == 6
+    assert auto_workers("inductor", 7, cpus=8) == 4
+    assert auto_workers("inductor", 6, cpus=2) == 0  # one worker would only compile serially
+    assert auto_workers("inductor", 1, cpus=16) == 0
+    assert auto_workers("aot_eager", 6, cpus=16) == 0  # no on-disk cache to fill
+    assert auto_workers("inductor", 6, cpus=16, distributed=True) == 0
+    assert TrainConfig().compile_workers is None
+
+
 def test_a_failed_worker_raises_with_its_output(tmp_path):
     cfg = TrainConfig(data=str(tmp_path / "missing"), out=str(tmp_path / "run"), preset="tiny", text_encoder="hash",
                       compile="inductor", compile_shapes="static", length_bucket=32, compile_workers=1, max_steps=1)
