@@ -83,7 +83,7 @@ _RUN = """
 import json, logging, sys
 logging.basicConfig(level=logging.INFO)
 from torch._dynamo.utils import counters
-from diffkfc.training import TrainConfig
+from diffkfc.training import TrainConfig, train
 path = train(TrainConfig(**json.loads(sys.argv[1])))
 print(json.dumps({"checkpoint": str(path), "inductor": dict(counters["inductor"])}))
 """
