@@ -100,15 +100,15 @@ def compile_share(cfg: TrainConfig, index: int, parts: int) -> dict[str, Any]:
             "seconds": time.perf_counter() - t0}
 
 
-def _fx_graph_cache_on() -> bool:
-    """Inductor's on-disk FX-graph cache is on (torch >= 2.5 by default; 2.4 needs asking)."""
+def _fx_graph_cache_on() -> None:
+    """Turn on Inductor's on-disk FX-graph cache, here and for the workers, where it is off
+    (on by default from torch 2.5; 2.4 needs asking)."""
     import torch._inductor.config as inductor_config
 
     if not getattr(inductor_config, "fx_graph_cache", False):
         inductor_config.fx_graph_cache = True
         os.environ["TORCHINDUCTOR_FX_GRAPH_CACHE"] = "1"  # for the workers
         log.info("compile_workers: Inductor's FX-graph cache turned on (the workers fill it)")
-    return True
 
 
 def precompile(cfg: TrainConfig, lengths: list[int], workers: int, *, show_progress: bool = False) -> dict[str, Any]:
@@ -132,18 +132,25 @@ def precompile(cfg: TrainConfig, lengths: list[int], workers: int, *, show_progr
                    str(torch.get_num_threads())]
             procs.append((subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=dict(os.environ)), out))
         parts, failed = [], []
-        with tqdm(total=k, desc=f"compiling {len(lengths)} lengths", unit="worker", disable=not show_progress) as bar:
-            for i, (p, out) in enumerate(procs):
-                rc = p.wait()
-                out.seek(0)
-                text = out.read()
+        try:
+            with tqdm(total=k, desc=f"compiling {len(lengths)} lengths", unit="worker",
+                      disable=not show_progress) as bar:
+                for i, (p, out) in enumerate(procs):
+                    rc = p.wait()
+                    out.seek(0)
+                    text = out.read()
+                    bar.update(1)
+                    if rc != 0:
+                        failed.append(f"worker {i}/{k} (lengths {lengths[i::k]}) exited with {rc}:\n{text[-3000:]}")
+                        continue
+                    last = [line for line in text.splitlines() if line.startswith("{")]
+                    parts.append(json.loads(last[-1]) if last else {"part": f"{i}/{k}"})
+        finally:  # interrupted (Ctrl-C) or done: no worker outlives this call
+            for p, out in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
                 out.close()
-                bar.update(1)
-                if rc != 0:
-                    failed.append(f"worker {i}/{k} (lengths {lengths[i::k]}) exited with {rc}:\n{text[-3000:]}")
-                    continue
-                last = [line for line in text.splitlines() if line.startswith("{")]
-                parts.append(json.loads(last[-1]) if last else {"part": f"{i}/{k}"})
     if failed:
         raise RuntimeError("compile_workers: a compile worker failed\n" + "\n".join(failed))
     seconds = time.perf_counter() - t0
